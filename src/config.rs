@@ -1,0 +1,739 @@
+//! The phantom config: one TOML file per kidney phantom (DESIGN.md §1).
+//!
+//! Relative paths resolve against the config file's folder. Every error names the file, the
+//! key path (`query[3].video`), what was found and what was expected.
+
+use std::collections::HashSet;
+use std::path::{Path, PathBuf};
+
+use serde::{Deserialize, Serialize};
+
+use crate::colmap::camera::{Camera, CameraModel};
+use crate::error::{Error, Result};
+
+/// The id under which the reference video's frames and artifacts live.
+pub const REFERENCE_ID: &str = "reference";
+
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct PhantomConfig {
+    /// The config file this was read from (absolute).
+    #[serde(skip_deserializing, default)]
+    pub source: PathBuf,
+    pub phantom: PhantomSection,
+    pub camera: CameraSection,
+    pub reference: VideoSource,
+    #[serde(default)]
+    pub ct: Option<CtSection>,
+    #[serde(default)]
+    pub query: Vec<QueryVideo>,
+    #[serde(default)]
+    pub video: VideoOptions,
+    #[serde(default)]
+    pub sift: SiftOptions,
+    #[serde(default)]
+    pub retrieval: RetrievalOptions,
+    #[serde(default)]
+    pub matching: MatchingOptions,
+    #[serde(default)]
+    pub localization: LocalizationOptions,
+    #[serde(default)]
+    pub metrics: MetricsOptions,
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct PhantomSection {
+    pub name: String,
+    /// Where every artifact of this phantom goes.
+    #[serde(default = "default_workspace")]
+    pub workspace: PathBuf,
+}
+
+fn default_workspace() -> PathBuf {
+    PathBuf::from("workspace")
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct CameraSection {
+    /// COLMAP model name, e.g. `OPENCV`.
+    pub model: String,
+    /// Parameters in COLMAP's order for the model, for the video's native resolution.
+    pub params: Vec<f64>,
+    pub width: u32,
+    pub height: u32,
+    /// Trust the focal length (a calibrated scope): COLMAP then keeps it fixed.
+    #[serde(default = "yes")]
+    pub calibrated: bool,
+    #[serde(default)]
+    pub fov: FovMask,
+}
+
+fn yes() -> bool {
+    true
+}
+
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct FovMask {
+    #[serde(default)]
+    pub mode: FovMode,
+    /// Circle centre in native video pixels (mode = "circle").
+    pub center: Option<[f64; 2]>,
+    /// Circle radius in native video pixels (mode = "circle").
+    pub radius: Option<f64>,
+    /// Pixels shaved off the inside of the circle's edge, in extracted-frame pixels.
+    #[serde(default = "default_fov_margin")]
+    pub margin_px: f64,
+}
+
+fn default_fov_margin() -> f64 {
+    3.0
+}
+
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum FovMode {
+    /// No mask: every pixel is image.
+    None,
+    /// A circle given by `center` and `radius`.
+    Circle,
+    /// Detect the circle from the black border of the frames.
+    #[default]
+    Auto,
+}
+
+/// A video file, or a folder of images plus the rate they were recorded at.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct VideoSource {
+    pub video: PathBuf,
+    /// Frame rate of an image folder (required for folders, not allowed for files).
+    pub image_fps: Option<f64>,
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct CtSection {
+    /// CT surface mesh in millimetres (STL, PLY or OBJ).
+    pub mesh: PathBuf,
+    #[serde(default)]
+    pub landmarks: Vec<Landmark>,
+}
+
+/// A reference frame whose camera position in the CT frame is known (picked by a person).
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Landmark {
+    /// Name of a reference frame, e.g. `000042.png`.
+    pub frame: String,
+    pub ct_mm: [f64; 3],
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct QueryVideo {
+    pub id: String,
+    pub video: PathBuf,
+    pub image_fps: Option<f64>,
+    pub participant: String,
+    /// Skill group, e.g. `expert`, `high_pgy`, `low_pgy`.
+    pub group: String,
+    /// NDI EM tracking export of this video, if any.
+    pub em: Option<PathBuf>,
+    /// EM time = video time + offset (seconds).
+    #[serde(default)]
+    pub em_time_offset_s: f64,
+}
+
+impl QueryVideo {
+    pub fn source(&self) -> VideoSource {
+        VideoSource {
+            video: self.video.clone(),
+            image_fps: self.image_fps,
+        }
+    }
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct VideoOptions {
+    /// Frames per second extracted from every video.
+    pub fps: f64,
+    /// Longest side of extracted frames; larger frames are scaled down.
+    pub max_side: Option<u32>,
+    /// `[x, y, width, height]` in native pixels, applied before scaling.
+    pub crop: Option<[u32; 4]>,
+}
+
+impl Default for VideoOptions {
+    fn default() -> Self {
+        VideoOptions {
+            fps: 10.0,
+            max_side: None,
+            crop: None,
+        }
+    }
+}
+
+/// COLMAP `SiftExtraction.*`. The default `peak_threshold` is RAUL's, not COLMAP's: on
+/// endoscope-like frames COLMAP's 0.00667 finds ~35 keypoints and no model forms.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct SiftOptions {
+    pub peak_threshold: f64,
+    pub edge_threshold: f64,
+    pub max_num_features: u32,
+    pub first_octave: i32,
+    pub num_octaves: u32,
+    pub upright: bool,
+    pub estimate_affine_shape: bool,
+    pub domain_size_pooling: bool,
+    /// -1 = all cores.
+    pub num_threads: i32,
+}
+
+impl Default for SiftOptions {
+    fn default() -> Self {
+        SiftOptions {
+            peak_threshold: 0.002,
+            edge_threshold: 10.0,
+            max_num_features: 8192,
+            first_octave: -1,
+            num_octaves: 4,
+            upright: false,
+            estimate_affine_shape: false,
+            domain_size_pooling: false,
+            num_threads: -1,
+        }
+    }
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct RetrievalOptions {
+    /// Consecutive frames matched to each frame.
+    pub temporal_window: u32,
+    /// Visual words of the vocabulary trained on the reference.
+    pub vocabulary_size: u32,
+    /// Reference frames retrieved for each query frame.
+    pub top_k: u32,
+    /// Extra non-consecutive frames of the same video retrieved for each frame.
+    pub top_k_same_video: u32,
+}
+
+impl Default for RetrievalOptions {
+    fn default() -> Self {
+        RetrievalOptions {
+            temporal_window: 10,
+            vocabulary_size: 1024,
+            top_k: 10,
+            top_k_same_video: 5,
+        }
+    }
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct MatchingOptions {
+    /// Lowe ratio test.
+    pub max_ratio: f64,
+    pub mutual: bool,
+    /// Pairs with fewer matches are not written.
+    pub min_num_matches: u32,
+    /// Geometric verification (COLMAP `SiftMatching.*`).
+    pub max_error_px: f64,
+    pub max_num_trials: u32,
+    pub min_inlier_ratio: f64,
+}
+
+impl Default for MatchingOptions {
+    fn default() -> Self {
+        MatchingOptions {
+            max_ratio: 0.8,
+            mutual: true,
+            min_num_matches: 15,
+            max_error_px: 4.0,
+            max_num_trials: 20000,
+            min_inlier_ratio: 0.1,
+        }
+    }
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum LocalizationStrategy {
+    /// Rounds of `image_registrator` + `point_triangulator` (reference untouched).
+    Register,
+    /// `mapper --Mapper.fix_existing_images 1`, then re-aligned to the reference.
+    Mapper,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct LocalizationOptions {
+    pub strategy: LocalizationStrategy,
+    /// Registration rounds at most (`register` strategy).
+    pub max_rounds: u32,
+    pub rotation_refinement: bool,
+    /// Query frames with fewer matches to reference frames get a 180°-rotated second chance.
+    pub rotation_min_reference_matches: u32,
+    /// COLMAP `Mapper.abs_pose_min_num_inliers`.
+    pub min_num_inliers: u32,
+}
+
+impl Default for LocalizationOptions {
+    fn default() -> Self {
+        LocalizationOptions {
+            strategy: LocalizationStrategy::Register,
+            max_rounds: 5,
+            rotation_refinement: true,
+            rotation_min_reference_matches: 30,
+            min_num_inliers: 30,
+        }
+    }
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct MetricsOptions {
+    /// Uniform rate the trajectory is resampled to before differentiation.
+    pub resample_hz: f64,
+    /// Gaps longer than this split the trajectory; shorter ones are interpolated.
+    pub max_gap_s: f64,
+    /// Faster moves are implausible and rejected (counted).
+    pub max_speed_mm_s: f64,
+    /// Zero-phase low-pass cut-off before differentiation; none = no filter.
+    pub lowpass_hz: Option<f64>,
+}
+
+impl Default for MetricsOptions {
+    fn default() -> Self {
+        MetricsOptions {
+            resample_hz: 30.0,
+            max_gap_s: 0.5,
+            max_speed_mm_s: 150.0,
+            lowpass_hz: None,
+        }
+    }
+}
+
+impl PhantomConfig {
+    /// Read, validate and resolve a phantom config.
+    pub fn load(path: &Path) -> Result<PhantomConfig> {
+        let text = std::fs::read_to_string(path).map_err(|e| {
+            Error::input(path, format!("cannot read the phantom config: {e}"))
+        })?;
+        let source = std::path::absolute(path).unwrap_or_else(|_| path.to_path_buf());
+        Self::from_toml(&text, &source)
+    }
+
+    /// Parse `text` as if it were the file `source` (paths resolve against its folder).
+    pub fn from_toml(text: &str, source: &Path) -> Result<PhantomConfig> {
+        let de = toml::Deserializer::new(text);
+        let mut config: PhantomConfig = serde_path_to_error::deserialize(de).map_err(|e| {
+            let key = e.path().to_string();
+            let inner = e.inner();
+            let mut message = inner.message().trim().to_string();
+            if let Some(span) = inner.span() {
+                let line = text[..span.start.min(text.len())].matches('\n').count() + 1;
+                message = format!("{message} (line {line})");
+            }
+            let key = if key == "." { "(top level)".to_string() } else { key };
+            Error::config(source, key, message)
+        })?;
+        config.source = source.to_path_buf();
+        config.resolve_and_validate()?;
+        Ok(config)
+    }
+
+    pub fn dir(&self) -> &Path {
+        self.source.parent().unwrap_or(Path::new("."))
+    }
+
+    fn err(&self, key: &str, message: impl Into<String>) -> Error {
+        Error::config(&self.source, key, message)
+    }
+
+    fn resolve_and_validate(&mut self) -> Result<()> {
+        let dir = self.dir().to_path_buf();
+        let resolve = |p: &Path| -> PathBuf {
+            if p.is_absolute() {
+                p.to_path_buf()
+            } else {
+                dir.join(p)
+            }
+        };
+
+        if self.phantom.name.trim().is_empty() {
+            return Err(self.err("phantom.name", "expected a non-empty name"));
+        }
+        self.phantom.workspace = resolve(&self.phantom.workspace);
+
+        self.camera()?;
+        self.validate_fov()?;
+
+        self.reference.video = resolve(&self.reference.video);
+        let reference = self.reference.clone();
+        self.check_source("reference", &reference)?;
+
+        if let Some(ct) = &mut self.ct {
+            ct.mesh = resolve(&ct.mesh);
+        }
+        if let Some(ct) = &self.ct {
+            self.check_file("ct.mesh", &ct.mesh)?;
+            for (i, l) in ct.landmarks.iter().enumerate() {
+                if l.ct_mm.iter().any(|v| !v.is_finite()) {
+                    return Err(self.err(
+                        &format!("ct.landmarks[{i}].ct_mm"),
+                        "expected three finite numbers (mm)",
+                    ));
+                }
+            }
+        }
+
+        let mut ids = HashSet::new();
+        for i in 0..self.query.len() {
+            let q = &mut self.query[i];
+            q.video = resolve(&q.video);
+            q.em = q.em.as_deref().map(resolve);
+            let q = self.query[i].clone();
+            check_id(&q.id).map_err(|m| self.err(&format!("query[{i}].id"), m))?;
+            if q.id == REFERENCE_ID {
+                return Err(self.err(
+                    &format!("query[{i}].id"),
+                    format!("\"{REFERENCE_ID}\" is the reference video's id; pick another"),
+                ));
+            }
+            if !ids.insert(q.id.clone()) {
+                return Err(self.err(
+                    &format!("query[{i}].id"),
+                    format!("\"{}\" is used by an earlier query; ids must be unique", q.id),
+                ));
+            }
+            if q.participant.trim().is_empty() {
+                return Err(self.err(&format!("query[{i}].participant"), "expected a non-empty id"));
+            }
+            check_id(&q.group).map_err(|m| {
+                self.err(
+                    &format!("query[{i}].group"),
+                    format!("{m} (e.g. expert, high_pgy, low_pgy)"),
+                )
+            })?;
+            self.check_source(&format!("query[{i}]"), &q.source())?;
+            if let Some(em) = &q.em {
+                self.check_file(&format!("query[{i}].em"), em)?;
+            }
+            if !q.em_time_offset_s.is_finite() {
+                return Err(self.err(&format!("query[{i}].em_time_offset_s"), "expected a finite number"));
+            }
+        }
+
+        let v = &self.video;
+        if !(v.fps.is_finite() && v.fps > 0.0) {
+            return Err(self.err("video.fps", format!("expected a frame rate > 0, found {}", v.fps)));
+        }
+        if v.max_side == Some(0) {
+            return Err(self.err("video.max_side", "expected a size > 0 pixels"));
+        }
+        if let Some([x, y, w, h]) = v.crop {
+            if w == 0 || h == 0 || x + w > self.camera.width || y + h > self.camera.height {
+                return Err(self.err(
+                    "video.crop",
+                    format!(
+                        "expected [x, y, width, height] inside the {}x{} camera image, found [{x}, {y}, {w}, {h}]",
+                        self.camera.width, self.camera.height
+                    ),
+                ));
+            }
+        }
+        let s = &self.sift;
+        if !(s.peak_threshold > 0.0) {
+            return Err(self.err("sift.peak_threshold", "expected a number > 0 (RAUL default 0.002)"));
+        }
+        if s.max_num_features == 0 {
+            return Err(self.err("sift.max_num_features", "expected a count > 0"));
+        }
+        let m = &self.matching;
+        if !(m.max_ratio > 0.0 && m.max_ratio <= 1.0) {
+            return Err(self.err("matching.max_ratio", format!("expected a ratio in (0, 1], found {}", m.max_ratio)));
+        }
+        if !(m.min_inlier_ratio >= 0.0 && m.min_inlier_ratio <= 1.0) {
+            return Err(self.err("matching.min_inlier_ratio", "expected a ratio in [0, 1]"));
+        }
+        if self.retrieval.top_k == 0 {
+            return Err(self.err("retrieval.top_k", "expected at least 1 reference frame per query frame"));
+        }
+        if self.localization.max_rounds == 0 {
+            return Err(self.err("localization.max_rounds", "expected at least 1 round"));
+        }
+        let mt = &self.metrics;
+        for (key, value) in [
+            ("metrics.resample_hz", mt.resample_hz),
+            ("metrics.max_gap_s", mt.max_gap_s),
+            ("metrics.max_speed_mm_s", mt.max_speed_mm_s),
+        ] {
+            if !(value.is_finite() && value > 0.0) {
+                return Err(self.err(key, format!("expected a number > 0, found {value}")));
+            }
+        }
+        if let Some(f) = mt.lowpass_hz {
+            if !(f > 0.0 && f < mt.resample_hz / 2.0) {
+                return Err(self.err(
+                    "metrics.lowpass_hz",
+                    format!("expected a cut-off between 0 and half of resample_hz ({}), found {f}", mt.resample_hz / 2.0),
+                ));
+            }
+        }
+        Ok(())
+    }
+
+    fn validate_fov(&self) -> Result<()> {
+        let fov = &self.camera.fov;
+        if fov.mode == FovMode::Circle {
+            let Some([cx, cy]) = fov.center else {
+                return Err(self.err("camera.fov.center", "mode = \"circle\" needs center = [x, y] (native pixels)"));
+            };
+            let Some(r) = fov.radius else {
+                return Err(self.err("camera.fov.radius", "mode = \"circle\" needs a radius (native pixels)"));
+            };
+            if !(r > 0.0 && cx.is_finite() && cy.is_finite()) {
+                return Err(self.err("camera.fov.radius", format!("expected a radius > 0, found {r}")));
+            }
+        } else if fov.center.is_some() || fov.radius.is_some() {
+            return Err(self.err(
+                "camera.fov",
+                "center and radius are only used with mode = \"circle\"",
+            ));
+        }
+        if !(fov.margin_px >= 0.0) {
+            return Err(self.err("camera.fov.margin_px", "expected a number >= 0"));
+        }
+        Ok(())
+    }
+
+    /// The camera as configured (native video resolution).
+    pub fn camera(&self) -> Result<Camera> {
+        let c = &self.camera;
+        let model = CameraModel::from_name(&c.model).ok_or_else(|| {
+            self.err(
+                "camera.model",
+                format!("unknown COLMAP camera model \"{}\"; expected one of {}", c.model, CameraModel::all_names()),
+            )
+        })?;
+        if c.params.len() != model.num_params() {
+            return Err(self.err(
+                "camera.params",
+                format!(
+                    "{} takes {} parameters ({}), found {}",
+                    model.name(),
+                    model.num_params(),
+                    model.param_names().join(", "),
+                    c.params.len()
+                ),
+            ));
+        }
+        if c.params.iter().any(|p| !p.is_finite()) {
+            return Err(self.err("camera.params", "expected finite numbers"));
+        }
+        if c.width == 0 || c.height == 0 {
+            return Err(self.err("camera.width", "expected width and height > 0 pixels"));
+        }
+        let cam = Camera::new(model, c.width, c.height, c.params.clone());
+        let (fx, fy, _, _) = cam.pinhole();
+        if !(fx > 0.0 && fy > 0.0) {
+            return Err(self.err("camera.params", "expected positive focal lengths"));
+        }
+        Ok(cam)
+    }
+
+    fn check_file(&self, key: &str, path: &Path) -> Result<()> {
+        if !path.is_file() {
+            let what = if path.exists() { "is not a file" } else { "does not exist" };
+            return Err(self.err(key, format!("{} {what}", path.display())));
+        }
+        Ok(())
+    }
+
+    fn check_source(&self, key: &str, source: &VideoSource) -> Result<()> {
+        let path = &source.video;
+        if path.is_dir() {
+            match source.image_fps {
+                Some(f) if f.is_finite() && f > 0.0 => Ok(()),
+                Some(f) => Err(self.err(&format!("{key}.image_fps"), format!("expected a frame rate > 0, found {f}"))),
+                None => Err(self.err(
+                    &format!("{key}.image_fps"),
+                    format!("{} is a folder of images: give the rate it was recorded at (image_fps)", path.display()),
+                )),
+            }
+        } else if path.is_file() {
+            if source.image_fps.is_some() {
+                return Err(self.err(
+                    &format!("{key}.image_fps"),
+                    "only for a folder of images; a video file has its own frame rate",
+                ));
+            }
+            Ok(())
+        } else {
+            Err(self.err(&format!("{key}.video"), format!("{} does not exist", path.display())))
+        }
+    }
+
+    /// Every video of the phantom by id: the reference first, then the queries.
+    pub fn video_ids(&self) -> Vec<&str> {
+        std::iter::once(REFERENCE_ID)
+            .chain(self.query.iter().map(|q| q.id.as_str()))
+            .collect()
+    }
+
+    pub fn video_source(&self, id: &str) -> Result<VideoSource> {
+        if id == REFERENCE_ID {
+            return Ok(self.reference.clone());
+        }
+        self.query
+            .iter()
+            .find(|q| q.id == id)
+            .map(|q| q.source())
+            .ok_or_else(|| {
+                Error::input(
+                    &self.source,
+                    format!("no video with id \"{id}\"; expected one of: {}", self.video_ids().join(", ")),
+                )
+            })
+    }
+}
+
+/// Ids become folder and COLMAP image names: no spaces, no slashes.
+fn check_id(id: &str) -> std::result::Result<(), String> {
+    if id.is_empty() || !id.chars().all(|c| c.is_ascii_alphanumeric() || c == '_' || c == '-') {
+        return Err(format!("expected letters, digits, '_' or '-' only, found \"{id}\""));
+    }
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    struct Dir(tempfile::TempDir);
+
+    fn setup() -> Dir {
+        let d = tempfile::tempdir().unwrap();
+        std::fs::write(d.path().join("ref.mp4"), b"x").unwrap();
+        std::fs::write(d.path().join("q1.mp4"), b"x").unwrap();
+        Dir(d)
+    }
+
+    const MINIMAL: &str = r#"
+[phantom]
+name = "kidney-a"
+
+[camera]
+model = "PINHOLE"
+params = [200.0, 200.0, 160.0, 160.0]
+width = 320
+height = 320
+
+[reference]
+video = "ref.mp4"
+
+[[query]]
+id = "p01"
+video = "q1.mp4"
+participant = "P01"
+group = "expert"
+"#;
+
+    fn parse(d: &Dir, text: &str) -> Result<PhantomConfig> {
+        PhantomConfig::from_toml(text, &d.0.path().join("phantom.toml"))
+    }
+
+    fn message(r: Result<PhantomConfig>) -> String {
+        match r {
+            Ok(_) => panic!("expected an error"),
+            Err(e) => {
+                assert_eq!(e.exit_code(), 2, "{e}");
+                e.to_string()
+            }
+        }
+    }
+
+    #[test]
+    fn minimal_config_resolves_paths_and_defaults() {
+        let d = setup();
+        let c = parse(&d, MINIMAL).unwrap();
+        assert_eq!(c.reference.video, d.0.path().join("ref.mp4"));
+        assert_eq!(c.query[0].video, d.0.path().join("q1.mp4"));
+        assert_eq!(c.phantom.workspace, d.0.path().join("workspace"));
+        assert_eq!(c.sift.peak_threshold, 0.002);
+        assert_eq!(c.video.fps, 10.0);
+        assert_eq!(c.camera.fov.mode, FovMode::Auto);
+        assert_eq!(c.video_ids(), vec!["reference", "p01"]);
+    }
+
+    #[test]
+    fn unknown_key_names_its_path() {
+        let d = setup();
+        let text = MINIMAL.replace("group = \"expert\"", "group = \"expert\"\ncolour = 3");
+        let m = message(parse(&d, &text));
+        assert!(m.contains("phantom.toml"), "{m}");
+        assert!(m.contains("query[0]"), "{m}");
+        assert!(m.contains("unknown field `colour`"), "{m}");
+    }
+
+    #[test]
+    fn wrong_type_names_key_and_line() {
+        let d = setup();
+        let text = MINIMAL.replace("width = 320", "width = \"wide\"");
+        let m = message(parse(&d, &text));
+        assert!(m.contains("camera.width"), "{m}");
+        assert!(m.contains("invalid type"), "{m}");
+        assert!(m.contains("line 8"), "{m}");
+    }
+
+    #[test]
+    fn missing_file_names_key_and_path() {
+        let d = setup();
+        let text = MINIMAL.replace("q1.mp4", "missing.mp4");
+        let m = message(parse(&d, &text));
+        assert!(m.contains("query[0].video"), "{m}");
+        assert!(m.contains("missing.mp4 does not exist"), "{m}");
+    }
+
+    #[test]
+    fn wrong_param_count_lists_expected_params() {
+        let d = setup();
+        let text = MINIMAL.replace("model = \"PINHOLE\"", "model = \"OPENCV\"");
+        let m = message(parse(&d, &text));
+        assert!(m.contains("camera.params"), "{m}");
+        assert!(m.contains("OPENCV takes 8 parameters"), "{m}");
+    }
+
+    #[test]
+    fn duplicate_and_bad_ids_are_rejected() {
+        let d = setup();
+        let text = format!("{MINIMAL}\n[[query]]\nid = \"p01\"\nvideo = \"q1.mp4\"\nparticipant = \"P02\"\ngroup = \"low_pgy\"\n");
+        assert!(message(parse(&d, &text)).contains("query[1].id"));
+        let text = MINIMAL.replace("id = \"p01\"", "id = \"p 01\"");
+        assert!(message(parse(&d, &text)).contains("query[0].id"));
+    }
+
+    #[test]
+    fn circle_mask_needs_center_and_radius() {
+        let d = setup();
+        let text = MINIMAL.replace("height = 320", "height = 320\nfov = { mode = \"circle\", radius = 150.0 }");
+        assert!(message(parse(&d, &text)).contains("camera.fov.center"));
+    }
+
+    #[test]
+    fn example_config_parses() {
+        // The shipped example must stay valid: its files are resolved against a temp dir.
+        let d = tempfile::tempdir().unwrap();
+        let text = include_str!("../configs/example-phantom.toml");
+        let c = PhantomConfig::from_toml(text, &d.path().join("example.toml"));
+        // Its videos do not exist here, so the first missing file is the error.
+        let m = message(c);
+        assert!(m.contains("reference.video"), "{m}");
+    }
+}

@@ -1,0 +1,18 @@
+//! RAUL: ureteroscope trajectories from endoscopic video alone, and navigation-skill metrics.
+//!
+//! The modules follow the pipeline (DESIGN.md §1): phantom [`config`] → [`workspace`] →
+//! [`video`] frames → [`colmap`] (runner, database, models) → [`pipeline`] stages.
+
+pub mod colmap;
+pub mod config;
+pub mod doctor;
+pub mod error;
+pub mod geometry;
+pub mod pipeline;
+pub mod process;
+pub mod tools;
+pub mod ui;
+pub mod video;
+pub mod workspace;
+
+pub use error::{Error, Result};

@@ -1,0 +1,187 @@
+//! `raul`: parse the command line, dispatch, map the result to an exit code
+//! (0 ok, 2 bad input or configuration, 1 anything else).
+
+mod cli;
+
+use std::process::ExitCode;
+
+use clap::Parser;
+use serde_json::json;
+
+use cli::{Cli, Command, ConfigCommand};
+use raul::config::PhantomConfig;
+use raul::ui::{init_logging, Ui};
+use raul::workspace::Workspace;
+use raul::{doctor, pipeline, Error, Result};
+
+fn main() -> ExitCode {
+    let cli = Cli::parse();
+    init_logging(cli.verbose, cli.quiet);
+    let ui = Ui {
+        quiet: cli.quiet,
+        json: cli.json,
+    };
+    match run(&cli, ui) {
+        Ok(code) => ExitCode::from(code),
+        Err(e) => {
+            let code = e.exit_code();
+            if cli.json {
+                println!("{}", json!({ "ok": false, "error": e.to_string(), "exit_code": code }));
+            } else {
+                eprintln!("error: {e}");
+            }
+            ExitCode::from(code as u8)
+        }
+    }
+}
+
+/// Print either the JSON value or the human text.
+fn emit(ui: Ui, value: serde_json::Value, text: impl FnOnce() -> String) {
+    if ui.json {
+        println!("{value}");
+    } else if !ui.quiet {
+        print!("{}", text());
+    }
+}
+
+fn run(cli: &Cli, ui: Ui) -> Result<u8> {
+    match &cli.command {
+        Command::Doctor(args) => {
+            let workspace = match &args.config {
+                Some(c) => PhantomConfig::load(c)?.phantom.workspace,
+                None => std::env::current_dir().map_err(|e| Error::Internal(e.to_string()))?,
+            };
+            let report = doctor::check(&workspace);
+            let value = serde_json::to_value(&report).map_err(|e| Error::Internal(e.to_string()))?;
+            emit(ui, value, || {
+                let mut s = String::new();
+                for t in &report.tools {
+                    let status = match (&t.error, &t.warning) {
+                        (Some(_), _) => "MISSING",
+                        (None, Some(_)) => "warning",
+                        _ => "ok",
+                    };
+                    s += &format!(
+                        "{:<8} {:<8} {}\n",
+                        t.tool.program(),
+                        status,
+                        t.version.as_deref().or(t.error.as_deref()).unwrap_or("")
+                    );
+                    if let Some(p) = &t.path {
+                        s += &format!("         at {}\n", p.display());
+                    }
+                    if let Some(w) = &t.warning {
+                        s += &format!("         {w}\n");
+                    }
+                }
+                s += &format!(
+                    "workspace {} {}\n",
+                    report.workspace.display(),
+                    if report.workspace_writable { "is writable" } else { "is NOT writable" }
+                );
+                if let Some(e) = &report.workspace_error {
+                    s += &format!("         {e}\n");
+                }
+                if let Some(cmd) = &report.install {
+                    s += &format!("\nInstall what is missing with:\n  {cmd}\n(as root, or with sudo, after apt-get update)\n");
+                }
+                if report.ok {
+                    s += "\nRAUL is ready.\n";
+                }
+                s
+            });
+            Ok(if report.ok { 0 } else { 1 })
+        }
+        Command::Config(ConfigCommand::Check { file }) => {
+            let c = PhantomConfig::load(file)?;
+            let ws = Workspace::new(&c.phantom.workspace);
+            let queries: Vec<_> = c
+                .query
+                .iter()
+                .map(|q| json!({ "id": q.id, "participant": q.participant, "group": q.group, "video": q.video, "em": q.em, "frames": ws.frames_dir(&q.id) }))
+                .collect();
+            let value = json!({
+                "ok": true,
+                "config": c.source,
+                "phantom": c.phantom.name,
+                "workspace": c.phantom.workspace,
+                "camera": c.camera()?,
+                "reference": { "video": c.reference.video, "frames": ws.frames_dir("reference") },
+                "ct_mesh": c.ct.as_ref().map(|ct| &ct.mesh),
+                "landmarks": c.ct.as_ref().map(|ct| ct.landmarks.len()).unwrap_or(0),
+                "queries": queries,
+            });
+            emit(ui, value, || {
+                let mut s = format!("{}: valid phantom config \"{}\"\n", c.source.display(), c.phantom.name);
+                s += &format!("  workspace  {}\n", c.phantom.workspace.display());
+                s += &format!("  camera     {} {}x{} [{}]\n", c.camera.model, c.camera.width, c.camera.height, c.camera.params.iter().map(|p| p.to_string()).collect::<Vec<_>>().join(", "));
+                s += &format!("  reference  {}\n", c.reference.video.display());
+                if let Some(ct) = &c.ct {
+                    s += &format!("  ct mesh    {} ({} landmarks)\n", ct.mesh.display(), ct.landmarks.len());
+                }
+                for q in &c.query {
+                    s += &format!("  query      {} ({}, {}) {}\n", q.id, q.participant, q.group, q.video.display());
+                    if let Some(em) = &q.em {
+                        s += &format!("             EM {} (offset {} s)\n", em.display(), q.em_time_offset_s);
+                    }
+                }
+                s
+            });
+            Ok(0)
+        }
+        Command::Frames(args) => {
+            let c = PhantomConfig::load(&args.config)?;
+            let ws = Workspace::new(&c.phantom.workspace);
+            let ids: Vec<String> = match &args.video {
+                Some(id) => {
+                    c.video_source(id)?;
+                    vec![id.clone()]
+                }
+                None => c.video_ids().into_iter().map(String::from).collect(),
+            };
+            let _lock = ws.lock(&std::env::args().collect::<Vec<_>>().join(" "))?;
+            let mut results = Vec::new();
+            let mut text = String::new();
+            for id in &ids {
+                let pb = ui.bar(&format!("frames {id}"));
+                let (set, outcome) = pipeline::frames::run(&c, &ws, id, args.force, &mut |done, total| {
+                    pb.set_length(total);
+                    pb.set_position(done);
+                })?;
+                pb.finish_and_clear();
+                let (t0, t1) = (set.frames.first().map(|f| f.t_s).unwrap_or(0.0), set.frames.last().map(|f| f.t_s).unwrap_or(0.0));
+                text += &format!(
+                    "{id}: {} frames {}x{} at {} fps, t = {t0:.3}..{t1:.3} s{}, {} in {}\n",
+                    set.frames.len(),
+                    set.width,
+                    set.height,
+                    set.fps,
+                    match &set.fov {
+                        Some(f) => format!(", FOV circle ({:.1}, {:.1}) r {:.1}", f.cx, f.cy, f.radius),
+                        None => ", no FOV mask".into(),
+                    },
+                    match outcome {
+                        pipeline::frames::Outcome::Computed => "written",
+                        pipeline::frames::Outcome::UpToDate => "up to date",
+                    },
+                    ws.frames_dir(id).display()
+                );
+                results.push(json!({
+                    "video": id,
+                    "outcome": outcome,
+                    "frames": set.frames.len(),
+                    "width": set.width,
+                    "height": set.height,
+                    "fps": set.fps,
+                    "first_t_s": t0,
+                    "last_t_s": t1,
+                    "fov": set.fov,
+                    "dir": ws.frames_dir(id),
+                    "timestamps": ws.timestamps_csv(id),
+                }));
+            }
+            emit(ui, json!({ "ok": true, "videos": results }), || text);
+            Ok(0)
+        }
+    }
+}

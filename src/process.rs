@@ -1,0 +1,386 @@
+//! Running an external tool (COLMAP, ffmpeg, ffprobe) with its output streamed line by line,
+//! the tail kept for error messages, a timeout and cancellation.
+
+use std::collections::VecDeque;
+use std::ffi::OsString;
+use std::fmt;
+use std::path::PathBuf;
+use std::process::Stdio;
+use std::time::Duration;
+
+use tokio::io::{AsyncBufReadExt, BufReader};
+use tokio_util::sync::CancellationToken;
+
+/// Lines of output kept for an error message.
+const TAIL_LINES: usize = 25;
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Stream {
+    Stdout,
+    Stderr,
+}
+
+/// How a tool run went wrong.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum Failure {
+    /// An internal assertion of the tool (COLMAP's glog `Check failed:`, rc 134 / SIGABRT).
+    CheckFailed(String),
+    /// The tool rejected its options (COLMAP: `Failed to parse options`).
+    BadOptions(String),
+    ExitCode(i32),
+    Signal(i32),
+    Timeout(Duration),
+    Cancelled,
+}
+
+impl fmt::Display for Failure {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        match self {
+            Failure::CheckFailed(line) => write!(f, "internal check failed: {line}"),
+            Failure::BadOptions(line) => write!(f, "options rejected: {line}"),
+            Failure::ExitCode(rc) => write!(f, "exit code {rc}"),
+            Failure::Signal(sig) => write!(f, "killed by signal {sig}"),
+            Failure::Timeout(d) => write!(f, "timed out after {:.0} s", d.as_secs_f64()),
+            Failure::Cancelled => write!(f, "cancelled"),
+        }
+    }
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum ToolError {
+    #[error("`{program}` was not found or could not start ({source}). Install it with: apt-get install -y {package}")]
+    NotFound {
+        program: String,
+        package: String,
+        #[source]
+        source: std::io::Error,
+    },
+    #[error("`{command}` failed: {failure}{}", format_tail(.last_lines))]
+    Failed {
+        /// e.g. `colmap mapper`
+        command: String,
+        failure: Failure,
+        /// The tool's last lines of output (stdout and stderr, in arrival order).
+        last_lines: Vec<String>,
+    },
+}
+
+fn format_tail(lines: &[String]) -> String {
+    if lines.is_empty() {
+        return String::new();
+    }
+    let mut s = String::from("\nlast lines of its output:");
+    for l in lines {
+        s.push_str("\n  | ");
+        s.push_str(l);
+    }
+    s
+}
+
+impl ToolError {
+    pub fn failure(&self) -> Option<&Failure> {
+        match self {
+            ToolError::Failed { failure, .. } => Some(failure),
+            _ => None,
+        }
+    }
+}
+
+/// One invocation of an external program.
+#[derive(Debug, Clone)]
+pub struct ToolCommand {
+    pub program: PathBuf,
+    /// Debian package that provides it, for the install hint.
+    pub package: String,
+    /// How the command is named in messages, e.g. `colmap mapper`.
+    pub display: String,
+    pub args: Vec<OsString>,
+    pub env: Vec<(OsString, OsString)>,
+    pub current_dir: Option<PathBuf>,
+    pub timeout: Option<Duration>,
+    pub cancel: Option<CancellationToken>,
+}
+
+impl ToolCommand {
+    pub fn new(program: impl Into<PathBuf>, package: &str) -> Self {
+        let program = program.into();
+        let display = program
+            .file_name()
+            .map(|s| s.to_string_lossy().into_owned())
+            .unwrap_or_default();
+        ToolCommand {
+            program,
+            package: package.to_string(),
+            display,
+            args: Vec::new(),
+            env: Vec::new(),
+            current_dir: None,
+            timeout: None,
+            cancel: None,
+        }
+    }
+
+    pub fn arg(mut self, a: impl Into<OsString>) -> Self {
+        self.args.push(a.into());
+        self
+    }
+
+    pub fn args<I, S>(mut self, args: I) -> Self
+    where
+        I: IntoIterator<Item = S>,
+        S: Into<OsString>,
+    {
+        self.args.extend(args.into_iter().map(Into::into));
+        self
+    }
+
+    pub fn env(mut self, k: impl Into<OsString>, v: impl Into<OsString>) -> Self {
+        self.env.push((k.into(), v.into()));
+        self
+    }
+
+    /// The full command line, shell-quoted enough to paste for debugging.
+    pub fn command_line(&self) -> String {
+        let mut s = self.program.to_string_lossy().into_owned();
+        for a in &self.args {
+            let a = a.to_string_lossy();
+            s.push(' ');
+            if a.is_empty() || a.contains([' ', '"', '\'']) {
+                s.push_str(&format!("'{}'", a.replace('\'', "'\\''")));
+            } else {
+                s.push_str(&a);
+            }
+        }
+        s
+    }
+}
+
+/// What a successful run printed (the tails; full output went to the line callback).
+#[derive(Debug, Clone, Default)]
+pub struct ToolOutput {
+    pub last_lines: Vec<String>,
+}
+
+/// Run `cmd`, calling `on_line` for every line of stdout and stderr as it arrives.
+pub async fn run(
+    cmd: &ToolCommand,
+    on_line: &mut (dyn FnMut(Stream, &str) + Send),
+) -> Result<ToolOutput, ToolError> {
+    tracing::debug!(command = %cmd.command_line(), "running");
+    let mut command = tokio::process::Command::new(&cmd.program);
+    command
+        .args(&cmd.args)
+        .stdin(Stdio::null())
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .kill_on_drop(true);
+    for (k, v) in &cmd.env {
+        command.env(k, v);
+    }
+    if let Some(dir) = &cmd.current_dir {
+        command.current_dir(dir);
+    }
+    let mut child = command.spawn().map_err(|source| ToolError::NotFound {
+        program: cmd.program.to_string_lossy().into_owned(),
+        package: cmd.package.clone(),
+        source,
+    })?;
+
+    let mut out = BufReader::new(child.stdout.take().expect("piped stdout"));
+    let mut err = BufReader::new(child.stderr.take().expect("piped stderr"));
+    let mut tail: VecDeque<String> = VecDeque::with_capacity(TAIL_LINES + 1);
+    let mut push = |stream: Stream, line: &str, tail: &mut VecDeque<String>| {
+        on_line(stream, line);
+        if tail.len() == TAIL_LINES {
+            tail.pop_front();
+        }
+        tail.push_back(line.to_string());
+    };
+
+    let cancel = cmd.cancel.clone().unwrap_or_default();
+    let deadline = async {
+        match cmd.timeout {
+            Some(d) => tokio::time::sleep(d).await,
+            None => std::future::pending().await,
+        }
+    };
+    tokio::pin!(deadline);
+
+    let (mut out_buf, mut err_buf) = (Vec::new(), Vec::new());
+    let (mut out_open, mut err_open) = (true, true);
+    let mut stopped: Option<Failure> = None;
+    while out_open || err_open {
+        tokio::select! {
+            r = out.read_until(b'\n', &mut out_buf), if out_open => {
+                match r {
+                    Ok(0) | Err(_) => out_open = false,
+                    Ok(_) => {
+                        let line = String::from_utf8_lossy(&out_buf);
+                        push(Stream::Stdout, line.trim_end_matches(['\n', '\r']), &mut tail);
+                        out_buf.clear();
+                    }
+                }
+            }
+            r = err.read_until(b'\n', &mut err_buf), if err_open => {
+                match r {
+                    Ok(0) | Err(_) => err_open = false,
+                    Ok(_) => {
+                        let line = String::from_utf8_lossy(&err_buf);
+                        push(Stream::Stderr, line.trim_end_matches(['\n', '\r']), &mut tail);
+                        err_buf.clear();
+                    }
+                }
+            }
+            _ = &mut deadline => {
+                stopped = Some(Failure::Timeout(cmd.timeout.unwrap_or_default()));
+                break;
+            }
+            _ = cancel.cancelled() => {
+                stopped = Some(Failure::Cancelled);
+                break;
+            }
+        }
+    }
+    let last_lines: Vec<String> = tail.into_iter().collect();
+    if let Some(failure) = stopped {
+        let _ = child.start_kill();
+        let _ = child.wait().await;
+        return Err(ToolError::Failed {
+            command: cmd.display.clone(),
+            failure,
+            last_lines,
+        });
+    }
+    let status = child.wait().await.map_err(|e| ToolError::Failed {
+        command: cmd.display.clone(),
+        failure: Failure::ExitCode(-1),
+        last_lines: vec![format!("waiting for the process failed: {e}")],
+    })?;
+    if status.success() {
+        return Ok(ToolOutput { last_lines });
+    }
+    Err(ToolError::Failed {
+        command: cmd.display.clone(),
+        failure: classify(status, &last_lines),
+        last_lines,
+    })
+}
+
+/// Name the failure from the exit status and what the tool said last.
+fn classify(status: std::process::ExitStatus, lines: &[String]) -> Failure {
+    use std::os::unix::process::ExitStatusExt;
+    let find = |needle: &str| lines.iter().rev().find(|l| l.contains(needle)).cloned();
+    let aborted = status.code() == Some(134) || status.signal() == Some(6);
+    if aborted {
+        if let Some(line) = find("Check failed") {
+            return Failure::CheckFailed(line.trim().to_string());
+        }
+    }
+    if let Some(line) = find("Failed to parse options") {
+        return Failure::BadOptions(line.trim().to_string());
+    }
+    match (status.code(), status.signal()) {
+        (Some(rc), _) => Failure::ExitCode(rc),
+        (None, Some(sig)) => Failure::Signal(sig),
+        (None, None) => Failure::ExitCode(-1),
+    }
+}
+
+/// Run `cmd` to completion from synchronous code.
+pub fn run_blocking(
+    cmd: &ToolCommand,
+    on_line: &mut (dyn FnMut(Stream, &str) + Send),
+) -> Result<ToolOutput, ToolError> {
+    let rt = tokio::runtime::Builder::new_current_thread()
+        .enable_all()
+        .build()
+        .expect("a tokio runtime");
+    rt.block_on(run(cmd, on_line))
+}
+
+/// Find `program` on `PATH` (or take it as given if it contains a slash).
+pub fn which(program: &str) -> Option<PathBuf> {
+    if program.contains('/') {
+        let p = PathBuf::from(program);
+        return p.is_file().then_some(p);
+    }
+    let path = std::env::var_os("PATH")?;
+    std::env::split_paths(&path)
+        .map(|d| d.join(program))
+        .find(|p| is_executable(p))
+}
+
+fn is_executable(p: &std::path::Path) -> bool {
+    use std::os::unix::fs::PermissionsExt;
+    p.metadata()
+        .map(|m| m.is_file() && m.permissions().mode() & 0o111 != 0)
+        .unwrap_or(false)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn sh(script: &str) -> ToolCommand {
+        let mut c = ToolCommand::new("/bin/sh", "dash").arg("-c").arg(script);
+        c.display = "sh".into();
+        c
+    }
+
+    #[test]
+    fn streams_lines_and_succeeds() {
+        let mut seen = Vec::new();
+        let out = run_blocking(&sh("echo one; echo two >&2; echo three"), &mut |s, l| {
+            seen.push((s, l.to_string()))
+        })
+        .unwrap();
+        assert_eq!(seen.len(), 3);
+        assert!(seen.contains(&(Stream::Stderr, "two".to_string())));
+        assert_eq!(out.last_lines.len(), 3);
+    }
+
+    #[test]
+    fn check_failure_is_typed_and_quoted() {
+        let script = "echo 'F20260101 colmap.cc:1] Check failed: a == b (1 vs. 2)' >&2; kill -ABRT $$";
+        let e = run_blocking(&sh(script), &mut |_, _| {}).unwrap_err();
+        match e.failure() {
+            Some(Failure::CheckFailed(l)) => assert!(l.contains("a == b")),
+            other => panic!("{other:?}"),
+        }
+        assert!(e.to_string().contains("Check failed: a == b"), "{e}");
+    }
+
+    #[test]
+    fn exit_code_and_option_errors() {
+        let e = run_blocking(&sh("exit 3"), &mut |_, _| {}).unwrap_err();
+        assert_eq!(e.failure(), Some(&Failure::ExitCode(3)));
+        let e = run_blocking(
+            &sh("echo 'ERROR: Failed to parse options - unrecognised option'; exit 1"),
+            &mut |_, _| {},
+        )
+        .unwrap_err();
+        assert!(matches!(e.failure(), Some(Failure::BadOptions(_))));
+    }
+
+    #[test]
+    fn timeout_and_cancel_stop_the_process() {
+        let mut c = sh("sleep 30");
+        c.timeout = Some(Duration::from_millis(200));
+        let e = run_blocking(&c, &mut |_, _| {}).unwrap_err();
+        assert!(matches!(e.failure(), Some(Failure::Timeout(_))));
+
+        let token = CancellationToken::new();
+        let mut c = sh("sleep 30");
+        c.cancel = Some(token.clone());
+        token.cancel();
+        let e = run_blocking(&c, &mut |_, _| {}).unwrap_err();
+        assert_eq!(e.failure(), Some(&Failure::Cancelled));
+    }
+
+    #[test]
+    fn missing_program_names_the_package() {
+        let c = ToolCommand::new("/nonexistent/colmap", "colmap");
+        let e = run_blocking(&c, &mut |_, _| {}).unwrap_err();
+        assert!(e.to_string().contains("apt-get install -y colmap"), "{e}");
+    }
+}

@@ -1,0 +1,533 @@
+//! Frames from a video (ffprobe/ffmpeg) or a folder of images: extracted at `video.fps`, each
+//! with its presentation timestamp, optionally cropped and scaled, plus the FOV mask.
+//!
+//! Output folder (`frames/<video-id>/`): `000000.png …`, `timestamps.csv` (`frame,t_s`),
+//! `frames.json` (size, camera of the extracted frames, mask) and `fov_mask.png` if masked.
+
+use std::fs;
+use std::path::{Path, PathBuf};
+
+use serde::{Deserialize, Serialize};
+
+use crate::colmap::camera::Camera;
+use crate::config::{FovMask, FovMode, VideoOptions, VideoSource};
+use crate::error::{io_err, Error, Result};
+use crate::process::{run_blocking, Stream, ToolError};
+use crate::tools::Tool;
+use crate::workspace::{fresh_temp_dir, replace_dir, write_atomic, write_json_atomic};
+
+/// What ffprobe says about a video.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct VideoInfo {
+    pub duration_s: f64,
+    pub fps: f64,
+    pub width: u32,
+    pub height: u32,
+    pub codec: String,
+    /// Frames in the stream, when the container says.
+    pub frame_count: Option<u64>,
+}
+
+/// Probe a video file with ffprobe. Missing, unreadable or video-less files are input errors.
+pub fn probe(video: &Path) -> Result<VideoInfo> {
+    if !video.is_file() {
+        return Err(Error::input(video, "video file does not exist"));
+    }
+    let cmd = Tool::Ffprobe.command()?.args([
+        "-v".as_ref(),
+        "error".as_ref(),
+        "-select_streams".as_ref(),
+        "v:0".as_ref(),
+        "-show_entries".as_ref(),
+        "stream=codec_name,width,height,avg_frame_rate,r_frame_rate,nb_frames,duration:format=duration".as_ref(),
+        "-of".as_ref(),
+        "json".as_ref(),
+        video.as_os_str(),
+    ]);
+    let mut json = String::new();
+    let mut errors = Vec::new();
+    let result = run_blocking(&cmd, &mut |stream, line| match stream {
+        Stream::Stdout => {
+            json.push_str(line);
+            json.push('\n');
+        }
+        Stream::Stderr => errors.push(line.to_string()),
+    });
+    if let Err(e) = result {
+        return Err(match e {
+            ToolError::Failed { .. } => Error::input(
+                video,
+                format!(
+                    "not a readable video (ffprobe: {})",
+                    errors.last().map(String::as_str).unwrap_or("failed")
+                ),
+            ),
+            other => other.into(),
+        });
+    }
+    parse_probe_json(&json).ok_or_else(|| {
+        Error::input(
+            video,
+            format!(
+                "not a readable video: ffprobe found no video stream{}",
+                errors.last().map(|e| format!(" ({e})")).unwrap_or_default()
+            ),
+        )
+    })
+}
+
+fn parse_probe_json(json: &str) -> Option<VideoInfo> {
+    let v: serde_json::Value = serde_json::from_str(json).ok()?;
+    let s = v.get("streams")?.as_array()?.first()?;
+    let rate = |key: &str| -> Option<f64> {
+        let r = s.get(key)?.as_str()?;
+        let (n, d) = r.split_once('/').unwrap_or((r, "1"));
+        let (n, d): (f64, f64) = (n.parse().ok()?, d.parse().ok()?);
+        (d > 0.0 && n > 0.0).then_some(n / d)
+    };
+    let fps = rate("avg_frame_rate").or_else(|| rate("r_frame_rate"))?;
+    let num = |x: Option<&serde_json::Value>| -> Option<f64> { x?.as_str()?.parse().ok() };
+    let duration_s = num(s.get("duration"))
+        .or_else(|| num(v.get("format").and_then(|f| f.get("duration"))))
+        .unwrap_or(0.0);
+    Some(VideoInfo {
+        duration_s,
+        fps,
+        width: s.get("width")?.as_u64()? as u32,
+        height: s.get("height")?.as_u64()? as u32,
+        codec: s.get("codec_name").and_then(|c| c.as_str()).unwrap_or("").to_string(),
+        frame_count: s
+            .get("nb_frames")
+            .and_then(|n| n.as_str())
+            .and_then(|n| n.parse().ok()),
+    })
+}
+
+/// One extracted frame.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Frame {
+    /// File name inside the frames folder, e.g. `000042.png`.
+    pub name: String,
+    /// Presentation time in the source video (seconds).
+    pub t_s: f64,
+}
+
+/// A circle in extracted-frame pixels (COLMAP convention: pixel centres at +0.5).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct Circle {
+    pub cx: f64,
+    pub cy: f64,
+    pub radius: f64,
+}
+
+/// The extracted frames of one video.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct FrameSet {
+    pub video_id: String,
+    pub source: PathBuf,
+    pub fps: f64,
+    pub width: u32,
+    pub height: u32,
+    /// The camera of the extracted frames (crop and scale applied to the configured one).
+    pub camera: Camera,
+    /// The field of view kept by the mask, if any.
+    pub fov: Option<Circle>,
+    pub frames: Vec<Frame>,
+}
+
+impl FrameSet {
+    pub fn load(dir: &Path) -> Result<FrameSet> {
+        let p = dir.join("frames.json");
+        let text = fs::read_to_string(&p)
+            .map_err(|e| Error::input(&p, format!("no extracted frames here ({e}); run `raul frames` first")))?;
+        serde_json::from_str(&text).map_err(|e| Error::input(&p, format!("unreadable frames.json: {e}")))
+    }
+
+    /// Name of the frame in COLMAP's image list, relative to the frames root: `<id>/<name>`.
+    pub fn colmap_name(&self, frame: &Frame) -> String {
+        format!("{}/{}", self.video_id, frame.name)
+    }
+}
+
+/// Everything that decides what `extract_frames` writes.
+#[derive(Debug, Clone, Serialize)]
+pub struct ExtractRequest<'a> {
+    pub video_id: &'a str,
+    pub source: &'a VideoSource,
+    /// The configured camera (native video resolution).
+    pub camera: &'a Camera,
+    pub options: &'a VideoOptions,
+    pub fov: &'a FovMask,
+}
+
+/// Extract the frames of one video into `out_dir` (replaced atomically once complete).
+/// `progress(done, total)` is called as frames are written.
+pub fn extract_frames(
+    req: &ExtractRequest,
+    out_dir: &Path,
+    progress: &mut (dyn FnMut(u64, u64) + Send),
+) -> Result<FrameSet> {
+    let src = &req.source.video;
+    let (native_w, native_h) = if src.is_dir() {
+        first_image_size(src)?
+    } else {
+        let info = probe(src)?;
+        (info.width, info.height)
+    };
+    if (native_w, native_h) != (req.camera.width, req.camera.height) {
+        return Err(Error::input(
+            src,
+            format!(
+                "frames are {native_w}x{native_h} pixels but [camera] says {}x{}; camera.width/height and params must describe the native video",
+                req.camera.width, req.camera.height
+            ),
+        ));
+    }
+    let crop = req.options.crop.map(|[x, y, w, h]| (x, y, w, h));
+    let (cw, ch) = crop.map(|(_, _, w, h)| (w, h)).unwrap_or((native_w, native_h));
+    let (out_w, out_h) = scaled_size(cw, ch, req.options.max_side);
+    let camera = req.camera.cropped_and_resized(crop, out_w, out_h);
+
+    let tmp = fresh_temp_dir(out_dir)?;
+    let frames = if src.is_dir() {
+        let rate = req.source.image_fps.unwrap_or(req.options.fps);
+        extract_from_folder(src, rate, req.options.fps, crop, (out_w, out_h), &tmp, progress)?
+    } else {
+        extract_from_video(src, req.options.fps, crop, (out_w, out_h), &tmp, progress)?
+    };
+    if frames.is_empty() {
+        let _ = fs::remove_dir_all(&tmp);
+        return Err(Error::input(src, "no frames could be extracted"));
+    }
+
+    let fov = match req.fov.mode {
+        FovMode::None => None,
+        FovMode::Circle => {
+            let [cx, cy] = req.fov.center.unwrap_or([0.0, 0.0]);
+            let (x0, y0) = crop.map(|(x, y, _, _)| (f64::from(x), f64::from(y))).unwrap_or((0.0, 0.0));
+            let sx = f64::from(out_w) / f64::from(cw);
+            let sy = f64::from(out_h) / f64::from(ch);
+            Some(Circle {
+                cx: (cx - x0) * sx,
+                cy: (cy - y0) * sy,
+                radius: req.fov.radius.unwrap_or(0.0) * 0.5 * (sx + sy),
+            })
+        }
+        FovMode::Auto => {
+            let c = detect_fov(&tmp, &frames)?;
+            if c.is_none() {
+                tracing::info!(video = req.video_id, "no black border found: frames are not masked");
+            }
+            c
+        }
+    }
+    .map(|c| Circle {
+        radius: (c.radius - req.fov.margin_px).max(1.0),
+        ..c
+    });
+    if let Some(c) = &fov {
+        let mask = circle_mask(out_w, out_h, c);
+        let p = tmp.join("fov_mask.png");
+        mask.save(&p).map_err(|e| Error::Internal(format!("{}: {e}", p.display())))?;
+    }
+
+    let mut csv = String::from("frame,t_s\n");
+    for f in &frames {
+        csv.push_str(&format!("{},{:.6}\n", f.name, f.t_s));
+    }
+    write_atomic(&tmp.join("timestamps.csv"), csv.as_bytes())?;
+    let set = FrameSet {
+        video_id: req.video_id.to_string(),
+        source: src.clone(),
+        fps: req.options.fps,
+        width: out_w,
+        height: out_h,
+        camera,
+        fov,
+        frames,
+    };
+    write_json_atomic(&tmp.join("frames.json"), &set)?;
+    replace_dir(&tmp, out_dir)?;
+    Ok(set)
+}
+
+/// Size after scaling the longest side down to `max_side` (never up).
+pub fn scaled_size(w: u32, h: u32, max_side: Option<u32>) -> (u32, u32) {
+    match max_side {
+        Some(m) if w.max(h) > m => {
+            let s = f64::from(m) / f64::from(w.max(h));
+            (
+                ((f64::from(w) * s).round() as u32).max(1),
+                ((f64::from(h) * s).round() as u32).max(1),
+            )
+        }
+        _ => (w, h),
+    }
+}
+
+fn frame_name(i: usize) -> String {
+    format!("{i:06}.png")
+}
+
+fn extract_from_video(
+    video: &Path,
+    fps: f64,
+    crop: Option<(u32, u32, u32, u32)>,
+    (out_w, out_h): (u32, u32),
+    out: &Path,
+    progress: &mut (dyn FnMut(u64, u64) + Send),
+) -> Result<Vec<Frame>> {
+    let info = probe(video)?;
+    let mut filters = vec![format!("fps={fps}")];
+    if let Some((x, y, w, h)) = crop {
+        filters.push(format!("crop={w}:{h}:{x}:{y}"));
+    }
+    let (cw, ch) = crop.map(|(_, _, w, h)| (w, h)).unwrap_or((info.width, info.height));
+    if (out_w, out_h) != (cw, ch) {
+        filters.push(format!("scale={out_w}:{out_h}:flags=area"));
+    }
+    // showinfo prints each output frame's presentation time: the timestamps we keep.
+    filters.push("showinfo".into());
+    let pattern = out.join("%06d.png");
+    let cmd = Tool::Ffmpeg.command()?.args([
+        "-nostdin".as_ref(),
+        "-hide_banner".as_ref(),
+        "-loglevel".as_ref(),
+        "info".as_ref(),
+        "-i".as_ref(),
+        video.as_os_str(),
+        "-vf".as_ref(),
+        filters.join(",").as_ref(),
+        "-fps_mode".as_ref(),
+        "passthrough".as_ref(),
+        "-start_number".as_ref(),
+        "0".as_ref(),
+        pattern.as_os_str(),
+    ]);
+    let expected = ((info.duration_s * fps).round() as u64).max(1);
+    let mut times = Vec::new();
+    run_blocking(&cmd, &mut |stream, line| {
+        if stream == Stream::Stderr {
+            if let Some(t) = parse_showinfo_pts_time(line) {
+                times.push(t);
+                progress(times.len() as u64, expected.max(times.len() as u64));
+            } else {
+                tracing::trace!(target: "ffmpeg", "{line}");
+            }
+        }
+    })?;
+    let mut frames = Vec::with_capacity(times.len());
+    for (i, t) in times.into_iter().enumerate() {
+        let name = frame_name(i);
+        if !out.join(&name).is_file() {
+            return Err(Error::artifact(out.join(&name), "ffmpeg reported this frame but did not write it"));
+        }
+        frames.push(Frame { name, t_s: t });
+    }
+    Ok(frames)
+}
+
+/// `pts_time:1.2` from an ffmpeg showinfo line.
+fn parse_showinfo_pts_time(line: &str) -> Option<f64> {
+    if !line.contains("showinfo") || !line.contains(" n:") {
+        return None;
+    }
+    let rest = &line[line.find("pts_time:")? + "pts_time:".len()..];
+    rest.split_whitespace().next()?.parse().ok()
+}
+
+fn list_images(dir: &Path) -> Result<Vec<PathBuf>> {
+    let mut files: Vec<PathBuf> = fs::read_dir(dir)
+        .map_err(io_err(dir))?
+        .filter_map(|e| e.ok().map(|e| e.path()))
+        .filter(|p| {
+            p.is_file()
+                && p.extension()
+                    .map(|e| matches!(e.to_ascii_lowercase().to_str(), Some("png" | "jpg" | "jpeg" | "bmp" | "tif" | "tiff")))
+                    .unwrap_or(false)
+        })
+        .collect();
+    files.sort();
+    if files.is_empty() {
+        return Err(Error::input(dir, "folder has no images (png, jpg, bmp, tif)"));
+    }
+    Ok(files)
+}
+
+fn first_image_size(dir: &Path) -> Result<(u32, u32)> {
+    let first = &list_images(dir)?[0];
+    image::image_dimensions(first).map_err(|e| Error::input(first, format!("not a readable image: {e}")))
+}
+
+fn extract_from_folder(
+    dir: &Path,
+    image_fps: f64,
+    fps: f64,
+    crop: Option<(u32, u32, u32, u32)>,
+    (out_w, out_h): (u32, u32),
+    out: &Path,
+    progress: &mut (dyn FnMut(u64, u64) + Send),
+) -> Result<Vec<Frame>> {
+    let files = list_images(dir)?;
+    let picks = subsample_indices(files.len(), image_fps, fps);
+    let mut frames = Vec::with_capacity(picks.len());
+    for (k, &i) in picks.iter().enumerate() {
+        let path = &files[i];
+        let mut img = image::open(path)
+            .map_err(|e| Error::input(path, format!("not a readable image: {e}")))?
+            .to_rgb8();
+        if let Some((x, y, w, h)) = crop {
+            img = image::imageops::crop_imm(&img, x, y, w, h).to_image();
+        }
+        if img.dimensions() != (out_w, out_h) {
+            img = image::imageops::resize(&img, out_w, out_h, image::imageops::FilterType::Triangle);
+        }
+        let name = frame_name(k);
+        let p = out.join(&name);
+        img.save(&p).map_err(|e| Error::Internal(format!("{}: {e}", p.display())))?;
+        frames.push(Frame {
+            name,
+            t_s: i as f64 / image_fps,
+        });
+        progress(k as u64 + 1, picks.len() as u64);
+    }
+    Ok(frames)
+}
+
+/// Indices of `n` images recorded at `image_fps` nearest to a `fps` grid from t = 0.
+pub fn subsample_indices(n: usize, image_fps: f64, fps: f64) -> Vec<usize> {
+    if fps >= image_fps {
+        return (0..n).collect();
+    }
+    let mut picks = Vec::new();
+    let mut k = 0u64;
+    loop {
+        let i = (k as f64 * image_fps / fps).round() as usize;
+        if i >= n {
+            break;
+        }
+        if picks.last() != Some(&i) {
+            picks.push(i);
+        }
+        k += 1;
+    }
+    picks
+}
+
+/// Find the circular field of view from the black border: the brightest value each pixel
+/// takes over a sample of frames, thresholded, and a least-squares circle through the edge
+/// of the lit region. `None` if there is no border.
+fn detect_fov(dir: &Path, frames: &[Frame]) -> Result<Option<Circle>> {
+    let step = (frames.len() / 20).max(1);
+    let mut max_img: Option<image::GrayImage> = None;
+    for f in frames.iter().step_by(step) {
+        let p = dir.join(&f.name);
+        let img = image::open(&p)
+            .map_err(|e| Error::Internal(format!("{}: {e}", p.display())))?
+            .to_luma8();
+        match &mut max_img {
+            None => max_img = Some(img),
+            Some(m) => m.pixels_mut().zip(img.pixels()).for_each(|(a, b)| a.0[0] = a.0[0].max(b.0[0])),
+        }
+    }
+    Ok(max_img.and_then(|m| fit_fov_circle(&m, 24)))
+}
+
+/// Least-squares (Kåsa) circle through the boundary between lit (> threshold) and dark
+/// pixels, ignoring the frame's own edges.
+pub fn fit_fov_circle(img: &image::GrayImage, threshold: u8) -> Option<Circle> {
+    let (w, h) = img.dimensions();
+    let lit = |x: u32, y: u32| img.get_pixel(x, y).0[0] > threshold;
+    let lit_count = img.pixels().filter(|p| p.0[0] > threshold).count();
+    let total = (w * h) as usize;
+    if lit_count == 0 || lit_count * 100 > total * 99 {
+        return None;
+    }
+    // Normal equations of x² + y² + D x + E y + F = 0.
+    let mut a = nalgebra::Matrix3::<f64>::zeros();
+    let mut b = nalgebra::Vector3::<f64>::zeros();
+    let mut n = 0usize;
+    for y in 1..h.saturating_sub(1) {
+        for x in 1..w.saturating_sub(1) {
+            if !lit(x, y) {
+                continue;
+            }
+            if lit(x - 1, y) && lit(x + 1, y) && lit(x, y - 1) && lit(x, y + 1) {
+                continue;
+            }
+            let (px, py) = (f64::from(x) + 0.5, f64::from(y) + 0.5);
+            let row = nalgebra::Vector3::new(px, py, 1.0);
+            a += row * row.transpose();
+            b -= row * (px * px + py * py);
+            n += 1;
+        }
+    }
+    if n < 20 {
+        return None;
+    }
+    let s = a.lu().solve(&b)?;
+    let (cx, cy) = (-s[0] / 2.0, -s[1] / 2.0);
+    let r2 = cx * cx + cy * cy - s[2];
+    (r2 > 0.0).then(|| Circle {
+        cx,
+        cy,
+        radius: r2.sqrt(),
+    })
+}
+
+/// 255 inside the circle, 0 outside (COLMAP drops keypoints on 0).
+pub fn circle_mask(w: u32, h: u32, c: &Circle) -> image::GrayImage {
+    image::GrayImage::from_fn(w, h, |x, y| {
+        let (dx, dy) = (f64::from(x) + 0.5 - c.cx, f64::from(y) + 0.5 - c.cy);
+        image::Luma([if dx * dx + dy * dy <= c.radius * c.radius { 255 } else { 0 }])
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn showinfo_lines_give_pts_time() {
+        let l = "[Parsed_showinfo_1 @ 0x55d] n:   3 pts:      3 pts_time:0.6     duration:      1 duration_time:0.2";
+        assert_eq!(parse_showinfo_pts_time(l), Some(0.6));
+        assert_eq!(parse_showinfo_pts_time("[Parsed_showinfo_1 @ 0x5] config in time_base: 1/5"), None);
+    }
+
+    #[test]
+    fn probe_json_parses() {
+        let j = r#"{"streams":[{"codec_name":"h264","width":320,"height":240,"r_frame_rate":"25/1","avg_frame_rate":"25/1","duration":"2.000000","nb_frames":"50"}],"format":{"duration":"2.0"}}"#;
+        let i = parse_probe_json(j).unwrap();
+        assert_eq!((i.width, i.height, i.fps, i.frame_count), (320, 240, 25.0, Some(50)));
+        assert!(parse_probe_json(r#"{"streams":[]}"#).is_none());
+    }
+
+    #[test]
+    fn scaling_keeps_aspect() {
+        assert_eq!(scaled_size(960, 720, Some(480)), (480, 360));
+        assert_eq!(scaled_size(320, 240, Some(480)), (320, 240));
+        assert_eq!(scaled_size(320, 240, None), (320, 240));
+    }
+
+    #[test]
+    fn folder_subsampling() {
+        assert_eq!(subsample_indices(10, 30.0, 10.0), vec![0, 3, 6, 9]);
+        assert_eq!(subsample_indices(4, 10.0, 30.0), vec![0, 1, 2, 3]);
+    }
+
+    #[test]
+    fn fov_circle_is_found_from_the_border() {
+        let truth = Circle {
+            cx: 80.3,
+            cy: 70.7,
+            radius: 55.0,
+        };
+        let m = circle_mask(160, 150, &truth);
+        let c = fit_fov_circle(&m, 24).unwrap();
+        assert!((c.cx - truth.cx).abs() < 0.7 && (c.cy - truth.cy).abs() < 0.7, "{c:?}");
+        assert!((c.radius - truth.radius).abs() < 1.0, "{c:?}");
+        // No border at all: no mask.
+        let full = image::GrayImage::from_pixel(50, 50, image::Luma([200]));
+        assert!(fit_fov_circle(&full, 24).is_none());
+    }
+}

@@ -1,0 +1,487 @@
+//! Where every artifact of a phantom lives, how it is written (atomically), and when a stage
+//! can be skipped (its record matches the inputs and options it would be computed from).
+
+use std::fs::{self, File};
+use std::io::{Read, Write};
+use std::path::{Path, PathBuf};
+
+use serde::{Deserialize, Serialize};
+use sha2::{Digest, Sha256};
+
+use crate::error::{io_err, Error, Result};
+
+/// The folder of one phantom's artifacts (DESIGN.md §1).
+#[derive(Debug, Clone)]
+pub struct Workspace {
+    root: PathBuf,
+}
+
+impl Workspace {
+    pub fn new(root: impl Into<PathBuf>) -> Self {
+        Workspace { root: root.into() }
+    }
+
+    /// Create the workspace if needed and take its lock for the lifetime of the guard.
+    pub fn lock(&self, command: &str) -> Result<WorkspaceLock> {
+        fs::create_dir_all(&self.root).map_err(io_err(&self.root))?;
+        WorkspaceLock::acquire(&self.root.join(".raul.lock"), command)
+    }
+
+    pub fn root(&self) -> &Path {
+        &self.root
+    }
+
+    /// All extracted frames, one folder per video id (COLMAP's `--image_path`).
+    pub fn frames_root(&self) -> PathBuf {
+        self.root.join("frames")
+    }
+    pub fn frames_dir(&self, video_id: &str) -> PathBuf {
+        self.frames_root().join(video_id)
+    }
+    pub fn timestamps_csv(&self, video_id: &str) -> PathBuf {
+        self.frames_dir(video_id).join("timestamps.csv")
+    }
+    pub fn frames_json(&self, video_id: &str) -> PathBuf {
+        self.frames_dir(video_id).join("frames.json")
+    }
+    pub fn fov_mask(&self, video_id: &str) -> PathBuf {
+        self.frames_dir(video_id).join("fov_mask.png")
+    }
+
+    pub fn reference_dir(&self) -> PathBuf {
+        self.root.join("reference")
+    }
+    pub fn reference_database(&self) -> PathBuf {
+        self.reference_dir().join("database.db")
+    }
+    pub fn reference_model(&self) -> PathBuf {
+        self.reference_dir().join("model")
+    }
+
+    pub fn model_to_ct_json(&self) -> PathBuf {
+        self.root.join("registration").join("model_to_ct.json")
+    }
+    pub fn centerline_json(&self) -> PathBuf {
+        self.root.join("anatomy").join("centerline.json")
+    }
+
+    pub fn query_dir(&self, query_id: &str) -> PathBuf {
+        self.root.join("queries").join(query_id)
+    }
+    pub fn query_database(&self, query_id: &str) -> PathBuf {
+        self.query_dir(query_id).join("database.db")
+    }
+    pub fn query_model(&self, query_id: &str) -> PathBuf {
+        self.query_dir(query_id).join("model")
+    }
+    pub fn trajectory_csv(&self, query_id: &str) -> PathBuf {
+        self.query_dir(query_id).join("trajectory.csv")
+    }
+    pub fn trajectory_tum(&self, query_id: &str) -> PathBuf {
+        self.query_dir(query_id).join("trajectory.tum")
+    }
+    pub fn metrics_json(&self, query_id: &str) -> PathBuf {
+        self.query_dir(query_id).join("metrics.json")
+    }
+    pub fn evaluation_json(&self, query_id: &str) -> PathBuf {
+        self.query_dir(query_id).join("evaluation.json")
+    }
+
+    /// Records of finished stages.
+    pub fn stages_dir(&self) -> PathBuf {
+        self.root.join("stages")
+    }
+
+    /// Scratch space for one stage (deleted and recreated by the stage as it likes).
+    pub fn tmp_dir(&self) -> PathBuf {
+        self.root.join("tmp")
+    }
+
+    /// A stage computed from `inputs` (files or folders) with `options`.
+    pub fn stage(&self, name: &str, inputs: &[&Path], options: &impl Serialize) -> Result<Stage> {
+        let mut fingerprints = Vec::with_capacity(inputs.len());
+        for p in inputs {
+            fingerprints.push(InputFingerprint::of(p)?);
+        }
+        let options = serde_json::to_value(options).map_err(|e| Error::Internal(e.to_string()))?;
+        Ok(Stage {
+            record_path: self.stages_dir().join(format!("{}.json", name.replace('/', "__"))),
+            record: StageRecord {
+                stage: name.to_string(),
+                raul_version: env!("CARGO_PKG_VERSION").to_string(),
+                inputs: fingerprints,
+                options,
+                outputs: Vec::new(),
+                finished_unix_s: 0,
+            },
+            root: self.root.clone(),
+        })
+    }
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct InputFingerprint {
+    pub path: PathBuf,
+    pub bytes: u64,
+    pub sha256: String,
+}
+
+impl InputFingerprint {
+    /// Content hash of a file, or of every file in a folder (names and contents, sorted).
+    pub fn of(path: &Path) -> Result<Self> {
+        let mut hasher = Sha256::new();
+        let mut bytes = 0u64;
+        if path.is_dir() {
+            let mut entries: Vec<PathBuf> = fs::read_dir(path)
+                .map_err(io_err(path))?
+                .filter_map(|e| e.ok().map(|e| e.path()))
+                .filter(|p| p.is_file())
+                .collect();
+            entries.sort();
+            for e in entries {
+                hasher.update(e.file_name().unwrap_or_default().as_encoded_bytes());
+                bytes += hash_file(&e, &mut hasher)?;
+            }
+        } else {
+            bytes = hash_file(path, &mut hasher)?;
+        }
+        Ok(InputFingerprint {
+            path: path.to_path_buf(),
+            bytes,
+            sha256: format!("{:x}", hasher.finalize()),
+        })
+    }
+}
+
+fn hash_file(path: &Path, hasher: &mut Sha256) -> Result<u64> {
+    let mut f = File::open(path).map_err(io_err(path))?;
+    let mut buf = vec![0u8; 1 << 20];
+    let mut total = 0u64;
+    loop {
+        let n = f.read(&mut buf).map_err(io_err(path))?;
+        if n == 0 {
+            return Ok(total);
+        }
+        hasher.update(&buf[..n]);
+        total += n as u64;
+    }
+}
+
+/// What a finished stage was computed from, and what it wrote.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct StageRecord {
+    pub stage: String,
+    pub raul_version: String,
+    pub inputs: Vec<InputFingerprint>,
+    pub options: serde_json::Value,
+    /// Artifacts, relative to the workspace root.
+    pub outputs: Vec<PathBuf>,
+    pub finished_unix_s: u64,
+}
+
+impl StageRecord {
+    fn same_computation(&self, other: &StageRecord) -> bool {
+        self.stage == other.stage
+            && self.raul_version == other.raul_version
+            && self.inputs == other.inputs
+            && self.options == other.options
+    }
+}
+
+#[derive(Debug)]
+pub struct Stage {
+    record_path: PathBuf,
+    record: StageRecord,
+    root: PathBuf,
+}
+
+/// Why a stage has to run.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum StageStatus {
+    Done,
+    NeverRun,
+    Changed,
+    OutputMissing(PathBuf),
+}
+
+impl Stage {
+    pub fn status(&self) -> StageStatus {
+        let Ok(text) = fs::read_to_string(&self.record_path) else {
+            return StageStatus::NeverRun;
+        };
+        let Ok(old) = serde_json::from_str::<StageRecord>(&text) else {
+            return StageStatus::Changed;
+        };
+        if !old.same_computation(&self.record) {
+            return StageStatus::Changed;
+        }
+        for out in &old.outputs {
+            let p = self.root.join(out);
+            if !p.exists() {
+                return StageStatus::OutputMissing(p);
+            }
+        }
+        StageStatus::Done
+    }
+
+    pub fn is_done(&self) -> bool {
+        self.status() == StageStatus::Done
+    }
+
+    /// Forget a finished state before the artifacts are replaced, so a run that dies half way
+    /// is redone next time.
+    pub fn invalidate(&self) -> Result<()> {
+        match fs::remove_file(&self.record_path) {
+            Err(e) if e.kind() != std::io::ErrorKind::NotFound => Err(io_err(&self.record_path)(e)),
+            _ => Ok(()),
+        }
+    }
+
+    /// Record the stage as finished with these artifacts (absolute or workspace-relative).
+    pub fn finish(mut self, outputs: &[&Path]) -> Result<StageRecord> {
+        self.record.outputs = outputs
+            .iter()
+            .map(|p| p.strip_prefix(&self.root).unwrap_or(p).to_path_buf())
+            .collect();
+        self.record.finished_unix_s = std::time::SystemTime::now()
+            .duration_since(std::time::UNIX_EPOCH)
+            .map(|d| d.as_secs())
+            .unwrap_or(0);
+        write_json_atomic(&self.record_path, &self.record)?;
+        Ok(self.record)
+    }
+
+    pub fn name(&self) -> &str {
+        &self.record.stage
+    }
+}
+
+/// A temporary sibling of `path`, unique to this process.
+pub fn temp_path_for(path: &Path) -> PathBuf {
+    let name = path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
+    path.with_file_name(format!(".{name}.tmp-{}", std::process::id()))
+}
+
+/// Write a file atomically: temp file in the same folder, fsync, rename, fsync the folder.
+pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
+    write_atomic_with(path, |f| f.write_all(bytes))
+}
+
+/// Like [`write_atomic`], with the content produced by `fill`.
+pub fn write_atomic_with(
+    path: &Path,
+    fill: impl FnOnce(&mut std::io::BufWriter<&mut File>) -> std::io::Result<()>,
+) -> Result<()> {
+    if let Some(dir) = path.parent() {
+        fs::create_dir_all(dir).map_err(io_err(dir))?;
+    }
+    let tmp = temp_path_for(path);
+    let result = (|| -> std::io::Result<()> {
+        let mut f = File::create(&tmp)?;
+        {
+            let mut w = std::io::BufWriter::new(&mut f);
+            fill(&mut w)?;
+            w.flush()?;
+        }
+        f.sync_all()?;
+        fs::rename(&tmp, path)?;
+        sync_dir(path.parent());
+        Ok(())
+    })();
+    if result.is_err() {
+        let _ = fs::remove_file(&tmp);
+    }
+    result.map_err(io_err(path))
+}
+
+pub fn write_json_atomic(path: &Path, value: &impl Serialize) -> Result<()> {
+    let mut text = serde_json::to_vec_pretty(value).map_err(|e| Error::Internal(e.to_string()))?;
+    text.push(b'\n');
+    write_atomic(path, &text)
+}
+
+fn sync_dir(dir: Option<&Path>) {
+    if let Some(d) = dir {
+        if let Ok(f) = File::open(d) {
+            let _ = f.sync_all();
+        }
+    }
+}
+
+/// A fresh, empty temporary folder next to `final_dir`, to be moved into place with
+/// [`replace_dir`].
+pub fn fresh_temp_dir(final_dir: &Path) -> Result<PathBuf> {
+    let tmp = temp_path_for(final_dir);
+    if tmp.exists() {
+        fs::remove_dir_all(&tmp).map_err(io_err(&tmp))?;
+    }
+    fs::create_dir_all(&tmp).map_err(io_err(&tmp))?;
+    Ok(tmp)
+}
+
+/// Move a finished folder into place, replacing an older one only once the new one is whole.
+pub fn replace_dir(tmp_dir: &Path, final_dir: &Path) -> Result<()> {
+    let old = final_dir.with_file_name(format!(
+        ".{}.old-{}",
+        final_dir.file_name().unwrap_or_default().to_string_lossy(),
+        std::process::id()
+    ));
+    if final_dir.exists() {
+        fs::rename(final_dir, &old).map_err(io_err(final_dir))?;
+    }
+    fs::rename(tmp_dir, final_dir).map_err(io_err(final_dir))?;
+    sync_dir(final_dir.parent());
+    if old.exists() {
+        fs::remove_dir_all(&old).map_err(io_err(&old))?;
+    }
+    Ok(())
+}
+
+#[derive(Debug, Serialize, Deserialize)]
+struct LockInfo {
+    pid: u32,
+    host: String,
+    command: String,
+    started_unix_s: u64,
+}
+
+/// Held while a run writes a workspace; removed on drop.
+#[derive(Debug)]
+pub struct WorkspaceLock {
+    path: PathBuf,
+}
+
+fn hostname() -> String {
+    fs::read_to_string("/proc/sys/kernel/hostname")
+        .map(|s| s.trim().to_string())
+        .unwrap_or_default()
+}
+
+impl WorkspaceLock {
+    fn acquire(path: &Path, command: &str) -> Result<WorkspaceLock> {
+        let info = LockInfo {
+            pid: std::process::id(),
+            host: hostname(),
+            command: command.to_string(),
+            started_unix_s: std::time::SystemTime::now()
+                .duration_since(std::time::UNIX_EPOCH)
+                .map(|d| d.as_secs())
+                .unwrap_or(0),
+        };
+        for _ in 0..2 {
+            match fs::OpenOptions::new().write(true).create_new(true).open(path) {
+                Ok(mut f) => {
+                    let text = serde_json::to_string(&info).unwrap_or_default();
+                    f.write_all(text.as_bytes()).map_err(io_err(path))?;
+                    f.sync_all().map_err(io_err(path))?;
+                    return Ok(WorkspaceLock {
+                        path: path.to_path_buf(),
+                    });
+                }
+                Err(e) if e.kind() == std::io::ErrorKind::AlreadyExists => {
+                    let other: Option<LockInfo> = fs::read_to_string(path)
+                        .ok()
+                        .and_then(|t| serde_json::from_str(&t).ok());
+                    match other {
+                        Some(o) if o.host != info.host || Path::new(&format!("/proc/{}", o.pid)).exists() => {
+                            return Err(Error::Locked {
+                                path: path.to_path_buf(),
+                                message: format!(
+                                    "{} is in use by another run: process {} on {} (`{}`). Wait for it to finish; if that process is gone, delete {}.",
+                                    path.parent().unwrap_or(path).display(),
+                                    o.pid,
+                                    if o.host.is_empty() { "this machine" } else { &o.host },
+                                    o.command,
+                                    path.display()
+                                ),
+                            });
+                        }
+                        _ => {
+                            // The process that held it is gone (or the file is unreadable
+                            // half-written garbage): take it over.
+                            tracing::warn!(lock = %path.display(), "removing a stale workspace lock");
+                            fs::remove_file(path).map_err(io_err(path))?;
+                        }
+                    }
+                }
+                Err(e) => return Err(io_err(path)(e)),
+            }
+        }
+        Err(Error::Locked {
+            path: path.to_path_buf(),
+            message: format!("could not take the workspace lock {}", path.display()),
+        })
+    }
+}
+
+impl Drop for WorkspaceLock {
+    fn drop(&mut self) {
+        let _ = fs::remove_file(&self.path);
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn stage_is_skipped_until_inputs_or_options_change() {
+        let d = tempfile::tempdir().unwrap();
+        let ws = Workspace::new(d.path().join("ws"));
+        let input = d.path().join("in.txt");
+        fs::write(&input, "a").unwrap();
+        let out = ws.root().join("out.txt");
+
+        let s = ws.stage("demo", &[&input], &("opt", 1)).unwrap();
+        assert_eq!(s.status(), StageStatus::NeverRun);
+        write_atomic(&out, b"result").unwrap();
+        s.finish(&[&out]).unwrap();
+        assert!(ws.stage("demo", &[&input], &("opt", 1)).unwrap().is_done());
+
+        assert_eq!(ws.stage("demo", &[&input], &("opt", 2)).unwrap().status(), StageStatus::Changed);
+        fs::write(&input, "b").unwrap();
+        assert_eq!(ws.stage("demo", &[&input], &("opt", 1)).unwrap().status(), StageStatus::Changed);
+        fs::write(&input, "a").unwrap();
+        fs::remove_file(&out).unwrap();
+        assert!(matches!(
+            ws.stage("demo", &[&input], &("opt", 1)).unwrap().status(),
+            StageStatus::OutputMissing(_)
+        ));
+    }
+
+    #[test]
+    fn replace_dir_swaps_whole_folders() {
+        let d = tempfile::tempdir().unwrap();
+        let fin = d.path().join("frames");
+        fs::create_dir_all(&fin).unwrap();
+        fs::write(fin.join("old.png"), "old").unwrap();
+        let tmp = fresh_temp_dir(&fin).unwrap();
+        fs::write(tmp.join("new.png"), "new").unwrap();
+        replace_dir(&tmp, &fin).unwrap();
+        assert!(fin.join("new.png").exists());
+        assert!(!fin.join("old.png").exists());
+        assert_eq!(fs::read_dir(d.path()).unwrap().count(), 1);
+    }
+
+    #[test]
+    fn second_lock_names_the_holder_and_stale_locks_are_taken_over() {
+        let d = tempfile::tempdir().unwrap();
+        let ws = Workspace::new(d.path());
+        let held = ws.lock("raul frames a.toml").unwrap();
+        let e = ws.lock("raul frames b.toml").unwrap_err().to_string();
+        assert!(e.contains(&format!("process {}", std::process::id())), "{e}");
+        assert!(e.contains("raul frames a.toml"), "{e}");
+        drop(held);
+        let _again = ws.lock("x").unwrap();
+        drop(_again);
+        // A lock left by a process that no longer exists.
+        let stale = LockInfo {
+            pid: u32::MAX - 1,
+            host: hostname(),
+            command: "gone".into(),
+            started_unix_s: 0,
+        };
+        fs::write(d.path().join(".raul.lock"), serde_json::to_string(&stale).unwrap()).unwrap();
+        assert!(ws.lock("y").is_ok());
+    }
+}
