@@ -1,0 +1,191 @@
+//! Frames through the real ffmpeg, and the `raul` binary's commands, exit codes and messages.
+
+mod common;
+
+use std::path::Path;
+
+use raul::config::PhantomConfig;
+use raul::pipeline::frames::{self, Outcome};
+use raul::workspace::Workspace;
+
+fn write_config(dir: &Path, video: &str, extra: &str) -> std::path::PathBuf {
+    let p = dir.join("phantom.toml");
+    std::fs::write(
+        &p,
+        format!(
+            r#"[phantom]
+name = "test"
+workspace = "ws"
+
+[camera]
+model = "PINHOLE"
+params = [150.0, 150.0, 80.0, 60.0]
+width = 160
+height = 120
+fov = {{ mode = "none" }}
+
+[reference]
+video = "{video}"
+{extra}
+"#
+        ),
+    )
+    .unwrap();
+    p
+}
+
+#[test]
+fn video_frames_have_the_expected_count_and_timestamps() {
+    let dir = common::scratch("frames_video");
+    common::testsrc_video(&dir.join("ref.mp4"), "160x120", 25, 2.0);
+    let cfg_path = write_config(&dir, "ref.mp4", "[video]\nfps = 5.0\n");
+    let config = PhantomConfig::load(&cfg_path).unwrap();
+    let ws = Workspace::new(&config.phantom.workspace);
+
+    let mut calls = 0;
+    let (set, outcome) = frames::run(&config, &ws, "reference", false, &mut |_, _| calls += 1).unwrap();
+    assert_eq!(outcome, Outcome::Computed);
+    assert!(calls > 0, "progress was reported");
+    assert_eq!(set.frames.len(), 10, "2 s at 5 fps");
+    for (i, f) in set.frames.iter().enumerate() {
+        assert!((f.t_s - i as f64 * 0.2).abs() < 1e-6, "frame {i} at {}", f.t_s);
+        assert!(ws.frames_dir("reference").join(&f.name).is_file());
+    }
+    assert_eq!((set.width, set.height), (160, 120));
+    let csv = std::fs::read_to_string(ws.timestamps_csv("reference")).unwrap();
+    assert_eq!(csv.lines().next(), Some("frame,t_s"));
+    assert_eq!(csv.lines().nth(3), Some("000002.png,0.400000"));
+
+    // Same inputs and options: skipped. Other options: redone.
+    let (_, outcome) = frames::run(&config, &ws, "reference", false, &mut |_, _| {}).unwrap();
+    assert_eq!(outcome, Outcome::UpToDate);
+    let config2 = PhantomConfig::from_toml(
+        &std::fs::read_to_string(&cfg_path).unwrap().replace("fps = 5.0", "fps = 10.0\nmax_side = 80"),
+        &cfg_path,
+    )
+    .unwrap();
+    let (set, outcome) = frames::run(&config2, &ws, "reference", false, &mut |_, _| {}).unwrap();
+    assert_eq!(outcome, Outcome::Computed);
+    assert_eq!(set.frames.len(), 20);
+    assert_eq!((set.width, set.height), (80, 60));
+    // The camera follows the scaling.
+    assert_eq!(set.camera.params, vec![75.0, 75.0, 40.0, 30.0]);
+    let png = image::image_dimensions(ws.frames_dir("reference").join("000000.png")).unwrap();
+    assert_eq!(png, (80, 60));
+}
+
+#[test]
+fn image_folder_input_with_auto_fov_mask() {
+    let dir = common::scratch("frames_folder");
+    let imgs = dir.join("imgs");
+    std::fs::create_dir_all(&imgs).unwrap();
+    let (cx, cy, r) = (82.0, 58.0, 50.0);
+    for i in 0..12u32 {
+        let img = image::RgbImage::from_fn(160, 120, |x, y| {
+            let (dx, dy) = (x as f64 + 0.5 - cx, y as f64 + 0.5 - cy);
+            if dx * dx + dy * dy <= r * r {
+                let v = 60 + ((x * 7 + y * 13 + i * 5) % 150) as u8;
+                image::Rgb([v, v / 2, v / 3])
+            } else {
+                image::Rgb([0, 0, 0])
+            }
+        });
+        img.save(imgs.join(format!("img_{i:03}.png"))).unwrap();
+    }
+    let p = write_config(&dir, "imgs", "image_fps = 30.0\n[video]\nfps = 10.0\n");
+    let text = std::fs::read_to_string(&p).unwrap().replace("fov = { mode = \"none\" }", "fov = { mode = \"auto\", margin_px = 2.0 }");
+    std::fs::write(&p, text).unwrap();
+    let config = PhantomConfig::load(&p).unwrap();
+    let ws = Workspace::new(&config.phantom.workspace);
+    let (set, _) = frames::run(&config, &ws, "reference", false, &mut |_, _| {}).unwrap();
+    assert_eq!(set.frames.len(), 4, "12 images at 30 fps, taken at 10 fps");
+    assert!((set.frames[1].t_s - 0.1).abs() < 1e-9);
+    let fov = set.fov.expect("a black border gives a mask");
+    assert!((fov.cx - cx).abs() < 1.0 && (fov.cy - cy).abs() < 1.0, "{fov:?}");
+    assert!((fov.radius - (r - 2.0)).abs() < 1.5, "{fov:?}");
+    let mask = image::open(ws.fov_mask("reference")).unwrap().to_luma8();
+    assert_eq!(mask.get_pixel(82, 58).0[0], 255);
+    assert_eq!(mask.get_pixel(2, 2).0[0], 0);
+}
+
+#[test]
+fn cli_exit_codes_and_messages() {
+    let dir = common::scratch("cli");
+    common::testsrc_video(&dir.join("ref.mp4"), "160x120", 25, 1.0);
+    let cfg = write_config(&dir, "ref.mp4", "");
+    let cfg_s = cfg.to_str().unwrap();
+
+    let (rc, out, _) = common::raul_run(&["config", "check", cfg_s]);
+    assert_eq!(rc, 0);
+    assert!(out.contains("valid phantom config"), "{out}");
+
+    let (rc, out, _) = common::raul_run(&["--json", "frames", cfg_s, "--video", "reference"]);
+    assert_eq!(rc, 0, "{out}");
+    let v: serde_json::Value = serde_json::from_str(out.trim()).unwrap();
+    assert_eq!(v["videos"][0]["frames"], 10);
+    assert_eq!(v["videos"][0]["outcome"], "computed");
+
+    // Unknown video id: bad input, exit 2.
+    let (rc, _, err) = common::raul_run(&["frames", cfg_s, "--video", "nope"]);
+    assert_eq!(rc, 2);
+    assert!(err.contains("no video with id \"nope\""), "{err}");
+
+    // Bad config: exit 2, names file and key.
+    let bad = dir.join("bad.toml");
+    std::fs::write(&bad, std::fs::read_to_string(&cfg).unwrap().replace("width = 160", "widht = 160")).unwrap();
+    let (rc, _, err) = common::raul_run(&["config", "check", bad.to_str().unwrap()]);
+    assert_eq!(rc, 2);
+    assert!(err.contains("bad.toml") && err.contains("camera") && err.contains("widht"), "{err}");
+    let (rc, out, _) = common::raul_run(&["--json", "config", "check", bad.to_str().unwrap()]);
+    assert_eq!(rc, 2);
+    let v: serde_json::Value = serde_json::from_str(out.trim()).unwrap();
+    assert_eq!(v["exit_code"], 2);
+
+    // A corrupt video: one clear error, exit 2, and the frames already extracted survive.
+    std::fs::write(dir.join("ref.mp4"), b"this is not a video").unwrap();
+    let (rc, _, err) = common::raul_run(&["frames", cfg_s, "--video", "reference", "--force"]);
+    assert_eq!(rc, 2, "{err}");
+    assert!(err.contains("ref.mp4") && err.contains("not a readable video"), "{err}");
+    assert_eq!(err.trim().lines().count(), 1, "one line: {err}");
+    let kept = std::fs::read_dir(dir.join("ws/frames/reference")).unwrap().count();
+    assert!(kept >= 10, "earlier frames are kept");
+
+    // A missing config file.
+    let (rc, _, err) = common::raul_run(&["config", "check", "/nonexistent/x.toml"]);
+    assert_eq!(rc, 2);
+    assert!(err.contains("/nonexistent/x.toml"), "{err}");
+}
+
+#[test]
+fn a_locked_workspace_names_the_other_run() {
+    let dir = common::scratch("cli_lock");
+    common::testsrc_video(&dir.join("ref.mp4"), "160x120", 25, 0.5);
+    let cfg = write_config(&dir, "ref.mp4", "");
+    let ws = Workspace::new(dir.join("ws"));
+    let _held = ws.lock("raul run phantom.toml").unwrap();
+    let (rc, _, err) = common::raul_run(&["frames", cfg.to_str().unwrap(), "--video", "reference"]);
+    assert_eq!(rc, 1);
+    assert!(err.contains(&format!("process {}", std::process::id())) && err.contains("raul run phantom.toml"), "{err}");
+}
+
+#[test]
+fn doctor_finds_both_tools() {
+    let dir = common::scratch("doctor");
+    let (rc, out, err) = common::raul_run(&["--json", "doctor"]);
+    assert_eq!(rc, 0, "{out}{err}");
+    let v: serde_json::Value = serde_json::from_str(out.trim()).unwrap();
+    let tools = v["tools"].as_array().unwrap();
+    assert_eq!(tools.len(), 3);
+    assert!(tools[0]["version"].as_str().unwrap().starts_with("COLMAP 3.8"), "{v}");
+    assert!(tools[1]["version"].as_str().unwrap().starts_with("ffmpeg version"), "{v}");
+    // A tool that is not there: reported with the install command, exit 1.
+    let out = common::raul()
+        .args(["doctor"])
+        .current_dir(&dir)
+        .env("RAUL_COLMAP", "/nonexistent/colmap")
+        .output()
+        .unwrap();
+    let text = String::from_utf8_lossy(&out.stdout);
+    assert_eq!(out.status.code(), Some(1));
+    assert!(text.contains("apt-get install -y colmap ffmpeg"), "{text}");
+}
