@@ -322,9 +322,8 @@ impl Default for MetricsOptions {
 impl PhantomConfig {
     /// Read, validate and resolve a phantom config.
     pub fn load(path: &Path) -> Result<PhantomConfig> {
-        let text = std::fs::read_to_string(path).map_err(|e| {
-            Error::input(path, format!("cannot read the phantom config: {e}"))
-        })?;
+        let text = std::fs::read_to_string(path)
+            .map_err(|e| Error::input(path, format!("cannot read the phantom config: {e}")))?;
         let source = std::path::absolute(path).unwrap_or_else(|_| path.to_path_buf());
         Self::from_toml(&text, &source)
     }
@@ -340,7 +339,11 @@ impl PhantomConfig {
                 let line = text[..span.start.min(text.len())].matches('\n').count() + 1;
                 message = format!("{message} (line {line})");
             }
-            let key = if key == "." { "(top level)".to_string() } else { key };
+            let key = if key == "." {
+                "(top level)".to_string()
+            } else {
+                key
+            };
             Error::config(source, key, message)
         })?;
         config.source = source.to_path_buf();
@@ -409,11 +412,17 @@ impl PhantomConfig {
             if !ids.insert(q.id.clone()) {
                 return Err(self.err(
                     &format!("query[{i}].id"),
-                    format!("\"{}\" is used by an earlier query; ids must be unique", q.id),
+                    format!(
+                        "\"{}\" is used by an earlier query; ids must be unique",
+                        q.id
+                    ),
                 ));
             }
             if q.participant.trim().is_empty() {
-                return Err(self.err(&format!("query[{i}].participant"), "expected a non-empty id"));
+                return Err(self.err(
+                    &format!("query[{i}].participant"),
+                    "expected a non-empty id",
+                ));
             }
             check_id(&q.group).map_err(|m| {
                 self.err(
@@ -426,13 +435,19 @@ impl PhantomConfig {
                 self.check_file(&format!("query[{i}].em"), em)?;
             }
             if !q.em_time_offset_s.is_finite() {
-                return Err(self.err(&format!("query[{i}].em_time_offset_s"), "expected a finite number"));
+                return Err(self.err(
+                    &format!("query[{i}].em_time_offset_s"),
+                    "expected a finite number",
+                ));
             }
         }
 
         let v = &self.video;
         if !(v.fps.is_finite() && v.fps > 0.0) {
-            return Err(self.err("video.fps", format!("expected a frame rate > 0, found {}", v.fps)));
+            return Err(self.err(
+                "video.fps",
+                format!("expected a frame rate > 0, found {}", v.fps),
+            ));
         }
         if v.max_side == Some(0) {
             return Err(self.err("video.max_side", "expected a size > 0 pixels"));
@@ -449,21 +464,30 @@ impl PhantomConfig {
             }
         }
         let s = &self.sift;
-        if !(s.peak_threshold > 0.0) {
-            return Err(self.err("sift.peak_threshold", "expected a number > 0 (RAUL default 0.002)"));
+        if s.peak_threshold.is_nan() || s.peak_threshold <= 0.0 {
+            return Err(self.err(
+                "sift.peak_threshold",
+                "expected a number > 0 (RAUL default 0.002)",
+            ));
         }
         if s.max_num_features == 0 {
             return Err(self.err("sift.max_num_features", "expected a count > 0"));
         }
         let m = &self.matching;
         if !(m.max_ratio > 0.0 && m.max_ratio <= 1.0) {
-            return Err(self.err("matching.max_ratio", format!("expected a ratio in (0, 1], found {}", m.max_ratio)));
+            return Err(self.err(
+                "matching.max_ratio",
+                format!("expected a ratio in (0, 1], found {}", m.max_ratio),
+            ));
         }
         if !(m.min_inlier_ratio >= 0.0 && m.min_inlier_ratio <= 1.0) {
             return Err(self.err("matching.min_inlier_ratio", "expected a ratio in [0, 1]"));
         }
         if self.retrieval.top_k == 0 {
-            return Err(self.err("retrieval.top_k", "expected at least 1 reference frame per query frame"));
+            return Err(self.err(
+                "retrieval.top_k",
+                "expected at least 1 reference frame per query frame",
+            ));
         }
         if self.localization.max_rounds == 0 {
             return Err(self.err("localization.max_rounds", "expected at least 1 round"));
@@ -482,7 +506,10 @@ impl PhantomConfig {
             if !(f > 0.0 && f < mt.resample_hz / 2.0) {
                 return Err(self.err(
                     "metrics.lowpass_hz",
-                    format!("expected a cut-off between 0 and half of resample_hz ({}), found {f}", mt.resample_hz / 2.0),
+                    format!(
+                        "expected a cut-off between 0 and half of resample_hz ({}), found {f}",
+                        mt.resample_hz / 2.0
+                    ),
                 ));
             }
         }
@@ -493,13 +520,22 @@ impl PhantomConfig {
         let fov = &self.camera.fov;
         if fov.mode == FovMode::Circle {
             let Some([cx, cy]) = fov.center else {
-                return Err(self.err("camera.fov.center", "mode = \"circle\" needs center = [x, y] (native pixels)"));
+                return Err(self.err(
+                    "camera.fov.center",
+                    "mode = \"circle\" needs center = [x, y] (native pixels)",
+                ));
             };
             let Some(r) = fov.radius else {
-                return Err(self.err("camera.fov.radius", "mode = \"circle\" needs a radius (native pixels)"));
+                return Err(self.err(
+                    "camera.fov.radius",
+                    "mode = \"circle\" needs a radius (native pixels)",
+                ));
             };
             if !(r > 0.0 && cx.is_finite() && cy.is_finite()) {
-                return Err(self.err("camera.fov.radius", format!("expected a radius > 0, found {r}")));
+                return Err(self.err(
+                    "camera.fov.radius",
+                    format!("expected a radius > 0, found {r}"),
+                ));
             }
         } else if fov.center.is_some() || fov.radius.is_some() {
             return Err(self.err(
@@ -507,7 +543,7 @@ impl PhantomConfig {
                 "center and radius are only used with mode = \"circle\"",
             ));
         }
-        if !(fov.margin_px >= 0.0) {
+        if fov.margin_px.is_nan() || fov.margin_px < 0.0 {
             return Err(self.err("camera.fov.margin_px", "expected a number >= 0"));
         }
         Ok(())
@@ -519,7 +555,11 @@ impl PhantomConfig {
         let model = CameraModel::from_name(&c.model).ok_or_else(|| {
             self.err(
                 "camera.model",
-                format!("unknown COLMAP camera model \"{}\"; expected one of {}", c.model, CameraModel::all_names()),
+                format!(
+                    "unknown COLMAP camera model \"{}\"; expected one of {}",
+                    c.model,
+                    CameraModel::all_names()
+                ),
             )
         })?;
         if c.params.len() != model.num_params() {
@@ -550,7 +590,11 @@ impl PhantomConfig {
 
     fn check_file(&self, key: &str, path: &Path) -> Result<()> {
         if !path.is_file() {
-            let what = if path.exists() { "is not a file" } else { "does not exist" };
+            let what = if path.exists() {
+                "is not a file"
+            } else {
+                "does not exist"
+            };
             return Err(self.err(key, format!("{} {what}", path.display())));
         }
         Ok(())
@@ -561,10 +605,16 @@ impl PhantomConfig {
         if path.is_dir() {
             match source.image_fps {
                 Some(f) if f.is_finite() && f > 0.0 => Ok(()),
-                Some(f) => Err(self.err(&format!("{key}.image_fps"), format!("expected a frame rate > 0, found {f}"))),
+                Some(f) => Err(self.err(
+                    &format!("{key}.image_fps"),
+                    format!("expected a frame rate > 0, found {f}"),
+                )),
                 None => Err(self.err(
                     &format!("{key}.image_fps"),
-                    format!("{} is a folder of images: give the rate it was recorded at (image_fps)", path.display()),
+                    format!(
+                        "{} is a folder of images: give the rate it was recorded at (image_fps)",
+                        path.display()
+                    ),
                 )),
             }
         } else if path.is_file() {
@@ -576,7 +626,10 @@ impl PhantomConfig {
             }
             Ok(())
         } else {
-            Err(self.err(&format!("{key}.video"), format!("{} does not exist", path.display())))
+            Err(self.err(
+                &format!("{key}.video"),
+                format!("{} does not exist", path.display()),
+            ))
         }
     }
 
@@ -598,7 +651,10 @@ impl PhantomConfig {
             .ok_or_else(|| {
                 Error::input(
                     &self.source,
-                    format!("no video with id \"{id}\"; expected one of: {}", self.video_ids().join(", ")),
+                    format!(
+                        "no video with id \"{id}\"; expected one of: {}",
+                        self.video_ids().join(", ")
+                    ),
                 )
             })
     }
@@ -606,8 +662,14 @@ impl PhantomConfig {
 
 /// Ids become folder and COLMAP image names: no spaces, no slashes.
 fn check_id(id: &str) -> std::result::Result<(), String> {
-    if id.is_empty() || !id.chars().all(|c| c.is_ascii_alphanumeric() || c == '_' || c == '-') {
-        return Err(format!("expected letters, digits, '_' or '-' only, found \"{id}\""));
+    if id.is_empty()
+        || !id
+            .chars()
+            .all(|c| c.is_ascii_alphanumeric() || c == '_' || c == '-')
+    {
+        return Err(format!(
+            "expected letters, digits, '_' or '-' only, found \"{id}\""
+        ));
     }
     Ok(())
 }
@@ -722,7 +784,10 @@ group = "expert"
     #[test]
     fn circle_mask_needs_center_and_radius() {
         let d = setup();
-        let text = MINIMAL.replace("height = 320", "height = 320\nfov = { mode = \"circle\", radius = 150.0 }");
+        let text = MINIMAL.replace(
+            "height = 320",
+            "height = 320\nfov = { mode = \"circle\", radius = 150.0 }",
+        );
         assert!(message(parse(&d, &text)).contains("camera.fov.center"));
     }
 

@@ -39,7 +39,11 @@ pub fn check(workspace: &Path) -> DoctorReport {
             error: None,
         };
         if r.path.is_none() {
-            r.error = Some(format!("{} is not installed (apt-get install -y {})", tool.program(), tool.package()));
+            r.error = Some(format!(
+                "{} is not installed (apt-get install -y {})",
+                tool.program(),
+                tool.package()
+            ));
         } else {
             match tool.version() {
                 Ok(v) => {

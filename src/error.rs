@@ -68,7 +68,11 @@ impl Error {
         }
     }
 
-    pub fn config(file: impl AsRef<Path>, key: impl Into<String>, message: impl Into<String>) -> Self {
+    pub fn config(
+        file: impl AsRef<Path>,
+        key: impl Into<String>,
+        message: impl Into<String>,
+    ) -> Self {
         Error::Config {
             file: file.as_ref().to_path_buf(),
             key: key.into(),

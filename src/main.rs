@@ -26,7 +26,10 @@ fn main() -> ExitCode {
         Err(e) => {
             let code = e.exit_code();
             if cli.json {
-                println!("{}", json!({ "ok": false, "error": e.to_string(), "exit_code": code }));
+                println!(
+                    "{}",
+                    json!({ "ok": false, "error": e.to_string(), "exit_code": code })
+                );
             } else {
                 eprintln!("error: {e}");
             }
@@ -52,7 +55,8 @@ fn run(cli: &Cli, ui: Ui) -> Result<u8> {
                 None => std::env::current_dir().map_err(|e| Error::Internal(e.to_string()))?,
             };
             let report = doctor::check(&workspace);
-            let value = serde_json::to_value(&report).map_err(|e| Error::Internal(e.to_string()))?;
+            let value =
+                serde_json::to_value(&report).map_err(|e| Error::Internal(e.to_string()))?;
             emit(ui, value, || {
                 let mut s = String::new();
                 for t in &report.tools {
@@ -77,7 +81,11 @@ fn run(cli: &Cli, ui: Ui) -> Result<u8> {
                 s += &format!(
                     "workspace {} {}\n",
                     report.workspace.display(),
-                    if report.workspace_writable { "is writable" } else { "is NOT writable" }
+                    if report.workspace_writable {
+                        "is writable"
+                    } else {
+                        "is NOT writable"
+                    }
                 );
                 if let Some(e) = &report.workspace_error {
                     s += &format!("         {e}\n");
@@ -112,17 +120,46 @@ fn run(cli: &Cli, ui: Ui) -> Result<u8> {
                 "queries": queries,
             });
             emit(ui, value, || {
-                let mut s = format!("{}: valid phantom config \"{}\"\n", c.source.display(), c.phantom.name);
+                let mut s = format!(
+                    "{}: valid phantom config \"{}\"\n",
+                    c.source.display(),
+                    c.phantom.name
+                );
                 s += &format!("  workspace  {}\n", c.phantom.workspace.display());
-                s += &format!("  camera     {} {}x{} [{}]\n", c.camera.model, c.camera.width, c.camera.height, c.camera.params.iter().map(|p| p.to_string()).collect::<Vec<_>>().join(", "));
+                s += &format!(
+                    "  camera     {} {}x{} [{}]\n",
+                    c.camera.model,
+                    c.camera.width,
+                    c.camera.height,
+                    c.camera
+                        .params
+                        .iter()
+                        .map(|p| p.to_string())
+                        .collect::<Vec<_>>()
+                        .join(", ")
+                );
                 s += &format!("  reference  {}\n", c.reference.video.display());
                 if let Some(ct) = &c.ct {
-                    s += &format!("  ct mesh    {} ({} landmarks)\n", ct.mesh.display(), ct.landmarks.len());
+                    s += &format!(
+                        "  ct mesh    {} ({} landmarks)\n",
+                        ct.mesh.display(),
+                        ct.landmarks.len()
+                    );
                 }
                 for q in &c.query {
-                    s += &format!("  query      {} ({}, {}) {}\n", q.id, q.participant, q.group, q.video.display());
+                    s += &format!(
+                        "  query      {} ({}, {}) {}\n",
+                        q.id,
+                        q.participant,
+                        q.group,
+                        q.video.display()
+                    );
                     if let Some(em) = &q.em {
-                        s += &format!("             EM {} (offset {} s)\n", em.display(), q.em_time_offset_s);
+                        s += &format!(
+                            "             EM {} (offset {} s)\n",
+                            em.display(),
+                            q.em_time_offset_s
+                        );
                     }
                 }
                 s
@@ -144,12 +181,16 @@ fn run(cli: &Cli, ui: Ui) -> Result<u8> {
             let mut text = String::new();
             for id in &ids {
                 let pb = ui.bar(&format!("frames {id}"));
-                let (set, outcome) = pipeline::frames::run(&c, &ws, id, args.force, &mut |done, total| {
-                    pb.set_length(total);
-                    pb.set_position(done);
-                })?;
+                let (set, outcome) =
+                    pipeline::frames::run(&c, &ws, id, args.force, &mut |done, total| {
+                        pb.set_length(total);
+                        pb.set_position(done);
+                    })?;
                 pb.finish_and_clear();
-                let (t0, t1) = (set.frames.first().map(|f| f.t_s).unwrap_or(0.0), set.frames.last().map(|f| f.t_s).unwrap_or(0.0));
+                let (t0, t1) = (
+                    set.frames.first().map(|f| f.t_s).unwrap_or(0.0),
+                    set.frames.last().map(|f| f.t_s).unwrap_or(0.0),
+                );
                 text += &format!(
                     "{id}: {} frames {}x{} at {} fps, t = {t0:.3}..{t1:.3} s{}, {} in {}\n",
                     set.frames.len(),
@@ -157,7 +198,8 @@ fn run(cli: &Cli, ui: Ui) -> Result<u8> {
                     set.height,
                     set.fps,
                     match &set.fov {
-                        Some(f) => format!(", FOV circle ({:.1}, {:.1}) r {:.1}", f.cx, f.cy, f.radius),
+                        Some(f) =>
+                            format!(", FOV circle ({:.1}, {:.1}) r {:.1}", f.cx, f.cy, f.radius),
                         None => ", no FOV mask".into(),
                     },
                     match outcome {

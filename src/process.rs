@@ -341,7 +341,8 @@ mod tests {
 
     #[test]
     fn check_failure_is_typed_and_quoted() {
-        let script = "echo 'F20260101 colmap.cc:1] Check failed: a == b (1 vs. 2)' >&2; kill -ABRT $$";
+        let script =
+            "echo 'F20260101 colmap.cc:1] Check failed: a == b (1 vs. 2)' >&2; kill -ABRT $$";
         let e = run_blocking(&sh(script), &mut |_, _| {}).unwrap_err();
         match e.failure() {
             Some(Failure::CheckFailed(l)) => assert!(l.contains("a == b")),

@@ -95,7 +95,11 @@ fn parse_probe_json(json: &str) -> Option<VideoInfo> {
         fps,
         width: s.get("width")?.as_u64()? as u32,
         height: s.get("height")?.as_u64()? as u32,
-        codec: s.get("codec_name").and_then(|c| c.as_str()).unwrap_or("").to_string(),
+        codec: s
+            .get("codec_name")
+            .and_then(|c| c.as_str())
+            .unwrap_or("")
+            .to_string(),
         frame_count: s
             .get("nb_frames")
             .and_then(|n| n.as_str())
@@ -138,9 +142,14 @@ pub struct FrameSet {
 impl FrameSet {
     pub fn load(dir: &Path) -> Result<FrameSet> {
         let p = dir.join("frames.json");
-        let text = fs::read_to_string(&p)
-            .map_err(|e| Error::input(&p, format!("no extracted frames here ({e}); run `raul frames` first")))?;
-        serde_json::from_str(&text).map_err(|e| Error::input(&p, format!("unreadable frames.json: {e}")))
+        let text = fs::read_to_string(&p).map_err(|e| {
+            Error::input(
+                &p,
+                format!("no extracted frames here ({e}); run `raul frames` first"),
+            )
+        })?;
+        serde_json::from_str(&text)
+            .map_err(|e| Error::input(&p, format!("unreadable frames.json: {e}")))
     }
 
     /// Name of the frame in COLMAP's image list, relative to the frames root: `<id>/<name>`.
@@ -184,14 +193,24 @@ pub fn extract_frames(
         ));
     }
     let crop = req.options.crop.map(|[x, y, w, h]| (x, y, w, h));
-    let (cw, ch) = crop.map(|(_, _, w, h)| (w, h)).unwrap_or((native_w, native_h));
+    let (cw, ch) = crop
+        .map(|(_, _, w, h)| (w, h))
+        .unwrap_or((native_w, native_h));
     let (out_w, out_h) = scaled_size(cw, ch, req.options.max_side);
     let camera = req.camera.cropped_and_resized(crop, out_w, out_h);
 
     let tmp = fresh_temp_dir(out_dir)?;
     let frames = if src.is_dir() {
         let rate = req.source.image_fps.unwrap_or(req.options.fps);
-        extract_from_folder(src, rate, req.options.fps, crop, (out_w, out_h), &tmp, progress)?
+        extract_from_folder(
+            src,
+            rate,
+            req.options.fps,
+            crop,
+            (out_w, out_h),
+            &tmp,
+            progress,
+        )?
     } else {
         extract_from_video(src, req.options.fps, crop, (out_w, out_h), &tmp, progress)?
     };
@@ -204,7 +223,9 @@ pub fn extract_frames(
         FovMode::None => None,
         FovMode::Circle => {
             let [cx, cy] = req.fov.center.unwrap_or([0.0, 0.0]);
-            let (x0, y0) = crop.map(|(x, y, _, _)| (f64::from(x), f64::from(y))).unwrap_or((0.0, 0.0));
+            let (x0, y0) = crop
+                .map(|(x, y, _, _)| (f64::from(x), f64::from(y)))
+                .unwrap_or((0.0, 0.0));
             let sx = f64::from(out_w) / f64::from(cw);
             let sy = f64::from(out_h) / f64::from(ch);
             Some(Circle {
@@ -216,7 +237,10 @@ pub fn extract_frames(
         FovMode::Auto => {
             let c = detect_fov(&tmp, &frames)?;
             if c.is_none() {
-                tracing::info!(video = req.video_id, "no black border found: frames are not masked");
+                tracing::info!(
+                    video = req.video_id,
+                    "no black border found: frames are not masked"
+                );
             }
             c
         }
@@ -228,7 +252,8 @@ pub fn extract_frames(
     if let Some(c) = &fov {
         let mask = circle_mask(out_w, out_h, c);
         let p = tmp.join("fov_mask.png");
-        mask.save(&p).map_err(|e| Error::Internal(format!("{}: {e}", p.display())))?;
+        mask.save(&p)
+            .map_err(|e| Error::Internal(format!("{}: {e}", p.display())))?;
     }
 
     let mut csv = String::from("frame,t_s\n");
@@ -282,7 +307,9 @@ fn extract_from_video(
     if let Some((x, y, w, h)) = crop {
         filters.push(format!("crop={w}:{h}:{x}:{y}"));
     }
-    let (cw, ch) = crop.map(|(_, _, w, h)| (w, h)).unwrap_or((info.width, info.height));
+    let (cw, ch) = crop
+        .map(|(_, _, w, h)| (w, h))
+        .unwrap_or((info.width, info.height));
     if (out_w, out_h) != (cw, ch) {
         filters.push(format!("scale={out_w}:{out_h}:flags=area"));
     }
@@ -320,7 +347,10 @@ fn extract_from_video(
     for (i, t) in times.into_iter().enumerate() {
         let name = frame_name(i);
         if !out.join(&name).is_file() {
-            return Err(Error::artifact(out.join(&name), "ffmpeg reported this frame but did not write it"));
+            return Err(Error::artifact(
+                out.join(&name),
+                "ffmpeg reported this frame but did not write it",
+            ));
         }
         frames.push(Frame { name, t_s: t });
     }
@@ -343,20 +373,29 @@ fn list_images(dir: &Path) -> Result<Vec<PathBuf>> {
         .filter(|p| {
             p.is_file()
                 && p.extension()
-                    .map(|e| matches!(e.to_ascii_lowercase().to_str(), Some("png" | "jpg" | "jpeg" | "bmp" | "tif" | "tiff")))
+                    .map(|e| {
+                        matches!(
+                            e.to_ascii_lowercase().to_str(),
+                            Some("png" | "jpg" | "jpeg" | "bmp" | "tif" | "tiff")
+                        )
+                    })
                     .unwrap_or(false)
         })
         .collect();
     files.sort();
     if files.is_empty() {
-        return Err(Error::input(dir, "folder has no images (png, jpg, bmp, tif)"));
+        return Err(Error::input(
+            dir,
+            "folder has no images (png, jpg, bmp, tif)",
+        ));
     }
     Ok(files)
 }
 
 fn first_image_size(dir: &Path) -> Result<(u32, u32)> {
     let first = &list_images(dir)?[0];
-    image::image_dimensions(first).map_err(|e| Error::input(first, format!("not a readable image: {e}")))
+    image::image_dimensions(first)
+        .map_err(|e| Error::input(first, format!("not a readable image: {e}")))
 }
 
 fn extract_from_folder(
@@ -380,11 +419,13 @@ fn extract_from_folder(
             img = image::imageops::crop_imm(&img, x, y, w, h).to_image();
         }
         if img.dimensions() != (out_w, out_h) {
-            img = image::imageops::resize(&img, out_w, out_h, image::imageops::FilterType::Triangle);
+            img =
+                image::imageops::resize(&img, out_w, out_h, image::imageops::FilterType::Triangle);
         }
         let name = frame_name(k);
         let p = out.join(&name);
-        img.save(&p).map_err(|e| Error::Internal(format!("{}: {e}", p.display())))?;
+        img.save(&p)
+            .map_err(|e| Error::Internal(format!("{}: {e}", p.display())))?;
         frames.push(Frame {
             name,
             t_s: i as f64 / image_fps,
@@ -427,7 +468,10 @@ fn detect_fov(dir: &Path, frames: &[Frame]) -> Result<Option<Circle>> {
             .to_luma8();
         match &mut max_img {
             None => max_img = Some(img),
-            Some(m) => m.pixels_mut().zip(img.pixels()).for_each(|(a, b)| a.0[0] = a.0[0].max(b.0[0])),
+            Some(m) => m
+                .pixels_mut()
+                .zip(img.pixels())
+                .for_each(|(a, b)| a.0[0] = a.0[0].max(b.0[0])),
         }
     }
     Ok(max_img.and_then(|m| fit_fov_circle(&m, 24)))
@@ -479,7 +523,11 @@ pub fn fit_fov_circle(img: &image::GrayImage, threshold: u8) -> Option<Circle> {
 pub fn circle_mask(w: u32, h: u32, c: &Circle) -> image::GrayImage {
     image::GrayImage::from_fn(w, h, |x, y| {
         let (dx, dy) = (f64::from(x) + 0.5 - c.cx, f64::from(y) + 0.5 - c.cy);
-        image::Luma([if dx * dx + dy * dy <= c.radius * c.radius { 255 } else { 0 }])
+        image::Luma([if dx * dx + dy * dy <= c.radius * c.radius {
+            255
+        } else {
+            0
+        }])
     })
 }
 
@@ -491,14 +539,20 @@ mod tests {
     fn showinfo_lines_give_pts_time() {
         let l = "[Parsed_showinfo_1 @ 0x55d] n:   3 pts:      3 pts_time:0.6     duration:      1 duration_time:0.2";
         assert_eq!(parse_showinfo_pts_time(l), Some(0.6));
-        assert_eq!(parse_showinfo_pts_time("[Parsed_showinfo_1 @ 0x5] config in time_base: 1/5"), None);
+        assert_eq!(
+            parse_showinfo_pts_time("[Parsed_showinfo_1 @ 0x5] config in time_base: 1/5"),
+            None
+        );
     }
 
     #[test]
     fn probe_json_parses() {
         let j = r#"{"streams":[{"codec_name":"h264","width":320,"height":240,"r_frame_rate":"25/1","avg_frame_rate":"25/1","duration":"2.000000","nb_frames":"50"}],"format":{"duration":"2.0"}}"#;
         let i = parse_probe_json(j).unwrap();
-        assert_eq!((i.width, i.height, i.fps, i.frame_count), (320, 240, 25.0, Some(50)));
+        assert_eq!(
+            (i.width, i.height, i.fps, i.frame_count),
+            (320, 240, 25.0, Some(50))
+        );
         assert!(parse_probe_json(r#"{"streams":[]}"#).is_none());
     }
 
@@ -524,7 +578,10 @@ mod tests {
         };
         let m = circle_mask(160, 150, &truth);
         let c = fit_fov_circle(&m, 24).unwrap();
-        assert!((c.cx - truth.cx).abs() < 0.7 && (c.cy - truth.cy).abs() < 0.7, "{c:?}");
+        assert!(
+            (c.cx - truth.cx).abs() < 0.7 && (c.cy - truth.cy).abs() < 0.7,
+            "{c:?}"
+        );
         assert!((c.radius - truth.radius).abs() < 1.0, "{c:?}");
         // No border at all: no mask.
         let full = image::GrayImage::from_pixel(50, 50, image::Luma([200]));

@@ -105,7 +105,9 @@ impl Workspace {
         }
         let options = serde_json::to_value(options).map_err(|e| Error::Internal(e.to_string()))?;
         Ok(Stage {
-            record_path: self.stages_dir().join(format!("{}.json", name.replace('/', "__"))),
+            record_path: self
+                .stages_dir()
+                .join(format!("{}.json", name.replace('/', "__"))),
             record: StageRecord {
                 stage: name.to_string(),
                 raul_version: env!("CARGO_PKG_VERSION").to_string(),
@@ -258,7 +260,10 @@ impl Stage {
 
 /// A temporary sibling of `path`, unique to this process.
 pub fn temp_path_for(path: &Path) -> PathBuf {
-    let name = path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
+    let name = path
+        .file_name()
+        .map(|n| n.to_string_lossy().into_owned())
+        .unwrap_or_default();
     path.with_file_name(format!(".{name}.tmp-{}", std::process::id()))
 }
 
@@ -369,7 +374,11 @@ impl WorkspaceLock {
                 .unwrap_or(0),
         };
         for _ in 0..2 {
-            match fs::OpenOptions::new().write(true).create_new(true).open(path) {
+            match fs::OpenOptions::new()
+                .write(true)
+                .create_new(true)
+                .open(path)
+            {
                 Ok(mut f) => {
                     let text = serde_json::to_string(&info).unwrap_or_default();
                     f.write_all(text.as_bytes()).map_err(io_err(path))?;
@@ -383,7 +392,10 @@ impl WorkspaceLock {
                         .ok()
                         .and_then(|t| serde_json::from_str(&t).ok());
                     match other {
-                        Some(o) if o.host != info.host || Path::new(&format!("/proc/{}", o.pid)).exists() => {
+                        Some(o)
+                            if o.host != info.host
+                                || Path::new(&format!("/proc/{}", o.pid)).exists() =>
+                        {
                             return Err(Error::Locked {
                                 path: path.to_path_buf(),
                                 message: format!(
@@ -438,9 +450,15 @@ mod tests {
         s.finish(&[&out]).unwrap();
         assert!(ws.stage("demo", &[&input], &("opt", 1)).unwrap().is_done());
 
-        assert_eq!(ws.stage("demo", &[&input], &("opt", 2)).unwrap().status(), StageStatus::Changed);
+        assert_eq!(
+            ws.stage("demo", &[&input], &("opt", 2)).unwrap().status(),
+            StageStatus::Changed
+        );
         fs::write(&input, "b").unwrap();
-        assert_eq!(ws.stage("demo", &[&input], &("opt", 1)).unwrap().status(), StageStatus::Changed);
+        assert_eq!(
+            ws.stage("demo", &[&input], &("opt", 1)).unwrap().status(),
+            StageStatus::Changed
+        );
         fs::write(&input, "a").unwrap();
         fs::remove_file(&out).unwrap();
         assert!(matches!(
@@ -469,7 +487,10 @@ mod tests {
         let ws = Workspace::new(d.path());
         let held = ws.lock("raul frames a.toml").unwrap();
         let e = ws.lock("raul frames b.toml").unwrap_err().to_string();
-        assert!(e.contains(&format!("process {}", std::process::id())), "{e}");
+        assert!(
+            e.contains(&format!("process {}", std::process::id())),
+            "{e}"
+        );
         assert!(e.contains("raul frames a.toml"), "{e}");
         drop(held);
         let _again = ws.lock("x").unwrap();
@@ -481,7 +502,11 @@ mod tests {
             command: "gone".into(),
             started_unix_s: 0,
         };
-        fs::write(d.path().join(".raul.lock"), serde_json::to_string(&stale).unwrap()).unwrap();
+        fs::write(
+            d.path().join(".raul.lock"),
+            serde_json::to_string(&stale).unwrap(),
+        )
+        .unwrap();
         assert!(ws.lock("y").is_ok());
     }
 }

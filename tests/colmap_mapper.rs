@@ -48,9 +48,20 @@ struct Scene {
 
 fn make_scene(seed: u64, num_images: usize, num_points: usize) -> Scene {
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
-    let camera = Camera::new(CameraModel::Pinhole, 640, 480, vec![500.0, 500.0, 320.0, 240.0]);
+    let camera = Camera::new(
+        CameraModel::Pinhole,
+        640,
+        480,
+        vec![500.0, 500.0, 320.0, 240.0],
+    );
     let points: Vec<Point3<f64>> = (0..num_points)
-        .map(|_| Point3::new(rng.gen_range(-2.0..2.0), rng.gen_range(-2.0..2.0), rng.gen_range(-2.0..2.0)))
+        .map(|_| {
+            Point3::new(
+                rng.gen_range(-2.0..2.0),
+                rng.gen_range(-2.0..2.0),
+                rng.gen_range(-2.0..2.0),
+            )
+        })
         .collect();
     let poses: Vec<CameraToWorld> = (0..num_images)
         .map(|i| {
@@ -68,8 +79,12 @@ fn make_scene(seed: u64, num_images: usize, num_points: usize) -> Scene {
                 .enumerate()
                 .filter_map(|(k, p)| {
                     let px = camera.project(&w2c.to_camera(p).coords)?;
-                    let (x, y) = (px.x + gaussian(&mut rng, 0.05), px.y + gaussian(&mut rng, 0.05));
-                    (x > 0.0 && y > 0.0 && x < 640.0 && y < 480.0).then_some((x as f32, y as f32, k))
+                    let (x, y) = (
+                        px.x + gaussian(&mut rng, 0.05),
+                        px.y + gaussian(&mut rng, 0.05),
+                    );
+                    (x > 0.0 && y > 0.0 && x < 640.0 && y < 480.0)
+                        .then_some((x as f32, y as f32, k))
                 })
                 .collect();
             obs.shuffle(&mut rng);
@@ -106,15 +121,21 @@ fn database_written_by_raul_reconstructs_with_the_real_mapper() {
         Ok(())
     })
     .unwrap();
-    let ids: Vec<u32> = (0..scene.poses.len()).map(|i| db.image_id(&name(i)).unwrap().unwrap()).collect();
+    let ids: Vec<u32> = (0..scene.poses.len())
+        .map(|i| db.image_id(&name(i)).unwrap().unwrap())
+        .collect();
 
     let mut pairs = String::new();
     let mut expected = HashMap::new();
     db.transaction(|db| {
         for i in 0..ids.len() {
             for j in i + 1..ids.len() {
-                let index_j: HashMap<usize, u32> =
-                    scene.observations[j].1.iter().enumerate().map(|(k, &p)| (p, k as u32)).collect();
+                let index_j: HashMap<usize, u32> = scene.observations[j]
+                    .1
+                    .iter()
+                    .enumerate()
+                    .map(|(k, &p)| (p, k as u32))
+                    .collect();
                 let m: Vec<(u32, u32)> = scene.observations[i]
                     .1
                     .iter()
@@ -158,12 +179,22 @@ fn database_written_by_raul_reconstructs_with_the_real_mapper() {
             },
         )
         .unwrap();
-    assert!(blocks > 0, "the progress parser saw COLMAP's `Matching block` lines");
+    assert!(
+        blocks > 0,
+        "the progress parser saw COLMAP's `Matching block` lines"
+    );
     let geometries = db.two_view_geometries().unwrap();
     assert_eq!(geometries.len(), expected.len(), "every pair verified");
     for g in &geometries {
         let m = &expected[&(g.image_id1, g.image_id2)];
-        assert!(g.inliers.len() as f64 >= 0.9 * m.len() as f64, "pair {}-{}: {} of {}", g.image_id1, g.image_id2, g.inliers.len(), m.len());
+        assert!(
+            g.inliers.len() as f64 >= 0.9 * m.len() as f64,
+            "pair {}-{}: {} of {}",
+            g.image_id1,
+            g.image_id2,
+            g.inliers.len(),
+            m.len()
+        );
         // Inliers are a subset of what we wrote, oriented the same way.
         assert!(g.inliers.iter().all(|x| m.contains(x)));
     }
@@ -188,10 +219,17 @@ fn database_written_by_raul_reconstructs_with_the_real_mapper() {
             },
         )
         .unwrap();
-    assert!(registered > 0, "the progress parser saw `Registering image #id (n)`");
+    assert!(
+        registered > 0,
+        "the progress parser saw `Registering image #id (n)`"
+    );
 
     let model = Reconstruction::read(&dir.join("sparse/0")).unwrap();
-    assert_eq!(model.images.len(), scene.poses.len(), "every camera registers");
+    assert_eq!(
+        model.images.len(),
+        scene.poses.len(),
+        "every camera registers"
+    );
     let mut est = Vec::new();
     let mut truth = Vec::new();
     for (i, pose) in scene.poses.iter().enumerate() {
@@ -201,13 +239,24 @@ fn database_written_by_raul_reconstructs_with_the_real_mapper() {
         truth.push(pose.center());
     }
     let sim = umeyama(&est, &truth, true).unwrap();
-    let (lo, hi) = truth.iter().fold((Vector3::repeat(f64::MAX), Vector3::repeat(f64::MIN)), |(lo, hi), p| {
-        (lo.inf(&p.coords), hi.sup(&p.coords))
-    });
+    let (lo, hi) = truth.iter().fold(
+        (Vector3::repeat(f64::MAX), Vector3::repeat(f64::MIN)),
+        |(lo, hi), p| (lo.inf(&p.coords), hi.sup(&p.coords)),
+    );
     let scene_size = (hi - lo).norm();
-    let worst = est.iter().zip(&truth).map(|(e, t)| (sim.apply(e) - t).norm()).fold(0.0, f64::max);
-    println!("scene size {scene_size:.3}, worst camera centre error {worst:.2e} ({:.2e} of the scene)", worst / scene_size);
-    assert!(worst < 1e-3 * scene_size, "worst centre error {worst} vs scene size {scene_size}");
+    let worst = est
+        .iter()
+        .zip(&truth)
+        .map(|(e, t)| (sim.apply(e) - t).norm())
+        .fold(0.0, f64::max);
+    println!(
+        "scene size {scene_size:.3}, worst camera centre error {worst:.2e} ({:.2e} of the scene)",
+        worst / scene_size
+    );
+    assert!(
+        worst < 1e-3 * scene_size,
+        "worst centre error {worst} vs scene size {scene_size}"
+    );
 }
 
 #[test]
@@ -235,17 +284,28 @@ fn colmap_failures_are_typed_and_quote_colmap() {
     // A keypoint blob of the wrong size: COLMAP's CHECK aborts (rc 134).
     let db = Database::open(&db_path).unwrap();
     let cam = db
-        .add_camera(&Camera::new(CameraModel::Pinhole, 100, 100, vec![90.0, 90.0, 50.0, 50.0]), true)
+        .add_camera(
+            &Camera::new(CameraModel::Pinhole, 100, 100, vec![90.0, 90.0, 50.0, 50.0]),
+            true,
+        )
         .unwrap();
     let a = db.add_image("a.png", cam).unwrap();
     let b = db.add_image("b.png", cam).unwrap();
-    db.write_keypoints(a, &Keypoints::from_xy((0..20).map(|i| (i as f32, i as f32)))).unwrap();
+    db.write_keypoints(
+        a,
+        &Keypoints::from_xy((0..20).map(|i| (i as f32, i as f32))),
+    )
+    .unwrap();
     // Raw matches but no geometry: matches_importer reads both keypoint blobs to verify them.
-    db.write_matches(a, b, &(0..20).map(|i| (i, i)).collect::<Vec<_>>()).unwrap();
+    db.write_matches(a, b, &(0..20).map(|i| (i, i)).collect::<Vec<_>>())
+        .unwrap();
     drop(db);
     let conn = rusqlite::Connection::open(&db_path).unwrap();
-    conn.execute("INSERT INTO keypoints VALUES (?1, 20, 2, ?2)", rusqlite::params![b, vec![0u8; 36]])
-        .unwrap();
+    conn.execute(
+        "INSERT INTO keypoints VALUES (?1, 20, 2, ?2)",
+        rusqlite::params![b, vec![0u8; 36]],
+    )
+    .unwrap();
     drop(conn);
     std::fs::write(dir.join("pairs.txt"), "a.png b.png\n").unwrap();
     let e = colmap

@@ -43,12 +43,17 @@ fn video_frames_have_the_expected_count_and_timestamps() {
     let ws = Workspace::new(&config.phantom.workspace);
 
     let mut calls = 0;
-    let (set, outcome) = frames::run(&config, &ws, "reference", false, &mut |_, _| calls += 1).unwrap();
+    let (set, outcome) =
+        frames::run(&config, &ws, "reference", false, &mut |_, _| calls += 1).unwrap();
     assert_eq!(outcome, Outcome::Computed);
     assert!(calls > 0, "progress was reported");
     assert_eq!(set.frames.len(), 10, "2 s at 5 fps");
     for (i, f) in set.frames.iter().enumerate() {
-        assert!((f.t_s - i as f64 * 0.2).abs() < 1e-6, "frame {i} at {}", f.t_s);
+        assert!(
+            (f.t_s - i as f64 * 0.2).abs() < 1e-6,
+            "frame {i} at {}",
+            f.t_s
+        );
         assert!(ws.frames_dir("reference").join(&f.name).is_file());
     }
     assert_eq!((set.width, set.height), (160, 120));
@@ -60,7 +65,9 @@ fn video_frames_have_the_expected_count_and_timestamps() {
     let (_, outcome) = frames::run(&config, &ws, "reference", false, &mut |_, _| {}).unwrap();
     assert_eq!(outcome, Outcome::UpToDate);
     let config2 = PhantomConfig::from_toml(
-        &std::fs::read_to_string(&cfg_path).unwrap().replace("fps = 5.0", "fps = 10.0\nmax_side = 80"),
+        &std::fs::read_to_string(&cfg_path)
+            .unwrap()
+            .replace("fps = 5.0", "fps = 10.0\nmax_side = 80"),
         &cfg_path,
     )
     .unwrap();
@@ -93,7 +100,10 @@ fn image_folder_input_with_auto_fov_mask() {
         img.save(imgs.join(format!("img_{i:03}.png"))).unwrap();
     }
     let p = write_config(&dir, "imgs", "image_fps = 30.0\n[video]\nfps = 10.0\n");
-    let text = std::fs::read_to_string(&p).unwrap().replace("fov = { mode = \"none\" }", "fov = { mode = \"auto\", margin_px = 2.0 }");
+    let text = std::fs::read_to_string(&p).unwrap().replace(
+        "fov = { mode = \"none\" }",
+        "fov = { mode = \"auto\", margin_px = 2.0 }",
+    );
     std::fs::write(&p, text).unwrap();
     let config = PhantomConfig::load(&p).unwrap();
     let ws = Workspace::new(&config.phantom.workspace);
@@ -101,7 +111,10 @@ fn image_folder_input_with_auto_fov_mask() {
     assert_eq!(set.frames.len(), 4, "12 images at 30 fps, taken at 10 fps");
     assert!((set.frames[1].t_s - 0.1).abs() < 1e-9);
     let fov = set.fov.expect("a black border gives a mask");
-    assert!((fov.cx - cx).abs() < 1.0 && (fov.cy - cy).abs() < 1.0, "{fov:?}");
+    assert!(
+        (fov.cx - cx).abs() < 1.0 && (fov.cy - cy).abs() < 1.0,
+        "{fov:?}"
+    );
     assert!((fov.radius - (r - 2.0)).abs() < 1.5, "{fov:?}");
     let mask = image::open(ws.fov_mask("reference")).unwrap().to_luma8();
     assert_eq!(mask.get_pixel(82, 58).0[0], 255);
@@ -132,10 +145,19 @@ fn cli_exit_codes_and_messages() {
 
     // Bad config: exit 2, names file and key.
     let bad = dir.join("bad.toml");
-    std::fs::write(&bad, std::fs::read_to_string(&cfg).unwrap().replace("width = 160", "widht = 160")).unwrap();
+    std::fs::write(
+        &bad,
+        std::fs::read_to_string(&cfg)
+            .unwrap()
+            .replace("width = 160", "widht = 160"),
+    )
+    .unwrap();
     let (rc, _, err) = common::raul_run(&["config", "check", bad.to_str().unwrap()]);
     assert_eq!(rc, 2);
-    assert!(err.contains("bad.toml") && err.contains("camera") && err.contains("widht"), "{err}");
+    assert!(
+        err.contains("bad.toml") && err.contains("camera") && err.contains("widht"),
+        "{err}"
+    );
     let (rc, out, _) = common::raul_run(&["--json", "config", "check", bad.to_str().unwrap()]);
     assert_eq!(rc, 2);
     let v: serde_json::Value = serde_json::from_str(out.trim()).unwrap();
@@ -145,9 +167,14 @@ fn cli_exit_codes_and_messages() {
     std::fs::write(dir.join("ref.mp4"), b"this is not a video").unwrap();
     let (rc, _, err) = common::raul_run(&["frames", cfg_s, "--video", "reference", "--force"]);
     assert_eq!(rc, 2, "{err}");
-    assert!(err.contains("ref.mp4") && err.contains("not a readable video"), "{err}");
+    assert!(
+        err.contains("ref.mp4") && err.contains("not a readable video"),
+        "{err}"
+    );
     assert_eq!(err.trim().lines().count(), 1, "one line: {err}");
-    let kept = std::fs::read_dir(dir.join("ws/frames/reference")).unwrap().count();
+    let kept = std::fs::read_dir(dir.join("ws/frames/reference"))
+        .unwrap()
+        .count();
     assert!(kept >= 10, "earlier frames are kept");
 
     // A missing config file.
@@ -165,7 +192,11 @@ fn a_locked_workspace_names_the_other_run() {
     let _held = ws.lock("raul run phantom.toml").unwrap();
     let (rc, _, err) = common::raul_run(&["frames", cfg.to_str().unwrap(), "--video", "reference"]);
     assert_eq!(rc, 1);
-    assert!(err.contains(&format!("process {}", std::process::id())) && err.contains("raul run phantom.toml"), "{err}");
+    assert!(
+        err.contains(&format!("process {}", std::process::id()))
+            && err.contains("raul run phantom.toml"),
+        "{err}"
+    );
 }
 
 #[test]
@@ -176,8 +207,20 @@ fn doctor_finds_both_tools() {
     let v: serde_json::Value = serde_json::from_str(out.trim()).unwrap();
     let tools = v["tools"].as_array().unwrap();
     assert_eq!(tools.len(), 3);
-    assert!(tools[0]["version"].as_str().unwrap().starts_with("COLMAP 3.8"), "{v}");
-    assert!(tools[1]["version"].as_str().unwrap().starts_with("ffmpeg version"), "{v}");
+    assert!(
+        tools[0]["version"]
+            .as_str()
+            .unwrap()
+            .starts_with("COLMAP 3.8"),
+        "{v}"
+    );
+    assert!(
+        tools[1]["version"]
+            .as_str()
+            .unwrap()
+            .starts_with("ffmpeg version"),
+        "{v}"
+    );
     // A tool that is not there: reported with the install command, exit 1.
     let out = common::raul()
         .args(["doctor"])

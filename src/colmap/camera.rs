@@ -43,7 +43,9 @@ impl CameraModel {
     }
 
     pub fn from_id(id: i32) -> Option<Self> {
-        usize::try_from(id).ok().and_then(|i| Self::ALL.get(i).copied())
+        usize::try_from(id)
+            .ok()
+            .and_then(|i| Self::ALL.get(i).copied())
     }
 
     pub fn name(self) -> &'static str {
@@ -287,7 +289,12 @@ mod tests {
 
     #[test]
     fn crop_and_resize_moves_the_principal_point() {
-        let cam = Camera::new(CameraModel::Pinhole, 400, 300, vec![300.0, 300.0, 200.0, 150.0]);
+        let cam = Camera::new(
+            CameraModel::Pinhole,
+            400,
+            300,
+            vec![300.0, 300.0, 200.0, 150.0],
+        );
         let c = cam.cropped_and_resized(Some((50, 0, 300, 300)), 150, 150);
         assert_eq!(c.params, vec![150.0, 150.0, 75.0, 75.0]);
         // A point projects to the same place before and after, mapped by the same transform.

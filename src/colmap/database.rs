@@ -26,7 +26,10 @@ pub fn pair_id(id1: ImageId, id2: ImageId) -> i64 {
 
 /// The two image ids of a `pair_id`, smaller first.
 pub fn image_ids_from_pair_id(pair_id: i64) -> (ImageId, ImageId) {
-    ((pair_id / MAX_NUM_IMAGES) as ImageId, (pair_id % MAX_NUM_IMAGES) as ImageId)
+    (
+        (pair_id / MAX_NUM_IMAGES) as ImageId,
+        (pair_id % MAX_NUM_IMAGES) as ImageId,
+    )
 }
 
 /// Keypoints as COLMAP stores them: `cols` ∈ {2, 4, 6} float32 per keypoint, row-major.
@@ -103,11 +106,7 @@ pub struct Descriptors {
 
 impl Descriptors {
     pub fn len(&self) -> usize {
-        if self.dim == 0 {
-            0
-        } else {
-            self.data.len() / self.dim
-        }
+        self.data.len().checked_div(self.dim).unwrap_or(0)
     }
 
     pub fn is_empty(&self) -> bool {
@@ -220,7 +219,10 @@ impl Database {
             )
             .map_err(|e| Error::input(path, format!("not a COLMAP database: {e}")))?;
         if tables != 6 {
-            return Err(Error::input(path, "not a COLMAP database (its tables are missing)"));
+            return Err(Error::input(
+                path,
+                "not a COLMAP database (its tables are missing)",
+            ));
         }
         // As COLMAP opens it; foreign keys make image deletes cascade to keypoints.
         db.conn
@@ -239,10 +241,14 @@ impl Database {
 
     /// Run `f` inside one transaction (bulk writes are much faster that way).
     pub fn transaction<T>(&mut self, f: impl FnOnce(&Database) -> Result<T>) -> Result<T> {
-        self.conn.execute_batch("BEGIN").map_err(Error::db(&self.path))?;
+        self.conn
+            .execute_batch("BEGIN")
+            .map_err(Error::db(&self.path))?;
         match f(self) {
             Ok(v) => {
-                self.conn.execute_batch("COMMIT").map_err(Error::db(&self.path))?;
+                self.conn
+                    .execute_batch("COMMIT")
+                    .map_err(Error::db(&self.path))?;
                 Ok(v)
             }
             Err(e) => {
@@ -297,7 +303,10 @@ impl Database {
 
     pub fn add_image(&self, name: &str, camera_id: CameraId) -> Result<ImageId> {
         self.conn
-            .execute("INSERT INTO images (name, camera_id) VALUES (?1, ?2)", params![name, camera_id])
+            .execute(
+                "INSERT INTO images (name, camera_id) VALUES (?1, ?2)",
+                params![name, camera_id],
+            )
             .map_err(self.err())?;
         Ok(self.conn.last_insert_rowid() as ImageId)
     }
@@ -305,7 +314,9 @@ impl Database {
     /// Image ids are assigned out of name order by COLMAP: always look them up by name.
     pub fn image_id(&self, name: &str) -> Result<Option<ImageId>> {
         self.conn
-            .query_row("SELECT image_id FROM images WHERE name = ?1", [name], |r| r.get(0))
+            .query_row("SELECT image_id FROM images WHERE name = ?1", [name], |r| {
+                r.get(0)
+            })
             .optional()
             .map_err(self.err())
     }
@@ -324,7 +335,8 @@ impl Database {
                 })
             })
             .map_err(self.err())?;
-        rows.collect::<rusqlite::Result<Vec<_>>>().map_err(self.err())
+        rows.collect::<rusqlite::Result<Vec<_>>>()
+            .map_err(self.err())
     }
 
     pub fn write_keypoints(&self, image_id: ImageId, k: &Keypoints) -> Result<()> {
@@ -343,14 +355,26 @@ impl Database {
             .query_row(
                 "SELECT rows, cols, data FROM keypoints WHERE image_id = ?1",
                 [image_id],
-                |r| Ok((r.get::<_, i64>(0)?, r.get::<_, i64>(1)?, r.get::<_, Option<Vec<u8>>>(2)?)),
+                |r| {
+                    Ok((
+                        r.get::<_, i64>(0)?,
+                        r.get::<_, i64>(1)?,
+                        r.get::<_, Option<Vec<u8>>>(2)?,
+                    ))
+                },
             )
             .optional()
             .map_err(self.err())?;
         row.map(|(rows, cols, blob)| {
-            Keypoints::from_blob(rows as usize, cols as usize, blob.as_deref().unwrap_or(&[])).ok_or_else(|| {
-                Error::input(&self.path, format!("image {image_id}: keypoint blob does not match {rows}x{cols} float32"))
-            })
+            Keypoints::from_blob(rows as usize, cols as usize, blob.as_deref().unwrap_or(&[]))
+                .ok_or_else(|| {
+                    Error::input(
+                        &self.path,
+                        format!(
+                            "image {image_id}: keypoint blob does not match {rows}x{cols} float32"
+                        ),
+                    )
+                })
         })
         .transpose()
     }
@@ -371,7 +395,13 @@ impl Database {
             .query_row(
                 "SELECT rows, cols, data FROM descriptors WHERE image_id = ?1",
                 [image_id],
-                |r| Ok((r.get::<_, i64>(0)?, r.get::<_, i64>(1)?, r.get::<_, Option<Vec<u8>>>(2)?)),
+                |r| {
+                    Ok((
+                        r.get::<_, i64>(0)?,
+                        r.get::<_, i64>(1)?,
+                        r.get::<_, Option<Vec<u8>>>(2)?,
+                    ))
+                },
             )
             .optional()
             .map_err(self.err())?;
@@ -393,7 +423,12 @@ impl Database {
 
     /// Write raw matches of `(image_id1, image_id2)`; columns are swapped when id1 > id2 so
     /// column 0 always belongs to the smaller id, as COLMAP expects.
-    pub fn write_matches(&self, image_id1: ImageId, image_id2: ImageId, m: &[(u32, u32)]) -> Result<()> {
+    pub fn write_matches(
+        &self,
+        image_id1: ImageId,
+        image_id2: ImageId,
+        m: &[(u32, u32)],
+    ) -> Result<()> {
         let oriented: Matches = if image_id1 > image_id2 {
             m.iter().map(|&(a, b)| (b, a)).collect()
         } else {
@@ -402,7 +437,11 @@ impl Database {
         self.conn
             .execute(
                 "INSERT OR REPLACE INTO matches (pair_id, rows, cols, data) VALUES (?1, ?2, 2, ?3)",
-                params![pair_id(image_id1, image_id2), oriented.len() as i64, matches_to_blob(&oriented)],
+                params![
+                    pair_id(image_id1, image_id2),
+                    oriented.len() as i64,
+                    matches_to_blob(&oriented)
+                ],
             )
             .map_err(self.err())?;
         Ok(())
@@ -415,13 +454,21 @@ impl Database {
             .query_row(
                 "SELECT rows, cols, data FROM matches WHERE pair_id = ?1",
                 [pair_id(image_id1, image_id2)],
-                |r| Ok((r.get::<_, i64>(0)?, r.get::<_, i64>(1)?, r.get::<_, Option<Vec<u8>>>(2)?)),
+                |r| {
+                    Ok((
+                        r.get::<_, i64>(0)?,
+                        r.get::<_, i64>(1)?,
+                        r.get::<_, Option<Vec<u8>>>(2)?,
+                    ))
+                },
             )
             .optional()
             .map_err(self.err())?;
         row.map(|(rows, cols, blob)| {
             let m = matches_from_blob(rows as usize, cols as usize, blob.as_deref().unwrap_or(&[]))
-                .ok_or_else(|| Error::input(&self.path, "match blob does not match rows x 2 uint32"))?;
+                .ok_or_else(|| {
+                    Error::input(&self.path, "match blob does not match rows x 2 uint32")
+                })?;
             Ok(orient(m, image_id1, image_id2))
         })
         .transpose()
@@ -449,8 +496,14 @@ impl Database {
         for row in rows {
             let (pid, rows, cols, blob, config) = row.map_err(self.err())?;
             let (a, b) = image_ids_from_pair_id(pid);
-            let inliers = matches_from_blob(rows as usize, cols as usize, blob.as_deref().unwrap_or(&[]))
-                .ok_or_else(|| Error::input(&self.path, format!("pair {a}-{b}: inlier blob does not match rows x 2")))?;
+            let inliers =
+                matches_from_blob(rows as usize, cols as usize, blob.as_deref().unwrap_or(&[]))
+                    .ok_or_else(|| {
+                        Error::input(
+                            &self.path,
+                            format!("pair {a}-{b}: inlier blob does not match rows x 2"),
+                        )
+                    })?;
             out.push(TwoViewGeometry {
                 image_id1: a,
                 image_id2: b,
@@ -463,7 +516,11 @@ impl Database {
 
     /// The verified geometry of one pair, inliers oriented to `(image_id1, image_id2)`.
     /// `Some` with no inliers means COLMAP verified the pair and rejected it.
-    pub fn two_view_geometry(&self, image_id1: ImageId, image_id2: ImageId) -> Result<Option<TwoViewGeometry>> {
+    pub fn two_view_geometry(
+        &self,
+        image_id1: ImageId,
+        image_id2: ImageId,
+    ) -> Result<Option<TwoViewGeometry>> {
         let row = self
             .conn
             .query_row(
@@ -485,8 +542,9 @@ impl Database {
             let inliers = if rows == 0 {
                 Vec::new()
             } else {
-                matches_from_blob(rows as usize, cols as usize, &blob)
-                    .ok_or_else(|| Error::input(&self.path, "inlier blob does not match rows x 2 uint32"))?
+                matches_from_blob(rows as usize, cols as usize, &blob).ok_or_else(|| {
+                    Error::input(&self.path, "inlier blob does not match rows x 2 uint32")
+                })?
             };
             Ok(TwoViewGeometry {
                 image_id1,
@@ -581,8 +639,14 @@ mod tests {
         assert_eq!(db.image_id("x/001.png").unwrap(), Some(b));
         // Written as (b, a): stored swapped, read back either way round.
         db.write_matches(b, a, &[(10, 1), (11, 2)]).unwrap();
-        assert_eq!(db.read_matches(a, b).unwrap().unwrap(), vec![(1, 10), (2, 11)]);
-        assert_eq!(db.read_matches(b, a).unwrap().unwrap(), vec![(10, 1), (11, 2)]);
+        assert_eq!(
+            db.read_matches(a, b).unwrap().unwrap(),
+            vec![(1, 10), (2, 11)]
+        );
+        assert_eq!(
+            db.read_matches(b, a).unwrap().unwrap(),
+            vec![(10, 1), (11, 2)]
+        );
         let k = Keypoints::from_xy([(0.5, 0.5), (99.5, 10.25)]);
         db.write_keypoints(a, &k).unwrap();
         assert_eq!(db.read_keypoints(a).unwrap().unwrap(), k);
@@ -599,7 +663,10 @@ mod tests {
     fn non_colmap_file_is_an_input_error() {
         let d = tempfile::tempdir().unwrap();
         let p = d.path().join("x.db");
-        Connection::open(&p).unwrap().execute_batch("CREATE TABLE t(a);").unwrap();
+        Connection::open(&p)
+            .unwrap()
+            .execute_batch("CREATE TABLE t(a);")
+            .unwrap();
         let e = Database::open(&p).err().unwrap();
         assert_eq!(e.exit_code(), 2);
         assert!(e.to_string().contains("not a COLMAP database"), "{e}");

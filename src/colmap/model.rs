@@ -68,13 +68,20 @@ const NO_POINT: u64 = u64::MAX;
 impl Reconstruction {
     /// Read a model folder: binary if all three `.bin` files exist (as COLMAP prefers), else text.
     pub fn read(dir: &Path) -> Result<Reconstruction> {
-        let has = |ext: &str| ["cameras", "images", "points3D"].iter().all(|n| dir.join(format!("{n}.{ext}")).is_file());
+        let has = |ext: &str| {
+            ["cameras", "images", "points3D"]
+                .iter()
+                .all(|n| dir.join(format!("{n}.{ext}")).is_file())
+        };
         if has("bin") {
             Self::read_bin(dir)
         } else if has("txt") {
             Self::read_txt(dir)
         } else {
-            Err(Error::input(dir, "not a COLMAP model (expected cameras, images and points3D as .bin or .txt)"))
+            Err(Error::input(
+                dir,
+                "not a COLMAP model (expected cameras, images and points3D as .bin or .txt)",
+            ))
         }
     }
 
@@ -92,9 +99,12 @@ impl Reconstruction {
         for _ in 0..r.u64()? {
             let id = r.u32()?;
             let model_id = r.i32()?;
-            let model = CameraModel::from_id(model_id).ok_or_else(|| r.bad(&format!("unknown camera model id {model_id}")))?;
+            let model = CameraModel::from_id(model_id)
+                .ok_or_else(|| r.bad(&format!("unknown camera model id {model_id}")))?;
             let (w, h) = (r.u64()? as u32, r.u64()? as u32);
-            let params = (0..model.num_params()).map(|_| r.f64()).collect::<Result<Vec<_>>>()?;
+            let params = (0..model.num_params())
+                .map(|_| r.f64())
+                .collect::<Result<Vec<_>>>()?;
             rec.cameras.insert(id, Camera::new(model, w, h, params));
         }
         r.finish()?;
@@ -143,7 +153,15 @@ impl Reconstruction {
             for _ in 0..n {
                 track.push((r.u32()?, r.u32()?));
             }
-            rec.points3d.insert(id, Point3D { xyz, rgb, error, track });
+            rec.points3d.insert(
+                id,
+                Point3D {
+                    xyz,
+                    rgb,
+                    error,
+                    track,
+                },
+            );
         }
         r.finish()?;
         Ok(rec)
@@ -216,8 +234,13 @@ impl Reconstruction {
             if f.len() < 4 {
                 return Err(bad("expected CAMERA_ID MODEL WIDTH HEIGHT PARAMS..."));
             }
-            let model = CameraModel::from_name(f[1]).ok_or_else(|| bad(&format!("unknown camera model {}", f[1])))?;
-            let params: Vec<f64> = f[4..].iter().map(|s| s.parse()).collect::<std::result::Result<_, _>>().map_err(|_| bad("bad parameter"))?;
+            let model = CameraModel::from_name(f[1])
+                .ok_or_else(|| bad(&format!("unknown camera model {}", f[1])))?;
+            let params: Vec<f64> = f[4..]
+                .iter()
+                .map(|s| s.parse())
+                .collect::<std::result::Result<_, _>>()
+                .map_err(|_| bad("bad parameter"))?;
             if params.len() != model.num_params() {
                 return Err(bad("wrong number of parameters for the model"));
             }
@@ -282,13 +305,20 @@ impl Reconstruction {
             let bad = |what: &str| Error::input(&p, format!("line {n}: {what}"));
             let f: Vec<&str> = line.split(' ').filter(|s| !s.is_empty()).collect();
             if f.len() < 8 || (f.len() - 8) % 2 != 0 {
-                return Err(bad("expected POINT3D_ID X Y Z R G B ERROR (IMAGE_ID POINT2D_IDX)..."));
+                return Err(bad(
+                    "expected POINT3D_ID X Y Z R G B ERROR (IMAGE_ID POINT2D_IDX)...",
+                ));
             }
             let num = |i: usize| f[i].parse::<f64>().map_err(|_| bad("bad number"));
             let byte = |i: usize| f[i].parse::<u8>().map_err(|_| bad("bad colour"));
             let track = f[8..]
                 .chunks_exact(2)
-                .map(|c| Ok((c[0].parse().map_err(|_| bad("bad IMAGE_ID"))?, c[1].parse().map_err(|_| bad("bad POINT2D_IDX"))?)))
+                .map(|c| {
+                    Ok((
+                        c[0].parse().map_err(|_| bad("bad IMAGE_ID"))?,
+                        c[1].parse().map_err(|_| bad("bad POINT2D_IDX"))?,
+                    ))
+                })
                 .collect::<Result<Vec<(u32, u32)>>>()?;
             rec.points3d.insert(
                 f[0].parse().map_err(|_| bad("bad point id"))?,
@@ -305,8 +335,15 @@ impl Reconstruction {
 
     /// Write the text model (single spaces, no spaces in names: COLMAP's parser needs both).
     pub fn write_txt(&self, dir: &Path) -> Result<()> {
-        if let Some(im) = self.images.values().find(|i| i.name.contains(char::is_whitespace)) {
-            return Err(Error::Internal(format!("image name {:?} has whitespace; COLMAP text models cannot hold it", im.name)));
+        if let Some(im) = self
+            .images
+            .values()
+            .find(|i| i.name.contains(char::is_whitespace))
+        {
+            return Err(Error::Internal(format!(
+                "image name {:?} has whitespace; COLMAP text models cannot hold it",
+                im.name
+            )));
         }
         fs::create_dir_all(dir).map_err(io_err(dir))?;
         write_atomic_with(&dir.join("cameras.txt"), |w| {
@@ -324,13 +361,20 @@ impl Reconstruction {
         })?;
         write_atomic_with(&dir.join("images.txt"), |w| {
             writeln!(w, "# Image list with two lines of data per image:")?;
-            writeln!(w, "#   IMAGE_ID, QW, QX, QY, QZ, TX, TY, TZ, CAMERA_ID, NAME")?;
+            writeln!(
+                w,
+                "#   IMAGE_ID, QW, QX, QY, QZ, TX, TY, TZ, CAMERA_ID, NAME"
+            )?;
             writeln!(w, "#   POINTS2D[] as (X, Y, POINT3D_ID)")?;
             writeln!(w, "# Number of images: {}", self.images.len())?;
             for (id, im) in &self.images {
                 let [qw, qx, qy, qz] = im.qvec;
                 let [tx, ty, tz] = im.tvec;
-                writeln!(w, "{id} {qw} {qx} {qy} {qz} {tx} {ty} {tz} {} {}", im.camera_id, im.name)?;
+                writeln!(
+                    w,
+                    "{id} {qw} {qx} {qy} {qz} {tx} {ty} {tz} {} {}",
+                    im.camera_id, im.name
+                )?;
                 let mut first = true;
                 for p in &im.points2d {
                     if !first {
@@ -348,7 +392,10 @@ impl Reconstruction {
         })?;
         write_atomic_with(&dir.join("points3D.txt"), |w| {
             writeln!(w, "# 3D point list with one line of data per point:")?;
-            writeln!(w, "#   POINT3D_ID, X, Y, Z, R, G, B, ERROR, TRACK[] as (IMAGE_ID, POINT2D_IDX)")?;
+            writeln!(
+                w,
+                "#   POINT3D_ID, X, Y, Z, R, G, B, ERROR, TRACK[] as (IMAGE_ID, POINT2D_IDX)"
+            )?;
             writeln!(w, "# Number of points: {}", self.points3d.len())?;
             for (id, p) in &self.points3d {
                 let [x, y, z] = p.xyz;
@@ -389,7 +436,10 @@ impl<'p> Reader<'p> {
     }
 
     fn bad(&self, what: &str) -> Error {
-        Error::input(self.path, format!("corrupt COLMAP model file at byte {}: {what}", self.pos))
+        Error::input(
+            self.path,
+            format!("corrupt COLMAP model file at byte {}: {what}", self.pos),
+        )
     }
 
     fn take<const N: usize>(&mut self) -> Result<[u8; N]> {
@@ -421,7 +471,10 @@ impl<'p> Reader<'p> {
 
     fn cstring(&mut self) -> Result<String> {
         let rest = &self.data[self.pos..];
-        let end = rest.iter().position(|&b| b == 0).ok_or_else(|| self.bad("unterminated image name"))?;
+        let end = rest
+            .iter()
+            .position(|&b| b == 0)
+            .ok_or_else(|| self.bad("unterminated image name"))?;
         let s = String::from_utf8_lossy(&rest[..end]).into_owned();
         self.pos += end + 1;
         Ok(s)
@@ -442,8 +495,24 @@ pub(crate) mod tests {
     /// A small model with every kind of value (no point, several cameras, empty images).
     pub fn sample() -> Reconstruction {
         let mut r = Reconstruction::default();
-        r.cameras.insert(1, Camera::new(CameraModel::Opencv, 320, 240, vec![200.5, 201.25, 160.0, 120.0, -0.1, 0.01, 1e-4, -2e-4]));
-        r.cameras.insert(3, Camera::new(CameraModel::SimpleRadial, 100, 100, vec![90.0, 50.0, 50.0, 0.001]));
+        r.cameras.insert(
+            1,
+            Camera::new(
+                CameraModel::Opencv,
+                320,
+                240,
+                vec![200.5, 201.25, 160.0, 120.0, -0.1, 0.01, 1e-4, -2e-4],
+            ),
+        );
+        r.cameras.insert(
+            3,
+            Camera::new(
+                CameraModel::SimpleRadial,
+                100,
+                100,
+                vec![90.0, 50.0, 50.0, 0.001],
+            ),
+        );
         r.images.insert(
             2,
             Image {
@@ -453,8 +522,14 @@ pub(crate) mod tests {
                 camera_id: 1,
                 name: "reference/000001.png".into(),
                 points2d: vec![
-                    Point2D { xy: [10.5, 20.25], point3d_id: Some(7) },
-                    Point2D { xy: [0.1, 0.2], point3d_id: None },
+                    Point2D {
+                        xy: [10.5, 20.25],
+                        point3d_id: Some(7),
+                    },
+                    Point2D {
+                        xy: [0.1, 0.2],
+                        point3d_id: None,
+                    },
                 ],
             },
         );
@@ -469,7 +544,15 @@ pub(crate) mod tests {
                 points2d: vec![],
             },
         );
-        r.points3d.insert(7, Point3D { xyz: [1.0, 2.0, std::f64::consts::PI], rgb: [255, 0, 12], error: 0.5, track: vec![(2, 0)] });
+        r.points3d.insert(
+            7,
+            Point3D {
+                xyz: [1.0, 2.0, std::f64::consts::PI],
+                rgb: [255, 0, 12],
+                error: 0.5,
+                track: vec![(2, 0)],
+            },
+        );
         r
     }
 

@@ -40,9 +40,15 @@ pub fn parse_progress(line: &str) -> Option<ColmapProgress> {
     {
         // `[a/A, b/B]` counts a·B + b blocks done out of A·B.
         let inner = rest.split(']').next()?;
-        let parts: Vec<(u64, u64)> = inner.split(',').filter_map(|p| fraction(p.trim())).collect();
+        let parts: Vec<(u64, u64)> = inner
+            .split(',')
+            .filter_map(|p| fraction(p.trim()))
+            .collect();
         return match parts.as_slice() {
-            [(d, t)] => Some(ColmapProgress::Matching { done: *d, total: *t }),
+            [(d, t)] => Some(ColmapProgress::Matching {
+                done: *d,
+                total: *t,
+            }),
             [(a, na), (b, nb)] => Some(ColmapProgress::Matching {
                 done: (a - 1) * nb + b,
                 total: na * nb,
@@ -59,7 +65,10 @@ pub fn parse_progress(line: &str) -> Option<ColmapProgress> {
     }
     if let Some(rest) = l.strip_prefix("Triangulating image #") {
         let (id, n) = id_and_paren(rest)?;
-        return Some(ColmapProgress::TriangulatingImage { image_id: id, index: n });
+        return Some(ColmapProgress::TriangulatingImage {
+            image_id: id,
+            index: n,
+        });
     }
     if let Some(rest) = l.strip_prefix("Features:") {
         return rest.trim().parse().ok().map(ColmapProgress::Features);
@@ -119,8 +128,10 @@ impl ColmapCommand {
         let mut c = self.clone();
         match self.subcommand.as_str() {
             "feature_extractor" => c.set("SiftExtraction.use_gpu", "0"),
-            "exhaustive_matcher" | "sequential_matcher" | "spatial_matcher" | "transitive_matcher"
-            | "vocab_tree_matcher" | "matches_importer" => c.set("SiftMatching.use_gpu", "0"),
+            "exhaustive_matcher" | "sequential_matcher" | "spatial_matcher"
+            | "transitive_matcher" | "vocab_tree_matcher" | "matches_importer" => {
+                c.set("SiftMatching.use_gpu", "0")
+            }
             _ => {}
         }
         c.set("log_to_stderr", "1");
@@ -163,7 +174,11 @@ impl Colmap {
 
     /// Run a command; every output line goes to `tracing` (target `colmap`), recognised
     /// progress lines also to `progress`.
-    pub fn run(&self, cmd: &ColmapCommand, progress: &mut (dyn FnMut(ColmapProgress) + Send)) -> Result<ToolOutput> {
+    pub fn run(
+        &self,
+        cmd: &ColmapCommand,
+        progress: &mut (dyn FnMut(ColmapProgress) + Send),
+    ) -> Result<ToolOutput> {
         let t = self.tool_command(cmd);
         tracing::debug!(target: "colmap", "{}", t.command_line());
         let out = process::run_blocking(&t, &mut |stream, line| {
@@ -187,7 +202,10 @@ impl Colmap {
     pub fn create_database(&self, path: &Path) -> Result<()> {
         self.run_quiet(&ColmapCommand::new("database_creator").path("database_path", path))?;
         if !path.is_file() {
-            return Err(crate::Error::artifact(path, "colmap database_creator returned 0 but wrote no database"));
+            return Err(crate::Error::artifact(
+                path,
+                "colmap database_creator returned 0 but wrote no database",
+            ));
         }
         Ok(())
     }
@@ -201,7 +219,10 @@ mod tests {
     fn progress_lines() {
         assert_eq!(
             parse_progress("Processed file [3/120]"),
-            Some(ColmapProgress::ProcessedFile { done: 3, total: 120 })
+            Some(ColmapProgress::ProcessedFile {
+                done: 3,
+                total: 120
+            })
         );
         assert_eq!(
             parse_progress("Matching block [2/45] in 0.010s"),
@@ -224,9 +245,15 @@ mod tests {
         );
         assert_eq!(
             parse_progress("Triangulating image #3 (0)"),
-            Some(ColmapProgress::TriangulatingImage { image_id: 3, index: 0 })
+            Some(ColmapProgress::TriangulatingImage {
+                image_id: 3,
+                index: 0
+            })
         );
-        assert_eq!(parse_progress("  Features:        1401"), Some(ColmapProgress::Features(1401)));
+        assert_eq!(
+            parse_progress("  Features:        1401"),
+            Some(ColmapProgress::Features(1401))
+        );
         assert_eq!(parse_progress("Elapsed time: 0.1 [minutes]"), None);
     }
 
@@ -238,9 +265,17 @@ mod tests {
             .args();
         let s: Vec<String> = a.iter().map(|x| x.to_string_lossy().into_owned()).collect();
         assert_eq!(s[0], "matches_importer");
-        let gpu = s.iter().position(|x| x == "--SiftMatching.use_gpu").unwrap();
+        let gpu = s
+            .iter()
+            .position(|x| x == "--SiftMatching.use_gpu")
+            .unwrap();
         assert_eq!(s[gpu + 1], "0");
-        assert_eq!(s.iter().filter(|x| *x == "--SiftMatching.use_gpu").count(), 1);
-        assert!(s.windows(2).any(|w| w[0] == "--log_to_stderr" && w[1] == "1"));
+        assert_eq!(
+            s.iter().filter(|x| *x == "--SiftMatching.use_gpu").count(),
+            1
+        );
+        assert!(s
+            .windows(2)
+            .any(|w| w[0] == "--log_to_stderr" && w[1] == "1"));
     }
 }

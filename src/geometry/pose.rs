@@ -16,8 +16,12 @@ pub struct CameraToWorld(pub Isometry3<f64>);
 impl WorldToCamera {
     /// From COLMAP's `qvec` (w, x, y, z) and `tvec`. The quaternion is normalised.
     pub fn from_colmap(qvec: [f64; 4], tvec: [f64; 3]) -> Self {
-        let q = UnitQuaternion::from_quaternion(Quaternion::new(qvec[0], qvec[1], qvec[2], qvec[3]));
-        WorldToCamera(Isometry3::from_parts(Translation3::new(tvec[0], tvec[1], tvec[2]), q))
+        let q =
+            UnitQuaternion::from_quaternion(Quaternion::new(qvec[0], qvec[1], qvec[2], qvec[3]));
+        WorldToCamera(Isometry3::from_parts(
+            Translation3::new(tvec[0], tvec[1], tvec[2]),
+            q,
+        ))
     }
 
     /// COLMAP's `qvec` (w, x, y, z) and `tvec`.

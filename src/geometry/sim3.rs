@@ -28,7 +28,10 @@ impl Sim3 {
 
     /// A camera pose moved by this similarity: centre transformed, orientation rotated.
     pub fn apply_pose(&self, pose: &CameraToWorld) -> CameraToWorld {
-        CameraToWorld::from_center_rotation(self.apply(&pose.center()), self.rotation * pose.rotation())
+        CameraToWorld::from_center_rotation(
+            self.apply(&pose.center()),
+            self.rotation * pose.rotation(),
+        )
     }
 
     pub fn inverse(&self) -> Sim3 {
@@ -110,7 +113,11 @@ pub fn umeyama(src: &[Point3<f64>], dst: &[Point3<f64>], with_scale: bool) -> Op
 
 /// Root mean square of `‖dst_i − T src_i‖`.
 pub fn alignment_rmse(t: &Sim3, src: &[Point3<f64>], dst: &[Point3<f64>]) -> f64 {
-    let sum: f64 = src.iter().zip(dst).map(|(s, d)| (t.apply(s) - d).norm_squared()).sum();
+    let sum: f64 = src
+        .iter()
+        .zip(dst)
+        .map(|(s, d)| (t.apply(s) - d).norm_squared())
+        .sum();
     (sum / src.len().max(1) as f64).sqrt()
 }
 
@@ -129,7 +136,13 @@ mod tests {
             translation: Vector3::new(3.0, -1.0, 10.0),
         };
         let src: Vec<Point3<f64>> = (0..20)
-            .map(|_| Point3::new(rng.gen_range(-5.0..5.0), rng.gen_range(-5.0..5.0), rng.gen_range(-5.0..5.0)))
+            .map(|_| {
+                Point3::new(
+                    rng.gen_range(-5.0..5.0),
+                    rng.gen_range(-5.0..5.0),
+                    rng.gen_range(-5.0..5.0),
+                )
+            })
             .collect();
         let dst: Vec<_> = src.iter().map(|p| truth.apply(p)).collect();
         let est = umeyama(&src, &dst, true).unwrap();

@@ -15,7 +15,8 @@ pub fn scratch(name: &str) -> PathBuf {
 }
 
 pub fn colmap() -> Colmap {
-    Colmap::find().expect("colmap must be installed for the integration tests (scripts/test installs it)")
+    Colmap::find()
+        .expect("colmap must be installed for the integration tests (scripts/test installs it)")
 }
 
 pub fn run_colmap(cmd: ColmapCommand) {
@@ -42,7 +43,14 @@ pub fn testsrc_video(path: &Path, size: &str, rate: u32, seconds: f64) {
     let status = Command::new("ffmpeg")
         .args(["-nostdin", "-loglevel", "error", "-y", "-f", "lavfi", "-i"])
         .arg(format!("testsrc=size={size}:rate={rate}"))
-        .args(["-t", &seconds.to_string(), "-pix_fmt", "yuv420p", "-c:v", "libx264"])
+        .args([
+            "-t",
+            &seconds.to_string(),
+            "-pix_fmt",
+            "yuv420p",
+            "-c:v",
+            "libx264",
+        ])
         .arg(path)
         .status()
         .expect("ffmpeg runs");
