@@ -34,6 +34,31 @@ pub enum Command {
     Config(ConfigCommand),
     /// Extract the frames of a video (reference or a query) into the workspace.
     Frames(FramesArgs),
+    /// Reconstruct the reference video (SIFT, retrieval, matching, verification, mapper).
+    Reference(StageArgs),
+    /// Plain structure from motion on one query video alone (the paper's baseline).
+    Baseline(BaselineArgs),
+}
+
+#[derive(Debug, Args)]
+pub struct StageArgs {
+    /// The phantom config (TOML).
+    pub config: PathBuf,
+    /// Redo even what is up to date.
+    #[arg(long)]
+    pub force: bool,
+}
+
+#[derive(Debug, Args)]
+pub struct BaselineArgs {
+    /// The phantom config (TOML).
+    pub config: PathBuf,
+    /// The query video id.
+    #[arg(long)]
+    pub query: String,
+    /// Redo even what is up to date.
+    #[arg(long)]
+    pub force: bool,
 }
 
 #[derive(Debug, Args)]

@@ -36,6 +36,8 @@ pub struct PhantomConfig {
     #[serde(default)]
     pub matching: MatchingOptions,
     #[serde(default)]
+    pub mapping: MappingOptions,
+    #[serde(default)]
     pub localization: LocalizationOptions,
     #[serde(default)]
     pub metrics: MetricsOptions,
@@ -257,6 +259,29 @@ impl Default for MatchingOptions {
             max_error_px: 4.0,
             max_num_trials: 20000,
             min_inlier_ratio: 0.1,
+        }
+    }
+}
+
+/// COLMAP `Mapper.*` for structure from motion (reference and baseline). RAUL's defaults
+/// suit the small baselines of a scope moving along a lumen.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct MappingOptions {
+    /// Triangulation angle of the initial pair (COLMAP: 16°, too strict for a lumen).
+    pub init_min_tri_angle_deg: f64,
+    /// Inliers a frame needs to register (COLMAP: 30).
+    pub abs_pose_min_num_inliers: u32,
+    /// Smallest model kept (frames).
+    pub min_model_size: u32,
+}
+
+impl Default for MappingOptions {
+    fn default() -> Self {
+        MappingOptions {
+            init_min_tri_angle_deg: 4.0,
+            abs_pose_min_num_inliers: 15,
+            min_model_size: 10,
         }
     }
 }
@@ -488,6 +513,13 @@ impl PhantomConfig {
                 "retrieval.top_k",
                 "expected at least 1 reference frame per query frame",
             ));
+        }
+        let mp = &self.mapping;
+        if !(mp.init_min_tri_angle_deg.is_finite() && mp.init_min_tri_angle_deg > 0.0) {
+            return Err(self.err("mapping.init_min_tri_angle_deg", "expected an angle > 0 (degrees)"));
+        }
+        if mp.abs_pose_min_num_inliers < 4 {
+            return Err(self.err("mapping.abs_pose_min_num_inliers", "expected at least 4 inliers"));
         }
         if self.localization.max_rounds == 0 {
             return Err(self.err("localization.max_rounds", "expected at least 1 round"));

@@ -7,6 +7,7 @@ pub mod colmap;
 pub mod config;
 pub mod doctor;
 pub mod error;
+pub mod features;
 pub mod geometry;
 pub mod pipeline;
 pub mod process;

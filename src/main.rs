@@ -176,7 +176,7 @@ fn run(cli: &Cli, ui: Ui) -> Result<u8> {
                 }
                 None => c.video_ids().into_iter().map(String::from).collect(),
             };
-            let _lock = ws.lock(&std::env::args().collect::<Vec<_>>().join(" "))?;
+            let _lock = ws.lock(&command_line())?;
             let mut results = Vec::new();
             let mut text = String::new();
             for id in &ids {
@@ -225,5 +225,57 @@ fn run(cli: &Cli, ui: Ui) -> Result<u8> {
             emit(ui, json!({ "ok": true, "videos": results }), || text);
             Ok(0)
         }
+        Command::Reference(args) => {
+            let c = PhantomConfig::load(&args.config)?;
+            let ws = Workspace::new(&c.phantom.workspace);
+            let colmap = raul::colmap::runner::Colmap::find()?;
+            let _lock = ws.lock(&command_line())?;
+            let (progress, pb) = ui.progress("reference");
+            let summary = pipeline::reference::run(&c, &ws, &colmap, args.force, &progress);
+            pb.finish_and_clear();
+            let summary = summary?;
+            report_sfm(ui, &summary, &ws.reference_dir());
+            Ok(0)
+        }
+        Command::Baseline(args) => {
+            let c = PhantomConfig::load(&args.config)?;
+            let ws = Workspace::new(&c.phantom.workspace);
+            let colmap = raul::colmap::runner::Colmap::find()?;
+            let _lock = ws.lock(&command_line())?;
+            let (progress, pb) = ui.progress(&format!("baseline {}", args.query));
+            let summary = pipeline::baseline::run(&c, &ws, &colmap, &args.query, args.force, &progress);
+            pb.finish_and_clear();
+            let summary = summary?;
+            report_sfm(ui, &summary, &pipeline::baseline::paths(&ws, &args.query).dir);
+            Ok(0)
+        }
     }
+}
+
+fn command_line() -> String {
+    std::env::args().collect::<Vec<_>>().join(" ")
+}
+
+fn report_sfm(ui: Ui, s: &pipeline::reference::SfmSummary, dir: &std::path::Path) {
+    let value = json!({ "ok": true, "summary": s, "dir": dir });
+    emit(ui, value, || {
+        let t = &s.seconds;
+        let mut out = format!(
+            "{}: {} of {} frames registered ({:.1}%), {} points, mean track length {:.2}, mean reprojection error {:.3} px\n",
+            s.video_id, s.registered, s.frames, s.registered_pct, s.points, s.mean_track_length, s.mean_reprojection_error_px
+        );
+        out += &format!(
+            "  {:.0} keypoints per frame, {} pairs, {} verified\n",
+            s.mean_keypoints, s.pairs, s.verified_pairs
+        );
+        if !s.other_models.is_empty() {
+            out += &format!("  other models (not kept): {:?} frames\n", s.other_models);
+        }
+        out += &format!(
+            "  seconds: extraction {:.1}, vocabulary {:.1}, retrieval {:.1}, matching {:.1}, verification {:.1}, mapping {:.1}\n",
+            t.extraction, t.vocabulary, t.retrieval, t.matching, t.verification, t.mapping
+        );
+        out += &format!("  model in {}\n", dir.join("model").display());
+        out
+    });
 }

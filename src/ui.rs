@@ -28,6 +28,25 @@ impl Ui {
     }
 }
 
+impl Ui {
+    /// One bar for a multi-phase stage: the message follows the phase.
+    pub fn progress(&self, title: &str) -> (crate::pipeline::Progress, ProgressBar) {
+        let pb = self.bar(title);
+        let bar = pb.clone();
+        let title = title.to_string();
+        let progress = crate::pipeline::Progress::new(move |phase, done, total| {
+            let msg = format!("{title}: {phase}");
+            if bar.message() != msg {
+                bar.set_message(msg);
+                bar.reset();
+            }
+            bar.set_length(total);
+            bar.set_position(done);
+        });
+        (progress, pb)
+    }
+}
+
 /// Log to stderr: warnings by default, info with -v, debug -vv, trace -vvv; errors only
 /// with --quiet. `RUST_LOG` overrides.
 pub fn init_logging(verbose: u8, quiet: bool) {

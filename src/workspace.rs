@@ -305,6 +305,12 @@ pub fn write_json_atomic(path: &Path, value: &impl Serialize) -> Result<()> {
     write_atomic(path, &text)
 }
 
+/// Read a JSON artifact this program wrote.
+pub fn read_json<T: serde::de::DeserializeOwned>(path: &Path) -> Result<T> {
+    let text = fs::read_to_string(path).map_err(io_err(path))?;
+    serde_json::from_str(&text).map_err(|e| Error::artifact(path, format!("unreadable: {e}")))
+}
+
 fn sync_dir(dir: Option<&Path>) {
     if let Some(d) = dir {
         if let Ok(f) = File::open(d) {

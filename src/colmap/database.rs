@@ -301,6 +301,14 @@ impl Database {
             .transpose()
     }
 
+    /// Whether COLMAP may trust the cameras' focal lengths (1 after `camera_params` were given).
+    pub fn set_prior_focal_length(&self, trusted: bool) -> Result<()> {
+        self.conn
+            .execute("UPDATE cameras SET prior_focal_length = ?1", [trusted as i64])
+            .map_err(self.err())?;
+        Ok(())
+    }
+
     pub fn add_image(&self, name: &str, camera_id: CameraId) -> Result<ImageId> {
         self.conn
             .execute(

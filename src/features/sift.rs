@@ -1,0 +1,118 @@
+//! SIFT keypoints and descriptors by COLMAP's `feature_extractor` (CPU), one camera for all
+//! frames of a video, the FOV mask applied.
+
+use std::path::Path;
+
+use serde::{Deserialize, Serialize};
+
+use crate::colmap::database::{CameraId, Database};
+use crate::colmap::runner::{Colmap, ColmapCommand, ColmapProgress};
+use crate::config::SiftOptions;
+use crate::error::{Error, Result};
+use crate::video::FrameSet;
+use crate::workspace::write_atomic;
+
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct ExtractionSummary {
+    pub images: usize,
+    pub mean_keypoints: f64,
+    pub min_keypoints: usize,
+    pub max_keypoints: usize,
+    pub seconds: f64,
+}
+
+/// Where the frames' camera comes from.
+#[derive(Debug, Clone, Copy)]
+pub enum CameraSource {
+    /// A new camera with the frame set's intrinsics; `calibrated` = trust the focal length.
+    New { calibrated: bool },
+    /// A camera already in the database (query frames reuse the reference camera).
+    Existing(CameraId),
+}
+
+/// The `SiftExtraction.*` options COLMAP gets.
+pub fn sift_args(cmd: ColmapCommand, s: &SiftOptions) -> ColmapCommand {
+    cmd.opt("SiftExtraction.peak_threshold", s.peak_threshold.to_string())
+        .opt("SiftExtraction.edge_threshold", s.edge_threshold.to_string())
+        .opt("SiftExtraction.max_num_features", s.max_num_features.to_string())
+        .opt("SiftExtraction.first_octave", s.first_octave.to_string())
+        .opt("SiftExtraction.num_octaves", s.num_octaves.to_string())
+        .opt("SiftExtraction.upright", (s.upright as u8).to_string())
+        .opt("SiftExtraction.estimate_affine_shape", (s.estimate_affine_shape as u8).to_string())
+        .opt("SiftExtraction.domain_size_pooling", (s.domain_size_pooling as u8).to_string())
+        .opt("SiftExtraction.num_threads", s.num_threads.to_string())
+}
+
+/// Extract features of every frame of `set` (images under `frames_root`) into `database`.
+pub fn extract(
+    colmap: &Colmap,
+    database: &Path,
+    frames_root: &Path,
+    set: &FrameSet,
+    sift: &SiftOptions,
+    camera: CameraSource,
+    progress: &mut (dyn FnMut(u64, u64) + Send),
+) -> Result<ExtractionSummary> {
+    let started = std::time::Instant::now();
+    let names: Vec<String> = set.frames.iter().map(|f| set.colmap_name(f)).collect();
+    let list = database.with_file_name(format!("image_list_{}.txt", set.video_id));
+    write_atomic(&list, (names.join("\n") + "\n").as_bytes())?;
+
+    let mut cmd = ColmapCommand::new("feature_extractor")
+        .path("database_path", database)
+        .path("image_path", frames_root)
+        .path("image_list_path", &list);
+    match camera {
+        CameraSource::New { .. } => {
+            cmd = cmd
+                .opt("ImageReader.camera_model", set.camera.model.name())
+                .opt("ImageReader.single_camera", "1")
+                .opt("ImageReader.camera_params", set.camera.params_csv());
+        }
+        CameraSource::Existing(id) => cmd = cmd.opt("ImageReader.existing_camera_id", id.to_string()),
+    }
+    if set.fov.is_some() {
+        cmd = cmd.path("ImageReader.camera_mask_path", &frames_root.join(&set.video_id).join("fov_mask.png"));
+    }
+    cmd = sift_args(cmd, sift);
+    let total = names.len() as u64;
+    colmap.run(&cmd, &mut |p| {
+        if let ColmapProgress::ProcessedFile { done, .. } = p {
+            progress(done, total)
+        }
+    })?;
+    let _ = std::fs::remove_file(&list);
+
+    // feature_extractor returns 0 even when it could not read images: check the artifact.
+    let db = Database::open(database)?;
+    if let CameraSource::New { calibrated: false } = camera {
+        db.set_prior_focal_length(false)?;
+    }
+    let mut counts = Vec::with_capacity(names.len());
+    let mut missing = Vec::new();
+    for n in &names {
+        match db.image_id(n)? {
+            Some(id) => counts.push(db.read_keypoints(id)?.map(|k| k.len()).unwrap_or(0)),
+            None => missing.push(n.as_str()),
+        }
+    }
+    if !missing.is_empty() {
+        return Err(Error::artifact(
+            database,
+            format!(
+                "colmap feature_extractor did not add {} of {} frames (first: {})",
+                missing.len(),
+                names.len(),
+                missing[0]
+            ),
+        ));
+    }
+    let sum: usize = counts.iter().sum();
+    Ok(ExtractionSummary {
+        images: counts.len(),
+        mean_keypoints: sum as f64 / counts.len().max(1) as f64,
+        min_keypoints: counts.iter().copied().min().unwrap_or(0),
+        max_keypoints: counts.iter().copied().max().unwrap_or(0),
+        seconds: started.elapsed().as_secs_f64(),
+    })
+}

@@ -1,0 +1,437 @@
+//! Stage 1.1: the reference reconstruction (paper §Stage 1.1). The same structure-from-motion
+//! also serves the plain-SfM baseline on a query video alone (`baseline.rs`).
+//!
+//! frames → SIFT (COLMAP) → pairs (temporal window + retrieval) → matching (Rust) →
+//! verification (`matches_importer --match_type pairs`) → `mapper` → the largest model.
+//! Each step is a stage with its own record, so a failed mapper keeps the features and
+//! matches for the next try.
+
+use std::collections::BTreeSet;
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use serde::{Deserialize, Serialize};
+
+use crate::colmap::database::Database;
+use crate::colmap::model::Reconstruction;
+use crate::colmap::runner::{Colmap, ColmapCommand, ColmapProgress};
+use crate::config::PhantomConfig;
+use crate::error::{io_err, Error, Result};
+use crate::features::matching::{match_pairs, DescriptorMatrix, MatchOptions};
+use crate::features::retrieval::{Index, Vocabulary, VocabularyOptions};
+use crate::features::sift::{self, CameraSource, ExtractionSummary};
+use crate::pipeline::{frames, Progress};
+use crate::video::FrameSet;
+use crate::workspace::{fresh_temp_dir, read_json, replace_dir, temp_path_for, write_atomic, write_json_atomic, Workspace};
+
+/// Where one structure-from-motion run keeps its artifacts.
+#[derive(Debug, Clone)]
+pub struct SfmPaths {
+    pub dir: PathBuf,
+}
+
+impl SfmPaths {
+    pub fn features_db(&self) -> PathBuf {
+        self.dir.join("features.db")
+    }
+    pub fn features_json(&self) -> PathBuf {
+        self.dir.join("features.json")
+    }
+    pub fn database(&self) -> PathBuf {
+        self.dir.join("database.db")
+    }
+    pub fn vocabulary(&self) -> PathBuf {
+        self.dir.join("vocabulary.bin")
+    }
+    pub fn pairs(&self) -> PathBuf {
+        self.dir.join("pairs.txt")
+    }
+    pub fn matches_json(&self) -> PathBuf {
+        self.dir.join("matches.json")
+    }
+    pub fn model(&self) -> PathBuf {
+        self.dir.join("model")
+    }
+    pub fn summary(&self) -> PathBuf {
+        self.dir.join("summary.json")
+    }
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct MatchingSummary {
+    pub pairs: usize,
+    pub temporal_pairs: usize,
+    pub retrieval_pairs: usize,
+    /// Pairs with at least `min_num_matches` raw matches (written and verified).
+    pub matched_pairs: usize,
+    pub mean_raw_matches: f64,
+    /// Pairs COLMAP's verification kept (at least `min_num_inliers` inliers).
+    pub verified_pairs: usize,
+    pub seconds_vocabulary: f64,
+    pub seconds_retrieval: f64,
+    pub seconds_matching: f64,
+    pub seconds_verification: f64,
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct SfmSummary {
+    pub video_id: String,
+    pub frames: usize,
+    pub registered: usize,
+    pub registered_pct: f64,
+    pub points: usize,
+    pub mean_track_length: f64,
+    pub mean_reprojection_error_px: f64,
+    /// Registered frames of the models that were not kept, largest first.
+    pub other_models: Vec<usize>,
+    pub mean_keypoints: f64,
+    pub pairs: usize,
+    pub verified_pairs: usize,
+    pub seconds: StageSeconds,
+}
+
+/// Seconds per step (0 for steps skipped because they were up to date).
+#[derive(Debug, Clone, Default, Serialize, Deserialize)]
+pub struct StageSeconds {
+    pub extraction: f64,
+    pub vocabulary: f64,
+    pub retrieval: f64,
+    pub matching: f64,
+    pub verification: f64,
+    pub mapping: f64,
+}
+
+/// `raul reference`: reconstruct the reference video.
+pub fn run(config: &PhantomConfig, ws: &Workspace, colmap: &Colmap, force: bool, progress: &Progress) -> Result<SfmSummary> {
+    let (set, _) = frames::run(config, ws, crate::config::REFERENCE_ID, false, &mut |d, t| {
+        progress.update("frames", d, t)
+    })?;
+    let paths = SfmPaths { dir: ws.reference_dir() };
+    reconstruct(config, ws, colmap, &set, &paths, force, progress)
+}
+
+/// Structure from motion of one video's frames into `paths`.
+pub fn reconstruct(
+    config: &PhantomConfig,
+    ws: &Workspace,
+    colmap: &Colmap,
+    set: &FrameSet,
+    paths: &SfmPaths,
+    force: bool,
+    progress: &Progress,
+) -> Result<SfmSummary> {
+    std::fs::create_dir_all(&paths.dir).map_err(io_err(&paths.dir))?;
+    let stage_name = |step: &str| {
+        let rel = paths.dir.strip_prefix(ws.root()).unwrap_or(&paths.dir);
+        format!("{}/{step}", rel.display())
+    };
+    let mut seconds = StageSeconds::default();
+
+    // --- features ---
+    let frames_dir = ws.frames_dir(&set.video_id);
+    let stage = ws.stage(
+        &stage_name("features"),
+        &[&frames_dir],
+        &(&config.sift, &set.camera, config.camera.calibrated),
+    )?;
+    let features: ExtractionSummary = if !force && stage.is_done() {
+        read_json(&paths.features_json())?
+    } else {
+        stage.invalidate()?;
+        let tmp = temp_path_for(&paths.features_db());
+        let _ = std::fs::remove_file(&tmp);
+        colmap.create_database(&tmp)?;
+        let summary = sift::extract(
+            colmap,
+            &tmp,
+            &ws.frames_root(),
+            set,
+            &config.sift,
+            CameraSource::New {
+                calibrated: config.camera.calibrated,
+            },
+            &mut |d, t| progress.update("SIFT", d, t),
+        )?;
+        std::fs::rename(&tmp, paths.features_db()).map_err(io_err(paths.features_db()))?;
+        write_json_atomic(&paths.features_json(), &summary)?;
+        stage.finish(&[&paths.features_db(), &paths.features_json()])?;
+        seconds.extraction = summary.seconds;
+        summary
+    };
+    tracing::info!(video = %set.video_id, mean_keypoints = features.mean_keypoints, "features");
+
+    // --- pairs, matching, verification ---
+    let stage = ws.stage(
+        &stage_name("matches"),
+        &[&paths.features_db()],
+        &(&config.retrieval, &config.matching),
+    )?;
+    let matching: MatchingSummary = if !force && stage.is_done() {
+        read_json(&paths.matches_json())?
+    } else {
+        stage.invalidate()?;
+        let m = match_and_verify(config, colmap, set, paths, progress)?;
+        write_json_atomic(&paths.matches_json(), &m)?;
+        stage.finish(&[&paths.database(), &paths.vocabulary(), &paths.pairs(), &paths.matches_json()])?;
+        m
+    };
+    seconds.vocabulary = matching.seconds_vocabulary;
+    seconds.retrieval = matching.seconds_retrieval;
+    seconds.matching = matching.seconds_matching;
+    seconds.verification = matching.seconds_verification;
+
+    // --- mapping ---
+    let stage = ws.stage(
+        &stage_name("model"),
+        &[&paths.database()],
+        &(config.camera.calibrated, config.matching.min_num_matches, &config.mapping),
+    )?;
+    if !force && stage.is_done() {
+        if let Ok(s) = read_json::<SfmSummary>(&paths.summary()) {
+            return Ok(s);
+        }
+    }
+    stage.invalidate()?;
+    let started = Instant::now();
+    let (model, others) = map(config, colmap, ws, set, paths, &features, &matching, progress)?;
+    seconds.mapping = started.elapsed().as_secs_f64();
+
+    let tmp_model = fresh_temp_dir(&paths.model())?;
+    model.write_bin(&tmp_model)?;
+    replace_dir(&tmp_model, &paths.model())?;
+
+    let points = model.points3d.len();
+    let observations: usize = model.points3d.values().map(|p| p.track.len()).sum();
+    let summary = SfmSummary {
+        video_id: set.video_id.clone(),
+        frames: set.frames.len(),
+        registered: model.images.len(),
+        registered_pct: 100.0 * model.images.len() as f64 / set.frames.len().max(1) as f64,
+        points,
+        mean_track_length: observations as f64 / points.max(1) as f64,
+        mean_reprojection_error_px: model.points3d.values().map(|p| p.error).sum::<f64>() / points.max(1) as f64,
+        other_models: others,
+        mean_keypoints: features.mean_keypoints,
+        pairs: matching.pairs,
+        verified_pairs: matching.verified_pairs,
+        seconds,
+    };
+    write_json_atomic(&paths.summary(), &summary)?;
+    stage.finish(&[&paths.model(), &paths.summary()])?;
+    Ok(summary)
+}
+
+/// Frame pairs: each frame with the next `window` frames, plus its `top_k` most similar frames
+/// outside that window. Returned sorted, smaller index first, without duplicates.
+pub fn frame_pairs(words: &[Vec<u32>], index: &Index, window: usize, top_k: usize) -> (Vec<(usize, usize)>, usize) {
+    let n = words.len();
+    let mut set = BTreeSet::new();
+    for i in 0..n {
+        for j in i + 1..(i + 1 + window).min(n) {
+            set.insert((i, j));
+        }
+    }
+    let temporal = set.len();
+    for (i, w) in words.iter().enumerate() {
+        for (j, _) in index.top_k(w, top_k, |j| j.abs_diff(i) <= window) {
+            set.insert((i.min(j), i.max(j)));
+        }
+    }
+    (set.into_iter().collect(), temporal)
+}
+
+fn match_and_verify(
+    config: &PhantomConfig,
+    colmap: &Colmap,
+    set: &FrameSet,
+    paths: &SfmPaths,
+    progress: &Progress,
+) -> Result<MatchingSummary> {
+    let tmp_db = temp_path_for(&paths.database());
+    let _ = std::fs::remove_file(&tmp_db);
+    std::fs::copy(paths.features_db(), &tmp_db).map_err(io_err(&tmp_db))?;
+    let mut db = Database::open(&tmp_db)?;
+
+    let names: Vec<String> = set.frames.iter().map(|f| set.colmap_name(f)).collect();
+    let mut ids = Vec::with_capacity(names.len());
+    let mut descriptors = Vec::with_capacity(names.len());
+    for n in &names {
+        let id = db.image_id(n)?.ok_or_else(|| Error::artifact(&tmp_db, format!("{n} is not in the database")))?;
+        let d = db.read_descriptors(id)?.unwrap_or(crate::colmap::database::Descriptors { dim: 128, data: Vec::new() });
+        ids.push(id);
+        descriptors.push(DescriptorMatrix::from_descriptors(&d));
+    }
+
+    let t = Instant::now();
+    progress.update("vocabulary", 0, 1);
+    let vocabulary = Vocabulary::train(
+        &descriptors,
+        &VocabularyOptions {
+            num_words: config.retrieval.vocabulary_size,
+            ..Default::default()
+        },
+    )?;
+    vocabulary.save(&paths.vocabulary())?;
+    let seconds_vocabulary = t.elapsed().as_secs_f64();
+
+    let t = Instant::now();
+    let words: Vec<Vec<u32>> = descriptors.iter().map(|d| vocabulary.words(d)).collect();
+    let index = Index::build(vocabulary.num_words(), &words);
+    let (pairs, temporal_pairs) = frame_pairs(
+        &words,
+        &index,
+        config.retrieval.temporal_window as usize,
+        config.retrieval.top_k_same_video as usize,
+    );
+    let seconds_retrieval = t.elapsed().as_secs_f64();
+
+    let t = Instant::now();
+    let opts = MatchOptions {
+        max_ratio: config.matching.max_ratio as f32,
+        mutual: config.matching.mutual,
+        ..MatchOptions::default()
+    };
+    let total = pairs.len() as u64;
+    let all = match_pairs(&descriptors, &pairs, &opts, &|d| progress.update("matching", d, total));
+    let min = config.matching.min_num_matches as usize;
+    let mut pair_lines = String::new();
+    let mut matched = 0usize;
+    let mut raw = 0usize;
+    db.transaction(|db| {
+        for (&(i, j), m) in pairs.iter().zip(&all) {
+            if m.len() < min {
+                continue;
+            }
+            db.write_matches(ids[i], ids[j], m)?;
+            pair_lines += &format!("{} {}\n", names[i], names[j]);
+            matched += 1;
+            raw += m.len();
+        }
+        Ok(())
+    })?;
+    drop(db);
+    write_atomic(&paths.pairs(), pair_lines.as_bytes())?;
+    let seconds_matching = t.elapsed().as_secs_f64();
+
+    let t = Instant::now();
+    verify(colmap, &tmp_db, &paths.pairs(), config, progress)?;
+    let verified_pairs = Database::open(&tmp_db)?.two_view_geometries()?.len();
+    let seconds_verification = t.elapsed().as_secs_f64();
+    std::fs::rename(&tmp_db, paths.database()).map_err(io_err(paths.database()))?;
+
+    Ok(MatchingSummary {
+        pairs: pairs.len(),
+        temporal_pairs,
+        retrieval_pairs: pairs.len() - temporal_pairs,
+        matched_pairs: matched,
+        mean_raw_matches: raw as f64 / matched.max(1) as f64,
+        verified_pairs,
+        seconds_vocabulary,
+        seconds_retrieval,
+        seconds_matching,
+        seconds_verification,
+    })
+}
+
+/// Geometric verification of the raw matches of `pairs` by COLMAP (no re-matching: the pairs
+/// have matches but no geometry yet).
+pub fn verify(colmap: &Colmap, database: &Path, pairs: &Path, config: &PhantomConfig, progress: &Progress) -> Result<()> {
+    let m = &config.matching;
+    let cmd = ColmapCommand::new("matches_importer")
+        .path("database_path", database)
+        .path("match_list_path", pairs)
+        .opt("match_type", "pairs")
+        .opt("SiftMatching.max_error", m.max_error_px.to_string())
+        .opt("SiftMatching.max_num_trials", m.max_num_trials.to_string())
+        .opt("SiftMatching.min_inlier_ratio", m.min_inlier_ratio.to_string())
+        .opt("SiftMatching.min_num_inliers", m.min_num_matches.to_string());
+    colmap.run(&cmd, &mut |p| {
+        if let ColmapProgress::Matching { done, total } = p {
+            progress.update("verification", done, total)
+        }
+    })?;
+    Ok(())
+}
+
+/// The mapper options that keep a calibrated camera fixed.
+pub fn mapper_intrinsics_args(mut cmd: ColmapCommand, calibrated: bool) -> ColmapCommand {
+    if calibrated {
+        cmd = cmd
+            .opt("Mapper.ba_refine_focal_length", "0")
+            .opt("Mapper.ba_refine_principal_point", "0")
+            .opt("Mapper.ba_refine_extra_params", "0");
+    }
+    cmd
+}
+
+#[allow(clippy::too_many_arguments)]
+fn map(
+    config: &PhantomConfig,
+    colmap: &Colmap,
+    ws: &Workspace,
+    set: &FrameSet,
+    paths: &SfmPaths,
+    features: &ExtractionSummary,
+    matching: &MatchingSummary,
+    progress: &Progress,
+) -> Result<(Reconstruction, Vec<usize>)> {
+    let sparse = fresh_temp_dir(&paths.dir.join("sparse"))?;
+    let total = set.frames.len() as u64;
+    let cmd = mapper_intrinsics_args(
+        ColmapCommand::new("mapper")
+            .path("database_path", &paths.database())
+            .path("image_path", &ws.frames_root())
+            .path("output_path", &sparse)
+            .opt("Mapper.min_num_matches", config.matching.min_num_matches.to_string())
+            .opt("Mapper.init_min_tri_angle", config.mapping.init_min_tri_angle_deg.to_string())
+            .opt("Mapper.abs_pose_min_num_inliers", config.mapping.abs_pose_min_num_inliers.to_string())
+            .opt("Mapper.min_model_size", config.mapping.min_model_size.to_string())
+            .opt("Mapper.num_threads", "-1"),
+        config.camera.calibrated,
+    );
+    let result = colmap.run(&cmd, &mut |p| {
+        if let ColmapProgress::RegisteringImage { num_registered, .. } = p {
+            progress.update("mapping", num_registered.min(total), total)
+        }
+    });
+    let hint = || {
+        format!(
+            "the {} video does not reconstruct: {:.0} SIFT keypoints per frame (min {}), {} of {} pairs verified. \
+             Try a lower [sift] peak_threshold (e.g. 0.001), check the FOV mask (frames/{}/fov_mask.png) and the camera intrinsics. \
+             Frames and features are kept.",
+            set.video_id,
+            features.mean_keypoints,
+            features.min_keypoints,
+            matching.verified_pairs,
+            matching.pairs,
+            set.video_id
+        )
+    };
+    if let Err(e) = result {
+        let _ = std::fs::remove_dir_all(&sparse);
+        let text = e.to_string();
+        if matches!(e, Error::Tool(_))
+            && (text.contains("No images with matches") || text.contains("failed to create sparse model"))
+        {
+            return Err(Error::input(&set.source, hint()));
+        }
+        return Err(e);
+    }
+    let mut models = Vec::new();
+    for entry in std::fs::read_dir(&sparse).map_err(io_err(&sparse))?.flatten() {
+        if entry.path().join("images.bin").is_file() {
+            models.push(Reconstruction::read(&entry.path())?);
+        }
+    }
+    let _ = std::fs::remove_dir_all(&sparse);
+    models.sort_by_key(|m| std::cmp::Reverse(m.images.len()));
+    if models.is_empty() {
+        return Err(Error::input(&set.source, hint()));
+    }
+    let best = models.remove(0);
+    let others: Vec<usize> = models.iter().map(|m| m.images.len()).collect();
+    if !others.is_empty() {
+        tracing::warn!(video = %set.video_id, kept = best.images.len(), others = ?others, "the mapper made several models; keeping the largest");
+    }
+    Ok((best, others))
+}
