@@ -38,6 +38,35 @@ pub enum Command {
     Reference(StageArgs),
     /// Plain structure from motion on one query video alone (the paper's baseline).
     Baseline(BaselineArgs),
+    /// Localize query videos against the fixed reference (with rotation refinement).
+    Localize(LocalizeArgs),
+}
+
+#[derive(Debug, Args)]
+pub struct LocalizeArgs {
+    /// The phantom config (TOML).
+    pub config: PathBuf,
+    /// One query video id.
+    #[arg(long, required_unless_present = "all", conflicts_with = "all")]
+    pub query: Option<String>,
+    /// Every query of the phantom.
+    #[arg(long)]
+    pub all: bool,
+    /// Skip Stage 2 (the paper's "reference-assisted" ablation row).
+    #[arg(long)]
+    pub no_rotation_refinement: bool,
+    /// Override `localization.strategy` of the config.
+    #[arg(long, value_enum)]
+    pub strategy: Option<StrategyArg>,
+    /// Redo even what is up to date.
+    #[arg(long)]
+    pub force: bool,
+}
+
+#[derive(Debug, Clone, Copy, clap::ValueEnum)]
+pub enum StrategyArg {
+    Register,
+    Mapper,
 }
 
 #[derive(Debug, Args)]

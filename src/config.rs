@@ -302,8 +302,10 @@ pub struct LocalizationOptions {
     /// Registration rounds at most (`register` strategy).
     pub max_rounds: u32,
     pub rotation_refinement: bool,
-    /// Query frames with fewer matches to reference frames get a 180°-rotated second chance.
+    /// Query frames with fewer verified matches to any reference frame get rotated copies.
     pub rotation_min_reference_matches: u32,
+    /// Clockwise rotations of those copies (90, 180 or 270).
+    pub rotation_angles_deg: Vec<u32>,
     /// COLMAP `Mapper.abs_pose_min_num_inliers`.
     pub min_num_inliers: u32,
 }
@@ -315,6 +317,7 @@ impl Default for LocalizationOptions {
             max_rounds: 5,
             rotation_refinement: true,
             rotation_min_reference_matches: 30,
+            rotation_angles_deg: vec![180],
             min_num_inliers: 30,
         }
     }
@@ -331,6 +334,8 @@ pub struct MetricsOptions {
     pub max_speed_mm_s: f64,
     /// Zero-phase low-pass cut-off before differentiation; none = no filter.
     pub lowpass_hz: Option<f64>,
+    /// Butterworth order of one pass of that filter (even: 2, 4, 6 or 8).
+    pub lowpass_order: u32,
 }
 
 impl Default for MetricsOptions {
@@ -340,6 +345,7 @@ impl Default for MetricsOptions {
             max_gap_s: 0.5,
             max_speed_mm_s: 150.0,
             lowpass_hz: None,
+            lowpass_order: 4,
         }
     }
 }
@@ -521,6 +527,14 @@ impl PhantomConfig {
         if mp.abs_pose_min_num_inliers < 4 {
             return Err(self.err("mapping.abs_pose_min_num_inliers", "expected at least 4 inliers"));
         }
+        for (i, a) in self.localization.rotation_angles_deg.iter().enumerate() {
+            if ![90, 180, 270].contains(a) {
+                return Err(self.err(
+                    &format!("localization.rotation_angles_deg[{i}]"),
+                    format!("expected 90, 180 or 270, found {a}"),
+                ));
+            }
+        }
         if self.localization.max_rounds == 0 {
             return Err(self.err("localization.max_rounds", "expected at least 1 round"));
         }
@@ -544,6 +558,12 @@ impl PhantomConfig {
                     ),
                 ));
             }
+        }
+        if !matches!(mt.lowpass_order, 2 | 4 | 6 | 8) {
+            return Err(self.err(
+                "metrics.lowpass_order",
+                format!("expected 2, 4, 6 or 8, found {}", mt.lowpass_order),
+            ));
         }
         Ok(())
     }

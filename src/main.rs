@@ -237,6 +237,7 @@ fn run(cli: &Cli, ui: Ui) -> Result<u8> {
             report_sfm(ui, &summary, &ws.reference_dir());
             Ok(0)
         }
+        Command::Localize(args) => localize(args, ui),
         Command::Baseline(args) => {
             let c = PhantomConfig::load(&args.config)?;
             let ws = Workspace::new(&c.phantom.workspace);
@@ -250,6 +251,78 @@ fn run(cli: &Cli, ui: Ui) -> Result<u8> {
             Ok(0)
         }
     }
+}
+
+fn localize(cli_args: &cli::LocalizeArgs, ui: Ui) -> Result<u8> {
+    use raul::config::LocalizationStrategy;
+    use raul::pipeline::localize::{self, LocalizeRequest};
+    let c = PhantomConfig::load(&cli_args.config)?;
+    let ws = Workspace::new(&c.phantom.workspace);
+    let ids: Vec<String> = match &cli_args.query {
+        Some(id) => {
+            if !c.query.iter().any(|q| &q.id == id) {
+                return Err(Error::input(
+                    &c.source,
+                    format!(
+                        "no query with id \"{id}\"; the queries are: {}",
+                        c.query.iter().map(|q| q.id.as_str()).collect::<Vec<_>>().join(", ")
+                    ),
+                ));
+            }
+            vec![id.clone()]
+        }
+        None => c.query.iter().map(|q| q.id.clone()).collect(),
+    };
+    let colmap = raul::colmap::runner::Colmap::find()?;
+    let _lock = ws.lock(&command_line())?;
+    let mut results = Vec::new();
+    let mut text = String::new();
+    let mut worst = 0u8;
+    for id in &ids {
+        let mut req = LocalizeRequest::from_config(&c, id);
+        if cli_args.no_rotation_refinement {
+            req.rotation_refinement = false;
+        }
+        if let Some(s) = cli_args.strategy {
+            req.strategy = match s {
+                cli::StrategyArg::Register => LocalizationStrategy::Register,
+                cli::StrategyArg::Mapper => LocalizationStrategy::Mapper,
+            };
+        }
+        let (progress, pb) = ui.progress(&format!("localize {id}"));
+        let r = localize::run(&c, &ws, &colmap, &req, cli_args.force, &progress);
+        pb.finish_and_clear();
+        match r {
+            Ok(s) => {
+                let dir = localize::QueryPaths::new(&ws, &c, &req).dir;
+                text += &format!(
+                    "{id}{}: {} of {} frames localized ({:.1}%): {} initial, {} rotation-refined, {} indirect; {:.2} s per frame\n  trajectory {}\n",
+                    s.variant.as_ref().map(|v| format!(" [{v}]")).unwrap_or_default(),
+                    s.localized,
+                    s.frames,
+                    s.coverage_pct,
+                    s.initial,
+                    s.rotation_refined,
+                    s.indirect,
+                    s.seconds_per_frame,
+                    dir.join("trajectory.csv").display()
+                );
+                results.push(json!({ "query": id, "ok": true, "summary": s, "dir": dir }));
+            }
+            Err(e) if ids.len() == 1 => return Err(e),
+            Err(e) => {
+                // One query failing does not stop (or undo) the others.
+                worst = worst.max(e.exit_code() as u8);
+                text += &format!("{id}: error: {e}\n");
+                if !ui.json {
+                    eprintln!("error: {id}: {e}");
+                }
+                results.push(json!({ "query": id, "ok": false, "error": e.to_string(), "exit_code": e.exit_code() }));
+            }
+        }
+    }
+    emit(ui, json!({ "ok": worst == 0, "queries": results }), || text);
+    Ok(worst)
 }
 
 fn command_line() -> String {

@@ -564,6 +564,52 @@ impl Database {
         .transpose()
     }
 
+    /// Forget the verified geometry of a pair, so COLMAP verifies it again (its raw matches
+    /// stay).
+    pub fn delete_two_view_geometry(&self, image_id1: ImageId, image_id2: ImageId) -> Result<()> {
+        self.conn
+            .execute("DELETE FROM two_view_geometries WHERE pair_id = ?1", [pair_id(image_id1, image_id2)])
+            .map_err(self.err())?;
+        Ok(())
+    }
+
+    /// RAUL's provenance of raw matches: which stage wrote how many matches for a pair.
+    /// COLMAP ignores tables it does not know.
+    pub fn record_provenance(&self, image_id1: ImageId, image_id2: ImageId, stage: &str, rotation_deg: u32, rows: usize) -> Result<()> {
+        self.conn
+            .execute_batch(
+                "CREATE TABLE IF NOT EXISTS raul_matches (pair_id INTEGER NOT NULL, stage TEXT NOT NULL, \
+                 rotation_deg INTEGER NOT NULL, rows INTEGER NOT NULL, PRIMARY KEY (pair_id, stage, rotation_deg))",
+            )
+            .map_err(self.err())?;
+        self.conn
+            .execute(
+                "INSERT OR REPLACE INTO raul_matches (pair_id, stage, rotation_deg, rows) VALUES (?1, ?2, ?3, ?4)",
+                params![pair_id(image_id1, image_id2), stage, rotation_deg, rows as i64],
+            )
+            .map_err(self.err())?;
+        Ok(())
+    }
+
+    /// `(pair_id, stage, rotation_deg, rows)` of every provenance row.
+    pub fn provenance(&self) -> Result<Vec<(i64, String, u32, usize)>> {
+        let exists: i64 = self
+            .conn
+            .query_row("SELECT count(*) FROM sqlite_master WHERE type='table' AND name='raul_matches'", [], |r| r.get(0))
+            .map_err(self.err())?;
+        if exists == 0 {
+            return Ok(Vec::new());
+        }
+        let mut st = self
+            .conn
+            .prepare("SELECT pair_id, stage, rotation_deg, rows FROM raul_matches ORDER BY pair_id, stage, rotation_deg")
+            .map_err(self.err())?;
+        let rows = st
+            .query_map([], |r| Ok((r.get(0)?, r.get(1)?, r.get(2)?, r.get::<_, i64>(3)? as usize)))
+            .map_err(self.err())?;
+        rows.collect::<rusqlite::Result<Vec<_>>>().map_err(self.err())
+    }
+
     pub fn count(&self, table: &str) -> Result<i64> {
         // `table` is one of ours, never user input.
         self.conn

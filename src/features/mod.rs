@@ -3,4 +3,5 @@
 
 pub mod matching;
 pub mod retrieval;
+pub mod rotate;
 pub mod sift;

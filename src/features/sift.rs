@@ -10,7 +10,8 @@ use crate::colmap::runner::{Colmap, ColmapCommand, ColmapProgress};
 use crate::config::SiftOptions;
 use crate::error::{Error, Result};
 use crate::video::FrameSet;
-use crate::workspace::write_atomic;
+use crate::colmap::camera::Camera;
+use crate::workspace::{temp_path_for, write_atomic};
 
 #[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct ExtractionSummary {
@@ -23,11 +24,13 @@ pub struct ExtractionSummary {
 
 /// Where the frames' camera comes from.
 #[derive(Debug, Clone, Copy)]
-pub enum CameraSource {
-    /// A new camera with the frame set's intrinsics; `calibrated` = trust the focal length.
-    New { calibrated: bool },
+pub enum CameraSource<'a> {
+    /// A new camera with these intrinsics; `calibrated` = trust the focal length.
+    New { camera: &'a Camera, calibrated: bool },
     /// A camera already in the database (query frames reuse the reference camera).
     Existing(CameraId),
+    /// One new camera guessed by COLMAP (only the keypoints will be used).
+    Any,
 }
 
 /// The `SiftExtraction.*` options COLMAP gets.
@@ -53,26 +56,43 @@ pub fn extract(
     camera: CameraSource,
     progress: &mut (dyn FnMut(u64, u64) + Send),
 ) -> Result<ExtractionSummary> {
-    let started = std::time::Instant::now();
     let names: Vec<String> = set.frames.iter().map(|f| set.colmap_name(f)).collect();
-    let list = database.with_file_name(format!("image_list_{}.txt", set.video_id));
+    let mask = set.fov.map(|_| frames_root.join(&set.video_id).join("fov_mask.png"));
+    extract_images(colmap, database, frames_root, &names, mask.as_deref(), sift, camera, progress)
+}
+
+/// Extract features of the images `names` (relative to `image_root`) into `database`.
+#[allow(clippy::too_many_arguments)]
+pub fn extract_images(
+    colmap: &Colmap,
+    database: &Path,
+    image_root: &Path,
+    names: &[String],
+    mask: Option<&Path>,
+    sift: &SiftOptions,
+    camera: CameraSource,
+    progress: &mut (dyn FnMut(u64, u64) + Send),
+) -> Result<ExtractionSummary> {
+    let started = std::time::Instant::now();
+    let list = temp_path_for(&database.with_file_name("image_list.txt"));
     write_atomic(&list, (names.join("\n") + "\n").as_bytes())?;
 
     let mut cmd = ColmapCommand::new("feature_extractor")
         .path("database_path", database)
-        .path("image_path", frames_root)
-        .path("image_list_path", &list);
+        .path("image_path", image_root)
+        .path("image_list_path", &list)
+        .opt("ImageReader.single_camera", "1");
     match camera {
-        CameraSource::New { .. } => {
+        CameraSource::New { camera, .. } => {
             cmd = cmd
-                .opt("ImageReader.camera_model", set.camera.model.name())
-                .opt("ImageReader.single_camera", "1")
-                .opt("ImageReader.camera_params", set.camera.params_csv());
+                .opt("ImageReader.camera_model", camera.model.name())
+                .opt("ImageReader.camera_params", camera.params_csv());
         }
         CameraSource::Existing(id) => cmd = cmd.opt("ImageReader.existing_camera_id", id.to_string()),
+        CameraSource::Any => {}
     }
-    if set.fov.is_some() {
-        cmd = cmd.path("ImageReader.camera_mask_path", &frames_root.join(&set.video_id).join("fov_mask.png"));
+    if let Some(mask) = mask {
+        cmd = cmd.path("ImageReader.camera_mask_path", mask);
     }
     cmd = sift_args(cmd, sift);
     let total = names.len() as u64;
@@ -85,12 +105,12 @@ pub fn extract(
 
     // feature_extractor returns 0 even when it could not read images: check the artifact.
     let db = Database::open(database)?;
-    if let CameraSource::New { calibrated: false } = camera {
+    if let CameraSource::New { calibrated: false, .. } = camera {
         db.set_prior_focal_length(false)?;
     }
     let mut counts = Vec::with_capacity(names.len());
     let mut missing = Vec::new();
-    for n in &names {
+    for n in names {
         match db.image_id(n)? {
             Some(id) => counts.push(db.read_keypoints(id)?.map(|k| k.len()).unwrap_or(0)),
             None => missing.push(n.as_str()),

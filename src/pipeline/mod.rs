@@ -3,6 +3,7 @@
 
 pub mod baseline;
 pub mod frames;
+pub mod localize;
 pub mod reference;
 
 /// Where a long stage reports how far it is: `(phase, done, total)`.

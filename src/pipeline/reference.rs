@@ -12,7 +12,7 @@ use std::time::Instant;
 
 use serde::{Deserialize, Serialize};
 
-use crate::colmap::database::Database;
+use crate::colmap::database::{Database, Descriptors, ImageId};
 use crate::colmap::model::Reconstruction;
 use crate::colmap::runner::{Colmap, ColmapCommand, ColmapProgress};
 use crate::config::PhantomConfig;
@@ -148,6 +148,7 @@ pub fn reconstruct(
             set,
             &config.sift,
             CameraSource::New {
+                camera: &set.camera,
                 calibrated: config.camera.calibrated,
             },
             &mut |d, t| progress.update("SIFT", d, t),
@@ -155,9 +156,9 @@ pub fn reconstruct(
         std::fs::rename(&tmp, paths.features_db()).map_err(io_err(paths.features_db()))?;
         write_json_atomic(&paths.features_json(), &summary)?;
         stage.finish(&[&paths.features_db(), &paths.features_json()])?;
-        seconds.extraction = summary.seconds;
         summary
     };
+    seconds.extraction = features.seconds;
     tracing::info!(video = %set.video_id, mean_keypoints = features.mean_keypoints, "features");
 
     // --- pairs, matching, verification ---
@@ -253,14 +254,7 @@ fn match_and_verify(
     let mut db = Database::open(&tmp_db)?;
 
     let names: Vec<String> = set.frames.iter().map(|f| set.colmap_name(f)).collect();
-    let mut ids = Vec::with_capacity(names.len());
-    let mut descriptors = Vec::with_capacity(names.len());
-    for n in &names {
-        let id = db.image_id(n)?.ok_or_else(|| Error::artifact(&tmp_db, format!("{n} is not in the database")))?;
-        let d = db.read_descriptors(id)?.unwrap_or(crate::colmap::database::Descriptors { dim: 128, data: Vec::new() });
-        ids.push(id);
-        descriptors.push(DescriptorMatrix::from_descriptors(&d));
-    }
+    let (ids, descriptors) = load_descriptors(&db, &names)?;
 
     let t = Instant::now();
     progress.update("vocabulary", 0, 1);
@@ -331,6 +325,21 @@ fn match_and_verify(
         seconds_matching,
         seconds_verification,
     })
+}
+
+/// Image ids and descriptors of `names` (in that order).
+pub fn load_descriptors(db: &Database, names: &[String]) -> Result<(Vec<ImageId>, Vec<DescriptorMatrix>)> {
+    let mut ids = Vec::with_capacity(names.len());
+    let mut descriptors = Vec::with_capacity(names.len());
+    for n in names {
+        let id = db
+            .image_id(n)?
+            .ok_or_else(|| Error::artifact(db.path(), format!("{n} is not in the database")))?;
+        let d = db.read_descriptors(id)?.unwrap_or(Descriptors { dim: 128, data: Vec::new() });
+        ids.push(id);
+        descriptors.push(DescriptorMatrix::from_descriptors(&d));
+    }
+    Ok((ids, descriptors))
 }
 
 /// Geometric verification of the raw matches of `pairs` by COLMAP (no re-matching: the pairs

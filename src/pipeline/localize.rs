@@ -1,0 +1,848 @@
+//! Stages 1.2 and 2 and the localization of a query video against the fixed reference
+//! (paper §Stage 1.2, §Stage 2, §Exploration Localization; DESIGN.md §4).
+//!
+//! The query's frames go into a copy of the reference database with the reference camera;
+//! pairs query↔query (temporal window + retrieval) and query↔reference (retrieval) are matched
+//! in Rust and verified by COLMAP. Frames with too few verified matches to the reference get
+//! rotated copies whose keypoints are appended to the frame (Stage 2). COLMAP then registers
+//! the frames into the reference model without moving it, and the reference poses are checked.
+
+use std::collections::{BTreeMap, HashMap};
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use serde::{Deserialize, Serialize};
+
+use crate::colmap::database::{Database, Descriptors, ImageId, Keypoints};
+use crate::colmap::model::Reconstruction;
+use crate::colmap::runner::{Colmap, ColmapCommand, ColmapProgress};
+use crate::config::{LocalizationStrategy, PhantomConfig, REFERENCE_ID};
+use crate::error::{io_err, Error, Result};
+use crate::features::matching::{match_descriptors, match_pairs, DescriptorMatrix, MatchOptions};
+use crate::features::retrieval::{Index, Vocabulary};
+use crate::features::rotate::Rotation;
+use crate::features::sift::{self, CameraSource};
+use crate::geometry::pose::WorldToCamera;
+use crate::pipeline::reference::{frame_pairs, load_descriptors, mapper_intrinsics_args, verify, SfmPaths};
+use crate::pipeline::{frames, Progress};
+use crate::video::FrameSet;
+use crate::workspace::{read_json, replace_dir, write_atomic, write_json_atomic, Workspace};
+
+/// What to run for one query.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct LocalizeRequest {
+    pub query_id: String,
+    pub rotation_refinement: bool,
+    pub strategy: LocalizationStrategy,
+}
+
+impl LocalizeRequest {
+    /// The request the config describes for `query_id`.
+    pub fn from_config(config: &PhantomConfig, query_id: &str) -> Self {
+        LocalizeRequest {
+            query_id: query_id.to_string(),
+            rotation_refinement: config.localization.rotation_refinement,
+            strategy: config.localization.strategy,
+        }
+    }
+
+    /// `None` for the configured run; otherwise the name of this ablation variant.
+    pub fn variant(&self, config: &PhantomConfig) -> Option<String> {
+        if *self == Self::from_config(config, &self.query_id) {
+            return None;
+        }
+        let strategy = match self.strategy {
+            LocalizationStrategy::Register => "register",
+            LocalizationStrategy::Mapper => "mapper",
+        };
+        Some(format!(
+            "{strategy}_{}",
+            if self.rotation_refinement { "rotation" } else { "no_rotation" }
+        ))
+    }
+}
+
+/// Where one localization run's artifacts go: `queries/<id>/` for the configured run,
+/// `queries/<id>/variants/<variant>/` for an ablation variant.
+#[derive(Debug, Clone)]
+pub struct QueryPaths {
+    pub dir: PathBuf,
+}
+
+impl QueryPaths {
+    pub fn new(ws: &Workspace, config: &PhantomConfig, req: &LocalizeRequest) -> Self {
+        let base = ws.query_dir(&req.query_id);
+        QueryPaths {
+            dir: match req.variant(config) {
+                None => base,
+                Some(v) => base.join("variants").join(v),
+            },
+        }
+    }
+    pub fn database(&self) -> PathBuf {
+        self.dir.join("database.db")
+    }
+    pub fn model(&self) -> PathBuf {
+        self.dir.join("model")
+    }
+    pub fn trajectory_csv(&self) -> PathBuf {
+        self.dir.join("trajectory.csv")
+    }
+    pub fn trajectory_tum(&self) -> PathBuf {
+        self.dir.join("trajectory.tum")
+    }
+    pub fn summary(&self) -> PathBuf {
+        self.dir.join("localization.json")
+    }
+}
+
+/// How a query frame got its pose.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum How {
+    /// Registered in the first round from its own matches to reference frames.
+    Initial,
+    /// Registered with keypoints of a rotated copy among its inliers.
+    RotationRefined,
+    /// Registered in a later round, through points triangulated from other query frames.
+    Indirect,
+}
+
+impl How {
+    pub fn as_str(self) -> &'static str {
+        match self {
+            How::Initial => "initial",
+            How::RotationRefined => "rotation_refined",
+            How::Indirect => "indirect",
+        }
+    }
+}
+
+/// The localization of one query frame.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct FrameLocalization {
+    pub frame: String,
+    pub t_s: f64,
+    pub how: Option<How>,
+    /// 2-D points of the frame with a 3-D point in the final model.
+    pub inliers: usize,
+    /// Pose in the reference model's frame, as COLMAP has it.
+    pub world_to_camera: Option<WorldToCamera>,
+}
+
+#[derive(Debug, Clone, Default, Serialize, Deserialize)]
+pub struct LocalizeSeconds {
+    pub extraction: f64,
+    pub retrieval: f64,
+    pub matching: f64,
+    pub verification: f64,
+    pub rotation_refinement: f64,
+    pub localization: f64,
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct LocalizeSummary {
+    pub query_id: String,
+    pub variant: Option<String>,
+    pub strategy: LocalizationStrategy,
+    pub rotation_refinement: bool,
+    pub frames: usize,
+    pub localized: usize,
+    pub coverage_pct: f64,
+    pub initial: usize,
+    pub rotation_refined: usize,
+    pub indirect: usize,
+    /// Query frames registered after each round (`register`), or once (`mapper`).
+    pub registered_per_round: Vec<usize>,
+    /// Frames that were given rotated copies.
+    pub frames_with_rotated_copies: usize,
+    pub pairs_query_query: usize,
+    pub pairs_query_reference: usize,
+    pub verified_pairs: usize,
+    /// Largest change of a reference camera centre, relative to the reference's extent.
+    pub reference_max_center_change: f64,
+    pub seconds: LocalizeSeconds,
+    pub seconds_per_frame: f64,
+}
+
+/// `raul localize` for one query.
+pub fn run(
+    config: &PhantomConfig,
+    ws: &Workspace,
+    colmap: &Colmap,
+    req: &LocalizeRequest,
+    force: bool,
+    progress: &Progress,
+) -> Result<LocalizeSummary> {
+    config.video_source(&req.query_id)?;
+    let reference = SfmPaths {
+        dir: ws.reference_dir(),
+    };
+    for p in [reference.database(), reference.vocabulary(), reference.summary(), reference.model().join("images.bin")] {
+        if !p.is_file() {
+            return Err(Error::input(
+                ws.reference_dir(),
+                format!(
+                    "no finished reference reconstruction ({} is missing); run `raul reference {}` first",
+                    p.display(),
+                    config.source.display()
+                ),
+            ));
+        }
+    }
+    let ref_set = FrameSet::load(&ws.frames_dir(REFERENCE_ID))?;
+    let (set, _) = frames::run(config, ws, &req.query_id, false, &mut |d, t| progress.update("frames", d, t))?;
+    if set.camera != ref_set.camera {
+        return Err(Error::input(
+            &set.source,
+            format!(
+                "query frames are {}x{} with camera {:?}, the reference's {}x{} with {:?}: a query must be filmed and extracted like the reference",
+                set.width, set.height, set.camera.params, ref_set.width, ref_set.height, ref_set.camera.params
+            ),
+        ));
+    }
+
+    let out = QueryPaths::new(ws, config, req);
+    let rel = out.dir.strip_prefix(ws.root()).unwrap_or(&out.dir).display().to_string();
+    let frames_dir = ws.frames_dir(&req.query_id);
+    let stage = ws.stage(
+        &format!("{rel}/localize"),
+        &[&reference.database(), &reference.model(), &frames_dir],
+        &(req, &config.sift, &config.retrieval, &config.matching, &config.localization),
+    )?;
+    if !force && stage.is_done() {
+        if let Ok(s) = read_json::<LocalizeSummary>(&out.summary()) {
+            return Ok(s);
+        }
+    }
+    stage.invalidate()?;
+
+    let work = ws.tmp_dir().join(format!("localize-{}", rel.replace('/', "_")));
+    if work.exists() {
+        std::fs::remove_dir_all(&work).map_err(io_err(&work))?;
+    }
+    std::fs::create_dir_all(&work).map_err(io_err(&work))?;
+    let db_path = work.join("database.db");
+    std::fs::copy(reference.database(), &db_path).map_err(io_err(&db_path))?;
+
+    let mut seconds = LocalizeSeconds::default();
+    let ref_model = Reconstruction::read(&reference.model())?;
+
+    // --- Stage 1.2: query features, pairs, matching, verification ---
+    let ref_camera = {
+        let db = Database::open(&db_path)?;
+        let first = ref_set.frames.first().map(|f| ref_set.colmap_name(f)).unwrap_or_default();
+        let id = db.image_id(&first)?.ok_or_else(|| Error::artifact(&db_path, "the reference database has no reference frames"))?;
+        db.images()?.into_iter().find(|i| i.image_id == id).map(|i| i.camera_id).unwrap_or(1)
+    };
+    let ex = sift::extract(
+        colmap,
+        &db_path,
+        &ws.frames_root(),
+        &set,
+        &config.sift,
+        CameraSource::Existing(ref_camera),
+        &mut |d, t| progress.update("SIFT", d, t),
+    )?;
+    seconds.extraction = ex.seconds;
+
+    let t = Instant::now();
+    let mut db = Database::open(&db_path)?;
+    let ref_names: Vec<String> = ref_set.frames.iter().map(|f| ref_set.colmap_name(f)).collect();
+    let q_names: Vec<String> = set.frames.iter().map(|f| set.colmap_name(f)).collect();
+    let (ref_ids, ref_desc) = load_descriptors(&db, &ref_names)?;
+    let (q_ids, q_desc) = load_descriptors(&db, &q_names)?;
+    let vocabulary = Vocabulary::load(&reference.vocabulary())?;
+    let ref_words: Vec<Vec<u32>> = ref_desc.iter().map(|d| vocabulary.words(d)).collect();
+    let q_words: Vec<Vec<u32>> = q_desc.iter().map(|d| vocabulary.words(d)).collect();
+    let ref_index = Index::build(vocabulary.num_words(), &ref_words);
+    let q_index = Index::build(vocabulary.num_words(), &q_words);
+    let r = &config.retrieval;
+    let (qq, _) = frame_pairs(&q_words, &q_index, r.temporal_window as usize, r.top_k_same_video as usize);
+    let mut qr = Vec::new();
+    for (i, w) in q_words.iter().enumerate() {
+        for (j, _) in ref_index.top_k(w, r.top_k as usize, |_| false) {
+            qr.push((i, j));
+        }
+    }
+    seconds.retrieval = t.elapsed().as_secs_f64();
+
+    let t = Instant::now();
+    // One list of images: query frames, then reference frames.
+    let nq = q_desc.len();
+    let mut all_desc = q_desc;
+    all_desc.extend(ref_desc.iter().cloned());
+    let all_ids: Vec<ImageId> = q_ids.iter().chain(&ref_ids).copied().collect();
+    let all_names: Vec<&String> = q_names.iter().chain(&ref_names).collect();
+    let pairs: Vec<(usize, usize)> = qq.iter().copied().chain(qr.iter().map(|&(i, j)| (i, nq + j))).collect();
+    let opts = match_options(config);
+    let total = pairs.len() as u64;
+    let matches = match_pairs(&all_desc, &pairs, &opts, &|d| progress.update("matching", d, total));
+    let min = config.matching.min_num_matches as usize;
+    let mut pair_lines = String::new();
+    db.transaction(|db| {
+        for (&(i, j), m) in pairs.iter().zip(&matches) {
+            if m.len() < min {
+                continue;
+            }
+            db.write_matches(all_ids[i], all_ids[j], m)?;
+            db.record_provenance(all_ids[i], all_ids[j], "initial", 0, m.len())?;
+            pair_lines += &format!("{} {}\n", all_names[i], all_names[j]);
+        }
+        Ok(())
+    })?;
+    let pairs_file = work.join("pairs.txt");
+    write_atomic(&pairs_file, pair_lines.as_bytes())?;
+    seconds.matching = t.elapsed().as_secs_f64();
+    let t = Instant::now();
+    verify(colmap, &db_path, &pairs_file, config, progress)?;
+    seconds.verification = t.elapsed().as_secs_f64();
+
+    // --- Stage 2: rotated copies of frames the reference barely sees ---
+    let t = Instant::now();
+    let support = reference_support(&db, &q_ids, &qr.iter().map(|&(i, j)| (i, ref_ids[j])).collect::<Vec<_>>())?;
+    // Per query frame: keypoint index where rotated keypoints start.
+    let mut rotated_from: HashMap<ImageId, u32> = HashMap::new();
+    if req.rotation_refinement {
+        let weak: Vec<usize> = (0..nq)
+            .filter(|&i| support[i] < config.localization.rotation_min_reference_matches as usize)
+            .collect();
+        if !weak.is_empty() {
+            tracing::info!(query = %req.query_id, frames = weak.len(), "rotation refinement");
+            refine_rotated(
+                config,
+                colmap,
+                ws,
+                &work,
+                &mut db,
+                &set,
+                &weak,
+                &q_ids,
+                &ref_ids,
+                &ref_desc,
+                &vocabulary,
+                &ref_index,
+                &mut rotated_from,
+                progress,
+            )?;
+        }
+    }
+    seconds.rotation_refinement = t.elapsed().as_secs_f64();
+    let verified_pairs = db.two_view_geometries()?.len();
+    drop(db);
+
+    // --- localization against the fixed reference ---
+    let t = Instant::now();
+    let query_id_set: std::collections::HashSet<ImageId> = q_ids.iter().copied().collect();
+    let (model, round_of) = match req.strategy {
+        LocalizationStrategy::Register => register_rounds(config, colmap, ws, &work, &db_path, &reference.model(), &query_id_set, progress)?,
+        LocalizationStrategy::Mapper => {
+            mapper_fixed(config, colmap, ws, &work, &db_path, &reference.model(), &ref_model, &query_id_set, progress)?
+        }
+    };
+    seconds.localization = t.elapsed().as_secs_f64();
+    let reference_max_center_change = check_reference_unchanged(&ref_model, &model, req.strategy)?;
+
+    // --- per-frame results ---
+    let mut results = Vec::with_capacity(nq);
+    for (i, f) in set.frames.iter().enumerate() {
+        let id = q_ids[i];
+        let (how, inliers, pose) = match model.images.get(&id) {
+            None => (None, 0, None),
+            Some(im) => {
+                let inliers = im.points2d.iter().filter(|p| p.point3d_id.is_some()).count();
+                let rotated = rotated_from
+                    .get(&id)
+                    .map(|&start| im.points2d.iter().skip(start as usize).any(|p| p.point3d_id.is_some()))
+                    .unwrap_or(false);
+                let how = if rotated {
+                    How::RotationRefined
+                } else if round_of.get(&id).copied().unwrap_or(1) > 1 {
+                    How::Indirect
+                } else {
+                    How::Initial
+                };
+                (Some(how), inliers, Some(im.world_to_camera()))
+            }
+        };
+        results.push(FrameLocalization {
+            frame: f.name.clone(),
+            t_s: f.t_s,
+            how,
+            inliers,
+            world_to_camera: pose,
+        });
+    }
+    let count = |h: How| results.iter().filter(|r| r.how == Some(h)).count();
+    let localized = results.iter().filter(|r| r.how.is_some()).count();
+    let mut per_round: BTreeMap<usize, usize> = BTreeMap::new();
+    for r in round_of.values() {
+        *per_round.entry(*r).or_default() += 1;
+    }
+    let mut acc = 0;
+    let registered_per_round = per_round.values().map(|n| {
+        acc += n;
+        acc
+    });
+    let total_s = seconds.extraction + seconds.retrieval + seconds.matching + seconds.verification + seconds.rotation_refinement + seconds.localization;
+    let summary = LocalizeSummary {
+        query_id: req.query_id.clone(),
+        variant: req.variant(config),
+        strategy: req.strategy,
+        rotation_refinement: req.rotation_refinement,
+        frames: nq,
+        localized,
+        coverage_pct: 100.0 * localized as f64 / nq.max(1) as f64,
+        initial: count(How::Initial),
+        rotation_refined: count(How::RotationRefined),
+        indirect: count(How::Indirect),
+        registered_per_round: registered_per_round.collect(),
+        frames_with_rotated_copies: rotated_from.len(),
+        pairs_query_query: qq.len(),
+        pairs_query_reference: qr.len(),
+        verified_pairs,
+        reference_max_center_change,
+        seconds_per_frame: total_s / nq.max(1) as f64,
+        seconds,
+    };
+
+    // --- write the artifacts, each moved into place whole ---
+    let model_tmp = work.join("model_out");
+    model.write_bin(&model_tmp)?;
+    write_trajectory(&work.join("trajectory.csv"), &work.join("trajectory.tum"), &results, model_to_ct(ws)?.as_ref())?;
+    write_json_atomic(&work.join("localization.json"), &summary)?;
+    std::fs::create_dir_all(&out.dir).map_err(io_err(&out.dir))?;
+    replace_dir(&model_tmp, &out.model())?;
+    for (from, to) in [
+        ("database.db", out.database()),
+        ("trajectory.csv", out.trajectory_csv()),
+        ("trajectory.tum", out.trajectory_tum()),
+        ("localization.json", out.summary()),
+    ] {
+        std::fs::rename(work.join(from), &to).map_err(io_err(&to))?;
+    }
+    let _ = std::fs::remove_dir_all(&work);
+    stage.finish(&[&out.database(), &out.model(), &out.trajectory_csv(), &out.trajectory_tum(), &out.summary()])?;
+    Ok(summary)
+}
+
+fn match_options(config: &PhantomConfig) -> MatchOptions {
+    MatchOptions {
+        max_ratio: config.matching.max_ratio as f32,
+        mutual: config.matching.mutual,
+        ..MatchOptions::default()
+    }
+}
+
+/// Per query frame: the most verified inliers it has with any reference frame.
+fn reference_support(db: &Database, q_ids: &[ImageId], qr: &[(usize, ImageId)]) -> Result<Vec<usize>> {
+    let mut best = vec![0usize; q_ids.len()];
+    for &(i, rid) in qr {
+        if let Some(g) = db.two_view_geometry(q_ids[i], rid)? {
+            best[i] = best[i].max(g.inliers.len());
+        }
+    }
+    Ok(best)
+}
+
+/// Stage 2: rotated copies of the `weak` query frames, described by COLMAP, keypoints mapped
+/// back and appended to the frame, matched to retrieved reference frames, verified.
+#[allow(clippy::too_many_arguments)]
+fn refine_rotated(
+    config: &PhantomConfig,
+    colmap: &Colmap,
+    ws: &Workspace,
+    work: &Path,
+    db: &mut Database,
+    set: &FrameSet,
+    weak: &[usize],
+    q_ids: &[ImageId],
+    ref_ids: &[ImageId],
+    ref_desc: &[DescriptorMatrix],
+    vocabulary: &Vocabulary,
+    ref_index: &Index,
+    rotated_from: &mut HashMap<ImageId, u32>,
+    progress: &Progress,
+) -> Result<()> {
+    let (w, h) = (set.width, set.height);
+    let opts = match_options(config);
+    let min = config.matching.min_num_matches as usize;
+    let mut pair_lines = String::new();
+    let angles: Vec<Rotation> = config
+        .localization
+        .rotation_angles_deg
+        .iter()
+        .filter_map(|&d| Rotation::from_degrees(d))
+        .collect();
+    for rot in angles {
+        let root = work.join(format!("rotated_{}", rot.degrees()));
+        let img_dir = root.join(&set.video_id);
+        std::fs::create_dir_all(&img_dir).map_err(io_err(&img_dir))?;
+        let names: Vec<String> = weak.iter().map(|&i| set.colmap_name(&set.frames[i])).collect();
+        for &i in weak {
+            let src = ws.frames_dir(&set.video_id).join(&set.frames[i].name);
+            let img = image::open(&src).map_err(|e| Error::input(&src, format!("unreadable frame: {e}")))?.to_rgb8();
+            let dst = img_dir.join(&set.frames[i].name);
+            rot.apply(&img).save(&dst).map_err(|e| Error::Internal(format!("{}: {e}", dst.display())))?;
+        }
+        let mask = match set.fov {
+            Some(_) => {
+                let m = image::open(ws.fov_mask(&set.video_id))
+                    .map_err(|e| Error::input(ws.fov_mask(&set.video_id), format!("unreadable mask: {e}")))?
+                    .to_luma8();
+                let p = root.join("fov_mask.png");
+                rot.apply_gray(&m).save(&p).map_err(|e| Error::Internal(format!("{}: {e}", p.display())))?;
+                Some(p)
+            }
+            None => None,
+        };
+        let scratch = root.join("rotated.db");
+        colmap.create_database(&scratch)?;
+        sift::extract_images(
+            colmap,
+            &scratch,
+            &root,
+            &names,
+            mask.as_deref(),
+            &config.sift,
+            CameraSource::Any,
+            &mut |d, t| progress.update(&format!("SIFT {}°", rot.degrees()), d, t),
+        )?;
+        let scratch_db = Database::open(&scratch)?;
+
+        // Append the mapped keypoints and their descriptors to each original frame.
+        let mut rotated_desc = Vec::with_capacity(weak.len());
+        let mut offsets = Vec::with_capacity(weak.len());
+        db.transaction(|db| {
+            for (k, &i) in weak.iter().enumerate() {
+                let sid = scratch_db.image_id(&names[k])?.ok_or_else(|| Error::artifact(&scratch, "rotated frame missing"))?;
+                let kp_rot = scratch_db.read_keypoints(sid)?.unwrap_or_else(|| Keypoints::new(6, Vec::new()).unwrap());
+                let d_rot = scratch_db.read_descriptors(sid)?.unwrap_or(Descriptors { dim: 128, data: Vec::new() });
+                let qid = q_ids[i];
+                let mut kp = db.read_keypoints(qid)?.unwrap_or_else(|| Keypoints::new(6, Vec::new()).unwrap());
+                let mut desc = db.read_descriptors(qid)?.unwrap_or(Descriptors { dim: 128, data: Vec::new() });
+                let mapped = rot.keypoints_to_original(&kp_rot, w, h);
+                let start = kp
+                    .append(&mapped)
+                    .ok_or_else(|| Error::Internal("keypoint column counts differ between frame and rotated copy".into()))?;
+                desc.data.extend_from_slice(&d_rot.data);
+                db.write_keypoints(qid, &kp)?;
+                db.write_descriptors(qid, &desc)?;
+                rotated_from.entry(qid).or_insert(start as u32);
+                offsets.push(start as u32);
+                rotated_desc.push(DescriptorMatrix::from_descriptors(&d_rot));
+            }
+            Ok(())
+        })?;
+
+        // Match each rotated copy against the reference frames it retrieves.
+        let jobs: Vec<(usize, usize)> = weak
+            .iter()
+            .enumerate()
+            .flat_map(|(k, _)| {
+                let words = vocabulary.words(&rotated_desc[k]);
+                ref_index
+                    .top_k(&words, config.retrieval.top_k as usize, |_| false)
+                    .into_iter()
+                    .map(move |(j, _)| (k, j))
+            })
+            .collect();
+        let total = jobs.len() as u64;
+        let done = std::sync::atomic::AtomicU64::new(0);
+        use rayon::prelude::*;
+        let found: Vec<Vec<(u32, u32)>> = jobs
+            .par_iter()
+            .map(|&(k, j)| {
+                let m = match_descriptors(&rotated_desc[k], &ref_desc[j], &opts);
+                progress.update("rotated matching", done.fetch_add(1, std::sync::atomic::Ordering::Relaxed) + 1, total);
+                m
+            })
+            .collect();
+        db.transaction(|db| {
+            for (&(k, j), m) in jobs.iter().zip(&found) {
+                if m.len() < min {
+                    continue;
+                }
+                let (qid, rid) = (q_ids[weak[k]], ref_ids[j]);
+                let shifted: Vec<(u32, u32)> = m.iter().map(|&(a, b)| (a + offsets[k], b)).collect();
+                let mut merged = db.read_matches(qid, rid)?.unwrap_or_default();
+                merged.extend_from_slice(&shifted);
+                db.write_matches(qid, rid, &merged)?;
+                db.delete_two_view_geometry(qid, rid)?;
+                db.record_provenance(qid, rid, "rotation_refined", rot.degrees(), shifted.len())?;
+                pair_lines += &format!("{} {}\n", set.colmap_name(&set.frames[weak[k]]), db_name(db, rid)?);
+            }
+            Ok(())
+        })?;
+        drop(scratch_db);
+        let _ = std::fs::remove_dir_all(&root);
+    }
+    let pairs_file = work.join("pairs_rotated.txt");
+    write_atomic(&pairs_file, pair_lines.as_bytes())?;
+    verify(colmap, db.path(), &pairs_file, config, progress)?;
+    Ok(())
+}
+
+fn db_name(db: &Database, id: ImageId) -> Result<String> {
+    db.images()?
+        .into_iter()
+        .find(|i| i.image_id == id)
+        .map(|i| i.name)
+        .ok_or_else(|| Error::artifact(db.path(), format!("image {id} missing")))
+}
+
+fn localization_mapper_args(cmd: ColmapCommand, config: &PhantomConfig) -> ColmapCommand {
+    mapper_intrinsics_args(cmd, true)
+        .opt("Mapper.abs_pose_min_num_inliers", config.localization.min_num_inliers.to_string())
+        .opt("Mapper.min_num_matches", config.matching.min_num_matches.to_string())
+}
+
+/// `register`: rounds of `image_registrator` + `point_triangulator` until a round adds no
+/// frame. Returns the final model and, per registered query frame, its round (1-based).
+#[allow(clippy::too_many_arguments)]
+fn register_rounds(
+    config: &PhantomConfig,
+    colmap: &Colmap,
+    ws: &Workspace,
+    work: &Path,
+    db_path: &Path,
+    reference_model: &Path,
+    queries: &std::collections::HashSet<ImageId>,
+    progress: &Progress,
+) -> Result<(Reconstruction, HashMap<ImageId, usize>)> {
+    let mut current = reference_model.to_path_buf();
+    let mut round_of: HashMap<ImageId, usize> = HashMap::new();
+    let mut model = Reconstruction::read(reference_model)?;
+    let total = queries.len() as u64;
+    for round in 1..=config.localization.max_rounds as usize {
+        let registered = work.join(format!("round{round}_registered"));
+        let triangulated = work.join(format!("round{round}"));
+        for d in [&registered, &triangulated] {
+            std::fs::create_dir_all(d).map_err(io_err(d))?;
+        }
+        let before = round_of.len() as u64;
+        colmap.run(
+            &localization_mapper_args(
+                ColmapCommand::new("image_registrator")
+                    .path("database_path", db_path)
+                    .path("input_path", &current)
+                    .path("output_path", &registered),
+                config,
+            ),
+            &mut |p| {
+                if let ColmapProgress::RegisteringImage { .. } = p {
+                    progress.update(&format!("registration round {round}"), before, total)
+                }
+            },
+        )?;
+        colmap.run(
+            &ColmapCommand::new("point_triangulator")
+                .path("database_path", db_path)
+                .path("image_path", &ws.frames_root())
+                .path("input_path", &registered)
+                .path("output_path", &triangulated)
+                .opt("clear_points", "0")
+                .opt("Mapper.ba_refine_focal_length", "0")
+                .opt("Mapper.ba_refine_principal_point", "0")
+                .opt("Mapper.ba_refine_extra_params", "0"),
+            &mut |_| {},
+        )?;
+        let next = Reconstruction::read(&triangulated)?;
+        let mut added = 0;
+        for id in next.images.keys() {
+            if queries.contains(id) && !round_of.contains_key(id) {
+                round_of.insert(*id, round);
+                added += 1;
+            }
+        }
+        progress.update(&format!("registration round {round}"), round_of.len() as u64, total);
+        tracing::info!(round, added, registered = round_of.len(), "registration round");
+        model = next;
+        current = triangulated;
+        if added == 0 {
+            break;
+        }
+    }
+    Ok((model, round_of))
+}
+
+/// `mapper`: the mapper with the reference images fixed, then the model moved back onto the
+/// reference camera centres (COLMAP 3.8 normalises the whole model at the end).
+#[allow(clippy::too_many_arguments)]
+fn mapper_fixed(
+    config: &PhantomConfig,
+    colmap: &Colmap,
+    ws: &Workspace,
+    work: &Path,
+    db_path: &Path,
+    reference_model: &Path,
+    ref_model: &Reconstruction,
+    queries: &std::collections::HashSet<ImageId>,
+    progress: &Progress,
+) -> Result<(Reconstruction, HashMap<ImageId, usize>)> {
+    let out = work.join("mapper");
+    std::fs::create_dir_all(&out).map_err(io_err(&out))?;
+    let total = queries.len() as u64;
+    colmap.run(
+        &localization_mapper_args(
+            ColmapCommand::new("mapper")
+                .path("database_path", db_path)
+                .path("image_path", &ws.frames_root())
+                .path("input_path", reference_model)
+                .path("output_path", &out)
+                .opt("Mapper.fix_existing_images", "1")
+                .opt("Mapper.multiple_models", "0"),
+            config,
+        ),
+        &mut |p| {
+            if let ColmapProgress::RegisteringImage { num_registered, .. } = p {
+                progress.update("mapper", num_registered.saturating_sub(ref_model.images.len() as u64).min(total), total)
+            }
+        },
+    )?;
+    let mapped = if out.join("images.bin").is_file() { out.clone() } else { out.join("0") };
+    if !mapped.join("images.bin").is_file() {
+        return Err(Error::artifact(&out, "colmap mapper returned 0 but wrote no model"));
+    }
+    let mut centres = String::new();
+    for im in ref_model.images.values() {
+        let c = im.center();
+        centres += &format!("{} {} {} {}\n", im.name, c.x, c.y, c.z);
+    }
+    let centres_file = work.join("reference_centres.txt");
+    write_atomic(&centres_file, centres.as_bytes())?;
+    let aligned = work.join("mapper_aligned");
+    std::fs::create_dir_all(&aligned).map_err(io_err(&aligned))?;
+    let extent = centre_extent(ref_model);
+    colmap.run_quiet(
+        &ColmapCommand::new("model_aligner")
+            .path("input_path", &mapped)
+            .path("output_path", &aligned)
+            .path("ref_images_path", &centres_file)
+            .opt("ref_is_gps", "0")
+            .opt("alignment_type", "custom")
+            .opt("robust_alignment", "1")
+            .opt("robust_alignment_max_error", format!("{}", (1e-3 * extent).max(1e-9))),
+    )?;
+    let model = Reconstruction::read(&aligned)?;
+    let round_of = model.images.keys().filter(|id| queries.contains(id)).map(|id| (*id, 1)).collect();
+    Ok((model, round_of))
+}
+
+fn centre_extent(model: &Reconstruction) -> f64 {
+    let mut lo = nalgebra::Vector3::repeat(f64::MAX);
+    let mut hi = nalgebra::Vector3::repeat(f64::MIN);
+    for im in model.images.values() {
+        let c = im.center().coords;
+        lo = lo.inf(&c);
+        hi = hi.sup(&c);
+    }
+    if model.images.is_empty() {
+        0.0
+    } else {
+        (hi - lo).norm()
+    }
+}
+
+/// Every reference frame must keep its pose: all query trajectories of a phantom share the
+/// reference's frame. `register` leaves poses bit-identical; `mapper` within 1e-6 of the extent.
+fn check_reference_unchanged(reference: &Reconstruction, localized: &Reconstruction, strategy: LocalizationStrategy) -> Result<f64> {
+    let extent = centre_extent(reference).max(f64::MIN_POSITIVE);
+    let mut worst = 0.0f64;
+    for (id, im) in &reference.images {
+        let Some(after) = localized.images.get(id) else {
+            return Err(Error::Internal(format!("reference frame {} was dropped by localization", im.name)));
+        };
+        if strategy == LocalizationStrategy::Register && (after.qvec != im.qvec || after.tvec != im.tvec) {
+            return Err(Error::Internal(format!("reference frame {} moved during registration; the reference must stay fixed", im.name)));
+        }
+        worst = worst.max((after.center() - im.center()).norm() / extent);
+    }
+    if worst > 1e-6 {
+        return Err(Error::Internal(format!(
+            "reference camera centres moved by up to {worst:.2e} of the reference's extent after localization (allowed 1e-6)"
+        )));
+    }
+    Ok(worst)
+}
+
+/// `registration/model_to_ct.json`'s similarity, if the CT registration exists.
+fn model_to_ct(ws: &Workspace) -> Result<Option<crate::geometry::sim3::Sim3>> {
+    let p = ws.model_to_ct_json();
+    if !p.is_file() {
+        return Ok(None);
+    }
+    let v: serde_json::Value = read_json(&p)?;
+    let sim = v.get("model_to_ct").cloned().unwrap_or(v);
+    serde_json::from_value(sim)
+        .map(Some)
+        .map_err(|e| Error::artifact(&p, format!("no similarity in it: {e}")))
+}
+
+/// `trajectory.csv`: one row per extracted frame; `trajectory.tum`: localized frames,
+/// camera-to-world in the model frame (or CT, when registered).
+fn write_trajectory(csv: &Path, tum: &Path, frames: &[FrameLocalization], to_ct: Option<&crate::geometry::sim3::Sim3>) -> Result<()> {
+    use std::fmt::Write as _;
+    let mut s = String::from("frame,t_s,localized,how,inliers,qw,qx,qy,qz,tx,ty,tz,cx,cy,cz,rqw,rqx,rqy,rqz,ct_x_mm,ct_y_mm,ct_z_mm,ct_qw,ct_qx,ct_qy,ct_qz\n");
+    let mut t = String::new();
+    for f in frames {
+        let _ = write!(s, "{},{:.6},{},", f.frame, f.t_s, f.how.is_some());
+        match (&f.how, &f.world_to_camera) {
+            (Some(how), Some(w2c)) => {
+                let (q, tv) = w2c.to_colmap();
+                let c2w = w2c.inverse();
+                let c = c2w.center();
+                let r = c2w.rotation();
+                let _ = write!(
+                    s,
+                    "{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},",
+                    how.as_str(),
+                    f.inliers,
+                    q[0],
+                    q[1],
+                    q[2],
+                    q[3],
+                    tv[0],
+                    tv[1],
+                    tv[2],
+                    c.x,
+                    c.y,
+                    c.z,
+                    r.w,
+                    r.i,
+                    r.j,
+                    r.k
+                );
+                let (pos, rot) = match to_ct {
+                    Some(sim) => {
+                        let p = sim.apply_pose(&c2w);
+                        let _ = writeln!(
+                            s,
+                            "{},{},{},{},{},{},{}",
+                            p.center().x,
+                            p.center().y,
+                            p.center().z,
+                            p.rotation().w,
+                            p.rotation().i,
+                            p.rotation().j,
+                            p.rotation().k
+                        );
+                        (p.center(), p.rotation())
+                    }
+                    None => {
+                        s.push_str(",,,,,,\n");
+                        (c, r)
+                    }
+                };
+                let _ = writeln!(t, "{:.6} {} {} {} {} {} {} {}", f.t_s, pos.x, pos.y, pos.z, rot.i, rot.j, rot.k, rot.w);
+            }
+            _ => {
+                s.push_str(",0");
+                s.push_str(&",".repeat(21));
+                s.push('\n');
+            }
+        }
+    }
+    write_atomic(csv, s.as_bytes())?;
+    write_atomic(tum, t.as_bytes())
+}
