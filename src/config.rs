@@ -522,10 +522,16 @@ impl PhantomConfig {
         }
         let mp = &self.mapping;
         if !(mp.init_min_tri_angle_deg.is_finite() && mp.init_min_tri_angle_deg > 0.0) {
-            return Err(self.err("mapping.init_min_tri_angle_deg", "expected an angle > 0 (degrees)"));
+            return Err(self.err(
+                "mapping.init_min_tri_angle_deg",
+                "expected an angle > 0 (degrees)",
+            ));
         }
         if mp.abs_pose_min_num_inliers < 4 {
-            return Err(self.err("mapping.abs_pose_min_num_inliers", "expected at least 4 inliers"));
+            return Err(self.err(
+                "mapping.abs_pose_min_num_inliers",
+                "expected at least 4 inliers",
+            ));
         }
         for (i, a) in self.localization.rotation_angles_deg.iter().enumerate() {
             if ![90, 180, 270].contains(a) {

@@ -244,10 +244,15 @@ fn run(cli: &Cli, ui: Ui) -> Result<u8> {
             let colmap = raul::colmap::runner::Colmap::find()?;
             let _lock = ws.lock(&command_line())?;
             let (progress, pb) = ui.progress(&format!("baseline {}", args.query));
-            let summary = pipeline::baseline::run(&c, &ws, &colmap, &args.query, args.force, &progress);
+            let summary =
+                pipeline::baseline::run(&c, &ws, &colmap, &args.query, args.force, &progress);
             pb.finish_and_clear();
             let summary = summary?;
-            report_sfm(ui, &summary, &pipeline::baseline::paths(&ws, &args.query).dir);
+            report_sfm(
+                ui,
+                &summary,
+                &pipeline::baseline::paths(&ws, &args.query).dir,
+            );
             Ok(0)
         }
     }
@@ -265,7 +270,11 @@ fn localize(cli_args: &cli::LocalizeArgs, ui: Ui) -> Result<u8> {
                     &c.source,
                     format!(
                         "no query with id \"{id}\"; the queries are: {}",
-                        c.query.iter().map(|q| q.id.as_str()).collect::<Vec<_>>().join(", ")
+                        c.query
+                            .iter()
+                            .map(|q| q.id.as_str())
+                            .collect::<Vec<_>>()
+                            .join(", ")
                     ),
                 ));
             }

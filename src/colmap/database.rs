@@ -304,7 +304,10 @@ impl Database {
     /// Whether COLMAP may trust the cameras' focal lengths (1 after `camera_params` were given).
     pub fn set_prior_focal_length(&self, trusted: bool) -> Result<()> {
         self.conn
-            .execute("UPDATE cameras SET prior_focal_length = ?1", [trusted as i64])
+            .execute(
+                "UPDATE cameras SET prior_focal_length = ?1",
+                [trusted as i64],
+            )
             .map_err(self.err())?;
         Ok(())
     }
@@ -568,14 +571,24 @@ impl Database {
     /// stay).
     pub fn delete_two_view_geometry(&self, image_id1: ImageId, image_id2: ImageId) -> Result<()> {
         self.conn
-            .execute("DELETE FROM two_view_geometries WHERE pair_id = ?1", [pair_id(image_id1, image_id2)])
+            .execute(
+                "DELETE FROM two_view_geometries WHERE pair_id = ?1",
+                [pair_id(image_id1, image_id2)],
+            )
             .map_err(self.err())?;
         Ok(())
     }
 
     /// RAUL's provenance of raw matches: which stage wrote how many matches for a pair.
     /// COLMAP ignores tables it does not know.
-    pub fn record_provenance(&self, image_id1: ImageId, image_id2: ImageId, stage: &str, rotation_deg: u32, rows: usize) -> Result<()> {
+    pub fn record_provenance(
+        &self,
+        image_id1: ImageId,
+        image_id2: ImageId,
+        stage: &str,
+        rotation_deg: u32,
+        rows: usize,
+    ) -> Result<()> {
         self.conn
             .execute_batch(
                 "CREATE TABLE IF NOT EXISTS raul_matches (pair_id INTEGER NOT NULL, stage TEXT NOT NULL, \
@@ -595,7 +608,11 @@ impl Database {
     pub fn provenance(&self) -> Result<Vec<(i64, String, u32, usize)>> {
         let exists: i64 = self
             .conn
-            .query_row("SELECT count(*) FROM sqlite_master WHERE type='table' AND name='raul_matches'", [], |r| r.get(0))
+            .query_row(
+                "SELECT count(*) FROM sqlite_master WHERE type='table' AND name='raul_matches'",
+                [],
+                |r| r.get(0),
+            )
             .map_err(self.err())?;
         if exists == 0 {
             return Ok(Vec::new());
@@ -605,9 +622,17 @@ impl Database {
             .prepare("SELECT pair_id, stage, rotation_deg, rows FROM raul_matches ORDER BY pair_id, stage, rotation_deg")
             .map_err(self.err())?;
         let rows = st
-            .query_map([], |r| Ok((r.get(0)?, r.get(1)?, r.get(2)?, r.get::<_, i64>(3)? as usize)))
+            .query_map([], |r| {
+                Ok((
+                    r.get(0)?,
+                    r.get(1)?,
+                    r.get(2)?,
+                    r.get::<_, i64>(3)? as usize,
+                ))
+            })
             .map_err(self.err())?;
-        rows.collect::<rusqlite::Result<Vec<_>>>().map_err(self.err())
+        rows.collect::<rusqlite::Result<Vec<_>>>()
+            .map_err(self.err())
     }
 
     pub fn count(&self, table: &str) -> Result<i64> {

@@ -23,7 +23,12 @@ impl DescriptorMatrix {
         let mut rows = DMatrix::<f32>::zeros(n, dim);
         for i in 0..n {
             let r = d.row(i);
-            let norm = r.iter().map(|&v| f32::from(v) * f32::from(v)).sum::<f32>().sqrt().max(1e-6);
+            let norm = r
+                .iter()
+                .map(|&v| f32::from(v) * f32::from(v))
+                .sum::<f32>()
+                .sqrt()
+                .max(1e-6);
             for (j, &v) in r.iter().enumerate() {
                 rows[(i, j)] = f32::from(v) / norm;
             }
@@ -95,7 +100,11 @@ const NONE: Best = Best {
 };
 
 /// Match `a` to `b`; returns `(index in a, index in b)`, one-to-one, sorted by index in a.
-pub fn match_descriptors(a: &DescriptorMatrix, b: &DescriptorMatrix, opts: &MatchOptions) -> Vec<(u32, u32)> {
+pub fn match_descriptors(
+    a: &DescriptorMatrix,
+    b: &DescriptorMatrix,
+    opts: &MatchOptions,
+) -> Vec<(u32, u32)> {
     if a.is_empty() || b.is_empty() || a.dim() != b.dim() {
         return Vec::new();
     }
@@ -135,7 +144,11 @@ pub fn match_descriptors(a: &DescriptorMatrix, b: &DescriptorMatrix, opts: &Matc
             return false;
         }
         let d1 = dist(b.sim);
-        let d2 = if b.second_sim.is_finite() { dist(b.second_sim) } else { f32::INFINITY };
+        let d2 = if b.second_sim.is_finite() {
+            dist(b.second_sim)
+        } else {
+            f32::INFINITY
+        };
         d1 <= opts.max_distance && d1 < opts.max_ratio * d2
     };
 
@@ -189,21 +202,32 @@ mod tests {
     }
 
     /// `b` holds noisy copies of the first `shared` rows of `a` (shuffled) plus distractors.
-    fn scene(seed: u64, n: usize, shared: usize, noise: f32) -> (DescriptorMatrix, DescriptorMatrix, Vec<(u32, u32)>) {
+    fn scene(
+        seed: u64,
+        n: usize,
+        shared: usize,
+        noise: f32,
+    ) -> (DescriptorMatrix, DescriptorMatrix, Vec<(u32, u32)>) {
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
         let dim = 32;
         let a: Vec<Vec<f32>> = (0..n).map(|_| random_unit(&mut rng, dim)).collect();
         let mut b: Vec<(Vec<f32>, Option<u32>)> = (0..shared)
             .map(|i| {
-                let v: Vec<f32> = a[i].iter().map(|x| x + rng.gen_range(-noise..noise)).collect();
+                let v: Vec<f32> = a[i]
+                    .iter()
+                    .map(|x| x + rng.gen_range(-noise..noise))
+                    .collect();
                 (v, Some(i as u32))
             })
             .collect();
         b.extend((0..n - shared).map(|_| (random_unit(&mut rng, dim), None)));
         use rand::seq::SliceRandom;
         b.shuffle(&mut rng);
-        let truth: Vec<(u32, u32)> =
-            b.iter().enumerate().filter_map(|(j, (_, t))| t.map(|i| (i, j as u32))).collect();
+        let truth: Vec<(u32, u32)> = b
+            .iter()
+            .enumerate()
+            .filter_map(|(j, (_, t))| t.map(|i| (i, j as u32)))
+            .collect();
         let flat_a: Vec<f32> = a.concat();
         let flat_b: Vec<f32> = b.iter().flat_map(|(v, _)| v.clone()).collect();
         (
@@ -215,7 +239,10 @@ mod tests {
 
     fn precision_recall(found: &[(u32, u32)], truth: &[(u32, u32)]) -> (f64, f64) {
         let correct = found.iter().filter(|m| truth.contains(m)).count() as f64;
-        (correct / found.len().max(1) as f64, correct / truth.len().max(1) as f64)
+        (
+            correct / found.len().max(1) as f64,
+            correct / truth.len().max(1) as f64,
+        )
     }
 
     #[test]
@@ -227,7 +254,10 @@ mod tests {
         };
         let m = match_descriptors(&a, &b, &opts);
         let (p, r) = precision_recall(&m, &truth);
-        println!("matching: {} found, precision {p:.3}, recall {r:.3}", m.len());
+        println!(
+            "matching: {} found, precision {p:.3}, recall {r:.3}",
+            m.len()
+        );
         assert!(p > 0.99 && r > 0.95, "precision {p}, recall {r}");
     }
 
@@ -235,7 +265,8 @@ mod tests {
     fn ratio_test_rejects_ambiguous_matches() {
         // Row 0 of `a` is almost equally close to two rows of `b`: no match for it.
         let a = DescriptorMatrix::from_rows(2, 3, &[1.0, 0.0, 0.0, 0.0, 0.0, 1.0]);
-        let b = DescriptorMatrix::from_rows(3, 3, &[1.0, 0.1, 0.0, 1.0, -0.12, 0.0, 0.0, 0.05, 1.0]);
+        let b =
+            DescriptorMatrix::from_rows(3, 3, &[1.0, 0.1, 0.0, 1.0, -0.12, 0.0, 0.0, 0.05, 1.0]);
         let opts = MatchOptions {
             max_distance: 2.0,
             ..MatchOptions::default()
@@ -271,7 +302,14 @@ mod tests {
     fn blocked_product_equals_small_case() {
         // More rows than one block: the column bests must be global.
         let (a, b, truth) = scene(2, BLOCK + 300, 500, 0.02);
-        let m = match_descriptors(&a, &b, &MatchOptions { max_distance: 2.0, ..Default::default() });
+        let m = match_descriptors(
+            &a,
+            &b,
+            &MatchOptions {
+                max_distance: 2.0,
+                ..Default::default()
+            },
+        );
         let (p, r) = precision_recall(&m, &truth);
         assert!(p > 0.99 && r > 0.95, "precision {p}, recall {r}");
     }

@@ -100,9 +100,14 @@ fn kmeans(points: &[&[f32]], k: usize, iterations: usize, rng: &mut impl Rng) ->
 impl Vocabulary {
     /// Train on the descriptors of many images.
     pub fn train(images: &[DescriptorMatrix], opts: &VocabularyOptions) -> Result<Vocabulary> {
-        let all: Vec<Vec<f32>> = images.iter().flat_map(|m| (0..m.len()).map(move |i| m.row(i))).collect();
+        let all: Vec<Vec<f32>> = images
+            .iter()
+            .flat_map(|m| (0..m.len()).map(move |i| m.row(i)))
+            .collect();
         if all.is_empty() {
-            return Err(Error::Internal("no descriptors to train a vocabulary on".into()));
+            return Err(Error::Internal(
+                "no descriptors to train a vocabulary on".into(),
+            ));
         }
         let dim = all[0].len();
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(opts.seed);
@@ -117,10 +122,15 @@ impl Vocabulary {
         let mut leaves = Vec::with_capacity(top.len());
         let mut offsets = Vec::with_capacity(top.len());
         let mut num_words = 0u32;
-        for c in 0..top.len() {
-            let members: Vec<&[f32]> = sample.iter().zip(&assign).filter(|(_, &a)| a == c).map(|(p, _)| *p).collect();
+        for (c, centroid) in top.iter().enumerate() {
+            let members: Vec<&[f32]> = sample
+                .iter()
+                .zip(&assign)
+                .filter(|(_, &a)| a == c)
+                .map(|(p, _)| *p)
+                .collect();
             let l = if members.is_empty() {
-                vec![top[c].clone()]
+                vec![centroid.clone()]
             } else {
                 kmeans(&members, branching, opts.iterations, &mut rng)
             };
@@ -187,9 +197,12 @@ impl Vocabulary {
         let read_vec = |pos: &mut usize| -> Result<Vec<f32>> {
             let b = data.get(*pos..*pos + 4 * dim).ok_or_else(bad)?;
             *pos += 4 * dim;
-            Ok(b.chunks_exact(4).map(|c| f32::from_le_bytes(c.try_into().unwrap())).collect())
+            Ok(b.chunks_exact(4)
+                .map(|c| f32::from_le_bytes(c.try_into().unwrap()))
+                .collect())
         };
-        let (mut top, mut leaves, mut offsets, mut num_words) = (Vec::new(), Vec::new(), Vec::new(), 0u32);
+        let (mut top, mut leaves, mut offsets, mut num_words) =
+            (Vec::new(), Vec::new(), Vec::new(), 0u32);
         for _ in 0..ntop {
             let nl = {
                 let b = data.get(pos..pos + 4).ok_or_else(bad)?;
@@ -197,7 +210,9 @@ impl Vocabulary {
                 u32::from_le_bytes(b.try_into().unwrap()) as usize
             };
             top.push(read_vec(&mut pos)?);
-            let l = (0..nl).map(|_| read_vec(&mut pos)).collect::<Result<Vec<_>>>()?;
+            let l = (0..nl)
+                .map(|_| read_vec(&mut pos))
+                .collect::<Result<Vec<_>>>()?;
             offsets.push(num_words);
             num_words += l.len() as u32;
             leaves.push(l);
@@ -257,7 +272,10 @@ impl Index {
             }
         }
         let n = images.len().max(1) as f32;
-        let idf: Vec<f32> = df.iter().map(|&d| if d == 0 { 0.0 } else { (n / d as f32).ln() }).collect();
+        let idf: Vec<f32> = df
+            .iter()
+            .map(|&d| if d == 0 { 0.0 } else { (n / d as f32).ln() })
+            .collect();
         let mut postings = vec![Vec::new(); num_words as usize];
         for (i, words) in images.iter().enumerate() {
             for (w, x) in tfidf(words, &idf) {
@@ -283,9 +301,18 @@ impl Index {
     }
 
     /// The `k` best images (index, score), best first, skipping those `exclude` rejects.
-    pub fn top_k(&self, words: &[u32], k: usize, exclude: impl Fn(usize) -> bool) -> Vec<(usize, f32)> {
-        let mut s: Vec<(usize, f32)> =
-            self.scores(words).into_iter().enumerate().filter(|(i, sc)| *sc > 0.0 && !exclude(*i)).collect();
+    pub fn top_k(
+        &self,
+        words: &[u32],
+        k: usize,
+        exclude: impl Fn(usize) -> bool,
+    ) -> Vec<(usize, f32)> {
+        let mut s: Vec<(usize, f32)> = self
+            .scores(words)
+            .into_iter()
+            .enumerate()
+            .filter(|(i, sc)| *sc > 0.0 && !exclude(*i))
+            .collect();
         s.sort_by(|a, b| b.1.total_cmp(&a.1).then(a.0.cmp(&b.0)));
         s.truncate(k);
         s
@@ -301,7 +328,11 @@ mod tests {
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
         let dim = 16;
         let places: Vec<Vec<Vec<f32>>> = (0..6)
-            .map(|_| (0..80).map(|_| (0..dim).map(|_| rng.gen_range(-1.0f32..1.0)).collect()).collect())
+            .map(|_| {
+                (0..80)
+                    .map(|_| (0..dim).map(|_| rng.gen_range(-1.0f32..1.0)).collect())
+                    .collect()
+            })
             .collect();
         let mut out = Vec::new();
         let mut labels = Vec::new();
@@ -323,7 +354,14 @@ mod tests {
     #[test]
     fn retrieves_images_of_the_same_place() {
         let (imgs, labels) = images(4);
-        let voc = Vocabulary::train(&imgs, &VocabularyOptions { num_words: 256, ..Default::default() }).unwrap();
+        let voc = Vocabulary::train(
+            &imgs,
+            &VocabularyOptions {
+                num_words: 256,
+                ..Default::default()
+            },
+        )
+        .unwrap();
         let words: Vec<Vec<u32>> = imgs.iter().map(|d| voc.words(d)).collect();
         let index = Index::build(voc.num_words(), &words);
         let mut hits = 0;
@@ -339,7 +377,14 @@ mod tests {
     #[test]
     fn vocabulary_save_load_round_trip() {
         let (imgs, _) = images(5);
-        let voc = Vocabulary::train(&imgs, &VocabularyOptions { num_words: 64, ..Default::default() }).unwrap();
+        let voc = Vocabulary::train(
+            &imgs,
+            &VocabularyOptions {
+                num_words: 64,
+                ..Default::default()
+            },
+        )
+        .unwrap();
         let d = tempfile::tempdir().unwrap();
         let p = d.path().join("v.bin");
         voc.save(&p).unwrap();

@@ -111,11 +111,13 @@ impl Rotation {
                     data.push(a.rem_euclid(std::f64::consts::TAU) as f32);
                 }
                 6 => {
-                    let a = [[f64::from(row[2]), f64::from(row[3])], [f64::from(row[4]), f64::from(row[5])]];
+                    let a = [
+                        [f64::from(row[2]), f64::from(row[3])],
+                        [f64::from(row[4]), f64::from(row[5])],
+                    ];
                     for rr in &r {
-                        for c in 0..2 {
-                            data.push((rr[0] * a[0][c] + rr[1] * a[1][c]) as f32);
-                        }
+                        data.push((rr[0] * a[0][0] + rr[1] * a[1][0]) as f32);
+                        data.push((rr[0] * a[0][1] + rr[1] * a[1][1]) as f32);
                     }
                 }
                 _ => {}
@@ -150,14 +152,24 @@ mod tests {
             let rot = r.apply(&img);
             assert_eq!(rot.dimensions(), r.rotated_size(w, h));
             let (xr, yr) = r.forward(f64::from(w), f64::from(h), 2.5, 1.5);
-            assert_eq!(rot.get_pixel((xr - 0.5) as u32, (yr - 0.5) as u32).0[0], 255, "{r:?}");
+            assert_eq!(
+                rot.get_pixel((xr - 0.5) as u32, (yr - 0.5) as u32).0[0],
+                255,
+                "{r:?}"
+            );
         }
     }
 
     #[test]
     fn keypoints_map_back_exactly_for_180() {
         // 180°: x' = W - x, y' = H - y; affine shape negated (orientation + π).
-        let rotated = Keypoints::new(6, vec![10.5, 20.25, 2.0, 0.5, -0.5, 2.0, 191.0, 0.75, 1.0, 0.0, 0.0, 1.0]).unwrap();
+        let rotated = Keypoints::new(
+            6,
+            vec![
+                10.5, 20.25, 2.0, 0.5, -0.5, 2.0, 191.0, 0.75, 1.0, 0.0, 0.0, 1.0,
+            ],
+        )
+        .unwrap();
         let back = Rotation::Cw180.keypoints_to_original(&rotated, 192, 160);
         assert_eq!(back.row(0), &[181.5, 139.75, -2.0, -0.5, 0.5, -2.0]);
         assert_eq!(back.row(1), &[1.0, 159.25, -1.0, -0.0, -0.0, -1.0]);

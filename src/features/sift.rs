@@ -5,12 +5,12 @@ use std::path::Path;
 
 use serde::{Deserialize, Serialize};
 
+use crate::colmap::camera::Camera;
 use crate::colmap::database::{CameraId, Database};
 use crate::colmap::runner::{Colmap, ColmapCommand, ColmapProgress};
 use crate::config::SiftOptions;
 use crate::error::{Error, Result};
 use crate::video::FrameSet;
-use crate::colmap::camera::Camera;
 use crate::workspace::{temp_path_for, write_atomic};
 
 #[derive(Debug, Clone, Serialize, Deserialize)]
@@ -26,7 +26,10 @@ pub struct ExtractionSummary {
 #[derive(Debug, Clone, Copy)]
 pub enum CameraSource<'a> {
     /// A new camera with these intrinsics; `calibrated` = trust the focal length.
-    New { camera: &'a Camera, calibrated: bool },
+    New {
+        camera: &'a Camera,
+        calibrated: bool,
+    },
     /// A camera already in the database (query frames reuse the reference camera).
     Existing(CameraId),
     /// One new camera guessed by COLMAP (only the keypoints will be used).
@@ -35,15 +38,30 @@ pub enum CameraSource<'a> {
 
 /// The `SiftExtraction.*` options COLMAP gets.
 pub fn sift_args(cmd: ColmapCommand, s: &SiftOptions) -> ColmapCommand {
-    cmd.opt("SiftExtraction.peak_threshold", s.peak_threshold.to_string())
-        .opt("SiftExtraction.edge_threshold", s.edge_threshold.to_string())
-        .opt("SiftExtraction.max_num_features", s.max_num_features.to_string())
-        .opt("SiftExtraction.first_octave", s.first_octave.to_string())
-        .opt("SiftExtraction.num_octaves", s.num_octaves.to_string())
-        .opt("SiftExtraction.upright", (s.upright as u8).to_string())
-        .opt("SiftExtraction.estimate_affine_shape", (s.estimate_affine_shape as u8).to_string())
-        .opt("SiftExtraction.domain_size_pooling", (s.domain_size_pooling as u8).to_string())
-        .opt("SiftExtraction.num_threads", s.num_threads.to_string())
+    cmd.opt(
+        "SiftExtraction.peak_threshold",
+        s.peak_threshold.to_string(),
+    )
+    .opt(
+        "SiftExtraction.edge_threshold",
+        s.edge_threshold.to_string(),
+    )
+    .opt(
+        "SiftExtraction.max_num_features",
+        s.max_num_features.to_string(),
+    )
+    .opt("SiftExtraction.first_octave", s.first_octave.to_string())
+    .opt("SiftExtraction.num_octaves", s.num_octaves.to_string())
+    .opt("SiftExtraction.upright", (s.upright as u8).to_string())
+    .opt(
+        "SiftExtraction.estimate_affine_shape",
+        (s.estimate_affine_shape as u8).to_string(),
+    )
+    .opt(
+        "SiftExtraction.domain_size_pooling",
+        (s.domain_size_pooling as u8).to_string(),
+    )
+    .opt("SiftExtraction.num_threads", s.num_threads.to_string())
 }
 
 /// Extract features of every frame of `set` (images under `frames_root`) into `database`.
@@ -57,8 +75,19 @@ pub fn extract(
     progress: &mut (dyn FnMut(u64, u64) + Send),
 ) -> Result<ExtractionSummary> {
     let names: Vec<String> = set.frames.iter().map(|f| set.colmap_name(f)).collect();
-    let mask = set.fov.map(|_| frames_root.join(&set.video_id).join("fov_mask.png"));
-    extract_images(colmap, database, frames_root, &names, mask.as_deref(), sift, camera, progress)
+    let mask = set
+        .fov
+        .map(|_| frames_root.join(&set.video_id).join("fov_mask.png"));
+    extract_images(
+        colmap,
+        database,
+        frames_root,
+        &names,
+        mask.as_deref(),
+        sift,
+        camera,
+        progress,
+    )
 }
 
 /// Extract features of the images `names` (relative to `image_root`) into `database`.
@@ -88,7 +117,9 @@ pub fn extract_images(
                 .opt("ImageReader.camera_model", camera.model.name())
                 .opt("ImageReader.camera_params", camera.params_csv());
         }
-        CameraSource::Existing(id) => cmd = cmd.opt("ImageReader.existing_camera_id", id.to_string()),
+        CameraSource::Existing(id) => {
+            cmd = cmd.opt("ImageReader.existing_camera_id", id.to_string())
+        }
         CameraSource::Any => {}
     }
     if let Some(mask) = mask {
@@ -105,7 +136,10 @@ pub fn extract_images(
 
     // feature_extractor returns 0 even when it could not read images: check the artifact.
     let db = Database::open(database)?;
-    if let CameraSource::New { calibrated: false, .. } = camera {
+    if let CameraSource::New {
+        calibrated: false, ..
+    } = camera
+    {
         db.set_prior_focal_length(false)?;
     }
     let mut counts = Vec::with_capacity(names.len());

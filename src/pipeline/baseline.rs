@@ -25,6 +25,16 @@ pub fn run(
     progress: &Progress,
 ) -> Result<SfmSummary> {
     config.video_source(query_id)?;
-    let (set, _) = frames::run(config, ws, query_id, false, &mut |d, t| progress.update("frames", d, t))?;
-    reconstruct(config, ws, colmap, &set, &paths(ws, query_id), force, progress)
+    let (set, _) = frames::run(config, ws, query_id, false, &mut |d, t| {
+        progress.update("frames", d, t)
+    })?;
+    reconstruct(
+        config,
+        ws,
+        colmap,
+        &set,
+        &paths(ws, query_id),
+        force,
+        progress,
+    )
 }

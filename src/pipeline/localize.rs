@@ -23,7 +23,9 @@ use crate::features::retrieval::{Index, Vocabulary};
 use crate::features::rotate::Rotation;
 use crate::features::sift::{self, CameraSource};
 use crate::geometry::pose::WorldToCamera;
-use crate::pipeline::reference::{frame_pairs, load_descriptors, mapper_intrinsics_args, verify, SfmPaths};
+use crate::pipeline::reference::{
+    frame_pairs, load_descriptors, mapper_intrinsics_args, verify, SfmPaths,
+};
 use crate::pipeline::{frames, Progress};
 use crate::video::FrameSet;
 use crate::workspace::{read_json, replace_dir, write_atomic, write_json_atomic, Workspace};
@@ -57,7 +59,11 @@ impl LocalizeRequest {
         };
         Some(format!(
             "{strategy}_{}",
-            if self.rotation_refinement { "rotation" } else { "no_rotation" }
+            if self.rotation_refinement {
+                "rotation"
+            } else {
+                "no_rotation"
+            }
         ))
     }
 }
@@ -178,7 +184,12 @@ pub fn run(
     let reference = SfmPaths {
         dir: ws.reference_dir(),
     };
-    for p in [reference.database(), reference.vocabulary(), reference.summary(), reference.model().join("images.bin")] {
+    for p in [
+        reference.database(),
+        reference.vocabulary(),
+        reference.summary(),
+        reference.model().join("images.bin"),
+    ] {
         if !p.is_file() {
             return Err(Error::input(
                 ws.reference_dir(),
@@ -191,7 +202,9 @@ pub fn run(
         }
     }
     let ref_set = FrameSet::load(&ws.frames_dir(REFERENCE_ID))?;
-    let (set, _) = frames::run(config, ws, &req.query_id, false, &mut |d, t| progress.update("frames", d, t))?;
+    let (set, _) = frames::run(config, ws, &req.query_id, false, &mut |d, t| {
+        progress.update("frames", d, t)
+    })?;
     if set.camera != ref_set.camera {
         return Err(Error::input(
             &set.source,
@@ -203,12 +216,23 @@ pub fn run(
     }
 
     let out = QueryPaths::new(ws, config, req);
-    let rel = out.dir.strip_prefix(ws.root()).unwrap_or(&out.dir).display().to_string();
+    let rel = out
+        .dir
+        .strip_prefix(ws.root())
+        .unwrap_or(&out.dir)
+        .display()
+        .to_string();
     let frames_dir = ws.frames_dir(&req.query_id);
     let stage = ws.stage(
         &format!("{rel}/localize"),
         &[&reference.database(), &reference.model(), &frames_dir],
-        &(req, &config.sift, &config.retrieval, &config.matching, &config.localization),
+        &(
+            req,
+            &config.sift,
+            &config.retrieval,
+            &config.matching,
+            &config.localization,
+        ),
     )?;
     if !force && stage.is_done() {
         if let Ok(s) = read_json::<LocalizeSummary>(&out.summary()) {
@@ -217,7 +241,9 @@ pub fn run(
     }
     stage.invalidate()?;
 
-    let work = ws.tmp_dir().join(format!("localize-{}", rel.replace('/', "_")));
+    let work = ws
+        .tmp_dir()
+        .join(format!("localize-{}", rel.replace('/', "_")));
     if work.exists() {
         std::fs::remove_dir_all(&work).map_err(io_err(&work))?;
     }
@@ -231,9 +257,19 @@ pub fn run(
     // --- Stage 1.2: query features, pairs, matching, verification ---
     let ref_camera = {
         let db = Database::open(&db_path)?;
-        let first = ref_set.frames.first().map(|f| ref_set.colmap_name(f)).unwrap_or_default();
-        let id = db.image_id(&first)?.ok_or_else(|| Error::artifact(&db_path, "the reference database has no reference frames"))?;
-        db.images()?.into_iter().find(|i| i.image_id == id).map(|i| i.camera_id).unwrap_or(1)
+        let first = ref_set
+            .frames
+            .first()
+            .map(|f| ref_set.colmap_name(f))
+            .unwrap_or_default();
+        let id = db.image_id(&first)?.ok_or_else(|| {
+            Error::artifact(&db_path, "the reference database has no reference frames")
+        })?;
+        db.images()?
+            .into_iter()
+            .find(|i| i.image_id == id)
+            .map(|i| i.camera_id)
+            .unwrap_or(1)
     };
     let ex = sift::extract(
         colmap,
@@ -248,7 +284,11 @@ pub fn run(
 
     let t = Instant::now();
     let mut db = Database::open(&db_path)?;
-    let ref_names: Vec<String> = ref_set.frames.iter().map(|f| ref_set.colmap_name(f)).collect();
+    let ref_names: Vec<String> = ref_set
+        .frames
+        .iter()
+        .map(|f| ref_set.colmap_name(f))
+        .collect();
     let q_names: Vec<String> = set.frames.iter().map(|f| set.colmap_name(f)).collect();
     let (ref_ids, ref_desc) = load_descriptors(&db, &ref_names)?;
     let (q_ids, q_desc) = load_descriptors(&db, &q_names)?;
@@ -258,7 +298,12 @@ pub fn run(
     let ref_index = Index::build(vocabulary.num_words(), &ref_words);
     let q_index = Index::build(vocabulary.num_words(), &q_words);
     let r = &config.retrieval;
-    let (qq, _) = frame_pairs(&q_words, &q_index, r.temporal_window as usize, r.top_k_same_video as usize);
+    let (qq, _) = frame_pairs(
+        &q_words,
+        &q_index,
+        r.temporal_window as usize,
+        r.top_k_same_video as usize,
+    );
     let mut qr = Vec::new();
     for (i, w) in q_words.iter().enumerate() {
         for (j, _) in ref_index.top_k(w, r.top_k as usize, |_| false) {
@@ -274,10 +319,16 @@ pub fn run(
     all_desc.extend(ref_desc.iter().cloned());
     let all_ids: Vec<ImageId> = q_ids.iter().chain(&ref_ids).copied().collect();
     let all_names: Vec<&String> = q_names.iter().chain(&ref_names).collect();
-    let pairs: Vec<(usize, usize)> = qq.iter().copied().chain(qr.iter().map(|&(i, j)| (i, nq + j))).collect();
+    let pairs: Vec<(usize, usize)> = qq
+        .iter()
+        .copied()
+        .chain(qr.iter().map(|&(i, j)| (i, nq + j)))
+        .collect();
     let opts = match_options(config);
     let total = pairs.len() as u64;
-    let matches = match_pairs(&all_desc, &pairs, &opts, &|d| progress.update("matching", d, total));
+    let matches = match_pairs(&all_desc, &pairs, &opts, &|d| {
+        progress.update("matching", d, total)
+    });
     let min = config.matching.min_num_matches as usize;
     let mut pair_lines = String::new();
     db.transaction(|db| {
@@ -300,7 +351,11 @@ pub fn run(
 
     // --- Stage 2: rotated copies of frames the reference barely sees ---
     let t = Instant::now();
-    let support = reference_support(&db, &q_ids, &qr.iter().map(|&(i, j)| (i, ref_ids[j])).collect::<Vec<_>>())?;
+    let support = reference_support(
+        &db,
+        &q_ids,
+        &qr.iter().map(|&(i, j)| (i, ref_ids[j])).collect::<Vec<_>>(),
+    )?;
     // Per query frame: keypoint index where rotated keypoints start.
     let mut rotated_from: HashMap<ImageId, u32> = HashMap::new();
     if req.rotation_refinement {
@@ -335,10 +390,27 @@ pub fn run(
     let t = Instant::now();
     let query_id_set: std::collections::HashSet<ImageId> = q_ids.iter().copied().collect();
     let (model, round_of) = match req.strategy {
-        LocalizationStrategy::Register => register_rounds(config, colmap, ws, &work, &db_path, &reference.model(), &query_id_set, progress)?,
-        LocalizationStrategy::Mapper => {
-            mapper_fixed(config, colmap, ws, &work, &db_path, &reference.model(), &ref_model, &query_id_set, progress)?
-        }
+        LocalizationStrategy::Register => register_rounds(
+            config,
+            colmap,
+            ws,
+            &work,
+            &db_path,
+            &reference.model(),
+            &query_id_set,
+            progress,
+        )?,
+        LocalizationStrategy::Mapper => mapper_fixed(
+            config,
+            colmap,
+            ws,
+            &work,
+            &db_path,
+            &reference.model(),
+            &ref_model,
+            &query_id_set,
+            progress,
+        )?,
     };
     seconds.localization = t.elapsed().as_secs_f64();
     let reference_max_center_change = check_reference_unchanged(&ref_model, &model, req.strategy)?;
@@ -350,10 +422,19 @@ pub fn run(
         let (how, inliers, pose) = match model.images.get(&id) {
             None => (None, 0, None),
             Some(im) => {
-                let inliers = im.points2d.iter().filter(|p| p.point3d_id.is_some()).count();
+                let inliers = im
+                    .points2d
+                    .iter()
+                    .filter(|p| p.point3d_id.is_some())
+                    .count();
                 let rotated = rotated_from
                     .get(&id)
-                    .map(|&start| im.points2d.iter().skip(start as usize).any(|p| p.point3d_id.is_some()))
+                    .map(|&start| {
+                        im.points2d
+                            .iter()
+                            .skip(start as usize)
+                            .any(|p| p.point3d_id.is_some())
+                    })
                     .unwrap_or(false);
                 let how = if rotated {
                     How::RotationRefined
@@ -384,7 +465,12 @@ pub fn run(
         acc += n;
         acc
     });
-    let total_s = seconds.extraction + seconds.retrieval + seconds.matching + seconds.verification + seconds.rotation_refinement + seconds.localization;
+    let total_s = seconds.extraction
+        + seconds.retrieval
+        + seconds.matching
+        + seconds.verification
+        + seconds.rotation_refinement
+        + seconds.localization;
     let summary = LocalizeSummary {
         query_id: req.query_id.clone(),
         variant: req.variant(config),
@@ -409,7 +495,12 @@ pub fn run(
     // --- write the artifacts, each moved into place whole ---
     let model_tmp = work.join("model_out");
     model.write_bin(&model_tmp)?;
-    write_trajectory(&work.join("trajectory.csv"), &work.join("trajectory.tum"), &results, model_to_ct(ws)?.as_ref())?;
+    write_trajectory(
+        &work.join("trajectory.csv"),
+        &work.join("trajectory.tum"),
+        &results,
+        model_to_ct(ws)?.as_ref(),
+    )?;
     write_json_atomic(&work.join("localization.json"), &summary)?;
     std::fs::create_dir_all(&out.dir).map_err(io_err(&out.dir))?;
     replace_dir(&model_tmp, &out.model())?;
@@ -422,7 +513,13 @@ pub fn run(
         std::fs::rename(work.join(from), &to).map_err(io_err(&to))?;
     }
     let _ = std::fs::remove_dir_all(&work);
-    stage.finish(&[&out.database(), &out.model(), &out.trajectory_csv(), &out.trajectory_tum(), &out.summary()])?;
+    stage.finish(&[
+        &out.database(),
+        &out.model(),
+        &out.trajectory_csv(),
+        &out.trajectory_tum(),
+        &out.summary(),
+    ])?;
     Ok(summary)
 }
 
@@ -435,7 +532,11 @@ fn match_options(config: &PhantomConfig) -> MatchOptions {
 }
 
 /// Per query frame: the most verified inliers it has with any reference frame.
-fn reference_support(db: &Database, q_ids: &[ImageId], qr: &[(usize, ImageId)]) -> Result<Vec<usize>> {
+fn reference_support(
+    db: &Database,
+    q_ids: &[ImageId],
+    qr: &[(usize, ImageId)],
+) -> Result<Vec<usize>> {
     let mut best = vec![0usize; q_ids.len()];
     for &(i, rid) in qr {
         if let Some(g) = db.two_view_geometry(q_ids[i], rid)? {
@@ -478,20 +579,31 @@ fn refine_rotated(
         let root = work.join(format!("rotated_{}", rot.degrees()));
         let img_dir = root.join(&set.video_id);
         std::fs::create_dir_all(&img_dir).map_err(io_err(&img_dir))?;
-        let names: Vec<String> = weak.iter().map(|&i| set.colmap_name(&set.frames[i])).collect();
+        let names: Vec<String> = weak
+            .iter()
+            .map(|&i| set.colmap_name(&set.frames[i]))
+            .collect();
         for &i in weak {
             let src = ws.frames_dir(&set.video_id).join(&set.frames[i].name);
-            let img = image::open(&src).map_err(|e| Error::input(&src, format!("unreadable frame: {e}")))?.to_rgb8();
+            let img = image::open(&src)
+                .map_err(|e| Error::input(&src, format!("unreadable frame: {e}")))?
+                .to_rgb8();
             let dst = img_dir.join(&set.frames[i].name);
-            rot.apply(&img).save(&dst).map_err(|e| Error::Internal(format!("{}: {e}", dst.display())))?;
+            rot.apply(&img)
+                .save(&dst)
+                .map_err(|e| Error::Internal(format!("{}: {e}", dst.display())))?;
         }
         let mask = match set.fov {
             Some(_) => {
                 let m = image::open(ws.fov_mask(&set.video_id))
-                    .map_err(|e| Error::input(ws.fov_mask(&set.video_id), format!("unreadable mask: {e}")))?
+                    .map_err(|e| {
+                        Error::input(ws.fov_mask(&set.video_id), format!("unreadable mask: {e}"))
+                    })?
                     .to_luma8();
                 let p = root.join("fov_mask.png");
-                rot.apply_gray(&m).save(&p).map_err(|e| Error::Internal(format!("{}: {e}", p.display())))?;
+                rot.apply_gray(&m)
+                    .save(&p)
+                    .map_err(|e| Error::Internal(format!("{}: {e}", p.display())))?;
                 Some(p)
             }
             None => None,
@@ -515,16 +627,30 @@ fn refine_rotated(
         let mut offsets = Vec::with_capacity(weak.len());
         db.transaction(|db| {
             for (k, &i) in weak.iter().enumerate() {
-                let sid = scratch_db.image_id(&names[k])?.ok_or_else(|| Error::artifact(&scratch, "rotated frame missing"))?;
-                let kp_rot = scratch_db.read_keypoints(sid)?.unwrap_or_else(|| Keypoints::new(6, Vec::new()).unwrap());
-                let d_rot = scratch_db.read_descriptors(sid)?.unwrap_or(Descriptors { dim: 128, data: Vec::new() });
+                let sid = scratch_db
+                    .image_id(&names[k])?
+                    .ok_or_else(|| Error::artifact(&scratch, "rotated frame missing"))?;
+                let kp_rot = scratch_db
+                    .read_keypoints(sid)?
+                    .unwrap_or_else(|| Keypoints::new(6, Vec::new()).unwrap());
+                let d_rot = scratch_db.read_descriptors(sid)?.unwrap_or(Descriptors {
+                    dim: 128,
+                    data: Vec::new(),
+                });
                 let qid = q_ids[i];
-                let mut kp = db.read_keypoints(qid)?.unwrap_or_else(|| Keypoints::new(6, Vec::new()).unwrap());
-                let mut desc = db.read_descriptors(qid)?.unwrap_or(Descriptors { dim: 128, data: Vec::new() });
+                let mut kp = db
+                    .read_keypoints(qid)?
+                    .unwrap_or_else(|| Keypoints::new(6, Vec::new()).unwrap());
+                let mut desc = db.read_descriptors(qid)?.unwrap_or(Descriptors {
+                    dim: 128,
+                    data: Vec::new(),
+                });
                 let mapped = rot.keypoints_to_original(&kp_rot, w, h);
-                let start = kp
-                    .append(&mapped)
-                    .ok_or_else(|| Error::Internal("keypoint column counts differ between frame and rotated copy".into()))?;
+                let start = kp.append(&mapped).ok_or_else(|| {
+                    Error::Internal(
+                        "keypoint column counts differ between frame and rotated copy".into(),
+                    )
+                })?;
                 desc.data.extend_from_slice(&d_rot.data);
                 db.write_keypoints(qid, &kp)?;
                 db.write_descriptors(qid, &desc)?;
@@ -554,7 +680,11 @@ fn refine_rotated(
             .par_iter()
             .map(|&(k, j)| {
                 let m = match_descriptors(&rotated_desc[k], &ref_desc[j], &opts);
-                progress.update("rotated matching", done.fetch_add(1, std::sync::atomic::Ordering::Relaxed) + 1, total);
+                progress.update(
+                    "rotated matching",
+                    done.fetch_add(1, std::sync::atomic::Ordering::Relaxed) + 1,
+                    total,
+                );
                 m
             })
             .collect();
@@ -564,13 +694,18 @@ fn refine_rotated(
                     continue;
                 }
                 let (qid, rid) = (q_ids[weak[k]], ref_ids[j]);
-                let shifted: Vec<(u32, u32)> = m.iter().map(|&(a, b)| (a + offsets[k], b)).collect();
+                let shifted: Vec<(u32, u32)> =
+                    m.iter().map(|&(a, b)| (a + offsets[k], b)).collect();
                 let mut merged = db.read_matches(qid, rid)?.unwrap_or_default();
                 merged.extend_from_slice(&shifted);
                 db.write_matches(qid, rid, &merged)?;
                 db.delete_two_view_geometry(qid, rid)?;
                 db.record_provenance(qid, rid, "rotation_refined", rot.degrees(), shifted.len())?;
-                pair_lines += &format!("{} {}\n", set.colmap_name(&set.frames[weak[k]]), db_name(db, rid)?);
+                pair_lines += &format!(
+                    "{} {}\n",
+                    set.colmap_name(&set.frames[weak[k]]),
+                    db_name(db, rid)?
+                );
             }
             Ok(())
         })?;
@@ -593,8 +728,14 @@ fn db_name(db: &Database, id: ImageId) -> Result<String> {
 
 fn localization_mapper_args(cmd: ColmapCommand, config: &PhantomConfig) -> ColmapCommand {
     mapper_intrinsics_args(cmd, true)
-        .opt("Mapper.abs_pose_min_num_inliers", config.localization.min_num_inliers.to_string())
-        .opt("Mapper.min_num_matches", config.matching.min_num_matches.to_string())
+        .opt(
+            "Mapper.abs_pose_min_num_inliers",
+            config.localization.min_num_inliers.to_string(),
+        )
+        .opt(
+            "Mapper.min_num_matches",
+            config.matching.min_num_matches.to_string(),
+        )
 }
 
 /// `register`: rounds of `image_registrator` + `point_triangulator` until a round adds no
@@ -655,8 +796,17 @@ fn register_rounds(
                 added += 1;
             }
         }
-        progress.update(&format!("registration round {round}"), round_of.len() as u64, total);
-        tracing::info!(round, added, registered = round_of.len(), "registration round");
+        progress.update(
+            &format!("registration round {round}"),
+            round_of.len() as u64,
+            total,
+        );
+        tracing::info!(
+            round,
+            added,
+            registered = round_of.len(),
+            "registration round"
+        );
         model = next;
         current = triangulated;
         if added == 0 {
@@ -696,13 +846,26 @@ fn mapper_fixed(
         ),
         &mut |p| {
             if let ColmapProgress::RegisteringImage { num_registered, .. } = p {
-                progress.update("mapper", num_registered.saturating_sub(ref_model.images.len() as u64).min(total), total)
+                progress.update(
+                    "mapper",
+                    num_registered
+                        .saturating_sub(ref_model.images.len() as u64)
+                        .min(total),
+                    total,
+                )
             }
         },
     )?;
-    let mapped = if out.join("images.bin").is_file() { out.clone() } else { out.join("0") };
+    let mapped = if out.join("images.bin").is_file() {
+        out.clone()
+    } else {
+        out.join("0")
+    };
     if !mapped.join("images.bin").is_file() {
-        return Err(Error::artifact(&out, "colmap mapper returned 0 but wrote no model"));
+        return Err(Error::artifact(
+            &out,
+            "colmap mapper returned 0 but wrote no model",
+        ));
     }
     let mut centres = String::new();
     for im in ref_model.images.values() {
@@ -722,10 +885,18 @@ fn mapper_fixed(
             .opt("ref_is_gps", "0")
             .opt("alignment_type", "custom")
             .opt("robust_alignment", "1")
-            .opt("robust_alignment_max_error", format!("{}", (1e-3 * extent).max(1e-9))),
+            .opt(
+                "robust_alignment_max_error",
+                format!("{}", (1e-3 * extent).max(1e-9)),
+            ),
     )?;
     let model = Reconstruction::read(&aligned)?;
-    let round_of = model.images.keys().filter(|id| queries.contains(id)).map(|id| (*id, 1)).collect();
+    let round_of = model
+        .images
+        .keys()
+        .filter(|id| queries.contains(id))
+        .map(|id| (*id, 1))
+        .collect();
     Ok((model, round_of))
 }
 
@@ -746,15 +917,27 @@ fn centre_extent(model: &Reconstruction) -> f64 {
 
 /// Every reference frame must keep its pose: all query trajectories of a phantom share the
 /// reference's frame. `register` leaves poses bit-identical; `mapper` within 1e-6 of the extent.
-fn check_reference_unchanged(reference: &Reconstruction, localized: &Reconstruction, strategy: LocalizationStrategy) -> Result<f64> {
+fn check_reference_unchanged(
+    reference: &Reconstruction,
+    localized: &Reconstruction,
+    strategy: LocalizationStrategy,
+) -> Result<f64> {
     let extent = centre_extent(reference).max(f64::MIN_POSITIVE);
     let mut worst = 0.0f64;
     for (id, im) in &reference.images {
         let Some(after) = localized.images.get(id) else {
-            return Err(Error::Internal(format!("reference frame {} was dropped by localization", im.name)));
+            return Err(Error::Internal(format!(
+                "reference frame {} was dropped by localization",
+                im.name
+            )));
         };
-        if strategy == LocalizationStrategy::Register && (after.qvec != im.qvec || after.tvec != im.tvec) {
-            return Err(Error::Internal(format!("reference frame {} moved during registration; the reference must stay fixed", im.name)));
+        if strategy == LocalizationStrategy::Register
+            && (after.qvec != im.qvec || after.tvec != im.tvec)
+        {
+            return Err(Error::Internal(format!(
+                "reference frame {} moved during registration; the reference must stay fixed",
+                im.name
+            )));
         }
         worst = worst.max((after.center() - im.center()).norm() / extent);
     }
@@ -781,7 +964,12 @@ fn model_to_ct(ws: &Workspace) -> Result<Option<crate::geometry::sim3::Sim3>> {
 
 /// `trajectory.csv`: one row per extracted frame; `trajectory.tum`: localized frames,
 /// camera-to-world in the model frame (or CT, when registered).
-fn write_trajectory(csv: &Path, tum: &Path, frames: &[FrameLocalization], to_ct: Option<&crate::geometry::sim3::Sim3>) -> Result<()> {
+fn write_trajectory(
+    csv: &Path,
+    tum: &Path,
+    frames: &[FrameLocalization],
+    to_ct: Option<&crate::geometry::sim3::Sim3>,
+) -> Result<()> {
     use std::fmt::Write as _;
     let mut s = String::from("frame,t_s,localized,how,inliers,qw,qx,qy,qz,tx,ty,tz,cx,cy,cz,rqw,rqx,rqy,rqz,ct_x_mm,ct_y_mm,ct_z_mm,ct_qw,ct_qx,ct_qy,ct_qz\n");
     let mut t = String::new();
@@ -834,7 +1022,11 @@ fn write_trajectory(csv: &Path, tum: &Path, frames: &[FrameLocalization], to_ct:
                         (c, r)
                     }
                 };
-                let _ = writeln!(t, "{:.6} {} {} {} {} {} {} {}", f.t_s, pos.x, pos.y, pos.z, rot.i, rot.j, rot.k, rot.w);
+                let _ = writeln!(
+                    t,
+                    "{:.6} {} {} {} {} {} {} {}",
+                    f.t_s, pos.x, pos.y, pos.z, rot.i, rot.j, rot.k, rot.w
+                );
             }
             _ => {
                 s.push_str(",0");

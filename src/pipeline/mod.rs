@@ -6,9 +6,11 @@ pub mod frames;
 pub mod localize;
 pub mod reference;
 
+type ReportFn = dyn Fn(&str, u64, u64) + Send + Sync;
+
 /// Where a long stage reports how far it is: `(phase, done, total)`.
 pub struct Progress {
-    report: Box<dyn Fn(&str, u64, u64) + Send + Sync>,
+    report: Box<ReportFn>,
 }
 
 impl Progress {

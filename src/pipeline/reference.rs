@@ -22,7 +22,10 @@ use crate::features::retrieval::{Index, Vocabulary, VocabularyOptions};
 use crate::features::sift::{self, CameraSource, ExtractionSummary};
 use crate::pipeline::{frames, Progress};
 use crate::video::FrameSet;
-use crate::workspace::{fresh_temp_dir, read_json, replace_dir, temp_path_for, write_atomic, write_json_atomic, Workspace};
+use crate::workspace::{
+    fresh_temp_dir, read_json, replace_dir, temp_path_for, write_atomic, write_json_atomic,
+    Workspace,
+};
 
 /// Where one structure-from-motion run keeps its artifacts.
 #[derive(Debug, Clone)]
@@ -102,11 +105,23 @@ pub struct StageSeconds {
 }
 
 /// `raul reference`: reconstruct the reference video.
-pub fn run(config: &PhantomConfig, ws: &Workspace, colmap: &Colmap, force: bool, progress: &Progress) -> Result<SfmSummary> {
-    let (set, _) = frames::run(config, ws, crate::config::REFERENCE_ID, false, &mut |d, t| {
-        progress.update("frames", d, t)
-    })?;
-    let paths = SfmPaths { dir: ws.reference_dir() };
+pub fn run(
+    config: &PhantomConfig,
+    ws: &Workspace,
+    colmap: &Colmap,
+    force: bool,
+    progress: &Progress,
+) -> Result<SfmSummary> {
+    let (set, _) = frames::run(
+        config,
+        ws,
+        crate::config::REFERENCE_ID,
+        false,
+        &mut |d, t| progress.update("frames", d, t),
+    )?;
+    let paths = SfmPaths {
+        dir: ws.reference_dir(),
+    };
     reconstruct(config, ws, colmap, &set, &paths, force, progress)
 }
 
@@ -160,6 +175,12 @@ pub fn reconstruct(
     };
     seconds.extraction = features.seconds;
     tracing::info!(video = %set.video_id, mean_keypoints = features.mean_keypoints, "features");
+    if features.mean_keypoints < 20.0 {
+        return Err(Error::input(
+            &set.source,
+            does_not_reconstruct(set, &features, 0, 0),
+        ));
+    }
 
     // --- pairs, matching, verification ---
     let stage = ws.stage(
@@ -173,7 +194,12 @@ pub fn reconstruct(
         stage.invalidate()?;
         let m = match_and_verify(config, colmap, set, paths, progress)?;
         write_json_atomic(&paths.matches_json(), &m)?;
-        stage.finish(&[&paths.database(), &paths.vocabulary(), &paths.pairs(), &paths.matches_json()])?;
+        stage.finish(&[
+            &paths.database(),
+            &paths.vocabulary(),
+            &paths.pairs(),
+            &paths.matches_json(),
+        ])?;
         m
     };
     seconds.vocabulary = matching.seconds_vocabulary;
@@ -185,7 +211,11 @@ pub fn reconstruct(
     let stage = ws.stage(
         &stage_name("model"),
         &[&paths.database()],
-        &(config.camera.calibrated, config.matching.min_num_matches, &config.mapping),
+        &(
+            config.camera.calibrated,
+            config.matching.min_num_matches,
+            &config.mapping,
+        ),
     )?;
     if !force && stage.is_done() {
         if let Ok(s) = read_json::<SfmSummary>(&paths.summary()) {
@@ -194,7 +224,9 @@ pub fn reconstruct(
     }
     stage.invalidate()?;
     let started = Instant::now();
-    let (model, others) = map(config, colmap, ws, set, paths, &features, &matching, progress)?;
+    let (model, others) = map(
+        config, colmap, ws, set, paths, &features, &matching, progress,
+    )?;
     seconds.mapping = started.elapsed().as_secs_f64();
 
     let tmp_model = fresh_temp_dir(&paths.model())?;
@@ -210,7 +242,8 @@ pub fn reconstruct(
         registered_pct: 100.0 * model.images.len() as f64 / set.frames.len().max(1) as f64,
         points,
         mean_track_length: observations as f64 / points.max(1) as f64,
-        mean_reprojection_error_px: model.points3d.values().map(|p| p.error).sum::<f64>() / points.max(1) as f64,
+        mean_reprojection_error_px: model.points3d.values().map(|p| p.error).sum::<f64>()
+            / points.max(1) as f64,
         other_models: others,
         mean_keypoints: features.mean_keypoints,
         pairs: matching.pairs,
@@ -224,7 +257,12 @@ pub fn reconstruct(
 
 /// Frame pairs: each frame with the next `window` frames, plus its `top_k` most similar frames
 /// outside that window. Returned sorted, smaller index first, without duplicates.
-pub fn frame_pairs(words: &[Vec<u32>], index: &Index, window: usize, top_k: usize) -> (Vec<(usize, usize)>, usize) {
+pub fn frame_pairs(
+    words: &[Vec<u32>],
+    index: &Index,
+    window: usize,
+    top_k: usize,
+) -> (Vec<(usize, usize)>, usize) {
     let n = words.len();
     let mut set = BTreeSet::new();
     for i in 0..n {
@@ -286,7 +324,9 @@ fn match_and_verify(
         ..MatchOptions::default()
     };
     let total = pairs.len() as u64;
-    let all = match_pairs(&descriptors, &pairs, &opts, &|d| progress.update("matching", d, total));
+    let all = match_pairs(&descriptors, &pairs, &opts, &|d| {
+        progress.update("matching", d, total)
+    });
     let min = config.matching.min_num_matches as usize;
     let mut pair_lines = String::new();
     let mut matched = 0usize;
@@ -328,14 +368,20 @@ fn match_and_verify(
 }
 
 /// Image ids and descriptors of `names` (in that order).
-pub fn load_descriptors(db: &Database, names: &[String]) -> Result<(Vec<ImageId>, Vec<DescriptorMatrix>)> {
+pub fn load_descriptors(
+    db: &Database,
+    names: &[String],
+) -> Result<(Vec<ImageId>, Vec<DescriptorMatrix>)> {
     let mut ids = Vec::with_capacity(names.len());
     let mut descriptors = Vec::with_capacity(names.len());
     for n in names {
         let id = db
             .image_id(n)?
             .ok_or_else(|| Error::artifact(db.path(), format!("{n} is not in the database")))?;
-        let d = db.read_descriptors(id)?.unwrap_or(Descriptors { dim: 128, data: Vec::new() });
+        let d = db.read_descriptors(id)?.unwrap_or(Descriptors {
+            dim: 128,
+            data: Vec::new(),
+        });
         ids.push(id);
         descriptors.push(DescriptorMatrix::from_descriptors(&d));
     }
@@ -344,7 +390,13 @@ pub fn load_descriptors(db: &Database, names: &[String]) -> Result<(Vec<ImageId>
 
 /// Geometric verification of the raw matches of `pairs` by COLMAP (no re-matching: the pairs
 /// have matches but no geometry yet).
-pub fn verify(colmap: &Colmap, database: &Path, pairs: &Path, config: &PhantomConfig, progress: &Progress) -> Result<()> {
+pub fn verify(
+    colmap: &Colmap,
+    database: &Path,
+    pairs: &Path,
+    config: &PhantomConfig,
+    progress: &Progress,
+) -> Result<()> {
     let m = &config.matching;
     let cmd = ColmapCommand::new("matches_importer")
         .path("database_path", database)
@@ -352,8 +404,14 @@ pub fn verify(colmap: &Colmap, database: &Path, pairs: &Path, config: &PhantomCo
         .opt("match_type", "pairs")
         .opt("SiftMatching.max_error", m.max_error_px.to_string())
         .opt("SiftMatching.max_num_trials", m.max_num_trials.to_string())
-        .opt("SiftMatching.min_inlier_ratio", m.min_inlier_ratio.to_string())
-        .opt("SiftMatching.min_num_inliers", m.min_num_matches.to_string());
+        .opt(
+            "SiftMatching.min_inlier_ratio",
+            m.min_inlier_ratio.to_string(),
+        )
+        .opt(
+            "SiftMatching.min_num_inliers",
+            m.min_num_matches.to_string(),
+        );
     colmap.run(&cmd, &mut |p| {
         if let ColmapProgress::Matching { done, total } = p {
             progress.update("verification", done, total)
@@ -371,6 +429,21 @@ pub fn mapper_intrinsics_args(mut cmd: ColmapCommand, calibrated: bool) -> Colma
             .opt("Mapper.ba_refine_extra_params", "0");
     }
     cmd
+}
+
+/// What failed and what to try, for a video that does not reconstruct.
+fn does_not_reconstruct(
+    set: &FrameSet,
+    features: &ExtractionSummary,
+    verified: usize,
+    pairs: usize,
+) -> String {
+    format!(
+        "the {} video does not reconstruct: {:.0} SIFT keypoints per frame (min {}), {verified} of {pairs} pairs verified. \
+         Try a lower [sift] peak_threshold (e.g. 0.001), check the FOV mask (frames/{}/fov_mask.png) and the camera intrinsics. \
+         Frames and features are kept.",
+        set.video_id, features.mean_keypoints, features.min_keypoints, set.video_id
+    )
 }
 
 #[allow(clippy::too_many_arguments)]
@@ -391,10 +464,22 @@ fn map(
             .path("database_path", &paths.database())
             .path("image_path", &ws.frames_root())
             .path("output_path", &sparse)
-            .opt("Mapper.min_num_matches", config.matching.min_num_matches.to_string())
-            .opt("Mapper.init_min_tri_angle", config.mapping.init_min_tri_angle_deg.to_string())
-            .opt("Mapper.abs_pose_min_num_inliers", config.mapping.abs_pose_min_num_inliers.to_string())
-            .opt("Mapper.min_model_size", config.mapping.min_model_size.to_string())
+            .opt(
+                "Mapper.min_num_matches",
+                config.matching.min_num_matches.to_string(),
+            )
+            .opt(
+                "Mapper.init_min_tri_angle",
+                config.mapping.init_min_tri_angle_deg.to_string(),
+            )
+            .opt(
+                "Mapper.abs_pose_min_num_inliers",
+                config.mapping.abs_pose_min_num_inliers.to_string(),
+            )
+            .opt(
+                "Mapper.min_model_size",
+                config.mapping.min_model_size.to_string(),
+            )
             .opt("Mapper.num_threads", "-1"),
         config.camera.calibrated,
     );
@@ -403,31 +488,23 @@ fn map(
             progress.update("mapping", num_registered.min(total), total)
         }
     });
-    let hint = || {
-        format!(
-            "the {} video does not reconstruct: {:.0} SIFT keypoints per frame (min {}), {} of {} pairs verified. \
-             Try a lower [sift] peak_threshold (e.g. 0.001), check the FOV mask (frames/{}/fov_mask.png) and the camera intrinsics. \
-             Frames and features are kept.",
-            set.video_id,
-            features.mean_keypoints,
-            features.min_keypoints,
-            matching.verified_pairs,
-            matching.pairs,
-            set.video_id
-        )
-    };
+    let hint = || does_not_reconstruct(set, features, matching.verified_pairs, matching.pairs);
     if let Err(e) = result {
         let _ = std::fs::remove_dir_all(&sparse);
         let text = e.to_string();
         if matches!(e, Error::Tool(_))
-            && (text.contains("No images with matches") || text.contains("failed to create sparse model"))
+            && (text.contains("No images with matches")
+                || text.contains("failed to create sparse model"))
         {
             return Err(Error::input(&set.source, hint()));
         }
         return Err(e);
     }
     let mut models = Vec::new();
-    for entry in std::fs::read_dir(&sparse).map_err(io_err(&sparse))?.flatten() {
+    for entry in std::fs::read_dir(&sparse)
+        .map_err(io_err(&sparse))?
+        .flatten()
+    {
         if entry.path().join("images.bin").is_file() {
             models.push(Reconstruction::read(&entry.path())?);
         }
