@@ -29,6 +29,8 @@ pub struct Cli {
 pub enum Command {
     /// Check that colmap, ffmpeg and ffprobe are installed and the workspace is writable.
     Doctor(DoctorArgs),
+    /// Generate a synthetic kidney phantom (videos, CT mesh, centerline, EM, config, truth).
+    Synth(SynthArgs),
     /// Phantom config files.
     #[command(subcommand)]
     Config(ConfigCommand),
@@ -40,6 +42,45 @@ pub enum Command {
     Baseline(BaselineArgs),
     /// Localize query videos against the fixed reference (with rotation refinement).
     Localize(LocalizeArgs),
+    /// Register the reference model to the CT mesh (landmarks, then scaled ICP).
+    Register(StageArgs),
+    /// Centerline tree of the CT mesh: total length and end points (calyx tips).
+    Centerline(CenterlineArgs),
+    /// Navigation metrics (T, L, L_norm, T_adj, LDLJ_t, LDLJ_a) of the localized queries.
+    Metrics(MetricsArgs),
+}
+
+#[derive(Debug, Args)]
+pub struct CenterlineArgs {
+    /// The phantom config (TOML): its ct.mesh, ct.ureter_origin_mm and [centerline].
+    #[arg(required_unless_present = "mesh", conflicts_with = "mesh")]
+    pub config: Option<PathBuf>,
+    /// A mesh file (STL, PLY or OBJ, mm) instead of a config.
+    #[arg(long)]
+    pub mesh: Option<PathBuf>,
+    /// Where the wavefront starts, X,Y,Z in mm (a point at the ureter end); default: the
+    /// mesh's largest open boundary, else its lowest vertex.
+    #[arg(long, requires = "mesh", allow_hyphen_values = true)]
+    pub origin: Option<String>,
+    /// Output JSON for --mesh (a .ply is written next to it); default: MESH-stem.centerline.json
+    /// next to the mesh.
+    #[arg(long, requires = "mesh")]
+    pub out: Option<PathBuf>,
+    /// Redo even what is up to date.
+    #[arg(long)]
+    pub force: bool,
+}
+
+#[derive(Debug, Args)]
+pub struct MetricsArgs {
+    /// The phantom config (TOML).
+    pub config: PathBuf,
+    /// One query video id (default: every localized query).
+    #[arg(long)]
+    pub query: Option<String>,
+    /// Redo even what is up to date.
+    #[arg(long)]
+    pub force: bool,
 }
 
 #[derive(Debug, Args)]
@@ -88,6 +129,22 @@ pub struct BaselineArgs {
     /// Redo even what is up to date.
     #[arg(long)]
     pub force: bool,
+}
+
+#[derive(Debug, Args)]
+pub struct SynthArgs {
+    /// Size: tiny (tests, seconds), demo (one phantom, six queries), bench (several phantoms).
+    #[arg(long, value_enum, default_value = "tiny")]
+    pub preset: raul::synth::Preset,
+    /// Same seed, same phantom.
+    #[arg(long, default_value_t = 1)]
+    pub seed: u64,
+    /// Output folder (created).
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Also write a PNG grid of sample frames.
+    #[arg(long)]
+    pub contact_sheet: bool,
 }
 
 #[derive(Debug, Args)]

@@ -10,6 +10,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::colmap::camera::{Camera, CameraModel};
 use crate::error::{Error, Result};
+use crate::geometry::icp::{IcpMethod, IcpOptions};
 
 /// The id under which the reference video's frames and artifacts live.
 pub const REFERENCE_ID: &str = "reference";
@@ -41,6 +42,10 @@ pub struct PhantomConfig {
     pub localization: LocalizationOptions,
     #[serde(default)]
     pub metrics: MetricsOptions,
+    #[serde(default)]
+    pub registration: RegistrationOptions,
+    #[serde(default)]
+    pub centerline: crate::anatomy::CenterlineOptions,
 }
 
 #[derive(Debug, Clone, Serialize, Deserialize)]
@@ -122,15 +127,43 @@ pub struct CtSection {
     pub mesh: PathBuf,
     #[serde(default)]
     pub landmarks: Vec<Landmark>,
+    /// A point on the wall at the ureter end (or on its open rim), where the centerline starts;
+    /// none: the mesh's largest open boundary, else its lowest vertex (z up).
+    pub ureter_origin_mm: Option<[f64; 3]>,
+    /// A 3D Slicer markups file (`.mrk.json`) whose control points, by label, give landmarks'
+    /// CT points (`label = ...` in a landmark instead of `ct_mm`).
+    pub landmarks_file: Option<PathBuf>,
+    /// The anatomical coordinate system of the mesh and of `ct_mm`: `ras` (3D Slicer's
+    /// internal frame, the default) or `lps` (DICOM's, and Slicer's default for exported
+    /// models since 4.11). Markups points are converted into it.
+    #[serde(default)]
+    pub mesh_coordinates: AnatomicalFrame,
 }
 
-/// A reference frame whose camera position in the CT frame is known (picked by a person).
+/// Anatomical coordinate systems: RAS (x right, y anterior, z superior) and LPS (x left,
+/// y posterior, z superior); one is the other with x and y negated.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum AnatomicalFrame {
+    #[default]
+    Ras,
+    Lps,
+}
+
+/// A landmark pair for the CT registration (picked by a person): a point of the reference
+/// model — the camera centre of a reference frame, or a model point — and the same point in
+/// the CT, given in mm or as a control point of `ct.landmarks_file`.
 #[derive(Debug, Clone, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct Landmark {
-    /// Name of a reference frame, e.g. `000042.png`.
-    pub frame: String,
-    pub ct_mm: [f64; 3],
+    /// Name of a reference frame, e.g. `000042.png`: its camera centre.
+    pub frame: Option<String>,
+    /// A point in the reference model's frame (model units), instead of `frame`.
+    pub model_xyz: Option<[f64; 3]>,
+    /// The CT point (mm, `ct.mesh_coordinates`).
+    pub ct_mm: Option<[f64; 3]>,
+    /// The label of a control point of `ct.landmarks_file`, instead of `ct_mm`.
+    pub label: Option<String>,
 }
 
 #[derive(Debug, Clone, Serialize, Deserialize)]
@@ -274,6 +307,11 @@ pub struct MappingOptions {
     pub abs_pose_min_num_inliers: u32,
     /// Smallest model kept (frames).
     pub min_model_size: u32,
+    /// Images in COLMAP's local bundle adjustment (COLMAP: 6). More images hold the scale
+    /// along a lumen, where forward motion makes it drift.
+    pub ba_local_num_images: u32,
+    /// Global bundle adjustment after the model grew by this ratio (COLMAP: 1.1).
+    pub ba_global_ratio: f64,
 }
 
 impl Default for MappingOptions {
@@ -282,6 +320,8 @@ impl Default for MappingOptions {
             init_min_tri_angle_deg: 4.0,
             abs_pose_min_num_inliers: 15,
             min_model_size: 10,
+            ba_local_num_images: 20,
+            ba_global_ratio: 1.05,
         }
     }
 }
@@ -350,6 +390,55 @@ impl Default for MetricsOptions {
     }
 }
 
+/// CT registration (`raul register`): which model points take part, and the ICP.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct RegistrationOptions {
+    /// Model points seen in fewer reference frames are not used.
+    pub min_track_length: u32,
+    /// Model points with a larger mean reprojection error are not used.
+    pub max_reprojection_error_px: f64,
+    pub method: IcpMethod,
+    pub max_iterations: u32,
+    /// Converged when the inlier RMSE changes by less than this fraction.
+    pub tolerance: f64,
+    /// Fraction of point pairs kept each iteration (the closest).
+    pub keep_fraction: f64,
+    /// Allowed scale change from the landmark estimate (0.5: ×/÷ 1.5).
+    pub max_scale_change: f64,
+    /// Pairs farther apart are never used (none: trimming only).
+    pub max_correspondence_mm: Option<f64>,
+}
+
+impl Default for RegistrationOptions {
+    fn default() -> Self {
+        let icp = IcpOptions::default();
+        RegistrationOptions {
+            min_track_length: 3,
+            max_reprojection_error_px: 2.0,
+            method: icp.method,
+            max_iterations: icp.max_iterations,
+            tolerance: icp.tolerance,
+            keep_fraction: icp.keep_fraction,
+            max_scale_change: icp.max_scale_change,
+            max_correspondence_mm: icp.max_correspondence_mm,
+        }
+    }
+}
+
+impl RegistrationOptions {
+    pub fn icp(&self) -> IcpOptions {
+        IcpOptions {
+            method: self.method,
+            max_iterations: self.max_iterations,
+            tolerance: self.tolerance,
+            keep_fraction: self.keep_fraction,
+            max_scale_change: self.max_scale_change,
+            max_correspondence_mm: self.max_correspondence_mm,
+        }
+    }
+}
+
 impl PhantomConfig {
     /// Read, validate and resolve a phantom config.
     pub fn load(path: &Path) -> Result<PhantomConfig> {
@@ -414,15 +503,65 @@ impl PhantomConfig {
 
         if let Some(ct) = &mut self.ct {
             ct.mesh = resolve(&ct.mesh);
+            ct.landmarks_file = ct.landmarks_file.as_deref().map(resolve);
         }
         if let Some(ct) = &self.ct {
             self.check_file("ct.mesh", &ct.mesh)?;
+            if ct
+                .ureter_origin_mm
+                .is_some_and(|o| o.iter().any(|v| !v.is_finite()))
+            {
+                return Err(self.err("ct.ureter_origin_mm", "expected three finite numbers (mm)"));
+            }
+            if let Some(f) = &ct.landmarks_file {
+                self.check_file("ct.landmarks_file", f)?;
+            }
             for (i, l) in ct.landmarks.iter().enumerate() {
-                if l.ct_mm.iter().any(|v| !v.is_finite()) {
-                    return Err(self.err(
-                        &format!("ct.landmarks[{i}].ct_mm"),
-                        "expected three finite numbers (mm)",
-                    ));
+                let key = |k: &str| format!("ct.landmarks[{i}].{k}");
+                match (&l.frame, &l.model_xyz) {
+                    (Some(_), Some(_)) => {
+                        return Err(self.err(
+                            &key("model_xyz"),
+                            "give either frame (a reference frame's camera centre) or model_xyz, not both",
+                        ))
+                    }
+                    (None, None) => {
+                        return Err(self.err(
+                            &key("frame"),
+                            "expected the name of a reference frame (e.g. \"000042.png\") or a model point model_xyz = [x, y, z]",
+                        ))
+                    }
+                    (Some(f), None) if f.trim().is_empty() => {
+                        return Err(self.err(&key("frame"), "expected a frame name, e.g. \"000042.png\""))
+                    }
+                    (None, Some(p)) if p.iter().any(|v| !v.is_finite()) => {
+                        return Err(self.err(&key("model_xyz"), "expected three finite numbers"))
+                    }
+                    _ => {}
+                }
+                match (&l.ct_mm, &l.label) {
+                    (Some(_), Some(_)) => {
+                        return Err(self.err(
+                            &key("label"),
+                            "give either ct_mm or the label of a control point of ct.landmarks_file, not both",
+                        ))
+                    }
+                    (None, None) => {
+                        return Err(self.err(
+                            &key("ct_mm"),
+                            "expected the CT point ct_mm = [x, y, z] (mm) or the label of a control point of ct.landmarks_file",
+                        ))
+                    }
+                    (Some(p), None) if p.iter().any(|v| !v.is_finite()) => {
+                        return Err(self.err(&key("ct_mm"), "expected three finite numbers (mm)"))
+                    }
+                    (None, Some(_)) if ct.landmarks_file.is_none() => {
+                        return Err(self.err(
+                            &key("label"),
+                            "a label needs ct.landmarks_file (a 3D Slicer .mrk.json) to look it up in",
+                        ))
+                    }
+                    _ => {}
                 }
             }
         }
@@ -527,6 +666,15 @@ impl PhantomConfig {
                 "expected an angle > 0 (degrees)",
             ));
         }
+        if mp.ba_local_num_images < 2 {
+            return Err(self.err("mapping.ba_local_num_images", "expected at least 2 images"));
+        }
+        if !(mp.ba_global_ratio.is_finite() && mp.ba_global_ratio > 1.0) {
+            return Err(self.err(
+                "mapping.ba_global_ratio",
+                "expected a ratio > 1 (e.g. 1.05)",
+            ));
+        }
         if mp.abs_pose_min_num_inliers < 4 {
             return Err(self.err(
                 "mapping.abs_pose_min_num_inliers",
@@ -564,6 +712,48 @@ impl PhantomConfig {
                     ),
                 ));
             }
+        }
+        let rg = &self.registration;
+        if rg.max_iterations == 0 {
+            return Err(self.err("registration.max_iterations", "expected at least 1"));
+        }
+        for (key, value) in [
+            ("registration.tolerance", rg.tolerance),
+            ("registration.max_scale_change", rg.max_scale_change),
+            (
+                "registration.max_reprojection_error_px",
+                rg.max_reprojection_error_px,
+            ),
+        ] {
+            if !(value.is_finite() && value > 0.0) {
+                return Err(self.err(key, format!("expected a number > 0, found {value}")));
+            }
+        }
+        if !(rg.keep_fraction > 0.0 && rg.keep_fraction <= 1.0) {
+            return Err(self.err(
+                "registration.keep_fraction",
+                format!("expected a fraction in (0, 1], found {}", rg.keep_fraction),
+            ));
+        }
+        if let Some(d) = rg.max_correspondence_mm {
+            if !(d.is_finite() && d > 0.0) {
+                return Err(self.err(
+                    "registration.max_correspondence_mm",
+                    format!("expected mm > 0, found {d}"),
+                ));
+            }
+        }
+        let cl = &self.centerline;
+        if let Some(step) = cl.step_mm {
+            if !(step.is_finite() && step > 0.0) {
+                return Err(self.err(
+                    "centerline.step_mm",
+                    format!("expected mm > 0, found {step}"),
+                ));
+            }
+        }
+        if !(cl.min_branch_radii.is_finite() && cl.min_branch_radii >= 0.0) {
+            return Err(self.err("centerline.min_branch_radii", "expected a number >= 0"));
         }
         if !matches!(mt.lowpass_order, 2 | 4 | 6 | 8) {
             return Err(self.err(

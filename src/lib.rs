@@ -3,15 +3,19 @@
 //! The modules follow the pipeline (DESIGN.md §1): phantom [`config`] → [`workspace`] →
 //! [`video`] frames → [`colmap`] (runner, database, models) → [`pipeline`] stages.
 
+pub mod anatomy;
 pub mod colmap;
 pub mod config;
 pub mod doctor;
 pub mod error;
 pub mod features;
 pub mod geometry;
+pub mod metrics;
 pub mod pipeline;
 pub mod process;
+pub mod synth;
 pub mod tools;
+pub mod trajectory;
 pub mod ui;
 pub mod video;
 pub mod workspace;

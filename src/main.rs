@@ -100,6 +100,49 @@ fn run(cli: &Cli, ui: Ui) -> Result<u8> {
             });
             Ok(if report.ok { 0 } else { 1 })
         }
+        Command::Synth(args) => {
+            let opts = raul::synth::SynthOptions {
+                preset: args.preset,
+                seed: args.seed,
+                out: args.out.clone(),
+                contact_sheet: args.contact_sheet,
+            };
+            let pb = ui.bar("synth");
+            let pb2 = pb.clone();
+            let summary = raul::synth::generate(&opts, &move |stage: &str, done, total| {
+                pb2.set_message(format!("synth: {stage}"));
+                pb2.set_length(total);
+                pb2.set_position(done);
+            });
+            pb.finish_and_clear();
+            let summary = summary?;
+            let value =
+                serde_json::to_value(&summary).map_err(|e| Error::Internal(e.to_string()))?;
+            emit(ui, json!({ "ok": true, "synth": value }), || {
+                let mut s = format!(
+                    "synthetic {} phantom (seed {}) in {} ({:.1} s)\n",
+                    summary.preset,
+                    summary.seed,
+                    summary.out.display(),
+                    summary.seconds.total_s
+                );
+                for p in &summary.phantoms {
+                    s += &format!(
+                        "  {}: {} calyces, centerline {:.1} mm, {} videos; config {}\n",
+                        p.name,
+                        p.calyces,
+                        p.centerline_length_mm,
+                        p.videos.len(),
+                        p.config.display()
+                    );
+                    if let Some(c) = &p.contact_sheet {
+                        s += &format!("  contact sheet {}\n", c.display());
+                    }
+                }
+                s
+            });
+            Ok(0)
+        }
         Command::Config(ConfigCommand::Check { file }) => {
             let c = PhantomConfig::load(file)?;
             let ws = Workspace::new(&c.phantom.workspace);
@@ -238,6 +281,9 @@ fn run(cli: &Cli, ui: Ui) -> Result<u8> {
             Ok(0)
         }
         Command::Localize(args) => localize(args, ui),
+        Command::Register(args) => register(args, ui),
+        Command::Centerline(args) => centerline(args, ui),
+        Command::Metrics(args) => metrics(args, ui),
         Command::Baseline(args) => {
             let c = PhantomConfig::load(&args.config)?;
             let ws = Workspace::new(&c.phantom.workspace);
@@ -332,6 +378,137 @@ fn localize(cli_args: &cli::LocalizeArgs, ui: Ui) -> Result<u8> {
     }
     emit(ui, json!({ "ok": worst == 0, "queries": results }), || text);
     Ok(worst)
+}
+
+fn register(args: &cli::StageArgs, ui: Ui) -> Result<u8> {
+    let c = PhantomConfig::load(&args.config)?;
+    let ws = Workspace::new(&c.phantom.workspace);
+    let _lock = ws.lock(&command_line())?;
+    let (progress, pb) = ui.progress("register");
+    let s = pipeline::register::run(&c, &ws, args.force, &progress);
+    pb.finish_and_clear();
+    let s = s?;
+    let value = json!({ "ok": true, "summary": s });
+    emit(ui, value, || {
+        let f = &s.file;
+        let r = &f.registration;
+        let mut out = format!(
+            "model -> CT: scale {:.6}, {} ICP iterations ({:?}), fitness {:.3}, inlier RMSE {:.3} mm{}\n",
+            r.model_to_ct.scale,
+            r.icp.iterations,
+            r.icp.method,
+            r.icp.fitness,
+            r.icp.inlier_rmse_mm,
+            if s.up_to_date { " (up to date)" } else { "" }
+        );
+        out += &format!(
+            "  accuracy: mean point error {:.3} mm, HD95 {:.3} mm (points->surface {:.3}, surface->points {:.3})\n",
+            r.accuracy.mean_point_error_mm,
+            r.accuracy.hd95_mm,
+            r.accuracy.hd95_points_to_surface_mm,
+            r.accuracy.hd95_surface_to_points_mm
+        );
+        out += &format!(
+            "  {} landmarks: RMSE {:.3} mm from Umeyama, {:.3} mm after ICP; {} of {} model points used\n",
+            f.landmark_pairs.len(),
+            r.landmarks.rmse_mm,
+            f.landmark_rmse_after_icp_mm,
+            f.model_points_used,
+            f.model_points_total
+        );
+        out += &format!(
+            "  {}\n  {}\n",
+            s.json.display(),
+            f.registered_points_ply.display()
+        );
+        for t in &s.trajectories_updated {
+            out += &format!("  CT poses written into {}\n", t.display());
+        }
+        out
+    });
+    Ok(0)
+}
+
+fn centerline(args: &cli::CenterlineArgs, ui: Ui) -> Result<u8> {
+    use pipeline::centerline as cl;
+    let s = match (&args.config, &args.mesh) {
+        (Some(config), _) => {
+            let c = PhantomConfig::load(config)?;
+            let ws = Workspace::new(&c.phantom.workspace);
+            let _lock = ws.lock(&command_line())?;
+            let (progress, pb) = ui.progress("centerline");
+            let s = cl::run(&c, &ws, args.force, &progress);
+            pb.finish_and_clear();
+            s?
+        }
+        (None, Some(mesh)) => {
+            let origin = match &args.origin {
+                Some(o) => Some(
+                    cl::parse_origin(o)
+                        .map_err(|m| Error::input(mesh, format!("--origin {o}: {m}")))?,
+                ),
+                None => None,
+            };
+            let out = args.out.clone().unwrap_or_else(|| cl::default_output(mesh));
+            cl::extract_to(
+                mesh,
+                origin,
+                &raul::anatomy::CenterlineOptions::default(),
+                &out,
+            )?
+        }
+        (None, None) => return Err(Error::Internal("clap requires CONFIG or --mesh".into())),
+    };
+    let value = json!({ "ok": true, "summary": s });
+    emit(ui, value, || {
+        let p = |v: &[f64; 3]| format!("({:.2}, {:.2}, {:.2})", v[0], v[1], v[2]);
+        let mut out = format!(
+            "centerline of {}: total length {:.2} mm, {} nodes, {} end points{}\n  root {}\n",
+            s.mesh.display(),
+            s.total_length_mm,
+            s.nodes,
+            s.end_points_mm.len(),
+            if s.up_to_date { " (up to date)" } else { "" },
+            p(&s.origin_mm)
+        );
+        for (i, e) in s.end_points_mm.iter().enumerate() {
+            out += &format!("  end {:>2}  {}\n", i + 1, p(e));
+        }
+        for w in &s.warnings {
+            out += &format!("  warning: {w}\n");
+        }
+        out += &format!("  {}\n  {}\n", s.json.display(), s.ply.display());
+        out
+    });
+    Ok(0)
+}
+
+fn metrics(args: &cli::MetricsArgs, ui: Ui) -> Result<u8> {
+    let c = PhantomConfig::load(&args.config)?;
+    let ws = Workspace::new(&c.phantom.workspace);
+    let _lock = ws.lock(&command_line())?;
+    let s = pipeline::metrics::run(&c, &ws, args.query.as_deref(), args.force)?;
+    let value = json!({ "ok": true, "summary": s });
+    emit(ui, value, || {
+        let mut out = pipeline::metrics::table(&s);
+        if let Some(l) = s.centerline_length_mm {
+            out += &format!("centerline length {l:.2} mm\n");
+        }
+        for w in &s.warnings {
+            out += &format!("warning: {w}\n");
+        }
+        for q in &s.queries {
+            for w in &q.metrics.warnings {
+                out += &format!("warning: {}: {w}\n", q.query_id);
+            }
+        }
+        if !s.not_localized.is_empty() {
+            out += &format!("not localized yet: {}\n", s.not_localized.join(", "));
+        }
+        out += &format!("{}\n", s.csv.display());
+        out
+    });
+    Ok(0)
 }
 
 fn command_line() -> String {

@@ -1,4 +1,6 @@
 //! Geometry with frames in the types: poses, similarities.
 
+pub mod icp;
+pub mod mesh;
 pub mod pose;
 pub mod sim3;

@@ -1,11 +1,17 @@
 //! The plain-SfM baseline (paper Table I, "SfM pipeline"): the reference pipeline run on a
-//! query video alone, keeping the largest model. Frames outside it are not localized.
+//! query video alone, keeping the largest model. Frames outside it are not localized. Its
+//! trajectory (`queries/<id>/baseline/trajectory.csv`) is in the baseline model's own frame.
 
+use std::path::PathBuf;
+
+use crate::colmap::model::Reconstruction;
 use crate::colmap::runner::Colmap;
 use crate::config::PhantomConfig;
 use crate::error::Result;
 use crate::pipeline::reference::{reconstruct, SfmPaths, SfmSummary};
 use crate::pipeline::{frames, Progress};
+use crate::trajectory::{LocalizationStage, Localized, Trajectory, TrajectoryFrame};
+use crate::video::FrameSet;
 use crate::workspace::Workspace;
 
 /// Where the baseline of a query lives: `queries/<id>/baseline/`.
@@ -28,13 +34,43 @@ pub fn run(
     let (set, _) = frames::run(config, ws, query_id, false, &mut |d, t| {
         progress.update("frames", d, t)
     })?;
-    reconstruct(
-        config,
-        ws,
-        colmap,
-        &set,
-        &paths(ws, query_id),
-        force,
-        progress,
+    let out = paths(ws, query_id);
+    let summary = reconstruct(config, ws, colmap, &set, &out, force, progress)?;
+    let model = Reconstruction::read(&out.model())?;
+    let trajectory = trajectory(&set, &model);
+    trajectory.write_csv(&trajectory_csv(ws, query_id))?;
+    trajectory.write_tum(&trajectory_csv(ws, query_id).with_extension("tum"))?;
+    Ok(summary)
+}
+
+/// `queries/<id>/baseline/trajectory.csv` (and `.tum` next to it).
+pub fn trajectory_csv(ws: &Workspace, query_id: &str) -> PathBuf {
+    paths(ws, query_id).dir.join("trajectory.csv")
+}
+
+/// The baseline trajectory: every frame of the query, localized if it is in the baseline's
+/// model, with its pose in that model's own frame (stage `baseline`; no CT pose: the model is
+/// not registered to the CT).
+pub fn trajectory(set: &FrameSet, model: &Reconstruction) -> Trajectory {
+    Trajectory::new(
+        set.frames
+            .iter()
+            .map(|f| TrajectoryFrame {
+                frame: f.name.clone(),
+                t_s: f.t_s,
+                localization: model
+                    .image_by_name(&set.colmap_name(f))
+                    .map(|im| Localized {
+                        stage: LocalizationStage::Baseline,
+                        inliers: im
+                            .points2d
+                            .iter()
+                            .filter(|p| p.point3d_id.is_some())
+                            .count(),
+                        world_to_camera: im.world_to_camera(),
+                        camera_to_ct: None,
+                    }),
+            })
+            .collect(),
     )
 }

@@ -22,11 +22,11 @@ use crate::features::matching::{match_descriptors, match_pairs, DescriptorMatrix
 use crate::features::retrieval::{Index, Vocabulary};
 use crate::features::rotate::Rotation;
 use crate::features::sift::{self, CameraSource};
-use crate::geometry::pose::WorldToCamera;
 use crate::pipeline::reference::{
     frame_pairs, load_descriptors, mapper_intrinsics_args, verify, SfmPaths,
 };
 use crate::pipeline::{frames, Progress};
+use crate::trajectory::{LocalizationStage, Localized, Trajectory, TrajectoryFrame};
 use crate::video::FrameSet;
 use crate::workspace::{read_json, replace_dir, write_atomic, write_json_atomic, Workspace};
 
@@ -100,6 +100,10 @@ impl QueryPaths {
     pub fn summary(&self) -> PathBuf {
         self.dir.join("localization.json")
     }
+    /// The pairs matched in Stage 1.2 (COLMAP's `name1 name2` format).
+    pub fn pairs(&self) -> PathBuf {
+        self.dir.join("pairs.txt")
+    }
 }
 
 /// How a query frame got its pose.
@@ -124,16 +128,14 @@ impl How {
     }
 }
 
-/// The localization of one query frame.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct FrameLocalization {
-    pub frame: String,
-    pub t_s: f64,
-    pub how: Option<How>,
-    /// 2-D points of the frame with a 3-D point in the final model.
-    pub inliers: usize,
-    /// Pose in the reference model's frame, as COLMAP has it.
-    pub world_to_camera: Option<WorldToCamera>,
+impl From<How> for LocalizationStage {
+    fn from(h: How) -> Self {
+        match h {
+            How::Initial => LocalizationStage::Initial,
+            How::RotationRefined => LocalizationStage::RotationRefined,
+            How::Indirect => LocalizationStage::Indirect,
+        }
+    }
 }
 
 #[derive(Debug, Clone, Default, Serialize, Deserialize)]
@@ -284,10 +286,12 @@ pub fn run(
 
     let t = Instant::now();
     let mut db = Database::open(&db_path)?;
+    // Only reference frames in the reference model can give a query frame 3-D points.
     let ref_names: Vec<String> = ref_set
         .frames
         .iter()
         .map(|f| ref_set.colmap_name(f))
+        .filter(|n| ref_model.image_by_name(n).is_some())
         .collect();
     let q_names: Vec<String> = set.frames.iter().map(|f| set.colmap_name(f)).collect();
     let (ref_ids, ref_desc) = load_descriptors(&db, &ref_names)?;
@@ -446,16 +450,24 @@ pub fn run(
                 (Some(how), inliers, Some(im.world_to_camera()))
             }
         };
-        results.push(FrameLocalization {
+        results.push(TrajectoryFrame {
             frame: f.name.clone(),
             t_s: f.t_s,
-            how,
-            inliers,
-            world_to_camera: pose,
+            localization: how.zip(pose).map(|(how, world_to_camera)| Localized {
+                stage: how.into(),
+                inliers,
+                world_to_camera,
+                camera_to_ct: None,
+            }),
         });
     }
-    let count = |h: How| results.iter().filter(|r| r.how == Some(h)).count();
-    let localized = results.iter().filter(|r| r.how.is_some()).count();
+    let count = |h: How| {
+        results
+            .iter()
+            .filter(|r| r.localization.is_some_and(|l| l.stage == h.into()))
+            .count()
+    };
+    let localized = results.iter().filter(|r| r.localized()).count();
     let mut per_round: BTreeMap<usize, usize> = BTreeMap::new();
     for r in round_of.values() {
         *per_round.entry(*r).or_default() += 1;
@@ -495,12 +507,12 @@ pub fn run(
     // --- write the artifacts, each moved into place whole ---
     let model_tmp = work.join("model_out");
     model.write_bin(&model_tmp)?;
-    write_trajectory(
-        &work.join("trajectory.csv"),
-        &work.join("trajectory.tum"),
-        &results,
-        model_to_ct(ws)?.as_ref(),
-    )?;
+    // Model-frame poses, and CT poses when the reference is registered (`raul register`
+    // rewrites them in existing trajectories).
+    let trajectory = Trajectory::new(results)
+        .with_model_to_ct(crate::pipeline::register::load_model_to_ct(ws)?.as_ref());
+    trajectory.write_csv(&work.join("trajectory.csv"))?;
+    trajectory.write_tum(&work.join("trajectory.tum"))?;
     write_json_atomic(&work.join("localization.json"), &summary)?;
     std::fs::create_dir_all(&out.dir).map_err(io_err(&out.dir))?;
     replace_dir(&model_tmp, &out.model())?;
@@ -509,6 +521,7 @@ pub fn run(
         ("trajectory.csv", out.trajectory_csv()),
         ("trajectory.tum", out.trajectory_tum()),
         ("localization.json", out.summary()),
+        ("pairs.txt", out.pairs()),
     ] {
         std::fs::rename(work.join(from), &to).map_err(io_err(&to))?;
     }
@@ -931,9 +944,14 @@ fn check_reference_unchanged(
                 im.name
             )));
         };
-        if strategy == LocalizationStrategy::Register
-            && (after.qvec != im.qvec || after.tvec != im.tvec)
-        {
+        // COLMAP re-normalises quaternions when it reads a model (last-bit changes); beyond
+        // that, registration must not touch a reference pose.
+        let same_rotation = after
+            .qvec
+            .iter()
+            .zip(&im.qvec)
+            .all(|(a, b)| (a - b).abs() <= 4.0 * f64::EPSILON);
+        if strategy == LocalizationStrategy::Register && !(same_rotation && after.tvec == im.tvec) {
             return Err(Error::Internal(format!(
                 "reference frame {} moved during registration; the reference must stay fixed",
                 im.name
@@ -947,94 +965,4 @@ fn check_reference_unchanged(
         )));
     }
     Ok(worst)
-}
-
-/// `registration/model_to_ct.json`'s similarity, if the CT registration exists.
-fn model_to_ct(ws: &Workspace) -> Result<Option<crate::geometry::sim3::Sim3>> {
-    let p = ws.model_to_ct_json();
-    if !p.is_file() {
-        return Ok(None);
-    }
-    let v: serde_json::Value = read_json(&p)?;
-    let sim = v.get("model_to_ct").cloned().unwrap_or(v);
-    serde_json::from_value(sim)
-        .map(Some)
-        .map_err(|e| Error::artifact(&p, format!("no similarity in it: {e}")))
-}
-
-/// `trajectory.csv`: one row per extracted frame; `trajectory.tum`: localized frames,
-/// camera-to-world in the model frame (or CT, when registered).
-fn write_trajectory(
-    csv: &Path,
-    tum: &Path,
-    frames: &[FrameLocalization],
-    to_ct: Option<&crate::geometry::sim3::Sim3>,
-) -> Result<()> {
-    use std::fmt::Write as _;
-    let mut s = String::from("frame,t_s,localized,how,inliers,qw,qx,qy,qz,tx,ty,tz,cx,cy,cz,rqw,rqx,rqy,rqz,ct_x_mm,ct_y_mm,ct_z_mm,ct_qw,ct_qx,ct_qy,ct_qz\n");
-    let mut t = String::new();
-    for f in frames {
-        let _ = write!(s, "{},{:.6},{},", f.frame, f.t_s, f.how.is_some());
-        match (&f.how, &f.world_to_camera) {
-            (Some(how), Some(w2c)) => {
-                let (q, tv) = w2c.to_colmap();
-                let c2w = w2c.inverse();
-                let c = c2w.center();
-                let r = c2w.rotation();
-                let _ = write!(
-                    s,
-                    "{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},",
-                    how.as_str(),
-                    f.inliers,
-                    q[0],
-                    q[1],
-                    q[2],
-                    q[3],
-                    tv[0],
-                    tv[1],
-                    tv[2],
-                    c.x,
-                    c.y,
-                    c.z,
-                    r.w,
-                    r.i,
-                    r.j,
-                    r.k
-                );
-                let (pos, rot) = match to_ct {
-                    Some(sim) => {
-                        let p = sim.apply_pose(&c2w);
-                        let _ = writeln!(
-                            s,
-                            "{},{},{},{},{},{},{}",
-                            p.center().x,
-                            p.center().y,
-                            p.center().z,
-                            p.rotation().w,
-                            p.rotation().i,
-                            p.rotation().j,
-                            p.rotation().k
-                        );
-                        (p.center(), p.rotation())
-                    }
-                    None => {
-                        s.push_str(",,,,,,\n");
-                        (c, r)
-                    }
-                };
-                let _ = writeln!(
-                    t,
-                    "{:.6} {} {} {} {} {} {} {}",
-                    f.t_s, pos.x, pos.y, pos.z, rot.i, rot.j, rot.k, rot.w
-                );
-            }
-            _ => {
-                s.push_str(",0");
-                s.push_str(&",".repeat(21));
-                s.push('\n');
-            }
-        }
-    }
-    write_atomic(csv, s.as_bytes())?;
-    write_atomic(tum, t.as_bytes())
 }

@@ -2,9 +2,12 @@
 //! A stage skips work whose record says it is up to date, unless forced.
 
 pub mod baseline;
+pub mod centerline;
 pub mod frames;
 pub mod localize;
+pub mod metrics;
 pub mod reference;
+pub mod register;
 
 type ReportFn = dyn Fn(&str, u64, u64) + Send + Sync;
 

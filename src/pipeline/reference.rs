@@ -480,6 +480,18 @@ fn map(
                 "Mapper.min_model_size",
                 config.mapping.min_model_size.to_string(),
             )
+            .opt(
+                "Mapper.ba_local_num_images",
+                config.mapping.ba_local_num_images.to_string(),
+            )
+            .opt(
+                "Mapper.ba_global_images_ratio",
+                config.mapping.ba_global_ratio.to_string(),
+            )
+            .opt(
+                "Mapper.ba_global_points_ratio",
+                config.mapping.ba_global_ratio.to_string(),
+            )
             .opt("Mapper.num_threads", "-1"),
         config.camera.calibrated,
     );

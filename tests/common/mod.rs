@@ -56,3 +56,181 @@ pub fn testsrc_video(path: &Path, size: &str, rate: u32, seconds: f64) {
         .expect("ffmpeg runs");
     assert!(status.success());
 }
+
+// ---- the shared `tiny` synthetic phantom and its reference (one per test run) ----
+
+use raul::config::PhantomConfig;
+use raul::workspace::Workspace;
+
+/// Seed of the shared tiny phantom.
+pub const TINY_SEED: u64 = 7;
+
+fn fixtures_root() -> PathBuf {
+    Path::new(env!("CARGO_TARGET_TMPDIR")).join("fixtures")
+}
+
+/// A cross-process mutex (tests run as separate processes under nextest): a directory that
+/// only one process can create. A holder that died is detected by its pid.
+fn with_mutex<T>(lock: &Path, f: impl FnOnce() -> T) -> T {
+    std::fs::create_dir_all(lock.parent().unwrap()).unwrap();
+    loop {
+        match std::fs::create_dir(lock) {
+            Ok(()) => break,
+            Err(_) => {
+                let holder = std::fs::read_to_string(lock.join("pid"))
+                    .ok()
+                    .and_then(|p| p.trim().parse::<u32>().ok());
+                if let Some(pid) = holder {
+                    if !Path::new(&format!("/proc/{pid}")).exists() {
+                        let _ = std::fs::remove_dir_all(lock);
+                        continue;
+                    }
+                }
+                std::thread::sleep(std::time::Duration::from_millis(200));
+            }
+        }
+    }
+    std::fs::write(lock.join("pid"), std::process::id().to_string()).unwrap();
+    struct Release<'a>(&'a Path);
+    impl Drop for Release<'_> {
+        fn drop(&mut self) {
+            let _ = std::fs::remove_dir_all(self.0);
+        }
+    }
+    let _release = Release(lock);
+    f()
+}
+
+/// A key that changes when the synthetic phantom's code changes, so a stale cached phantom
+/// is never used.
+fn synth_key() -> String {
+    use sha2::Digest;
+    let mut h = sha2::Sha256::new();
+    let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("src/synth");
+    let mut files: Vec<PathBuf> = std::fs::read_dir(&dir)
+        .unwrap()
+        .map(|e| e.unwrap().path())
+        .collect();
+    files.sort();
+    for f in files {
+        h.update(std::fs::read(&f).unwrap_or_default());
+    }
+    format!("{:x}", h.finalize())[..12].to_string()
+}
+
+/// The shared `tiny` phantom folder (generated once, cached under `target/`).
+pub fn tiny_phantom() -> PathBuf {
+    let dir = fixtures_root().join(format!("tiny-{TINY_SEED}-{}", synth_key()));
+    with_mutex(&dir.with_extension("lock"), || {
+        if dir.join(".complete").is_file() {
+            return;
+        }
+        let _ = std::fs::remove_dir_all(&dir);
+        let opts = raul::synth::SynthOptions {
+            preset: raul::synth::Preset::Tiny,
+            seed: TINY_SEED,
+            out: dir.clone(),
+            contact_sheet: true,
+        };
+        raul::synth::generate(&opts, &|_, _, _| {}).unwrap_or_else(|e| panic!("raul synth: {e}"));
+        std::fs::write(dir.join(".complete"), "").unwrap();
+    });
+    dir
+}
+
+/// The shared tiny phantom with its reference reconstructed (cached like the phantom).
+pub fn tiny_reference() -> PhantomConfig {
+    let dir = tiny_phantom();
+    let path = dir.join("phantom.toml");
+    with_mutex(&dir.join(".reference.lock"), || {
+        let config = PhantomConfig::load(&path).unwrap();
+        let ws = Workspace::new(&config.phantom.workspace);
+        raul::pipeline::reference::run(
+            &config,
+            &ws,
+            &colmap(),
+            false,
+            &raul::pipeline::Progress::none(),
+        )
+        .unwrap_or_else(|e| panic!("raul reference on the tiny phantom: {e}"));
+    });
+    PhantomConfig::load(&path).unwrap()
+}
+
+/// A private workspace for one test with the shared reference in it (frames, reference and
+/// stage records copied), and the phantom config pointing at it, with `extra` TOML appended
+/// to the given sections by simple text replacement.
+pub fn tiny_workspace(name: &str, edit: impl Fn(String) -> String) -> PhantomConfig {
+    let shared = tiny_reference();
+    let dir = tiny_phantom();
+    let ws = scratch(name);
+    for sub in ["frames", "reference", "stages"] {
+        copy_dir(&shared.phantom.workspace.join(sub), &ws.join(sub));
+    }
+    let text = std::fs::read_to_string(dir.join("phantom.toml")).unwrap();
+    let text = text.replace(
+        "workspace = \"workspace\"",
+        &format!("workspace = \"{}\"", ws.display()),
+    );
+    let cfg = dir.join(format!("phantom-{name}.toml"));
+    std::fs::write(&cfg, edit(text)).unwrap();
+    PhantomConfig::load(&cfg).unwrap()
+}
+
+pub fn copy_dir(from: &Path, to: &Path) {
+    std::fs::create_dir_all(to).unwrap();
+    for e in std::fs::read_dir(from).unwrap() {
+        let e = e.unwrap();
+        let p = e.path();
+        if p.is_dir() {
+            copy_dir(&p, &to.join(e.file_name()));
+        } else {
+            std::fs::copy(&p, to.join(e.file_name())).unwrap();
+        }
+    }
+}
+
+/// Truth poses of a video: (t_s, camera centre in CT mm, camera-to-CT rotation).
+pub fn truth_poses(
+    phantom: &Path,
+    video: &str,
+) -> Vec<(f64, nalgebra::Point3<f64>, nalgebra::UnitQuaternion<f64>)> {
+    let text =
+        std::fs::read_to_string(phantom.join("truth").join(format!("{video}_poses.csv"))).unwrap();
+    text.lines()
+        .skip(1)
+        .map(|l| {
+            let v: Vec<f64> = l.split(',').map(|x| x.trim().parse().unwrap()).collect();
+            (
+                v[1],
+                nalgebra::Point3::new(v[2], v[3], v[4]),
+                nalgebra::UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(
+                    v[5], v[6], v[7], v[8],
+                )),
+            )
+        })
+        .collect()
+}
+
+/// The truth pose nearest in time to `t_s`.
+pub fn truth_at(
+    truth: &[(f64, nalgebra::Point3<f64>, nalgebra::UnitQuaternion<f64>)],
+    t_s: f64,
+) -> nalgebra::Point3<f64> {
+    truth
+        .iter()
+        .min_by(|a, b| (a.0 - t_s).abs().total_cmp(&(b.0 - t_s).abs()))
+        .map(|x| x.1)
+        .unwrap()
+}
+
+/// Bounding-box diagonal.
+pub fn extent(points: &[nalgebra::Point3<f64>]) -> f64 {
+    let lo = points
+        .iter()
+        .fold(nalgebra::Vector3::repeat(f64::MAX), |a, p| a.inf(&p.coords));
+    let hi = points
+        .iter()
+        .fold(nalgebra::Vector3::repeat(f64::MIN), |a, p| a.sup(&p.coords));
+    (hi - lo).norm()
+}

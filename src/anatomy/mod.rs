@@ -1,0 +1,8 @@
+//! Anatomy from the CT surface: the collecting system's centerline tree, whose length
+//! normalises path length and duration (L_norm, T_adj).
+
+pub mod centerline;
+
+pub use centerline::{
+    centerline_from_file, extract_centerline, Centerline, CenterlineNode, CenterlineOptions,
+};

@@ -1,0 +1,1476 @@
+//! Triangle meshes in millimetres (the CT surface of a phantom): reading STL, PLY and OBJ, a
+//! bounding-volume hierarchy for closest-point queries, and binary PLY output of points and
+//! polylines for viewing next to the mesh.
+//!
+//! Readers: STL (binary and ASCII) and PLY (ASCII, binary little and big endian) are read by
+//! hand: both formats are small, and the candidate crates fit badly — `stl_io` needs a newer
+//! Rust than this crate's minimum and reads `f32` only; `ply-rs` (last release 2020) stores
+//! every vertex as a hash map of properties, which is slow and memory-hungry for the
+//! ~10⁵–10⁶-vertex marching-cubes meshes of a CT segmentation. OBJ goes through `tobj`.
+//! The BVH is hand-written too: `parry3d-f64` (current versions) is built on `glam`, not on the
+//! `nalgebra` the rest of RAUL uses, and a closest-point query is all that is needed.
+//!
+//! Every reader welds vertices with identical coordinates (STL stores each triangle's corners
+//! separately, and the centerline needs the connectivity) and drops triangles that became
+//! degenerate (a repeated corner).
+
+use std::collections::HashMap;
+use std::io::Write;
+use std::path::Path;
+
+use nalgebra::{Point3, Vector3};
+
+use crate::error::{io_err, Error, Result};
+use crate::workspace::write_atomic_with;
+
+/// A mesh that cannot be used, and why (wrapped into [`Error::Input`] by the readers).
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+#[error("{0}")]
+pub struct InvalidMesh(pub String);
+
+/// An indexed triangle mesh, coordinates in millimetres. Invariants (checked by
+/// [`TriMesh::new`]): at least one triangle, every coordinate finite, every index in range, no
+/// triangle with a repeated corner.
+#[derive(Debug, Clone, PartialEq)]
+pub struct TriMesh {
+    vertices: Vec<Point3<f64>>,
+    triangles: Vec<[u32; 3]>,
+}
+
+impl TriMesh {
+    /// Validate and weld: identical vertices are merged, degenerate triangles dropped.
+    pub fn new(
+        vertices: Vec<Point3<f64>>,
+        triangles: Vec<[u32; 3]>,
+    ) -> std::result::Result<TriMesh, InvalidMesh> {
+        if let Some(i) = vertices
+            .iter()
+            .position(|v| !(v.x.is_finite() && v.y.is_finite() && v.z.is_finite()))
+        {
+            return Err(InvalidMesh(format!(
+                "vertex {i} has a non-finite coordinate ({}, {}, {})",
+                vertices[i].x, vertices[i].y, vertices[i].z
+            )));
+        }
+        let n = vertices.len();
+        if let Some((t, tri)) = triangles
+            .iter()
+            .enumerate()
+            .find(|(_, tri)| tri.iter().any(|&i| i as usize >= n))
+        {
+            return Err(InvalidMesh(format!(
+                "triangle {t} refers to vertex {} but the mesh has {n} vertices",
+                tri.iter().max().copied().unwrap_or(0)
+            )));
+        }
+        if triangles.is_empty() {
+            return Err(InvalidMesh(if n == 0 {
+                "the mesh is empty (no vertices, no triangles)".into()
+            } else {
+                format!("the mesh has {n} vertices but no triangles (a point cloud?)")
+            }));
+        }
+        // Weld exactly coinciding vertices (+0.0 and -0.0 are the same point).
+        let key = |p: &Point3<f64>| [p.x + 0.0, p.y + 0.0, p.z + 0.0].map(f64::to_bits);
+        let mut index: HashMap<[u64; 3], u32> = HashMap::with_capacity(n);
+        let mut remap = Vec::with_capacity(n);
+        let mut welded = Vec::with_capacity(n);
+        for v in &vertices {
+            let id = *index.entry(key(v)).or_insert_with(|| {
+                welded.push(*v);
+                (welded.len() - 1) as u32
+            });
+            remap.push(id);
+        }
+        let mut used = vec![false; welded.len()];
+        let mut tris = Vec::with_capacity(triangles.len());
+        for t in &triangles {
+            let t = t.map(|i| remap[i as usize]);
+            if t[0] != t[1] && t[1] != t[2] && t[0] != t[2] {
+                t.iter().for_each(|&i| used[i as usize] = true);
+                tris.push(t);
+            }
+        }
+        if tris.is_empty() {
+            return Err(InvalidMesh(format!(
+                "all {} triangles are degenerate (repeated corners)",
+                triangles.len()
+            )));
+        }
+        // Drop vertices no triangle uses, so every vertex is on the surface.
+        let mut new_id = vec![u32::MAX; welded.len()];
+        let mut kept = Vec::with_capacity(welded.len());
+        for (i, v) in welded.iter().enumerate() {
+            if used[i] {
+                new_id[i] = kept.len() as u32;
+                kept.push(*v);
+            }
+        }
+        for t in &mut tris {
+            *t = t.map(|i| new_id[i as usize]);
+        }
+        Ok(TriMesh {
+            vertices: kept,
+            triangles: tris,
+        })
+    }
+
+    /// Read a mesh by its extension: `.stl` (binary or ASCII), `.ply` (ASCII or binary), `.obj`.
+    /// Any problem is an [`Error::Input`] naming the file.
+    pub fn read(path: &Path) -> Result<TriMesh> {
+        let ext = path
+            .extension()
+            .map(|e| e.to_string_lossy().to_ascii_lowercase())
+            .unwrap_or_default();
+        let bad = |m: String| Error::input(path, m);
+        let parsed = match ext.as_str() {
+            "stl" => {
+                let bytes = read_bytes(path)?;
+                parse_stl(&bytes)
+            }
+            "ply" => {
+                let bytes = read_bytes(path)?;
+                parse_ply(&bytes)
+            }
+            "obj" => {
+                let bytes = read_bytes(path)?;
+                parse_obj(&bytes)
+            }
+            _ => {
+                return Err(bad(format!(
+                    "unknown mesh format \"{ext}\": expected a .stl, .ply or .obj file"
+                )))
+            }
+        };
+        let (vertices, triangles) = parsed.map_err(|m| bad(format!("not a valid mesh: {m}")))?;
+        TriMesh::new(vertices, triangles).map_err(|e| bad(format!("unusable mesh: {e}")))
+    }
+
+    pub fn vertices(&self) -> &[Point3<f64>] {
+        &self.vertices
+    }
+
+    pub fn triangles(&self) -> &[[u32; 3]] {
+        &self.triangles
+    }
+
+    pub fn triangle(&self, t: usize) -> [Point3<f64>; 3] {
+        self.triangles[t].map(|i| self.vertices[i as usize])
+    }
+
+    /// Unit normal of triangle `t` (right-hand rule over its corners); zero for a sliver.
+    pub fn triangle_normal(&self, t: usize) -> Vector3<f64> {
+        let [a, b, c] = self.triangle(t);
+        let n = (b - a).cross(&(c - a));
+        let len = n.norm();
+        if len > 0.0 {
+            n / len
+        } else {
+            Vector3::zeros()
+        }
+    }
+
+    pub fn area(&self) -> f64 {
+        (0..self.triangles.len())
+            .map(|t| {
+                let [a, b, c] = self.triangle(t);
+                0.5 * (b - a).cross(&(c - a)).norm()
+            })
+            .sum()
+    }
+
+    /// Axis-aligned bounds (min, max).
+    pub fn bounds(&self) -> (Point3<f64>, Point3<f64>) {
+        let mut lo = self.vertices[0];
+        let mut hi = self.vertices[0];
+        for v in &self.vertices {
+            lo = lo.inf(v);
+            hi = hi.sup(v);
+        }
+        (lo, hi)
+    }
+
+    /// Every edge once, as `[smaller index, larger index]`, with the number of triangles that
+    /// use it (1 on an open boundary, 2 on a closed manifold surface).
+    pub fn edges(&self) -> Vec<([u32; 2], u32)> {
+        let mut map: HashMap<[u32; 2], u32> = HashMap::with_capacity(self.triangles.len() * 2);
+        for t in &self.triangles {
+            for k in 0..3 {
+                let (a, b) = (t[k], t[(k + 1) % 3]);
+                *map.entry([a.min(b), a.max(b)]).or_insert(0) += 1;
+            }
+        }
+        let mut edges: Vec<_> = map.into_iter().collect();
+        edges.sort_unstable();
+        edges
+    }
+
+    /// The same mesh with every vertex mapped by `f` (e.g. an offset or a similarity).
+    pub fn map_vertices(&self, f: impl Fn(&Point3<f64>) -> Point3<f64>) -> TriMesh {
+        TriMesh {
+            vertices: self.vertices.iter().map(f).collect(),
+            triangles: self.triangles.clone(),
+        }
+    }
+
+    /// Binary little-endian PLY (float32 coordinates) for viewing.
+    pub fn write_ply(&self, path: &Path) -> Result<()> {
+        write_atomic_with(path, |w| {
+            write!(
+                w,
+                "ply\nformat binary_little_endian 1.0\ncomment RAUL mesh (mm)\n\
+                 element vertex {}\nproperty float x\nproperty float y\nproperty float z\n\
+                 element face {}\nproperty list uchar int vertex_indices\nend_header\n",
+                self.vertices.len(),
+                self.triangles.len()
+            )?;
+            for v in &self.vertices {
+                for c in [v.x, v.y, v.z] {
+                    w.write_all(&(c as f32).to_le_bytes())?;
+                }
+            }
+            for t in &self.triangles {
+                w.write_all(&[3u8])?;
+                for &i in t {
+                    w.write_all(&(i as i32).to_le_bytes())?;
+                }
+            }
+            Ok(())
+        })
+    }
+}
+
+fn read_bytes(path: &Path) -> Result<Vec<u8>> {
+    std::fs::read(path).map_err(|e| match e.kind() {
+        std::io::ErrorKind::NotFound => Error::input(path, "mesh file does not exist"),
+        _ => io_err(path)(e),
+    })
+}
+
+type Parsed = std::result::Result<(Vec<Point3<f64>>, Vec<[u32; 3]>), String>;
+
+// ---------------------------------------------------------------------------------------------
+// STL
+
+fn parse_stl(bytes: &[u8]) -> Parsed {
+    // A binary STL's 80-byte header may itself start with "solid", so the size decides first.
+    if bytes.len() >= 84 {
+        let n = u32::from_le_bytes([bytes[80], bytes[81], bytes[82], bytes[83]]) as usize;
+        if n.checked_mul(50).and_then(|b| b.checked_add(84)) == Some(bytes.len()) {
+            return parse_stl_binary(bytes, n);
+        }
+    }
+    let head = String::from_utf8_lossy(&bytes[..bytes.len().min(512)]);
+    if head.trim_start().starts_with("solid") {
+        return parse_stl_ascii(bytes);
+    }
+    if bytes.len() < 84 {
+        return Err(format!(
+            "{} bytes is too short for a binary STL (84-byte header) and it is not ASCII STL",
+            bytes.len()
+        ));
+    }
+    let n = u32::from_le_bytes([bytes[80], bytes[81], bytes[82], bytes[83]]) as u64;
+    Err(format!(
+        "binary STL header announces {n} triangles ({} bytes) but the file has {} bytes",
+        84 + 50 * n,
+        bytes.len()
+    ))
+}
+
+fn parse_stl_binary(bytes: &[u8], n: usize) -> Parsed {
+    let mut vertices = Vec::with_capacity(3 * n);
+    let mut triangles = Vec::with_capacity(n);
+    for t in 0..n {
+        let rec = &bytes[84 + 50 * t..84 + 50 * (t + 1)];
+        // 12 bytes of normal, then three corners of 3 × f32.
+        for k in 0..3 {
+            let off = 12 + 12 * k;
+            let f = |j: usize| {
+                let b = &rec[off + 4 * j..off + 4 * j + 4];
+                f32::from_le_bytes([b[0], b[1], b[2], b[3]]) as f64
+            };
+            vertices.push(Point3::new(f(0), f(1), f(2)));
+        }
+        let base = (3 * t) as u32;
+        triangles.push([base, base + 1, base + 2]);
+    }
+    Ok((vertices, triangles))
+}
+
+fn parse_stl_ascii(bytes: &[u8]) -> Parsed {
+    let text = std::str::from_utf8(bytes).map_err(|_| "ASCII STL that is not valid text")?;
+    let mut vertices = Vec::new();
+    let mut triangles = Vec::new();
+    let mut corners = 0usize;
+    for (lineno, line) in text.lines().enumerate() {
+        let mut tok = line.split_ascii_whitespace();
+        match tok.next() {
+            Some("vertex") => {
+                let mut c = [0.0; 3];
+                for v in &mut c {
+                    *v = tok
+                        .next()
+                        .and_then(|s| s.parse::<f64>().ok())
+                        .ok_or_else(|| format!("line {}: expected `vertex x y z`", lineno + 1))?;
+                }
+                vertices.push(Point3::new(c[0], c[1], c[2]));
+                corners += 1;
+            }
+            Some("endloop") => {
+                if corners != 3 {
+                    return Err(format!(
+                        "line {}: a facet has {corners} vertices, expected 3",
+                        lineno + 1
+                    ));
+                }
+                let base = (vertices.len() - 3) as u32;
+                triangles.push([base, base + 1, base + 2]);
+                corners = 0;
+            }
+            _ => {}
+        }
+    }
+    Ok((vertices, triangles))
+}
+
+// ---------------------------------------------------------------------------------------------
+// PLY
+
+#[derive(Debug, Clone, Copy, PartialEq)]
+enum PlyType {
+    I8,
+    U8,
+    I16,
+    U16,
+    I32,
+    U32,
+    F32,
+    F64,
+}
+
+impl PlyType {
+    fn parse(s: &str) -> Option<PlyType> {
+        Some(match s {
+            "char" | "int8" => PlyType::I8,
+            "uchar" | "uint8" => PlyType::U8,
+            "short" | "int16" => PlyType::I16,
+            "ushort" | "uint16" => PlyType::U16,
+            "int" | "int32" => PlyType::I32,
+            "uint" | "uint32" => PlyType::U32,
+            "float" | "float32" => PlyType::F32,
+            "double" | "float64" => PlyType::F64,
+            _ => return None,
+        })
+    }
+
+    fn size(self) -> usize {
+        match self {
+            PlyType::I8 | PlyType::U8 => 1,
+            PlyType::I16 | PlyType::U16 => 2,
+            PlyType::I32 | PlyType::U32 | PlyType::F32 => 4,
+            PlyType::F64 => 8,
+        }
+    }
+}
+
+#[derive(Debug, Clone)]
+enum PlyProperty {
+    Scalar(PlyType, String),
+    List(PlyType, PlyType, String),
+}
+
+#[derive(Debug, Clone)]
+struct PlyElement {
+    name: String,
+    count: usize,
+    properties: Vec<PlyProperty>,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq)]
+enum PlyFormat {
+    Ascii,
+    BinaryLe,
+    BinaryBe,
+}
+
+/// Values of a PLY body, read one at a time whatever the encoding.
+trait PlyValues {
+    fn next(&mut self, ty: PlyType) -> std::result::Result<f64, String>;
+}
+
+struct AsciiValues<'a> {
+    tokens: std::str::SplitAsciiWhitespace<'a>,
+}
+
+impl PlyValues for AsciiValues<'_> {
+    fn next(&mut self, _ty: PlyType) -> std::result::Result<f64, String> {
+        let tok = self
+            .tokens
+            .next()
+            .ok_or("the body ends before all elements announced in the header")?;
+        tok.parse::<f64>()
+            .map_err(|_| format!("expected a number in the body, found \"{tok}\""))
+    }
+}
+
+struct BinaryValues<'a> {
+    bytes: &'a [u8],
+    pos: usize,
+    big_endian: bool,
+}
+
+impl PlyValues for BinaryValues<'_> {
+    fn next(&mut self, ty: PlyType) -> std::result::Result<f64, String> {
+        let n = ty.size();
+        let Some(b) = self.bytes.get(self.pos..self.pos + n) else {
+            return Err("the body ends before all elements announced in the header".into());
+        };
+        self.pos += n;
+        let mut a = [0u8; 8];
+        a[..n].copy_from_slice(b);
+        if self.big_endian {
+            a[..n].reverse();
+        }
+        Ok(match ty {
+            PlyType::I8 => a[0] as i8 as f64,
+            PlyType::U8 => a[0] as f64,
+            PlyType::I16 => i16::from_le_bytes([a[0], a[1]]) as f64,
+            PlyType::U16 => u16::from_le_bytes([a[0], a[1]]) as f64,
+            PlyType::I32 => i32::from_le_bytes([a[0], a[1], a[2], a[3]]) as f64,
+            PlyType::U32 => u32::from_le_bytes([a[0], a[1], a[2], a[3]]) as f64,
+            PlyType::F32 => f32::from_le_bytes([a[0], a[1], a[2], a[3]]) as f64,
+            PlyType::F64 => f64::from_le_bytes(a),
+        })
+    }
+}
+
+fn parse_ply(bytes: &[u8]) -> Parsed {
+    // The header is ASCII lines up to `end_header`.
+    let marker = b"end_header";
+    let end = bytes
+        .windows(marker.len())
+        .position(|w| w == marker)
+        .ok_or("no `end_header` line: not a PLY file")?;
+    let mut body = end + marker.len();
+    while body < bytes.len() && (bytes[body] == b'\r' || bytes[body] == b' ') {
+        body += 1;
+    }
+    if body < bytes.len() && bytes[body] == b'\n' {
+        body += 1;
+    }
+    let header = std::str::from_utf8(&bytes[..end]).map_err(|_| "PLY header is not text")?;
+    let mut lines = header.lines();
+    if lines.next().map(str::trim) != Some("ply") {
+        return Err("the file does not start with `ply`".into());
+    }
+    let mut format = None;
+    let mut elements: Vec<PlyElement> = Vec::new();
+    for line in lines {
+        let tok: Vec<&str> = line.split_ascii_whitespace().collect();
+        match tok.as_slice() {
+            [] | ["comment", ..] | ["obj_info", ..] => {}
+            ["format", f, _version] => {
+                format = Some(match *f {
+                    "ascii" => PlyFormat::Ascii,
+                    "binary_little_endian" => PlyFormat::BinaryLe,
+                    "binary_big_endian" => PlyFormat::BinaryBe,
+                    other => return Err(format!("unknown PLY format \"{other}\"")),
+                })
+            }
+            ["element", name, count] => elements.push(PlyElement {
+                name: name.to_string(),
+                count: count
+                    .parse()
+                    .map_err(|_| format!("element {name}: bad count \"{count}\""))?,
+                properties: Vec::new(),
+            }),
+            ["property", "list", ct, it, name] => {
+                let el = elements.last_mut().ok_or("a property before any element")?;
+                let (Some(ct), Some(it)) = (PlyType::parse(ct), PlyType::parse(it)) else {
+                    return Err(format!("property list {name}: unknown type"));
+                };
+                el.properties
+                    .push(PlyProperty::List(ct, it, name.to_string()));
+            }
+            ["property", ty, name] => {
+                let el = elements.last_mut().ok_or("a property before any element")?;
+                let ty = PlyType::parse(ty)
+                    .ok_or_else(|| format!("property {name}: unknown type \"{ty}\""))?;
+                el.properties
+                    .push(PlyProperty::Scalar(ty, name.to_string()));
+            }
+            _ => return Err(format!("unexpected header line \"{}\"", line.trim())),
+        }
+    }
+    let format = format.ok_or("no `format` line in the PLY header")?;
+    let body_bytes = &bytes[body.min(bytes.len())..];
+    match format {
+        PlyFormat::Ascii => {
+            let text = std::str::from_utf8(body_bytes).map_err(|_| "ASCII PLY body is not text")?;
+            read_ply_body(
+                &elements,
+                &mut AsciiValues {
+                    tokens: text.split_ascii_whitespace(),
+                },
+                body_bytes.len(),
+            )
+        }
+        PlyFormat::BinaryLe | PlyFormat::BinaryBe => read_ply_body(
+            &elements,
+            &mut BinaryValues {
+                bytes: body_bytes,
+                pos: 0,
+                big_endian: format == PlyFormat::BinaryBe,
+            },
+            body_bytes.len(),
+        ),
+    }
+}
+
+fn read_ply_body(elements: &[PlyElement], values: &mut impl PlyValues, body_len: usize) -> Parsed {
+    let mut vertices = Vec::new();
+    let mut triangles = Vec::new();
+    let mut seen_vertex = false;
+    for el in elements {
+        // A corrupt count must not allocate gigabytes: every entry takes at least a byte.
+        let cap = el.count.min(body_len);
+        match el.name.as_str() {
+            "vertex" => {
+                seen_vertex = true;
+                let pos = |n: &str| {
+                    el.properties
+                        .iter()
+                        .position(|p| matches!(p, PlyProperty::Scalar(_, m) if m == n))
+                };
+                let (Some(ix), Some(iy), Some(iz)) = (pos("x"), pos("y"), pos("z")) else {
+                    return Err("the vertex element has no x, y and z properties".into());
+                };
+                vertices.reserve(cap);
+                let mut row = vec![0.0; el.properties.len()];
+                for _ in 0..el.count {
+                    for (k, p) in el.properties.iter().enumerate() {
+                        row[k] = read_ply_property(p, values, &mut |_| {})?;
+                    }
+                    vertices.push(Point3::new(row[ix], row[iy], row[iz]));
+                }
+            }
+            "face" => {
+                let list = el
+                    .properties
+                    .iter()
+                    .position(|p| {
+                        matches!(p, PlyProperty::List(_, _, n) if n == "vertex_indices" || n == "vertex_index")
+                    })
+                    .or_else(|| {
+                        el.properties
+                            .iter()
+                            .position(|p| matches!(p, PlyProperty::List(..)))
+                    })
+                    .ok_or("the face element has no vertex_indices list")?;
+                triangles.reserve(cap);
+                let mut polygon: Vec<f64> = Vec::new();
+                for f in 0..el.count {
+                    for (k, p) in el.properties.iter().enumerate() {
+                        if k == list {
+                            polygon.clear();
+                            read_ply_property(p, values, &mut |v| polygon.push(v))?;
+                        } else {
+                            read_ply_property(p, values, &mut |_| {})?;
+                        }
+                    }
+                    if polygon.len() < 3 {
+                        return Err(format!("face {f} has {} corners", polygon.len()));
+                    }
+                    let mut idx = Vec::with_capacity(polygon.len());
+                    for &v in &polygon {
+                        if !(v >= 0.0 && v.fract() == 0.0 && v <= u32::MAX as f64) {
+                            return Err(format!("face {f} has a bad vertex index {v}"));
+                        }
+                        idx.push(v as u32);
+                    }
+                    // Polygons become a fan of triangles.
+                    for k in 1..idx.len() - 1 {
+                        triangles.push([idx[0], idx[k], idx[k + 1]]);
+                    }
+                }
+            }
+            _ => {
+                for _ in 0..el.count {
+                    for p in &el.properties {
+                        read_ply_property(p, values, &mut |_| {})?;
+                    }
+                }
+            }
+        }
+    }
+    if !seen_vertex {
+        return Err("no vertex element in the PLY header".into());
+    }
+    Ok((vertices, triangles))
+}
+
+/// A scalar's value, or for a list its length (items go to `item`).
+fn read_ply_property(
+    p: &PlyProperty,
+    values: &mut impl PlyValues,
+    item: &mut impl FnMut(f64),
+) -> std::result::Result<f64, String> {
+    match p {
+        PlyProperty::Scalar(ty, _) => values.next(*ty),
+        PlyProperty::List(ct, it, name) => {
+            let n = values.next(*ct)?;
+            if !(n >= 0.0 && n.fract() == 0.0 && n <= 1.0e6) {
+                return Err(format!("list {name} has a bad length {n}"));
+            }
+            for _ in 0..n as usize {
+                item(values.next(*it)?);
+            }
+            Ok(n)
+        }
+    }
+}
+
+// ---------------------------------------------------------------------------------------------
+// OBJ
+
+fn parse_obj(bytes: &[u8]) -> Parsed {
+    let options = tobj::LoadOptions {
+        triangulate: true,
+        single_index: false,
+        ignore_points: true,
+        ignore_lines: true,
+    };
+    let mut reader = std::io::BufReader::new(bytes);
+    // Materials are irrelevant for a CT surface: never open .mtl files.
+    let (models, _materials) = tobj::load_obj_buf(&mut reader, &options, |_| {
+        Ok((Vec::new(), Default::default()))
+    })
+    .map_err(|e| format!("OBJ: {e}"))?;
+    let mut vertices = Vec::new();
+    let mut triangles = Vec::new();
+    for m in models {
+        let base = vertices.len() as u32;
+        vertices.extend(
+            m.mesh
+                .positions
+                .chunks_exact(3)
+                .map(|c| Point3::new(c[0], c[1], c[2])),
+        );
+        triangles.extend(
+            m.mesh
+                .indices
+                .chunks_exact(3)
+                .map(|c| [base + c[0], base + c[1], base + c[2]]),
+        );
+    }
+    Ok((vertices, triangles))
+}
+
+// ---------------------------------------------------------------------------------------------
+// Bounding-volume hierarchy
+
+#[derive(Debug, Clone, Copy)]
+struct Aabb {
+    min: Point3<f64>,
+    max: Point3<f64>,
+}
+
+impl Aabb {
+    fn empty() -> Self {
+        Aabb {
+            min: Point3::new(f64::INFINITY, f64::INFINITY, f64::INFINITY),
+            max: Point3::new(f64::NEG_INFINITY, f64::NEG_INFINITY, f64::NEG_INFINITY),
+        }
+    }
+
+    fn grow(&mut self, other: &Aabb) {
+        self.min = self.min.inf(&other.min);
+        self.max = self.max.sup(&other.max);
+    }
+
+    fn distance_squared(&self, p: &Point3<f64>) -> f64 {
+        let mut d = 0.0;
+        for k in 0..3 {
+            let v = if p[k] < self.min[k] {
+                self.min[k] - p[k]
+            } else if p[k] > self.max[k] {
+                p[k] - self.max[k]
+            } else {
+                0.0
+            };
+            d += v * v;
+        }
+        d
+    }
+}
+
+#[derive(Debug, Clone)]
+struct BvhNode {
+    bounds: Aabb,
+    /// Leaf: first primitive in `order`; inner: index of the left child (right = left + 1).
+    first: u32,
+    /// Leaf: number of primitives; inner: 0.
+    count: u32,
+}
+
+/// A BVH over primitives given by their bounds: median splits along the longest axis of the
+/// centroids, up to 4 primitives per leaf.
+#[derive(Debug, Clone)]
+struct Bvh {
+    nodes: Vec<BvhNode>,
+    order: Vec<u32>,
+}
+
+const LEAF_SIZE: usize = 4;
+
+impl Bvh {
+    fn build(boxes: &[Aabb]) -> Bvh {
+        let centroids: Vec<Point3<f64>> = boxes
+            .iter()
+            .map(|b| Point3::from((b.min.coords + b.max.coords) * 0.5))
+            .collect();
+        let mut order: Vec<u32> = (0..boxes.len() as u32).collect();
+        let mut nodes = vec![BvhNode {
+            bounds: Aabb::empty(),
+            first: 0,
+            count: 0,
+        }];
+        // (node index, range start, range end) still to split.
+        let mut todo = vec![(0usize, 0usize, boxes.len())];
+        while let Some((node, start, end)) = todo.pop() {
+            let mut bounds = Aabb::empty();
+            let mut cbounds = Aabb::empty();
+            for &i in &order[start..end] {
+                bounds.grow(&boxes[i as usize]);
+                let c = centroids[i as usize];
+                cbounds.grow(&Aabb { min: c, max: c });
+            }
+            nodes[node].bounds = bounds;
+            if end - start <= LEAF_SIZE {
+                nodes[node].first = start as u32;
+                nodes[node].count = (end - start) as u32;
+                continue;
+            }
+            let ext = cbounds.max - cbounds.min;
+            let axis = if ext.x >= ext.y && ext.x >= ext.z {
+                0
+            } else if ext.y >= ext.z {
+                1
+            } else {
+                2
+            };
+            let mid = (start + end) / 2;
+            order[start..end].select_nth_unstable_by(mid - start, |&a, &b| {
+                centroids[a as usize][axis].total_cmp(&centroids[b as usize][axis])
+            });
+            let left = nodes.len();
+            for _ in 0..2 {
+                nodes.push(BvhNode {
+                    bounds: Aabb::empty(),
+                    first: 0,
+                    count: 0,
+                });
+            }
+            nodes[node].first = left as u32;
+            nodes[node].count = 0;
+            todo.push((left, start, mid));
+            todo.push((left + 1, mid, end));
+        }
+        Bvh { nodes, order }
+    }
+
+    /// The primitive minimising `dist2(prim)` (squared distance, exact for the primitive) among
+    /// those whose box could beat the best so far.
+    fn nearest(&self, p: &Point3<f64>, mut dist2: impl FnMut(u32) -> f64) -> Option<(u32, f64)> {
+        let mut best: Option<(u32, f64)> = None;
+        let mut stack: Vec<(u32, f64)> = vec![(0, self.nodes[0].bounds.distance_squared(p))];
+        while let Some((n, box_d2)) = stack.pop() {
+            if best.is_some_and(|(_, b)| box_d2 >= b) {
+                continue;
+            }
+            let node = &self.nodes[n as usize];
+            if node.count > 0 {
+                let s = node.first as usize;
+                for &prim in &self.order[s..s + node.count as usize] {
+                    let d2 = dist2(prim);
+                    if best.map_or(true, |(_, b)| d2 < b) {
+                        best = Some((prim, d2));
+                    }
+                }
+            } else {
+                let (l, r) = (node.first, node.first + 1);
+                let dl = self.nodes[l as usize].bounds.distance_squared(p);
+                let dr = self.nodes[r as usize].bounds.distance_squared(p);
+                // Push the farther first so the nearer child is searched first.
+                if dl <= dr {
+                    stack.push((r, dr));
+                    stack.push((l, dl));
+                } else {
+                    stack.push((l, dl));
+                    stack.push((r, dr));
+                }
+            }
+        }
+        best
+    }
+}
+
+/// The point of a triangle closest to `p` (Ericson, Real-Time Collision Detection §5.1.5:
+/// classify `p` against the Voronoi regions of the corners, edges and face).
+pub fn closest_point_on_triangle(
+    p: &Point3<f64>,
+    a: &Point3<f64>,
+    b: &Point3<f64>,
+    c: &Point3<f64>,
+) -> Point3<f64> {
+    let ab = b - a;
+    let ac = c - a;
+    let ap = p - a;
+    let d1 = ab.dot(&ap);
+    let d2 = ac.dot(&ap);
+    if d1 <= 0.0 && d2 <= 0.0 {
+        return *a;
+    }
+    let bp = p - b;
+    let d3 = ab.dot(&bp);
+    let d4 = ac.dot(&bp);
+    if d3 >= 0.0 && d4 <= d3 {
+        return *b;
+    }
+    let vc = d1 * d4 - d3 * d2;
+    if vc <= 0.0 && d1 >= 0.0 && d3 <= 0.0 {
+        let v = d1 / (d1 - d3);
+        return a + ab * v;
+    }
+    let cp = p - c;
+    let d5 = ab.dot(&cp);
+    let d6 = ac.dot(&cp);
+    if d6 >= 0.0 && d5 <= d6 {
+        return *c;
+    }
+    let vb = d5 * d2 - d1 * d6;
+    if vb <= 0.0 && d2 >= 0.0 && d6 <= 0.0 {
+        let w = d2 / (d2 - d6);
+        return a + ac * w;
+    }
+    let va = d3 * d6 - d5 * d4;
+    if va <= 0.0 && (d4 - d3) >= 0.0 && (d5 - d6) >= 0.0 {
+        let w = (d4 - d3) / ((d4 - d3) + (d5 - d6));
+        return b + (c - b) * w;
+    }
+    let denom = va + vb + vc;
+    if denom.is_nan() || denom.abs() <= f64::MIN_POSITIVE || !denom.is_finite() {
+        // A sliver whose regions collapse: the nearest of its three edges.
+        return [(a, b), (b, c), (c, a)]
+            .into_iter()
+            .map(|(s, e)| closest_point_on_segment(p, s, e))
+            .min_by(|x, y| (x - p).norm_squared().total_cmp(&(y - p).norm_squared()))
+            .unwrap_or(*a);
+    }
+    let v = vb / denom;
+    let w = vc / denom;
+    a + ab * v + ac * w
+}
+
+fn closest_point_on_segment(p: &Point3<f64>, a: &Point3<f64>, b: &Point3<f64>) -> Point3<f64> {
+    let ab = b - a;
+    let len2 = ab.norm_squared();
+    if len2 <= 0.0 {
+        return *a;
+    }
+    let t = ((p - a).dot(&ab) / len2).clamp(0.0, 1.0);
+    a + ab * t
+}
+
+/// The closest point of a surface to a query point.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct SurfacePoint {
+    pub point: Point3<f64>,
+    /// Index of the triangle it lies on.
+    pub triangle: usize,
+    pub distance_mm: f64,
+    /// Unit normal of that triangle (zero for a sliver).
+    pub normal: Vector3<f64>,
+}
+
+/// A mesh ready for closest-point queries (the CT surface in ICP and distance metrics).
+#[derive(Debug, Clone)]
+pub struct MeshSurface {
+    mesh: TriMesh,
+    normals: Vec<Vector3<f64>>,
+    bvh: Bvh,
+}
+
+impl MeshSurface {
+    pub fn new(mesh: TriMesh) -> MeshSurface {
+        let boxes: Vec<Aabb> = (0..mesh.triangles.len())
+            .map(|t| {
+                let [a, b, c] = mesh.triangle(t);
+                Aabb {
+                    min: a.inf(&b).inf(&c),
+                    max: a.sup(&b).sup(&c),
+                }
+            })
+            .collect();
+        let normals = (0..mesh.triangles.len())
+            .map(|t| mesh.triangle_normal(t))
+            .collect();
+        MeshSurface {
+            bvh: Bvh::build(&boxes),
+            normals,
+            mesh,
+        }
+    }
+
+    /// Read a mesh file ([`TriMesh::read`]) and index it.
+    pub fn read(path: &Path) -> Result<MeshSurface> {
+        Ok(MeshSurface::new(TriMesh::read(path)?))
+    }
+
+    pub fn mesh(&self) -> &TriMesh {
+        &self.mesh
+    }
+
+    /// The closest point of the surface to `p` (`p` must be finite).
+    pub fn closest_point(&self, p: &Point3<f64>) -> SurfacePoint {
+        let mesh = &self.mesh;
+        let (t, d2) = self
+            .bvh
+            .nearest(p, |t| {
+                let [a, b, c] = mesh.triangle(t as usize);
+                (closest_point_on_triangle(p, &a, &b, &c) - p).norm_squared()
+            })
+            .unwrap_or((0, f64::INFINITY));
+        let [a, b, c] = mesh.triangle(t as usize);
+        SurfacePoint {
+            point: closest_point_on_triangle(p, &a, &b, &c),
+            triangle: t as usize,
+            distance_mm: d2.sqrt(),
+            normal: self.normals[t as usize],
+        }
+    }
+
+    pub fn distance(&self, p: &Point3<f64>) -> f64 {
+        self.closest_point(p).distance_mm
+    }
+}
+
+/// Nearest-neighbour queries over a point set (surface → points distances).
+#[derive(Debug, Clone)]
+pub struct PointIndex {
+    points: Vec<Point3<f64>>,
+    bvh: Option<Bvh>,
+}
+
+impl PointIndex {
+    pub fn new(points: Vec<Point3<f64>>) -> PointIndex {
+        let boxes: Vec<Aabb> = points.iter().map(|p| Aabb { min: *p, max: *p }).collect();
+        let bvh = (!points.is_empty()).then(|| Bvh::build(&boxes));
+        PointIndex { points, bvh }
+    }
+
+    /// Index and distance of the nearest point; `None` for an empty set.
+    pub fn nearest(&self, p: &Point3<f64>) -> Option<(usize, f64)> {
+        let pts = &self.points;
+        self.bvh
+            .as_ref()?
+            .nearest(p, |i| (pts[i as usize] - p).norm_squared())
+            .map(|(i, d2)| (i as usize, d2.sqrt()))
+    }
+}
+
+// ---------------------------------------------------------------------------------------------
+// PLY output for viewing
+
+/// Points as a binary little-endian PLY (float32 `x y z`), e.g. the registered model points.
+pub fn write_points_ply(path: &Path, points: &[Point3<f64>]) -> Result<()> {
+    write_polyline_ply(path, points, &[])
+}
+
+/// A polyline or tree as binary PLY: vertices plus an `edge` element (`vertex1 vertex2`), as
+/// MeshLab and CloudCompare read it. Edges must index `points`.
+pub fn write_polyline_ply(path: &Path, points: &[Point3<f64>], edges: &[[u32; 2]]) -> Result<()> {
+    if let Some(e) = edges
+        .iter()
+        .find(|e| e.iter().any(|&i| i as usize >= points.len()))
+    {
+        return Err(Error::Internal(format!(
+            "polyline edge {e:?} indexes past {} points",
+            points.len()
+        )));
+    }
+    write_atomic_with(path, |w| {
+        write!(
+            w,
+            "ply\nformat binary_little_endian 1.0\ncomment RAUL (mm)\nelement vertex {}\n\
+             property float x\nproperty float y\nproperty float z\n",
+            points.len()
+        )?;
+        if !edges.is_empty() {
+            write!(
+                w,
+                "element edge {}\nproperty int vertex1\nproperty int vertex2\n",
+                edges.len()
+            )?;
+        }
+        writeln!(w, "end_header")?;
+        for p in points {
+            for c in [p.x, p.y, p.z] {
+                w.write_all(&(c as f32).to_le_bytes())?;
+            }
+        }
+        for e in edges {
+            for &i in e {
+                w.write_all(&(i as i32).to_le_bytes())?;
+            }
+        }
+        Ok(())
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use rand::{Rng, SeedableRng};
+
+    /// A closed unit-ish octahedron.
+    fn octahedron() -> (Vec<Point3<f64>>, Vec<[u32; 3]>) {
+        let v = vec![
+            Point3::new(1.0, 0.0, 0.0),
+            Point3::new(-1.0, 0.0, 0.0),
+            Point3::new(0.0, 1.0, 0.0),
+            Point3::new(0.0, -1.0, 0.0),
+            Point3::new(0.0, 0.0, 1.0),
+            Point3::new(0.0, 0.0, -1.0),
+        ];
+        let t = vec![
+            [0, 2, 4],
+            [2, 1, 4],
+            [1, 3, 4],
+            [3, 0, 4],
+            [2, 0, 5],
+            [1, 2, 5],
+            [3, 1, 5],
+            [0, 3, 5],
+        ];
+        (v, t)
+    }
+
+    fn stl_binary(v: &[Point3<f64>], t: &[[u32; 3]], header: &[u8]) -> Vec<u8> {
+        let mut b = vec![0u8; 80];
+        b[..header.len()].copy_from_slice(header);
+        b.extend((t.len() as u32).to_le_bytes());
+        for tri in t {
+            b.extend([0u8; 12]);
+            for &i in tri {
+                let p = v[i as usize];
+                for c in [p.x, p.y, p.z] {
+                    b.extend((c as f32).to_le_bytes());
+                }
+            }
+            b.extend([0u8; 2]);
+        }
+        b
+    }
+
+    fn ply_binary(v: &[Point3<f64>], t: &[[u32; 3]], big: bool) -> Vec<u8> {
+        let fmt = if big {
+            "binary_big_endian"
+        } else {
+            "binary_little_endian"
+        };
+        let mut b = format!(
+            "ply\nformat {fmt} 1.0\ncomment test\nelement vertex {}\nproperty double x\n\
+             property double y\nproperty double z\nproperty uchar red\nelement face {}\n\
+             property list uchar uint vertex_indices\nproperty float quality\nend_header\n",
+            v.len(),
+            t.len()
+        )
+        .into_bytes();
+        let f64b = |x: f64| {
+            if big {
+                x.to_be_bytes()
+            } else {
+                x.to_le_bytes()
+            }
+        };
+        for p in v {
+            for c in [p.x, p.y, p.z] {
+                b.extend(f64b(c));
+            }
+            b.push(200);
+        }
+        for tri in t {
+            b.push(3);
+            for &i in tri {
+                b.extend(if big {
+                    i.to_be_bytes()
+                } else {
+                    i.to_le_bytes()
+                });
+            }
+            b.extend(if big {
+                1.5f32.to_be_bytes()
+            } else {
+                1.5f32.to_le_bytes()
+            });
+        }
+        b
+    }
+
+    fn write(dir: &Path, name: &str, bytes: &[u8]) -> std::path::PathBuf {
+        let p = dir.join(name);
+        std::fs::write(&p, bytes).unwrap();
+        p
+    }
+
+    #[test]
+    fn all_formats_read_the_same_mesh() {
+        let d = tempfile::tempdir().unwrap();
+        let (v, t) = octahedron();
+        let reference = TriMesh::new(v.clone(), t.clone()).unwrap();
+        let mut ascii_stl = String::from("solid oct\n");
+        for tri in &t {
+            ascii_stl.push_str(" facet normal 0 0 0\n  outer loop\n");
+            for &i in tri {
+                let p = v[i as usize];
+                ascii_stl.push_str(&format!("   vertex {} {} {}\n", p.x, p.y, p.z));
+            }
+            ascii_stl.push_str("  endloop\n endfacet\n");
+        }
+        ascii_stl.push_str("endsolid oct\n");
+        let mut ascii_ply = format!(
+            "ply\nformat ascii 1.0\nelement vertex {}\nproperty float x\nproperty float y\n\
+             property float z\nelement face {}\nproperty list uchar int vertex_index\nend_header\n",
+            v.len(),
+            t.len()
+        );
+        for p in &v {
+            ascii_ply.push_str(&format!("{} {} {}\n", p.x, p.y, p.z));
+        }
+        for tri in &t {
+            ascii_ply.push_str(&format!("3 {} {} {}\n", tri[0], tri[1], tri[2]));
+        }
+        let mut obj = String::from("# octahedron\nmtllib missing.mtl\n");
+        for p in &v {
+            obj.push_str(&format!("v {} {} {}\n", p.x, p.y, p.z));
+        }
+        for tri in &t {
+            obj.push_str(&format!("f {} {} {}\n", tri[0] + 1, tri[1] + 1, tri[2] + 1));
+        }
+        let files = [
+            write(d.path(), "a.stl", &stl_binary(&v, &t, b"solid but binary")),
+            write(d.path(), "b.stl", ascii_stl.as_bytes()),
+            write(d.path(), "c.ply", ascii_ply.as_bytes()),
+            write(d.path(), "d.ply", &ply_binary(&v, &t, false)),
+            write(d.path(), "e.PLY", &ply_binary(&v, &t, true)),
+            write(d.path(), "f.obj", obj.as_bytes()),
+        ];
+        for f in &files {
+            let m = TriMesh::read(f).unwrap_or_else(|e| panic!("{}: {e}", f.display()));
+            // STL corners are welded back to 6 shared vertices.
+            assert_eq!(m.vertices().len(), 6, "{}", f.display());
+            assert_eq!(m.triangles().len(), 8, "{}", f.display());
+            assert!(
+                (m.area() - reference.area()).abs() < 1e-6,
+                "{}",
+                f.display()
+            );
+            assert!(m.edges().iter().all(|(_, n)| *n == 2), "{}", f.display());
+        }
+        // Our own PLY writer reads back.
+        let out = d.path().join("out.ply");
+        reference.write_ply(&out).unwrap();
+        let back = TriMesh::read(&out).unwrap();
+        assert_eq!(back.triangles().len(), 8);
+    }
+
+    #[test]
+    fn bad_meshes_are_input_errors_naming_the_file() {
+        let d = tempfile::tempdir().unwrap();
+        let (mut v, t) = octahedron();
+        let cases: Vec<(std::path::PathBuf, &str)> = vec![
+            (write(d.path(), "empty.stl", b""), "too short"),
+            (write(d.path(), "trunc.stl", &stl_binary(&v, &t, b"x")[..200]), "announces"),
+            (
+                write(
+                    d.path(),
+                    "cloud.ply",
+                    b"ply\nformat ascii 1.0\nelement vertex 1\nproperty float x\nproperty float y\nproperty float z\nend_header\n1 2 3\n",
+                ),
+                "no triangles",
+            ),
+            (
+                write(d.path(), "short.ply", &ply_binary(&v, &t, false)[..300]),
+                "body ends",
+            ),
+            (write(d.path(), "noise.ply", b"hello"), "end_header"),
+            (write(d.path(), "mesh.xyz", b"1 2 3"), "unknown mesh format"),
+            (write(d.path(), "bad.obj", b"v 1 2 3\nf 1 2 9\n"), "OBJ"),
+        ];
+        for (path, needle) in cases {
+            let e = TriMesh::read(&path).unwrap_err();
+            let m = e.to_string();
+            assert_eq!(e.exit_code(), 2, "{m}");
+            assert!(m.contains(&*path.to_string_lossy()), "{m}");
+            assert!(m.contains(needle), "expected \"{needle}\" in: {m}");
+        }
+        v[2].y = f64::NAN;
+        let nan = write(d.path(), "nan.stl", &stl_binary(&v, &t, b""));
+        assert!(TriMesh::read(&nan)
+            .unwrap_err()
+            .to_string()
+            .contains("non-finite"));
+        let missing = d.path().join("missing.stl");
+        let e = TriMesh::read(&missing).unwrap_err();
+        assert_eq!(e.exit_code(), 2);
+        assert!(e.to_string().contains("does not exist"));
+    }
+
+    #[test]
+    fn closest_point_matches_brute_force() {
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(3);
+        // A bumpy sphere of many triangles.
+        let (nu, nv) = (24, 16);
+        let mut v = Vec::new();
+        for i in 0..=nv {
+            for j in 0..nu {
+                let th = std::f64::consts::PI * i as f64 / nv as f64;
+                let ph = 2.0 * std::f64::consts::PI * j as f64 / nu as f64;
+                let r = 5.0 + rng.gen_range(-0.5..0.5);
+                v.push(Point3::new(
+                    r * th.sin() * ph.cos(),
+                    r * th.sin() * ph.sin(),
+                    r * th.cos(),
+                ));
+            }
+        }
+        let mut t = Vec::new();
+        for i in 0..nv {
+            for j in 0..nu {
+                let a = (i * nu + j) as u32;
+                let b = (i * nu + (j + 1) % nu) as u32;
+                let c = a + nu as u32;
+                let d = b + nu as u32;
+                t.push([a, b, d]);
+                t.push([a, d, c]);
+            }
+        }
+        let mesh = TriMesh::new(v, t).unwrap();
+        let surface = MeshSurface::new(mesh.clone());
+        for _ in 0..300 {
+            let p = Point3::new(
+                rng.gen_range(-9.0..9.0),
+                rng.gen_range(-9.0..9.0),
+                rng.gen_range(-9.0..9.0),
+            );
+            let brute = (0..mesh.triangles().len())
+                .map(|k| {
+                    let [a, b, c] = mesh.triangle(k);
+                    (closest_point_on_triangle(&p, &a, &b, &c) - p).norm()
+                })
+                .fold(f64::INFINITY, f64::min);
+            let q = surface.closest_point(&p);
+            assert!(
+                (q.distance_mm - brute).abs() < 1e-12,
+                "{} vs {brute}",
+                q.distance_mm
+            );
+            assert!(((q.point - p).norm() - q.distance_mm).abs() < 1e-12);
+        }
+        let pts: Vec<Point3<f64>> = mesh.vertices().to_vec();
+        let index = PointIndex::new(pts.clone());
+        for _ in 0..100 {
+            let p = Point3::new(rng.gen_range(-6.0..6.0), 0.3, rng.gen_range(-6.0..6.0));
+            let brute = pts
+                .iter()
+                .map(|q| (q - p).norm())
+                .fold(f64::INFINITY, f64::min);
+            assert!((index.nearest(&p).unwrap().1 - brute).abs() < 1e-12);
+        }
+        assert!(PointIndex::new(Vec::new())
+            .nearest(&Point3::origin())
+            .is_none());
+    }
+
+    #[test]
+    fn closest_point_on_triangle_regions() {
+        let a = Point3::new(0.0, 0.0, 0.0);
+        let b = Point3::new(2.0, 0.0, 0.0);
+        let c = Point3::new(0.0, 2.0, 0.0);
+        let cp = |p: Point3<f64>| closest_point_on_triangle(&p, &a, &b, &c);
+        assert_eq!(cp(Point3::new(0.5, 0.5, 3.0)), Point3::new(0.5, 0.5, 0.0));
+        assert_eq!(cp(Point3::new(-1.0, -1.0, 0.0)), a);
+        assert_eq!(cp(Point3::new(3.0, -1.0, 1.0)), b);
+        assert_eq!(cp(Point3::new(1.0, -1.0, 0.0)), Point3::new(1.0, 0.0, 0.0));
+        assert_eq!(cp(Point3::new(2.0, 2.0, 0.0)), Point3::new(1.0, 1.0, 0.0));
+        // A sliver (colinear corners) still gives a point on it.
+        let s = closest_point_on_triangle(
+            &Point3::new(1.0, 1.0, 0.0),
+            &a,
+            &b,
+            &Point3::new(1.0, 0.0, 0.0),
+        );
+        assert!((s - Point3::new(1.0, 0.0, 0.0)).norm() < 1e-12);
+    }
+
+    #[test]
+    fn polyline_ply_has_vertices_and_edges() {
+        let d = tempfile::tempdir().unwrap();
+        let p = d.path().join("line.ply");
+        let pts = [Point3::new(0.0, 0.0, 0.0), Point3::new(1.0, 2.0, 3.0)];
+        write_polyline_ply(&p, &pts, &[[0, 1]]).unwrap();
+        let bytes = std::fs::read(&p).unwrap();
+        let text = String::from_utf8_lossy(&bytes);
+        assert!(text.contains("element vertex 2") && text.contains("element edge 1"));
+        assert_eq!(
+            bytes.len(),
+            text.find("end_header\n").unwrap() + 11 + 2 * 12 + 8
+        );
+        assert!(write_polyline_ply(&p, &pts, &[[0, 2]]).is_err());
+    }
+}
+
+/// Meshes for tests: marching tetrahedra of a signed distance function (negative inside).
+#[cfg(test)]
+pub(crate) mod test_meshes {
+    use super::*;
+
+    /// Distance from `p` to the segment `a`–`b`, minus `r` (a capsule).
+    pub fn capsule(p: &Point3<f64>, a: &Point3<f64>, b: &Point3<f64>, r: f64) -> f64 {
+        (closest_point_on_segment(p, a, b) - p).norm() - r
+    }
+
+    /// The zero level set of `sdf` on a grid of spacing `h` over `[lo, hi]`. Each cube is
+    /// split into six tetrahedra around its main diagonal (the same split everywhere, so
+    /// neighbours agree and the result is a manifold); vertices on shared edges are shared.
+    /// Where the inside reaches the box, the surface stays open there.
+    pub fn marching_tetrahedra(
+        sdf: impl Fn(&Point3<f64>) -> f64,
+        lo: Point3<f64>,
+        hi: Point3<f64>,
+        h: f64,
+    ) -> TriMesh {
+        let n = [0, 1, 2].map(|k| ((hi[k] - lo[k]) / h).ceil() as usize + 1);
+        let node = |x: usize, y: usize, z: usize| (z * n[1] + y) * n[0] + x;
+        let pos = |x: usize, y: usize, z: usize| {
+            Point3::new(
+                lo.x + x as f64 * h,
+                lo.y + y as f64 * h,
+                lo.z + z as f64 * h,
+            )
+        };
+        let mut val = vec![0.0; n[0] * n[1] * n[2]];
+        for z in 0..n[2] {
+            for y in 0..n[1] {
+                for x in 0..n[0] {
+                    let v = sdf(&pos(x, y, z));
+                    val[node(x, y, z)] = if v == 0.0 { 1e-12 } else { v };
+                }
+            }
+        }
+        const TETS: [[usize; 4]; 6] = [
+            [0, 1, 3, 7],
+            [0, 1, 5, 7],
+            [0, 2, 3, 7],
+            [0, 2, 6, 7],
+            [0, 4, 5, 7],
+            [0, 4, 6, 7],
+        ];
+        let mut vertices: Vec<Point3<f64>> = Vec::new();
+        let mut on_edge: HashMap<(usize, usize), u32> = HashMap::new();
+        let mut triangles = Vec::new();
+        for z in 0..n[2] - 1 {
+            for y in 0..n[1] - 1 {
+                for x in 0..n[0] - 1 {
+                    let corner = |c: usize| (x + (c & 1), y + ((c >> 1) & 1), z + ((c >> 2) & 1));
+                    for tet in TETS {
+                        let ids = tet.map(|c| {
+                            let (a, b, d) = corner(c);
+                            node(a, b, d)
+                        });
+                        let pts = tet.map(|c| {
+                            let (a, b, d) = corner(c);
+                            pos(a, b, d)
+                        });
+                        let inside: Vec<usize> = (0..4).filter(|&k| val[ids[k]] < 0.0).collect();
+                        let outside: Vec<usize> = (0..4).filter(|&k| val[ids[k]] >= 0.0).collect();
+                        if inside.is_empty() || outside.is_empty() {
+                            continue;
+                        }
+                        let mut vert = |i: usize, o: usize| -> u32 {
+                            let key = (ids[i].min(ids[o]), ids[i].max(ids[o]));
+                            *on_edge.entry(key).or_insert_with(|| {
+                                let (vi, vo) = (val[ids[i]], val[ids[o]]);
+                                let t = vi / (vi - vo);
+                                vertices.push(pts[i] + (pts[o] - pts[i]) * t);
+                                (vertices.len() - 1) as u32
+                            })
+                        };
+                        let mut tris: Vec<[u32; 3]> = Vec::new();
+                        match inside.len() {
+                            1 => tris.push([
+                                vert(inside[0], outside[0]),
+                                vert(inside[0], outside[1]),
+                                vert(inside[0], outside[2]),
+                            ]),
+                            3 => tris.push([
+                                vert(inside[0], outside[0]),
+                                vert(inside[1], outside[0]),
+                                vert(inside[2], outside[0]),
+                            ]),
+                            _ => {
+                                let a = vert(inside[0], outside[0]);
+                                let b = vert(inside[0], outside[1]);
+                                let c = vert(inside[1], outside[1]);
+                                let d = vert(inside[1], outside[0]);
+                                tris.push([a, b, c]);
+                                tris.push([a, c, d]);
+                            }
+                        }
+                        // Orient outwards: from the inside corners towards the outside ones.
+                        let mean = |ks: &[usize]| {
+                            ks.iter()
+                                .fold(Vector3::zeros(), |acc, &k| acc + pts[k].coords)
+                                / ks.len() as f64
+                        };
+                        let out_dir = mean(&outside) - mean(&inside);
+                        for t in tris {
+                            let [a, b, c] = t.map(|i| vertices[i as usize]);
+                            let nrm = (b - a).cross(&(c - a));
+                            triangles.push(if nrm.dot(&out_dir) < 0.0 {
+                                [t[0], t[2], t[1]]
+                            } else {
+                                t
+                            });
+                        }
+                    }
+                }
+            }
+        }
+        TriMesh::new(vertices, triangles).expect("a surface crosses the grid")
+    }
+
+    #[test]
+    fn marching_tetrahedra_makes_a_closed_sphere() {
+        let m = marching_tetrahedra(
+            |p| p.coords.norm() - 3.0,
+            Point3::new(-4.0, -4.0, -4.0),
+            Point3::new(4.0, 4.0, 4.0),
+            0.25,
+        );
+        assert!(m.edges().iter().all(|(_, n)| *n == 2));
+        let area = m.area();
+        let ideal = 4.0 * std::f64::consts::PI * 9.0;
+        assert!((area - ideal).abs() / ideal < 0.03, "{area} vs {ideal}");
+        // Outward normals: the signed volume is positive.
+        let vol: f64 = (0..m.triangles().len())
+            .map(|t| {
+                let [a, b, c] = m.triangle(t);
+                a.coords.dot(&b.coords.cross(&c.coords)) / 6.0
+            })
+            .sum();
+        assert!(vol > 0.0);
+    }
+}

@@ -1,0 +1,251 @@
+//! `raul metrics`: the navigation metrics of the queries (DESIGN.md §5; `crate::metrics`) from
+//! `queries/<id>/trajectory.csv` (CT poses, mm) and the centerline length of
+//! `anatomy/centerline.json`, into `queries/<id>/metrics.json`, and `metrics.csv` of every query
+//! of the phantom that has metrics (with participant and group).
+
+use std::path::{Path, PathBuf};
+
+use serde::{Deserialize, Serialize};
+
+use crate::anatomy::centerline::Centerline;
+use crate::config::PhantomConfig;
+use crate::error::{Error, Result};
+use crate::metrics::{compute_metrics, write_metrics_csv, write_metrics_json, Metrics, MetricsRow};
+use crate::trajectory::Trajectory;
+use crate::workspace::{read_json, Workspace};
+
+/// The metrics of one query.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct QueryMetrics {
+    pub query_id: String,
+    pub participant: String,
+    pub group: String,
+    pub up_to_date: bool,
+    pub trajectory: PathBuf,
+    pub json: PathBuf,
+    pub metrics: Metrics,
+}
+
+/// What `raul metrics` did.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct MetricsSummary {
+    pub centerline_length_mm: Option<f64>,
+    pub queries: Vec<QueryMetrics>,
+    /// Queries without a trajectory yet (only when all queries were asked for).
+    pub not_localized: Vec<String>,
+    /// `metrics.csv` of the phantom.
+    pub csv: PathBuf,
+    pub warnings: Vec<String>,
+}
+
+/// `metrics.csv` of the workspace.
+pub fn metrics_csv(ws: &Workspace) -> PathBuf {
+    ws.root().join("metrics.csv")
+}
+
+/// The centerline length of `anatomy/centerline.json`, if it exists.
+pub fn centerline_length(ws: &Workspace) -> Result<Option<f64>> {
+    let p = ws.centerline_json();
+    if !p.is_file() {
+        return Ok(None);
+    }
+    let c: Centerline = read_json(&p)?;
+    if !(c.total_length_mm.is_finite() && c.total_length_mm > 0.0) {
+        return Err(Error::artifact(
+            &p,
+            format!(
+                "total_length_mm is {}; rerun `raul centerline --force`",
+                c.total_length_mm
+            ),
+        ));
+    }
+    Ok(Some(c.total_length_mm))
+}
+
+/// The metrics of one trajectory file (`Error::Input` naming it if it has no CT poses).
+pub fn metrics_of_file(
+    trajectory: &Path,
+    centerline_length_mm: Option<f64>,
+    config: &PhantomConfig,
+) -> Result<Metrics> {
+    let traj = Trajectory::read_csv(trajectory)?;
+    compute_metrics(&traj, centerline_length_mm, &config.metrics)
+        .map_err(|e| e.for_trajectory(trajectory))
+}
+
+/// `raul metrics CONFIG [--query ID]`.
+pub fn run(
+    config: &PhantomConfig,
+    ws: &Workspace,
+    query: Option<&str>,
+    force: bool,
+) -> Result<MetricsSummary> {
+    let ids: Vec<&str> = match query {
+        Some(id) => {
+            if !config.query.iter().any(|q| q.id == id) {
+                return Err(Error::input(
+                    &config.source,
+                    format!(
+                        "no query with id \"{id}\"; the queries are: {}",
+                        config
+                            .query
+                            .iter()
+                            .map(|q| q.id.as_str())
+                            .collect::<Vec<_>>()
+                            .join(", ")
+                    ),
+                ));
+            }
+            vec![id]
+        }
+        None => config.query.iter().map(|q| q.id.as_str()).collect(),
+    };
+    let centerline = centerline_length(ws)?;
+    let mut warnings = Vec::new();
+    if centerline.is_none() {
+        warnings.push(format!(
+            "no {}: L_norm and T_adj need the centerline; run `raul centerline {}`",
+            ws.centerline_json().display(),
+            config.source.display()
+        ));
+    }
+    let mut queries = Vec::new();
+    let mut not_localized = Vec::new();
+    for id in ids {
+        let q = config
+            .query
+            .iter()
+            .find(|q| q.id == id)
+            .ok_or_else(|| Error::Internal(format!("query {id} vanished")))?;
+        let trajectory = ws.trajectory_csv(id);
+        if !trajectory.is_file() {
+            if query.is_some() {
+                return Err(Error::input(
+                    &trajectory,
+                    format!(
+                        "no trajectory; run `raul localize {} --query {id}` first",
+                        config.source.display()
+                    ),
+                ));
+            }
+            not_localized.push(id.to_string());
+            continue;
+        }
+        let json = ws.metrics_json(id);
+        let centerline_json = ws.centerline_json();
+        let mut inputs: Vec<&Path> = vec![&trajectory];
+        if centerline.is_some() {
+            inputs.push(&centerline_json);
+        }
+        let stage = ws.stage(
+            &format!("queries/{id}/metrics"),
+            &inputs,
+            &(&config.metrics, centerline),
+        )?;
+        if !force && stage.is_done() {
+            if let Ok(metrics) = read_json::<Metrics>(&json) {
+                queries.push(QueryMetrics {
+                    query_id: id.to_string(),
+                    participant: q.participant.clone(),
+                    group: q.group.clone(),
+                    up_to_date: true,
+                    trajectory,
+                    json,
+                    metrics,
+                });
+                continue;
+            }
+        }
+        stage.invalidate()?;
+        let metrics = metrics_of_file(&trajectory, centerline, config)?;
+        write_metrics_json(&json, &metrics)?;
+        stage.finish(&[&json])?;
+        queries.push(QueryMetrics {
+            query_id: id.to_string(),
+            participant: q.participant.clone(),
+            group: q.group.clone(),
+            up_to_date: false,
+            trajectory,
+            json,
+            metrics,
+        });
+    }
+    if queries.is_empty() {
+        return Err(Error::input(
+            ws.root().join("queries"),
+            format!(
+                "no query is localized yet; run `raul localize {} --all` first",
+                config.source.display()
+            ),
+        ));
+    }
+
+    // metrics.csv: every query of the config that has metrics, in config order (those not
+    // computed in this run from their metrics.json).
+    let mut all: Vec<(String, String, String, Metrics)> = Vec::new();
+    for q in &config.query {
+        if let Some(m) = queries.iter().find(|m| m.query_id == q.id) {
+            all.push((
+                q.id.clone(),
+                q.participant.clone(),
+                q.group.clone(),
+                m.metrics.clone(),
+            ));
+        } else if let Ok(m) = read_json::<Metrics>(&ws.metrics_json(&q.id)) {
+            all.push((q.id.clone(), q.participant.clone(), q.group.clone(), m));
+        }
+    }
+    let rows: Vec<MetricsRow> = all
+        .iter()
+        .map(|(id, p, g, m)| MetricsRow {
+            query_id: id,
+            participant: p,
+            group: g,
+            metrics: m,
+        })
+        .collect();
+    let csv = metrics_csv(ws);
+    write_metrics_csv(&csv, &rows)?;
+    Ok(MetricsSummary {
+        centerline_length_mm: centerline,
+        queries,
+        not_localized,
+        csv,
+        warnings,
+    })
+}
+
+/// A small text table of the metrics (one row per query).
+pub fn table(summary: &MetricsSummary) -> String {
+    let opt = |v: Option<f64>, p: usize| v.map_or("-".to_string(), |x| format!("{x:.p$}"));
+    let mut s = format!(
+        "{:<10} {:<10} {:<10} {:>7} {:>9} {:>7} {:>9} {:>7} {:>7} {:>9}\n",
+        "query",
+        "participant",
+        "group",
+        "T s",
+        "L mm",
+        "L_norm",
+        "T_adj s/mm",
+        "LDLJ_t",
+        "LDLJ_a",
+        "localized"
+    );
+    for q in &summary.queries {
+        let m = &q.metrics;
+        s += &format!(
+            "{:<10} {:<10} {:<10} {:>7.2} {:>9.2} {:>7} {:>9} {:>7} {:>7} {:>9}\n",
+            q.query_id,
+            q.participant,
+            q.group,
+            m.duration_s,
+            m.path_length_mm,
+            opt(m.path_length_norm, 3),
+            opt(m.duration_adj_s_per_mm, 4),
+            opt(m.ldlj_t, 2),
+            opt(m.ldlj_a, 2),
+            format!("{}/{}", m.frames.localized, m.frames.total),
+        );
+    }
+    s
+}

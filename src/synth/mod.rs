@@ -1,0 +1,841 @@
+//! `raul synth`: a synthetic kidney phantom with full ground truth (DESIGN.md §8, issue 3).
+//!
+//! One call of [`generate`] writes a complete phantom folder that the other commands run on:
+//!
+//! ```text
+//! DIR/phantom.toml                 the phantom config (src/config.rs schema)
+//! DIR/videos/<id>.mp4              reference and query explorations (H.264)
+//! DIR/ct/surface.stl, surface.ply  CT surface, mm, closed (marching tetrahedra of the SDF)
+//! DIR/truth/centerline.json        centerline tree: nodes, segments with radii, total length
+//! DIR/truth/<id>_poses.csv         camera-to-CT pose of every video frame
+//! DIR/truth/em_truth.json          tracker-to-CT transform, time offset, sensor, dropped frames
+//! DIR/truth/appearance.json        per-video skill profile and appearance parameters
+//! DIR/truth/README.md              the conventions of these files
+//! DIR/em/<id>.csv                  NDI Track CSV export of each query (5-DOF, 40 Hz)
+//! DIR/contact_sheet.png            sample frames (with --contact-sheet)
+//! DIR/synth_summary.json           what was written, frame counts, seconds per part
+//! ```
+//!
+//! The `bench` preset writes several phantoms, each in `DIR/phantom-NN/` with that layout.
+//! Everything is a function of the seed: same seed, same bytes (ffmpeg runs single-threaded
+//! with bit-exact flags).
+
+pub mod anatomy;
+pub mod em;
+mod encode;
+pub mod mesh;
+pub mod noise;
+pub mod path;
+pub mod render;
+
+use std::fmt::Write as _;
+use std::path::{Path, PathBuf};
+use std::str::FromStr;
+use std::time::Instant;
+
+use nalgebra::{Isometry3, Translation3, UnitQuaternion, Vector3};
+use rand::Rng;
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+use serde::{Deserialize, Serialize};
+use sha2::{Digest, Sha256};
+
+use crate::colmap::camera::{Camera, CameraModel};
+use crate::error::{io_err, Error, Result};
+use anatomy::{Anatomy, AnatomyParams, SdfGrid};
+use em::{EmPose, EmSample, EM_RATE_HZ};
+use path::{Plan, Skill, SkillGroup, Trajectory};
+use render::{Appearance, VideoRenderer, WallTexture};
+
+/// Size presets of `raul synth`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "lowercase")]
+pub enum Preset {
+    /// About 190 px frames, ~120 reference frames, 2 short queries: seconds (tests).
+    Tiny,
+    /// One phantom, 288 px, a reference and six 20–30 s queries across the three groups.
+    Demo,
+    /// Several phantoms, 60 s+ queries at 30 fps across the groups, EM for all.
+    Bench,
+}
+
+impl Preset {
+    pub fn name(self) -> &'static str {
+        match self {
+            Preset::Tiny => "tiny",
+            Preset::Demo => "demo",
+            Preset::Bench => "bench",
+        }
+    }
+}
+
+impl std::fmt::Display for Preset {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
+impl FromStr for Preset {
+    type Err = String;
+    fn from_str(s: &str) -> std::result::Result<Self, String> {
+        match s {
+            "tiny" => Ok(Preset::Tiny),
+            "demo" => Ok(Preset::Demo),
+            "bench" => Ok(Preset::Bench),
+            _ => Err(format!(
+                "unknown preset \"{s}\"; expected tiny, demo or bench"
+            )),
+        }
+    }
+}
+
+#[derive(Debug, Clone)]
+pub struct SynthOptions {
+    pub preset: Preset,
+    pub seed: u64,
+    /// Output folder (created; existing files in it are overwritten).
+    pub out: PathBuf,
+    pub contact_sheet: bool,
+}
+
+/// What one preset renders.
+#[derive(Debug, Clone)]
+struct Spec {
+    phantoms: usize,
+    size_px: u32,
+    render_fps: f64,
+    /// `[video] fps` of the config (frame names count at this rate).
+    extract_fps: f64,
+    /// Reference speed and turn rate relative to the reference skill profile.
+    reference_speed_scale: f64,
+    reference_turn_scale: f64,
+    /// Group and duration range of each query.
+    queries: Vec<(SkillGroup, (f64, f64))>,
+    /// Queries start this far below the pelvis in the ureter.
+    query_start_back_mm: f64,
+    /// Appearance gap between reference and queries, 0..1.
+    severity: f32,
+    anatomy: AnatomyParams,
+    grid_h_mm: f64,
+    mesh_h_mm: f64,
+}
+
+impl Spec {
+    fn of(preset: Preset) -> Spec {
+        use SkillGroup::*;
+        match preset {
+            Preset::Tiny => Spec {
+                phantoms: 1,
+                size_px: 192,
+                render_fps: 10.0,
+                extract_fps: 10.0,
+                reference_speed_scale: 1.6,
+                reference_turn_scale: 2.5,
+                queries: vec![(Expert, (4.5, 4.5)), (LowPgy, (4.5, 4.5))],
+                query_start_back_mm: 4.0,
+                severity: 0.15,
+                anatomy: AnatomyParams::small(),
+                grid_h_mm: 0.25,
+                mesh_h_mm: 0.5,
+            },
+            Preset::Demo => Spec {
+                phantoms: 1,
+                size_px: 288,
+                render_fps: 10.0,
+                extract_fps: 10.0,
+                reference_speed_scale: 1.2,
+                reference_turn_scale: 1.5,
+                queries: vec![
+                    (Expert, (20.0, 30.0)),
+                    (HighPgy, (20.0, 30.0)),
+                    (LowPgy, (20.0, 30.0)),
+                    (Expert, (20.0, 30.0)),
+                    (HighPgy, (20.0, 30.0)),
+                    (LowPgy, (20.0, 30.0)),
+                ],
+                query_start_back_mm: 12.0,
+                severity: 0.5,
+                anatomy: AnatomyParams::full(),
+                grid_h_mm: 0.25,
+                mesh_h_mm: 0.4,
+            },
+            Preset::Bench => Spec {
+                phantoms: 3,
+                size_px: 320,
+                render_fps: 30.0,
+                extract_fps: 10.0,
+                reference_speed_scale: 1.0,
+                reference_turn_scale: 1.0,
+                queries: vec![
+                    (Expert, (60.0, 80.0)),
+                    (HighPgy, (60.0, 80.0)),
+                    (LowPgy, (60.0, 80.0)),
+                    (Expert, (60.0, 80.0)),
+                    (HighPgy, (60.0, 80.0)),
+                    (LowPgy, (60.0, 80.0)),
+                ],
+                query_start_back_mm: 1e3,
+                severity: 1.0,
+                anatomy: AnatomyParams::full(),
+                grid_h_mm: 0.25,
+                mesh_h_mm: 0.4,
+            },
+        }
+    }
+}
+
+/// Seconds spent per part (summed over phantoms).
+#[derive(Debug, Clone, Default, Serialize, Deserialize)]
+pub struct Timings {
+    pub anatomy_s: f64,
+    pub mesh_s: f64,
+    pub trajectories_s: f64,
+    pub render_s: f64,
+    /// Waiting for ffmpeg after the last frame.
+    pub encode_wait_s: f64,
+    pub truth_s: f64,
+    pub contact_sheet_s: f64,
+    pub total_s: f64,
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct VideoSummary {
+    pub id: String,
+    pub group: String,
+    pub participant: String,
+    pub video: PathBuf,
+    pub poses: PathBuf,
+    pub em: Option<PathBuf>,
+    pub frames: usize,
+    pub fps: f64,
+    pub duration_s: f64,
+    /// SHA-256 of all raw RGB frames in order (before encoding).
+    pub frames_sha256: String,
+    /// Frames rendered with more than one motion-blur sub-frame.
+    pub blurred_frames: usize,
+    /// Frames more than 90° into a sudden-roll event.
+    pub rolled_frames: usize,
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct PhantomSummary {
+    pub name: String,
+    pub dir: PathBuf,
+    pub config: PathBuf,
+    pub mesh_stl: PathBuf,
+    pub mesh_ply: PathBuf,
+    pub centerline: PathBuf,
+    pub em_truth: PathBuf,
+    pub contact_sheet: Option<PathBuf>,
+    pub calyces: usize,
+    pub centerline_length_mm: f64,
+    pub mesh_triangles: usize,
+    pub videos: Vec<VideoSummary>,
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct SynthSummary {
+    pub preset: Preset,
+    pub seed: u64,
+    pub out: PathBuf,
+    pub summary: PathBuf,
+    pub phantoms: Vec<PhantomSummary>,
+    pub seconds: Timings,
+}
+
+/// The anatomy of phantom `index` of a preset and seed (what [`generate`] rendered).
+pub fn phantom_anatomy(preset: Preset, seed: u64, index: usize) -> Result<Anatomy> {
+    Anatomy::generate(&Spec::of(preset).anatomy, phantom_seed(seed, index))
+}
+
+fn phantom_seed(seed: u64, index: usize) -> u64 {
+    noise::hash3(seed, 0xA7A7, index as u64)
+}
+
+/// The camera written to the config of a preset: OPENCV, square frames, mild barrel
+/// distortion, principal point at the image centre. Also returns the field-of-view radius.
+pub fn preset_camera(preset: Preset) -> (Camera, f64) {
+    let s = Spec::of(preset).size_px;
+    let w = f64::from(s);
+    let cam = Camera::new(
+        CameraModel::Opencv,
+        s,
+        s,
+        vec![
+            0.52 * w,
+            0.52 * w,
+            w / 2.0,
+            w / 2.0,
+            -0.18,
+            0.03,
+            0.0005,
+            -0.0004,
+        ],
+    );
+    (cam, (0.47 * w).round())
+}
+
+pub(crate) fn tmp_path(path: &Path) -> PathBuf {
+    let name = path
+        .file_name()
+        .map(|n| n.to_string_lossy().to_string())
+        .unwrap_or_default();
+    path.with_file_name(format!(".{name}.tmp"))
+}
+
+/// Write `bytes` to a temporary file beside `path`, then rename it into place.
+pub(crate) fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
+    let tmp = tmp_path(path);
+    std::fs::write(&tmp, bytes).map_err(io_err(&tmp))?;
+    std::fs::rename(&tmp, path).map_err(io_err(path))
+}
+
+fn mkdir(path: &Path) -> Result<()> {
+    std::fs::create_dir_all(path).map_err(io_err(path))
+}
+
+fn json<T: Serialize>(path: &Path, value: &T) -> Result<()> {
+    let mut text = serde_json::to_string_pretty(value)
+        .map_err(|e| Error::Internal(format!("cannot serialise {}: {e}", path.display())))?;
+    text.push('\n');
+    write_atomic(path, text.as_bytes())
+}
+
+/// Generate the phantom folder(s) of `opts`. `progress(stage, done, total)` is called as work
+/// advances.
+pub fn generate(opts: &SynthOptions, progress: &dyn Fn(&str, u64, u64)) -> Result<SynthSummary> {
+    let t0 = Instant::now();
+    let spec = Spec::of(opts.preset);
+    mkdir(&opts.out)?;
+    let mut timings = Timings::default();
+    let mut phantoms = Vec::new();
+    for index in 0..spec.phantoms {
+        let (dir, name) = if spec.phantoms == 1 {
+            (
+                opts.out.clone(),
+                format!("synth-{}-{}", opts.preset, opts.seed),
+            )
+        } else {
+            let n = format!("phantom-{:02}", index + 1);
+            (
+                opts.out.join(&n),
+                format!("synth-{}-{}-{n}", opts.preset, opts.seed),
+            )
+        };
+        let p = generate_phantom(opts, &spec, index, &dir, &name, &mut timings, progress)?;
+        phantoms.push(p);
+    }
+    timings.total_s = t0.elapsed().as_secs_f64();
+    let summary_path = opts.out.join("synth_summary.json");
+    let summary = SynthSummary {
+        preset: opts.preset,
+        seed: opts.seed,
+        out: opts.out.clone(),
+        summary: summary_path.clone(),
+        phantoms,
+        seconds: timings,
+    };
+    json(&summary_path, &summary)?;
+    Ok(summary)
+}
+
+struct VideoPlan {
+    id: String,
+    participant: String,
+    skill: Skill,
+    plan: Plan,
+    appearance: Appearance,
+    rng: ChaCha8Rng,
+}
+
+#[derive(Serialize)]
+struct AppearanceRecord<'a> {
+    id: &'a str,
+    group: &'a str,
+    skill: &'a Skill,
+    appearance: &'a Appearance,
+}
+
+#[derive(Serialize)]
+struct EmTruth {
+    query: String,
+    csv: PathBuf,
+    port: String,
+    rate_hz: f64,
+    /// EM time of a row, seconds.
+    em_time: String,
+    /// EM time = video time + this.
+    em_time_offset_s: f64,
+    /// Maps tracker coordinates to CT: p_ct = R p_tracker + t.
+    ct_from_tracker: RigidRecord,
+    tracker_from_ct: RigidRecord,
+    /// The sensor's rotation in camera coordinates (the sensor sits at the camera centre).
+    camera_from_sensor_wxyz: [f64; 4],
+    sensor_axis_in_camera: [f64; 3],
+    position_noise_rms_mm: f64,
+    angle_noise_rms_deg: f64,
+    missing_frames: Vec<u64>,
+}
+
+#[derive(Serialize)]
+struct RigidRecord {
+    rotation_wxyz: [f64; 4],
+    translation_mm: [f64; 3],
+    /// Row-major 4x4.
+    matrix: [[f64; 4]; 4],
+}
+
+impl RigidRecord {
+    fn of(iso: &Isometry3<f64>) -> Self {
+        let q = iso.rotation.quaternion();
+        let m = iso.to_homogeneous();
+        RigidRecord {
+            rotation_wxyz: [q.w, q.i, q.j, q.k],
+            translation_mm: [iso.translation.x, iso.translation.y, iso.translation.z],
+            matrix: std::array::from_fn(|r| std::array::from_fn(|c| m[(r, c)])),
+        }
+    }
+}
+
+#[allow(clippy::too_many_arguments)]
+fn generate_phantom(
+    opts: &SynthOptions,
+    spec: &Spec,
+    index: usize,
+    dir: &Path,
+    name: &str,
+    timings: &mut Timings,
+    progress: &dyn Fn(&str, u64, u64),
+) -> Result<PhantomSummary> {
+    for sub in ["videos", "ct", "truth", "em"] {
+        mkdir(&dir.join(sub))?;
+    }
+    let pseed = phantom_seed(opts.seed, index);
+    let mut rng = ChaCha8Rng::seed_from_u64(pseed);
+
+    progress("anatomy", 0, 1);
+    let t = Instant::now();
+    let anatomy = Anatomy::generate(&spec.anatomy, pseed)?;
+    let grid = SdfGrid::build(&anatomy, spec.grid_h_mm);
+    let texture = WallTexture::new(rng.gen());
+    timings.anatomy_s += t.elapsed().as_secs_f64();
+    let centerline_path = dir.join("truth/centerline.json");
+    json(&centerline_path, &anatomy.centerline)?;
+
+    progress("ct mesh", 0, 1);
+    let t = Instant::now();
+    let mesh = mesh::Mesh::from_anatomy(&anatomy, spec.mesh_h_mm);
+    let stl = dir.join("ct/surface.stl");
+    let ply = dir.join("ct/surface.ply");
+    mesh.write_stl(&stl)?;
+    mesh.write_ply(&ply)?;
+    timings.mesh_s += t.elapsed().as_secs_f64();
+
+    // Plans: the reference, then the queries.
+    let t = Instant::now();
+    let mut plans = vec![VideoPlan {
+        id: crate::config::REFERENCE_ID.to_string(),
+        participant: "REF".into(),
+        skill: Skill::for_group(SkillGroup::Reference),
+        plan: Plan::Reference {
+            speed_scale: spec.reference_speed_scale,
+            turn_scale: spec.reference_turn_scale,
+        },
+        appearance: Appearance::draw(&mut rng, 0.0, true),
+        rng: ChaCha8Rng::seed_from_u64(rng.gen()),
+    }];
+    for (q, (group, (d0, d1))) in spec.queries.iter().enumerate() {
+        let duration_s = if d1 > d0 {
+            rng.gen_range(*d0..=*d1)
+        } else {
+            *d0
+        };
+        let duration_s = (duration_s * spec.render_fps).round() / spec.render_fps;
+        plans.push(VideoPlan {
+            id: format!("p{:02}", q + 1),
+            participant: format!("P{:02}", q + 1),
+            skill: Skill::for_group(*group),
+            plan: Plan::Query {
+                duration_s,
+                start_back_mm: spec.query_start_back_mm,
+            },
+            appearance: Appearance::draw(&mut rng, spec.severity, false),
+            rng: ChaCha8Rng::seed_from_u64(rng.gen()),
+        });
+    }
+    let trajectories: Vec<Trajectory> = plans
+        .iter_mut()
+        .map(|v| path::explore(&anatomy, &v.skill, &v.plan, &mut v.rng, 0.45))
+        .collect();
+    timings.trajectories_s += t.elapsed().as_secs_f64();
+
+    let (camera, fov_radius) = preset_camera(opts.preset);
+    let rays = render::camera_rays(&camera, fov_radius);
+    let mut videos = Vec::new();
+    let mut samples_for_sheet: Vec<Vec<u8>> = Vec::new();
+    let mut em_truths = Vec::new();
+    let mut landmarks = Vec::new();
+    for (vi, (vp, traj)) in plans.iter_mut().zip(&trajectories).enumerate() {
+        let n_frames = (traj.duration_s * spec.render_fps).floor() as usize + 1;
+        let video_path = dir.join(format!("videos/{}.mp4", vp.id));
+        let poses_path = dir.join(format!("truth/{}_poses.csv", vp.id));
+        let t = Instant::now();
+        let mut renderer = VideoRenderer::new(
+            &anatomy,
+            &grid,
+            &texture,
+            &camera,
+            &rays,
+            fov_radius,
+            vp.appearance.clone(),
+            traj,
+            &mut vp.rng,
+        );
+        let mut enc = encode::Encoder::start(
+            &video_path,
+            camera.width,
+            camera.height,
+            spec.render_fps,
+            vp.appearance.crf,
+        )?;
+        let shutter_s = vp.skill.shutter_s;
+        let mut hasher = Sha256::new();
+        let mut csv = String::from("frame,t_s,tx,ty,tz,qw,qx,qy,qz\n");
+        let sheet_every = if vi == 0 { n_frames / 6 } else { n_frames / 3 }.max(1);
+        let mut blurred = 0;
+        let mut rolled = 0;
+        let stage = format!("render {name}/{}", vp.id);
+        for f in 0..n_frames {
+            let time = f as f64 / spec.render_fps;
+            let rgb = renderer.render_frame(traj, time, shutter_s, f as u64);
+            if renderer.blur_samples(traj, time, shutter_s) > 1 {
+                blurred += 1;
+            }
+            if traj.event_roll_at(time).abs() > 90.0 {
+                rolled += 1;
+            }
+            hasher.update(&rgb);
+            enc.push(&rgb)?;
+            if opts.contact_sheet && f % sheet_every == sheet_every / 2 {
+                samples_for_sheet.push(rgb);
+            }
+            let (p, q) = traj.at(time);
+            let qq = q.quaternion();
+            let _ = writeln!(
+                csv,
+                "{f},{time:.6},{:.6},{:.6},{:.6},{:.9},{:.9},{:.9},{:.9}",
+                p.x, p.y, p.z, qq.w, qq.i, qq.j, qq.k
+            );
+            progress(&stage, f as u64 + 1, n_frames as u64);
+        }
+        timings.render_s += t.elapsed().as_secs_f64();
+        let t = Instant::now();
+        enc.finish()?;
+        timings.encode_wait_s += t.elapsed().as_secs_f64();
+        write_atomic(&poses_path, csv.as_bytes())?;
+
+        let t = Instant::now();
+        let em_path = if vi == 0 {
+            landmarks = pick_landmarks(traj, n_frames, spec);
+            None
+        } else {
+            let p = dir.join(format!("em/{}.csv", vp.id));
+            let truth = write_em(&p, &vp.id, traj, &mut vp.rng)?;
+            em_truths.push(truth);
+            Some(p)
+        };
+        timings.truth_s += t.elapsed().as_secs_f64();
+        videos.push(VideoSummary {
+            id: vp.id.clone(),
+            group: vp.skill.group.name().to_string(),
+            participant: vp.participant.clone(),
+            video: video_path,
+            poses: poses_path,
+            em: em_path,
+            frames: n_frames,
+            fps: spec.render_fps,
+            duration_s: traj.duration_s,
+            frames_sha256: format!("{:x}", hasher.finalize()),
+            blurred_frames: blurred,
+            rolled_frames: rolled,
+        });
+    }
+
+    let em_truth_path = dir.join("truth/em_truth.json");
+    json(&em_truth_path, &em_truths)?;
+    let records: Vec<AppearanceRecord> = plans
+        .iter()
+        .map(|p| AppearanceRecord {
+            id: &p.id,
+            group: p.skill.group.name(),
+            skill: &p.skill,
+            appearance: &p.appearance,
+        })
+        .collect();
+    json(&dir.join("truth/appearance.json"), &records)?;
+    write_atomic(&dir.join("truth/README.md"), TRUTH_README.as_bytes())?;
+
+    let config_path = dir.join("phantom.toml");
+    let config = phantom_toml(
+        name, &camera, fov_radius, spec, &landmarks, &videos, &em_truths,
+    );
+    write_atomic(&config_path, config.as_bytes())?;
+
+    let contact_sheet = if opts.contact_sheet {
+        let t = Instant::now();
+        let p = dir.join("contact_sheet.png");
+        write_contact_sheet(&p, &samples_for_sheet, camera.width, camera.height)?;
+        timings.contact_sheet_s += t.elapsed().as_secs_f64();
+        Some(p)
+    } else {
+        None
+    };
+
+    Ok(PhantomSummary {
+        name: name.to_string(),
+        dir: dir.to_path_buf(),
+        config: config_path,
+        mesh_stl: stl,
+        mesh_ply: ply,
+        centerline: centerline_path,
+        em_truth: em_truth_path,
+        contact_sheet,
+        calyces: anatomy.calyx_count(),
+        centerline_length_mm: anatomy.centerline.total_length_mm,
+        mesh_triangles: mesh.triangles.len(),
+        videos,
+    })
+}
+
+/// Landmarks: reference frames where the scope pauses (calyx cups), spread over the video;
+/// only frames that fall on the config's extraction grid.
+fn pick_landmarks(traj: &Trajectory, n_frames: usize, spec: &Spec) -> Vec<(String, [f64; 3])> {
+    let ratio = (spec.render_fps / spec.extract_fps).round().max(1.0) as usize;
+    let speed = |f: usize| {
+        let t = f as f64 / spec.render_fps;
+        let (a, _) = traj.at(t - 0.1);
+        let (b, _) = traj.at(t + 0.1);
+        (b - a).norm() / 0.2
+    };
+    let mut out = Vec::new();
+    let k = 5;
+    for i in 0..k {
+        let centre = n_frames * (2 * i + 1) / (2 * k);
+        let lo = centre.saturating_sub(n_frames / (2 * k));
+        let hi = (centre + n_frames / (2 * k)).min(n_frames - 1);
+        let best = (lo..=hi)
+            .filter(|f| f % ratio == 0)
+            .min_by(|a, b| speed(*a).total_cmp(&speed(*b)));
+        if let Some(f) = best {
+            let (p, _) = traj.at(f as f64 / spec.render_fps);
+            out.push((format!("{:06}.png", f / ratio), [p.x, p.y, p.z]));
+        }
+    }
+    out.dedup_by(|a, b| a.0 == b.0);
+    out
+}
+
+fn write_em(path: &Path, id: &str, traj: &Trajectory, rng: &mut ChaCha8Rng) -> Result<EmTruth> {
+    // The tracker's field generator sits beside the phantom in its own frame.
+    let axis = nalgebra::Unit::new_normalize(Vector3::new(
+        rng.gen_range(-1.0..1.0),
+        rng.gen_range(-1.0..1.0),
+        rng.gen_range(-1.0..1.0),
+    ));
+    let tracker_from_ct = Isometry3::from_parts(
+        Translation3::new(
+            rng.gen_range(-60.0..60.0),
+            rng.gen_range(-60.0..60.0),
+            rng.gen_range(-260.0..-140.0),
+        ),
+        UnitQuaternion::from_axis_angle(&axis, rng.gen_range(0.0..std::f64::consts::PI)),
+    );
+    let tilt_axis = nalgebra::Unit::new_normalize(Vector3::new(
+        rng.gen_range(-1.0..1.0),
+        rng.gen_range(-1.0..1.0),
+        0.0,
+    ));
+    let camera_from_sensor =
+        UnitQuaternion::from_axis_angle(&tilt_axis, rng.gen_range(2.0f64..6.0).to_radians());
+    let offset_s = (rng.gen_range(1.5..4.0f64) * 1000.0).round() / 1000.0;
+    let pos_sigma = 0.2 / 3f64.sqrt();
+    let ang_sigma = 0.5f64.to_radians() / 2f64.sqrt();
+    let n = ((traj.duration_s + offset_s + 1.0) * EM_RATE_HZ).floor() as u64 + 1;
+    let burst_start = rng.gen_range(n / 4..3 * n / 4);
+    let burst_len = rng.gen_range(3..8);
+    let gauss = |rng: &mut ChaCha8Rng| -> f64 {
+        // Box-Muller.
+        let u1: f64 = rng.gen_range(1e-12..1.0);
+        let u2: f64 = rng.gen();
+        (-2.0 * u1.ln()).sqrt() * (std::f64::consts::TAU * u2).cos()
+    };
+    let mut samples = Vec::with_capacity(n as usize);
+    let mut missing = Vec::new();
+    for frame in 0..n {
+        let t_video = frame as f64 / EM_RATE_HZ - offset_s;
+        let dropped =
+            rng.gen_bool(0.01) || (frame >= burst_start && frame < burst_start + burst_len);
+        let noise_p = Vector3::new(gauss(rng), gauss(rng), gauss(rng)) * pos_sigma;
+        let noise_r = Vector3::new(gauss(rng), gauss(rng), 0.0) * ang_sigma;
+        let err: f64 = rng.gen_range(0.05..0.3);
+        if dropped {
+            missing.push(frame);
+            samples.push(EmSample {
+                frame,
+                time_s: None,
+                pose: None,
+                state: "Missing".into(),
+            });
+            continue;
+        }
+        let (p, q) = traj.at(t_video);
+        let sensor_axis_ct = q * (camera_from_sensor * Vector3::z());
+        let axis_tr = tracker_from_ct.rotation * sensor_axis_ct;
+        let noisy_axis =
+            UnitQuaternion::from_scaled_axis(em::rotation_from_axis(&axis_tr) * noise_r) * axis_tr;
+        samples.push(EmSample {
+            frame,
+            time_s: None,
+            pose: Some(EmPose {
+                rotation: em::rotation_from_axis(&noisy_axis),
+                position_mm: (tracker_from_ct * nalgebra::Point3::from(p)).coords + noise_p,
+                error: err,
+            }),
+            state: "OK".into(),
+        });
+    }
+    let port = "Port 0x0A: Aurora 5DOF s/n:3A57C11E".to_string();
+    write_atomic(path, em::write_ndi_csv(&port, &samples).as_bytes())?;
+    let cs = camera_from_sensor.quaternion();
+    let axis_cam = camera_from_sensor * Vector3::z();
+    Ok(EmTruth {
+        query: id.to_string(),
+        csv: PathBuf::from(format!("em/{id}.csv")),
+        port,
+        rate_hz: EM_RATE_HZ,
+        em_time: "Frame / 40 (s); video time = EM time - em_time_offset_s".into(),
+        em_time_offset_s: offset_s,
+        ct_from_tracker: RigidRecord::of(&tracker_from_ct.inverse()),
+        tracker_from_ct: RigidRecord::of(&tracker_from_ct),
+        camera_from_sensor_wxyz: [cs.w, cs.i, cs.j, cs.k],
+        sensor_axis_in_camera: [axis_cam.x, axis_cam.y, axis_cam.z],
+        position_noise_rms_mm: 0.2,
+        angle_noise_rms_deg: 0.5,
+        missing_frames: missing,
+    })
+}
+
+fn toml_str(s: &str) -> String {
+    format!("\"{}\"", s.replace('\\', "\\\\").replace('"', "\\\""))
+}
+
+fn phantom_toml(
+    name: &str,
+    camera: &Camera,
+    fov_radius: f64,
+    spec: &Spec,
+    landmarks: &[(String, [f64; 3])],
+    videos: &[VideoSummary],
+    em: &[EmTruth],
+) -> String {
+    let mut s = String::new();
+    let _ = writeln!(
+        s,
+        "# Synthetic kidney phantom written by `raul synth`. Ground truth is in truth/."
+    );
+    let _ = writeln!(
+        s,
+        "\n[phantom]\nname = {}\nworkspace = \"workspace\"",
+        toml_str(name)
+    );
+    let params: Vec<String> = camera.params.iter().map(|p| format!("{p}")).collect();
+    let (_, _, cx, cy) = camera.pinhole();
+    let _ = writeln!(
+        s,
+        "\n[camera]\nmodel = \"{}\"\nparams = [{}]\nwidth = {}\nheight = {}\ncalibrated = true",
+        camera.model.name(),
+        params.join(", "),
+        camera.width,
+        camera.height
+    );
+    let _ = writeln!(
+        s,
+        "\n[camera.fov]\nmode = \"circle\"\ncenter = [{cx:?}, {cy:?}]\nradius = {fov_radius:?}"
+    );
+    let _ = writeln!(s, "\n[reference]\nvideo = \"videos/reference.mp4\"");
+    let _ = writeln!(s, "\n[video]\nfps = {:?}", spec.extract_fps);
+    let _ = writeln!(s, "\n[ct]\nmesh = \"ct/surface.stl\"");
+    for (frame, p) in landmarks {
+        let _ = writeln!(
+            s,
+            "\n[[ct.landmarks]]\nframe = {}\nct_mm = [{:.4}, {:.4}, {:.4}]",
+            toml_str(frame),
+            p[0],
+            p[1],
+            p[2]
+        );
+    }
+    for v in videos.iter().skip(1) {
+        let _ = writeln!(
+            s,
+            "\n[[query]]\nid = {}\nvideo = \"videos/{}.mp4\"\nparticipant = {}\ngroup = {}",
+            toml_str(&v.id),
+            v.id,
+            toml_str(&v.participant),
+            toml_str(&v.group)
+        );
+        if let Some(e) = em.iter().find(|e| e.query == v.id) {
+            let _ = writeln!(
+                s,
+                "em = \"em/{}.csv\"\nem_time_offset_s = {:?}",
+                v.id, e.em_time_offset_s
+            );
+        }
+    }
+    s
+}
+
+fn write_contact_sheet(path: &Path, frames: &[Vec<u8>], w: u32, h: u32) -> Result<()> {
+    let cols = 6u32.min(frames.len().max(1) as u32);
+    let rows = (frames.len() as u32).div_ceil(cols).max(1);
+    let gap = 4;
+    let sw = cols * (w + gap) + gap;
+    let sh = rows * (h + gap) + gap;
+    let mut sheet = image::RgbImage::from_pixel(sw, sh, image::Rgb([40, 40, 40]));
+    for (i, f) in frames.iter().enumerate() {
+        let (c, r) = (i as u32 % cols, i as u32 / cols);
+        let (ox, oy) = (gap + c * (w + gap), gap + r * (h + gap));
+        for y in 0..h {
+            for x in 0..w {
+                let k = ((y * w + x) * 3) as usize;
+                sheet.put_pixel(ox + x, oy + y, image::Rgb([f[k], f[k + 1], f[k + 2]]));
+            }
+        }
+    }
+    let tmp = tmp_path(path);
+    sheet
+        .save_with_format(&tmp, image::ImageFormat::Png)
+        .map_err(|e| Error::Internal(format!("cannot write {}: {e}", tmp.display())))?;
+    std::fs::rename(&tmp, path).map_err(io_err(path))
+}
+
+const TRUTH_README: &str = "# Ground truth of a synthetic phantom (`raul synth`)
+
+All coordinates are millimetres in the CT frame (the frame of `ct/surface.stl`).
+
+- `<video>_poses.csv`: `frame,t_s,tx,ty,tz,qw,qx,qy,qz`, one row per rendered video frame.
+  `frame` is the 0-based index of the frame in the mp4, `t_s = frame / fps`. The pose is
+  camera-to-CT: `(tx, ty, tz)` is the camera centre, the unit quaternion `(qw, qx, qy, qz)`
+  rotates camera coordinates into CT. Camera axes are COLMAP's: x right, y down, z forward.
+- `centerline.json`: the centerline tree rooted at the ureter entrance (node 0). Segments run
+  from `from` (proximal) to `to` (distal) as polylines with a radius per point;
+  `total_length_mm` is the sum of the segments' `length_mm`. `calyx_tips` are the cup centres.
+- `em_truth.json`: per query, the NDI export in `em/<id>.csv` (40 Hz, tracker frame, 5-DOF).
+  EM time of a row = `Frame / 40` s, and EM time = video time + `em_time_offset_s`.
+  `ct_from_tracker` maps tracker positions into CT. The sensor sits at the camera centre,
+  tilted by `camera_from_sensor_wxyz`; its axis in camera coordinates is
+  `sensor_axis_in_camera`. Reported rotations are the shortest arc from tracker z to the noisy
+  sensor axis (roll is not measured). Noise: 0.2 mm RMS position, 0.5 degrees RMS axis.
+  `missing_frames` were written with state `Missing` and values -3.697314E28.
+- `appearance.json`: the skill profile and appearance parameters each video was rendered with.
+";

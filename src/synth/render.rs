@@ -1,0 +1,601 @@
+//! Rendering a ureteroscope frame from inside the lumen.
+//!
+//! Per pixel: the viewing ray through the (distorted) OPENCV camera, sphere tracing on the SDF
+//! grid, a solid 3-D wall texture (multi-octave Perlin mottling plus branching vessel-like
+//! iso-lines, colours of a pink silicone phantom), a headlight at the camera with 1/r² falloff,
+//! Lambert plus specular, irrigation-fluid turbidity and backscatter. Per frame: floating
+//! particles (debris, bubbles), automatic gain, white balance, vignetting, the circular field of
+//! view, optional defocus, sensor noise; motion blur averages sub-frames over the shutter time.
+//! Everything is a pure function of (scene, pose, appearance, frame index): rayon only splits
+//! pixels, and the frame's reductions run sequentially, so output bytes are deterministic.
+
+use nalgebra::{Point2, UnitQuaternion, Vector3};
+use rand::Rng;
+use rand_chacha::ChaCha8Rng;
+use rayon::prelude::*;
+
+use super::anatomy::{Anatomy, SdfGrid};
+use super::noise::{gauss, hash3, NoiseTile};
+use super::path::Trajectory;
+use crate::colmap::camera::Camera;
+
+type V3 = Vector3<f64>;
+type V3f = Vector3<f32>;
+
+/// How one video looks: the gap between reference and query videos lives here.
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct Appearance {
+    /// Multiplies the auto-gain target.
+    pub exposure: f32,
+    pub white_balance: [f32; 3],
+    /// Extinction of the irrigation fluid, 1/mm.
+    pub turbidity_per_mm: f32,
+    /// Strength of the headlight's backscatter veil.
+    pub backscatter: f32,
+    pub fluid_color: [f32; 3],
+    /// Floating particles (debris and bubbles) in the explored volume.
+    pub particles: usize,
+    /// Up to this fraction of wall contrast is lost in places (a slow 3-D field).
+    pub contrast_loss: f32,
+    pub specular: f32,
+    /// Gaussian defocus, pixels.
+    pub defocus_px: f32,
+    /// Read noise, digital numbers (0-255).
+    pub noise_dn: f32,
+    /// x264 constant rate factor of the encoded video.
+    pub crf: u32,
+    /// Largest number of sub-frames averaged for motion blur.
+    pub max_blur_samples: usize,
+}
+
+impl Appearance {
+    /// The reference look (severity 0), and a query drawn at `severity` in [0, 1].
+    pub fn draw(rng: &mut ChaCha8Rng, severity: f32, is_reference: bool) -> Appearance {
+        let s = severity.clamp(0.0, 1.0);
+        let jitter = |rng: &mut ChaCha8Rng, amount: f32| 1.0 + amount * rng.gen_range(-1.0..1.0f32);
+        if is_reference {
+            return Appearance {
+                exposure: 1.0,
+                white_balance: [1.0, 1.0, 1.0],
+                turbidity_per_mm: 0.004,
+                backscatter: 0.01,
+                fluid_color: [0.9, 0.8, 0.7],
+                particles: 10,
+                contrast_loss: 0.1,
+                specular: 0.35,
+                defocus_px: 0.0,
+                noise_dn: 1.2,
+                crf: 18,
+                max_blur_samples: 2,
+            };
+        }
+        Appearance {
+            exposure: jitter(rng, 0.35 * s),
+            white_balance: [
+                jitter(rng, 0.12 * s),
+                jitter(rng, 0.08 * s),
+                jitter(rng, 0.15 * s),
+            ],
+            turbidity_per_mm: 0.004 + s * rng.gen_range(0.02..0.06),
+            backscatter: 0.01 + s * rng.gen_range(0.05..0.15),
+            fluid_color: [0.9, rng.gen_range(0.7..0.85), rng.gen_range(0.55..0.75)],
+            particles: 10 + (s * rng.gen_range(60.0..200.0)) as usize,
+            contrast_loss: 0.1 + s * rng.gen_range(0.3..0.6),
+            specular: 0.35 * jitter(rng, 0.5 * s),
+            defocus_px: s * rng.gen_range(0.3..1.1),
+            noise_dn: 1.2 + s * rng.gen_range(1.0..3.0),
+            crf: 18 + (s * rng.gen_range(6.0..14.0)) as u32,
+            max_blur_samples: 2 + (s * 1.5).floor() as usize,
+        }
+    }
+}
+
+/// The wall's solid texture (fixed per phantom) and a per-video contrast field.
+pub struct WallTexture {
+    mottle: NoiseTile,
+    vessels: NoiseTile,
+}
+
+#[inline]
+fn smoothstep(e0: f32, e1: f32, x: f32) -> f32 {
+    let t = ((x - e0) / (e1 - e0)).clamp(0.0, 1.0);
+    t * t * (3.0 - 2.0 * t)
+}
+
+impl WallTexture {
+    pub fn new(seed: u64) -> Self {
+        WallTexture {
+            mottle: NoiseTile::new(seed ^ 0x11),
+            vessels: NoiseTile::new(seed ^ 0x22),
+        }
+    }
+
+    /// Albedo at `p` (mm). `footprint` is the pixel's size on the wall (mm): detail finer
+    /// than two pixels fades out instead of aliasing.
+    #[inline]
+    pub fn albedo(&self, p: [f32; 3], footprint: f32, contrast: f32) -> ([f32; 3], f32) {
+        let lod = |wavelength: f32| smoothstep(1.5 * footprint, 3.0 * footprint, wavelength);
+        // Mottling: four octaves, 2 mm down to 0.25 mm wavelength.
+        let mut m = 0.0f32;
+        let mut low = 0.0f32;
+        let (mut f, mut a) = (0.5f32, 1.0f32);
+        for o in 0..4 {
+            let w = lod(1.0 / f);
+            if w <= 0.0 {
+                break;
+            }
+            let n = self.mottle.noise(p[0] * f, p[1] * f, p[2] * f);
+            if o == 0 {
+                low = n;
+            }
+            m += a * w * n;
+            f *= 2.0;
+            a *= 0.75;
+        }
+        // Vessels: iso-lines of domain-warped noise; a coarse and two finer layers.
+        let w1 = 1.2
+            * self
+                .vessels
+                .noise(p[0] * 0.2 + 5.3, p[1] * 0.2 + 9.1, p[2] * 0.2 + 2.7);
+        let wp = [p[0] + w1, p[1] - w1, p[2] + 0.5 * w1];
+        let mut v = 0.0f32;
+        for (freq, width, strength) in [
+            (0.22f32, 0.05f32, 0.9f32),
+            (0.6, 0.06, 0.7),
+            (1.5, 0.07, 0.5),
+        ] {
+            let w = lod(0.25 / freq);
+            if w <= 0.0 {
+                break;
+            }
+            let n = self
+                .vessels
+                .noise(wp[0] * freq + freq * 31.0, wp[1] * freq, wp[2] * freq)
+                .abs();
+            let line = 1.0 - smoothstep(width * 0.4, width, n);
+            v = v.max(line * strength * w);
+        }
+        let m = m * contrast;
+        let v = v * contrast;
+        // Pink-orange silicone; darker patches are redder.
+        let base = [0.78f32, 0.42, 0.36];
+        let mut c = [
+            base[0] * (1.0 + 0.3 * m),
+            base[1] * (1.0 + 0.6 * m),
+            base[2] * (1.0 + 0.65 * m),
+        ];
+        let vessel = [0.42f32, 0.07, 0.08];
+        for k in 0..3 {
+            c[k] = (c[k] * (1.0 - v) + vessel[k] * v).max(0.0);
+        }
+        (c, low)
+    }
+}
+
+/// A floating particle in the fluid (CT frame).
+#[derive(Debug, Clone)]
+struct Particle {
+    p0: V3,
+    velocity: V3,
+    radius_mm: f64,
+    bubble: bool,
+}
+
+/// Per-video render state.
+pub struct VideoRenderer<'a> {
+    pub anatomy: &'a Anatomy,
+    pub grid: &'a SdfGrid,
+    pub texture: &'a WallTexture,
+    pub camera: &'a Camera,
+    pub appearance: Appearance,
+    /// Per-pixel ray in camera coordinates; `None` outside the circular field of view.
+    rays: &'a [Option<V3f>],
+    /// Radius of the field of view, pixels.
+    pub fov_radius: f64,
+    contrast_field: NoiseTile,
+    particles: Vec<Particle>,
+    noise_seed: u64,
+    gain: Option<f32>,
+    /// Vignetting times the field of view's soft edge, per pixel.
+    vignette: Vec<f32>,
+    tone_lut: Vec<f32>,
+}
+
+/// Tone curve (soft shoulder) and display gamma, 0..255, tabulated over [0, TONE_MAX).
+const TONE_MAX: f32 = 8.0;
+const TONE_STEPS: usize = 4096;
+
+fn tone_table() -> Vec<f32> {
+    (0..=TONE_STEPS)
+        .map(|i| {
+            let v = i as f32 / TONE_STEPS as f32 * TONE_MAX;
+            (1.0 - (-1.6 * v).exp()).powf(1.0 / 2.2) * 255.0
+        })
+        .collect()
+}
+
+#[inline]
+fn tone_map(lut: &[f32], v: f32) -> f32 {
+    let u = (v.max(0.0) / TONE_MAX * TONE_STEPS as f32).min(TONE_STEPS as f32 - 1.0);
+    let i = u as usize;
+    let f = u - i as f32;
+    lut[i] + (lut[i + 1] - lut[i]) * f
+}
+
+/// Rays through every pixel centre of `camera` inside the field-of-view circle.
+pub fn camera_rays(camera: &Camera, fov_radius: f64) -> Vec<Option<V3f>> {
+    let (_, _, cx, cy) = camera.pinhole();
+    let (w, h) = (camera.width as usize, camera.height as usize);
+    (0..w * h)
+        .into_par_iter()
+        .map(|i| {
+            let px = Point2::new((i % w) as f64 + 0.5, (i / w) as f64 + 0.5);
+            if ((px.x - cx).powi(2) + (px.y - cy).powi(2)).sqrt() > fov_radius + 0.5 {
+                return None;
+            }
+            camera
+                .ray(&px)
+                .map(|r| V3f::new(r.x as f32, r.y as f32, r.z as f32))
+        })
+        .collect()
+}
+
+struct Sample {
+    rgb: [f32; 3],
+    depth: f32,
+}
+
+impl<'a> VideoRenderer<'a> {
+    #[allow(clippy::too_many_arguments)]
+    pub fn new(
+        anatomy: &'a Anatomy,
+        grid: &'a SdfGrid,
+        texture: &'a WallTexture,
+        camera: &'a Camera,
+        rays: &'a [Option<V3f>],
+        fov_radius: f64,
+        appearance: Appearance,
+        trajectory: &Trajectory,
+        rng: &mut ChaCha8Rng,
+    ) -> Self {
+        let mut particles = Vec::new();
+        let n = trajectory.positions.len();
+        let mut tries = 0;
+        while particles.len() < appearance.particles && tries < appearance.particles * 20 {
+            tries += 1;
+            let c = trajectory.positions[rng.gen_range(0..n)];
+            let off = V3::new(
+                rng.gen_range(-3.0..3.0),
+                rng.gen_range(-3.0..3.0),
+                rng.gen_range(-3.0..3.0),
+            );
+            let p = c + off;
+            if anatomy.sdf(&p) > -0.2 {
+                continue;
+            }
+            let bubble = rng.gen_bool(0.4);
+            particles.push(Particle {
+                p0: p,
+                velocity: V3::new(
+                    rng.gen_range(-0.4..0.4),
+                    rng.gen_range(-0.4..0.4),
+                    rng.gen_range(-0.4..0.4),
+                ),
+                radius_mm: if bubble {
+                    rng.gen_range(0.04..0.2)
+                } else {
+                    rng.gen_range(0.03..0.12)
+                },
+                bubble,
+            });
+        }
+        let (_, _, cx, cy) = camera.pinhole();
+        let w = camera.width as usize;
+        let vignette = (0..rays.len())
+            .map(|i| {
+                let dx = (i % w) as f64 + 0.5 - cx;
+                let dy = (i / w) as f64 + 0.5 - cy;
+                let rho = (dx * dx + dy * dy).sqrt() / fov_radius;
+                let edge = (fov_radius - rho * fov_radius + 0.5).clamp(0.0, 1.0);
+                ((1.0 - 0.45 * rho * rho).max(0.0) * edge) as f32
+            })
+            .collect();
+        VideoRenderer {
+            vignette,
+            tone_lut: tone_table(),
+            anatomy,
+            grid,
+            texture,
+            camera,
+            appearance,
+            rays,
+            fov_radius,
+            contrast_field: NoiseTile::new(rng.gen()),
+            particles,
+            noise_seed: rng.gen(),
+            gain: None,
+        }
+    }
+
+    fn trace(&self, origin: [f32; 3], dir: V3f, pixel_angle: f32) -> Sample {
+        let g = self.grid;
+        let o = V3f::from(origin);
+        let max_t = 60.0f32;
+        let mut t = 0.0f32;
+        let mut p = o;
+        // March on the coarse grid (it stays in cache; its trilinear error is ~0.01 mm), then
+        // settle on the fine grid, whose gradient also gives the shading normal.
+        let coarse = g.coarse();
+        for _ in 0..160 {
+            p = o + dir * t;
+            let s = coarse.sample([p.x, p.y, p.z]);
+            // Stop within a fraction of the pixel's footprint: finer is invisible.
+            if s > -(0.003 + 0.3 * t * pixel_angle) {
+                break;
+            }
+            t += (-s * 0.95).max(0.004);
+            if t > max_t {
+                break;
+            }
+        }
+        for _ in 0..2 {
+            let s = g.sample([p.x, p.y, p.z]);
+            if s.abs() < 0.003 {
+                break;
+            }
+            t = (t - s * 0.9).max(0.0);
+            p = o + dir * t;
+        }
+        if t > max_t {
+            return Sample {
+                rgb: [0.0; 3],
+                depth: max_t,
+            };
+        }
+        let gr = g.gradient([p.x, p.y, p.z]);
+        let n = V3f::from(gr);
+        let n = if n.norm() > 1e-6 { n.normalize() } else { -dir };
+        let cos = n.dot(&dir).max(0.0);
+        let app = &self.appearance;
+        let contrast = {
+            let c = self
+                .contrast_field
+                .noise(p.x * 0.09, p.y * 0.09, p.z * 0.09);
+            1.0 - app.contrast_loss * smoothstep(-0.3, 0.4, c)
+        };
+        let footprint = (t * pixel_angle / cos.max(0.25)).max(1e-4);
+        let (albedo, low) = self.texture.albedo([p.x, p.y, p.z], footprint, contrast);
+        let fall = 1.0 / (t * t + 0.4);
+        // Wet surface: specular strength varies over the wall.
+        let wet = (0.6 + 0.8 * low).clamp(0.0, 1.0);
+        let spec = app.specular * wet * cos.powi(40) * fall * 3.0;
+        let ambient = 0.012;
+        let trans = (-app.turbidity_per_mm * t).exp();
+        let mut rgb = [0f32; 3];
+        for k in 0..3 {
+            let surf = albedo[k] * (cos * fall + ambient) + spec;
+            rgb[k] = surf * trans + app.backscatter * app.fluid_color[k] * (1.0 - trans) * 0.6;
+        }
+        Sample { rgb, depth: t }
+    }
+
+    /// Linear radiance and depth of every pixel for one pose.
+    fn render_pose(
+        &self,
+        position: &V3,
+        rotation: &UnitQuaternion<f64>,
+    ) -> (Vec<[f32; 3]>, Vec<f32>) {
+        let r = rotation.to_rotation_matrix();
+        let m = r.matrix().map(|v| v as f32);
+        let origin = [position.x as f32, position.y as f32, position.z as f32];
+        let (fx, _, _, _) = self.camera.pinhole();
+        let pixel_angle = (1.0 / fx) as f32;
+        let samples: Vec<Sample> = self
+            .rays
+            .par_iter()
+            .with_min_len(256)
+            .map(|ray| match ray {
+                None => Sample {
+                    rgb: [0.0; 3],
+                    depth: 0.0,
+                },
+                Some(d) => self.trace(origin, m * d, pixel_angle),
+            })
+            .collect();
+        let rgb = samples.iter().map(|s| s.rgb).collect();
+        let depth = samples.iter().map(|s| s.depth).collect();
+        (rgb, depth)
+    }
+
+    /// Pixels of image motion over the shutter interval around `t`.
+    fn blur_px(&self, traj: &Trajectory, t: f64, shutter_s: f64) -> f64 {
+        let (p0, q0) = traj.at(t - shutter_s / 2.0);
+        let (p1, q1) = traj.at(t + shutter_s / 2.0);
+        let (fx, _, _, _) = self.camera.pinhole();
+        // Rotation moves the whole image; translation moves a wall ~4 mm away.
+        q0.angle_to(&q1) * fx + (p1 - p0).norm() * fx / 4.0
+    }
+
+    /// Sub-frames averaged for the frame at `t`: about one per 4 px of image motion.
+    pub fn blur_samples(&self, traj: &Trajectory, t: f64, shutter_s: f64) -> usize {
+        let blur = self.blur_px(traj, t, shutter_s);
+        ((blur / 4.0).ceil() as usize).clamp(1, self.appearance.max_blur_samples.max(1))
+    }
+
+    /// Render frame `index` at time `t`: RGB bytes, row-major.
+    pub fn render_frame(
+        &mut self,
+        traj: &Trajectory,
+        t: f64,
+        shutter_s: f64,
+        index: u64,
+    ) -> Vec<u8> {
+        let w = self.camera.width as usize;
+        let h = self.camera.height as usize;
+        let n_sub = self.blur_samples(traj, t, shutter_s);
+        let mut acc = vec![[0f32; 3]; w * h];
+        let mut depth = Vec::new();
+        for k in 0..n_sub {
+            let ts = if n_sub == 1 {
+                t
+            } else {
+                t - shutter_s / 2.0 + shutter_s * (k as f64 + 0.5) / n_sub as f64
+            };
+            let (p, q) = traj.at(ts);
+            let (rgb, d) = self.render_pose(&p, &q);
+            for (a, c) in acc.iter_mut().zip(&rgb) {
+                for j in 0..3 {
+                    a[j] += c[j] / n_sub as f32;
+                }
+            }
+            if k == n_sub / 2 {
+                depth = d;
+            }
+        }
+        let (pos, rot) = traj.at(t);
+        self.splat_particles(&mut acc, &depth, &pos, &rot, t);
+
+        // Auto gain (as a scope's AGC) on the vignetted image, smoothed over frames. The sum
+        // runs in pixel order so the result does not depend on thread scheduling.
+        let vig = &self.vignette;
+        let mut sum = 0f64;
+        let mut count = 0usize;
+        for (a, v) in acc.iter().zip(vig.iter()) {
+            if *v > 0.6 {
+                sum += f64::from((0.3 * a[0] + 0.59 * a[1] + 0.11 * a[2]) * v);
+                count += 1;
+            }
+        }
+        let mean = (sum / count.max(1) as f64) as f32;
+        let target = 0.42 * self.appearance.exposure;
+        let raw_gain = target / mean.max(1e-6);
+        let gain = match self.gain {
+            None => raw_gain,
+            Some(g) => g * 0.6 + raw_gain * 0.4,
+        };
+        self.gain = Some(gain);
+        let wb = self.appearance.white_balance;
+        let tone = &self.tone_lut;
+        let mut img: Vec<[f32; 3]> = acc
+            .par_iter()
+            .zip(vig.par_iter())
+            .with_min_len(512)
+            .map(|(a, v)| std::array::from_fn(|k| tone_map(tone, a[k] * gain * wb[k] * v)))
+            .collect();
+        if self.appearance.defocus_px > 0.25 {
+            img = gaussian_blur(&img, w, h, self.appearance.defocus_px);
+        }
+        let sigma = self.appearance.noise_dn;
+        let seed = self.noise_seed;
+        let rays = self.rays;
+        img.par_iter()
+            .enumerate()
+            .with_min_len(512)
+            .flat_map_iter(|(i, o)| {
+                let inside = rays[i].is_some();
+                (0..3).map(move |k| {
+                    if !inside {
+                        return 0u8;
+                    }
+                    let hsh = hash3(seed, index, (i * 3 + k) as u64);
+                    // Read noise plus shot noise.
+                    let s = (sigma * sigma + 0.04 * o[k]).sqrt();
+                    (o[k] + s * gauss(hsh)).round().clamp(0.0, 255.0) as u8
+                })
+            })
+            .collect()
+    }
+
+    fn splat_particles(
+        &self,
+        img: &mut [[f32; 3]],
+        depth: &[f32],
+        pos: &V3,
+        rot: &UnitQuaternion<f64>,
+        t: f64,
+    ) {
+        if depth.is_empty() {
+            return;
+        }
+        let w = self.camera.width as i64;
+        let h = self.camera.height as i64;
+        let (fx, _, _, _) = self.camera.pinhole();
+        let inv = rot.inverse();
+        for part in &self.particles {
+            let p = part.p0 + part.velocity * t;
+            let pc = inv * (p - pos);
+            if pc.z < 0.6 || pc.z > 14.0 {
+                continue;
+            }
+            let Some(px) = self.camera.project(&pc) else {
+                continue;
+            };
+            let rp = (fx * part.radius_mm / pc.z).min(14.0);
+            if rp < 0.5 {
+                continue;
+            }
+            // Close particles are out of focus: a softer edge.
+            let soft = (1.0 + 3.0 / pc.z).min(4.0);
+            let light = (1.0 / (pc.z * pc.z + 0.4)) as f32;
+            let reach = (rp + soft).ceil() as i64;
+            let (x0, y0) = (px.x.floor() as i64, px.y.floor() as i64);
+            for y in (y0 - reach).max(0)..=(y0 + reach).min(h - 1) {
+                for x in (x0 - reach).max(0)..=(x0 + reach).min(w - 1) {
+                    let i = (y * w + x) as usize;
+                    if self.rays[i].is_none() || f64::from(depth[i]) < pc.z {
+                        continue;
+                    }
+                    let dx = x as f64 + 0.5 - px.x;
+                    let dy = y as f64 + 0.5 - px.y;
+                    let rr = (dx * dx + dy * dy).sqrt();
+                    let cover = ((rp + soft * 0.5 - rr) / soft).clamp(0.0, 1.0) as f32;
+                    if cover <= 0.0 {
+                        continue;
+                    }
+                    let (alpha, col) = if part.bubble {
+                        let u = (rr / rp).min(1.0) as f32;
+                        (0.25 + 0.6 * u.powi(4), [0.95f32, 0.95, 0.95])
+                    } else {
+                        (0.75, [0.35f32, 0.28, 0.2])
+                    };
+                    let a = alpha * cover;
+                    for k in 0..3 {
+                        img[i][k] = img[i][k] * (1.0 - a) + col[k] * light * a;
+                    }
+                }
+            }
+        }
+    }
+}
+
+fn gaussian_blur(img: &[[f32; 3]], w: usize, h: usize, sigma: f32) -> Vec<[f32; 3]> {
+    let r = (2.5 * sigma).ceil() as isize;
+    let k: Vec<f32> = (-r..=r)
+        .map(|i| (-(i * i) as f32 / (2.0 * sigma * sigma)).exp())
+        .collect();
+    let ks: f32 = k.iter().sum();
+    let pass = |src: &[[f32; 3]], horizontal: bool| -> Vec<[f32; 3]> {
+        (0..w * h)
+            .into_par_iter()
+            .with_min_len(512)
+            .map(|i| {
+                let (x, y) = ((i % w) as isize, (i / w) as isize);
+                let mut o = [0f32; 3];
+                for (j, kj) in (-r..=r).zip(&k) {
+                    let (xx, yy) = if horizontal {
+                        ((x + j).clamp(0, w as isize - 1), y)
+                    } else {
+                        (x, (y + j).clamp(0, h as isize - 1))
+                    };
+                    let s = src[(yy as usize) * w + xx as usize];
+                    for c in 0..3 {
+                        o[c] += s[c] * kj / ks;
+                    }
+                }
+                o
+            })
+            .collect()
+    };
+    let tmp = pass(img, true);
+    pass(&tmp, false)
+}

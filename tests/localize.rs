@@ -1,0 +1,210 @@
+//! Stages 1.2 and 2 and the localization against the fixed reference, on the shared `tiny`
+//! synthetic phantom with the real COLMAP.
+
+mod common;
+
+use std::path::Path;
+
+use raul::colmap::model::Reconstruction;
+use raul::config::{LocalizationStrategy, PhantomConfig};
+use raul::geometry::sim3::{umeyama, Sim3};
+use raul::pipeline::localize::{self, LocalizeRequest, LocalizeSummary, QueryPaths};
+use raul::pipeline::Progress;
+use raul::video::FrameSet;
+use raul::workspace::Workspace;
+
+fn localize(
+    config: &PhantomConfig,
+    query: &str,
+    rotation: bool,
+    strategy: LocalizationStrategy,
+) -> LocalizeSummary {
+    let ws = Workspace::new(&config.phantom.workspace);
+    let req = LocalizeRequest {
+        query_id: query.into(),
+        rotation_refinement: rotation,
+        strategy,
+    };
+    localize::run(
+        config,
+        &ws,
+        &common::colmap(),
+        &req,
+        false,
+        &Progress::none(),
+    )
+    .unwrap_or_else(|e| panic!("localize {query}: {e}"))
+}
+
+/// The similarity that puts the reference model into CT, from the reference's truth poses.
+fn model_to_ct_truth(config: &PhantomConfig) -> Sim3 {
+    let ws = Workspace::new(&config.phantom.workspace);
+    let model = Reconstruction::read(&ws.reference_model()).unwrap();
+    let set = FrameSet::load(&ws.frames_dir("reference")).unwrap();
+    let truth = common::truth_poses(&common::tiny_phantom(), "reference");
+    let (mut est, mut gt) = (Vec::new(), Vec::new());
+    for f in &set.frames {
+        if let Some(im) = model.image_by_name(&set.colmap_name(f)) {
+            est.push(im.center());
+            gt.push(common::truth_at(&truth, f.t_s));
+        }
+    }
+    umeyama(&est, &gt, true).unwrap()
+}
+
+fn dir_digest(dir: &Path) -> Vec<(String, Vec<u8>)> {
+    let mut out = Vec::new();
+    for e in std::fs::read_dir(dir).unwrap() {
+        let p = e.unwrap().path();
+        if p.is_dir() {
+            out.extend(dir_digest(&p));
+        } else {
+            out.push((p.display().to_string(), std::fs::read(&p).unwrap()));
+        }
+    }
+    out.sort();
+    out
+}
+
+#[test]
+fn localized_query_is_accurate_and_the_reference_is_untouched() {
+    let config = common::tiny_workspace("localize_p01", |t| t);
+    let ws = Workspace::new(&config.phantom.workspace);
+    let before = dir_digest(&ws.reference_dir());
+    let s = localize(&config, "p01", true, LocalizationStrategy::Register);
+    println!(
+        "p01: {}/{} frames ({:.1}%), rounds {:?}, {:.2} s/frame",
+        s.localized, s.frames, s.coverage_pct, s.registered_per_round, s.seconds_per_frame
+    );
+    assert_eq!(
+        dir_digest(&ws.reference_dir()),
+        before,
+        "the reference workspace is bit-for-bit unchanged"
+    );
+    assert!(
+        s.reference_max_center_change < 1e-12,
+        "{}",
+        s.reference_max_center_change
+    );
+    assert!(s.coverage_pct >= 80.0, "{s:?}");
+
+    // Query centres through the reference's truth similarity, against the query's truth.
+    let sim = model_to_ct_truth(&config);
+    let req = LocalizeRequest::from_config(&config, "p01");
+    let model = Reconstruction::read(&QueryPaths::new(&ws, &config, &req).model()).unwrap();
+    let set = FrameSet::load(&ws.frames_dir("p01")).unwrap();
+    let truth = common::truth_poses(&common::tiny_phantom(), "p01");
+    let (mut sq, mut gt) = (0.0, Vec::new());
+    for f in &set.frames {
+        if let Some(im) = model.image_by_name(&set.colmap_name(f)) {
+            let t = common::truth_at(&truth, f.t_s);
+            sq += (sim.apply(&im.center()) - t).norm_squared();
+            gt.push(t);
+        }
+    }
+    let rmse = (sq / gt.len() as f64).sqrt();
+    let extent = common::extent(&gt);
+    println!(
+        "p01 centre RMSE in CT {rmse:.3} mm = {:.2}% of the {extent:.1} mm extent",
+        100.0 * rmse / extent
+    );
+    assert!(rmse < 0.02 * extent, "RMSE {rmse} mm, extent {extent} mm");
+
+    // The trajectory has a row per frame and the TUM file a line per localized frame.
+    let csv = std::fs::read_to_string(ws.query_dir("p01").join("trajectory.csv")).unwrap();
+    assert_eq!(csv.lines().count(), set.frames.len() + 1);
+    let cols = csv.lines().next().unwrap().split(',').count();
+    assert!(
+        csv.lines().all(|l| l.split(',').count() == cols),
+        "every row has every column"
+    );
+    let tum = std::fs::read_to_string(ws.query_dir("p01").join("trajectory.tum")).unwrap();
+    assert_eq!(tum.lines().count(), s.localized);
+}
+
+#[test]
+fn rotation_refinement_recovers_rolled_frames_with_upright_features() {
+    // Upright SIFT cannot match a frame rolled ~180°: the setting where Stage 2 matters.
+    let config = common::tiny_workspace("localize_roll", |t| t + "\n[sift]\nupright = true\n");
+    let ws = Workspace::new(&config.phantom.workspace);
+    raul::pipeline::reference::run(&config, &ws, &common::colmap(), false, &Progress::none())
+        .unwrap();
+    let query = "p02";
+    let without = localize(&config, query, false, LocalizationStrategy::Register);
+    let with = localize(&config, query, true, LocalizationStrategy::Register);
+    println!(
+        "{query} upright: without refinement {}/{} ({:.1}%), with {}/{} ({:.1}%; {} rotation-refined, {} frames given copies)",
+        without.localized, without.frames, without.coverage_pct, with.localized, with.frames, with.coverage_pct, with.rotation_refined, with.frames_with_rotated_copies
+    );
+    assert!(
+        with.localized > without.localized,
+        "refinement localizes more frames"
+    );
+    assert!(with.coverage_pct >= 90.0, "{with:?}");
+    assert!(with.rotation_refined > 0);
+    // The variant went to its own folder and left the configured run's place alone.
+    assert!(ws
+        .query_dir(query)
+        .join("variants/register_no_rotation/trajectory.csv")
+        .is_file());
+}
+
+#[test]
+fn mapper_strategy_keeps_the_reference_frame() {
+    let config = common::tiny_workspace("localize_mapper", |t| t);
+    let s = localize(&config, "p01", true, LocalizationStrategy::Mapper);
+    println!(
+        "p01 mapper: {}/{} ({:.1}%), reference moved {:.2e} of its extent",
+        s.localized, s.frames, s.coverage_pct, s.reference_max_center_change
+    );
+    assert!(s.reference_max_center_change < 1e-6);
+    assert!(s.localized > 0);
+}
+
+#[test]
+fn bad_queries_get_one_clear_error_each() {
+    let dir = common::tiny_phantom();
+    // No reference yet.
+    let config = common::tiny_workspace("localize_bad", |t| t);
+    let ws = Workspace::new(&config.phantom.workspace);
+    std::fs::remove_dir_all(ws.reference_dir()).unwrap();
+    let req = LocalizeRequest::from_config(&config, "p01");
+    let e = localize::run(
+        &config,
+        &ws,
+        &common::colmap(),
+        &req,
+        false,
+        &Progress::none(),
+    )
+    .unwrap_err();
+    assert_eq!(e.exit_code(), 2);
+    assert!(e.to_string().contains("raul reference"), "{e}");
+
+    // Unknown query id, through the binary.
+    let cfg = dir.join("phantom-localize_bad.toml");
+    let (rc, _, err) = common::raul_run(&["localize", cfg.to_str().unwrap(), "--query", "nobody"]);
+    assert_eq!(rc, 2);
+    assert!(err.contains("no query with id \"nobody\""), "{err}");
+
+    // A query filmed at another size than the reference camera.
+    let scratch = common::scratch("localize_bad_video");
+    common::testsrc_video(&scratch.join("small.mp4"), "160x120", 10, 1.0);
+    let small = scratch.join("small.mp4");
+    let config = common::tiny_workspace("localize_bad_size", |t| {
+        t + &format!("\n[[query]]\nid = \"small\"\nvideo = \"{}\"\nparticipant = \"P9\"\ngroup = \"expert\"\n", small.display())
+    });
+    let ws = Workspace::new(&config.phantom.workspace);
+    let e = localize::run(
+        &config,
+        &ws,
+        &common::colmap(),
+        &LocalizeRequest::from_config(&config, "small"),
+        false,
+        &Progress::none(),
+    )
+    .unwrap_err();
+    assert_eq!(e.exit_code(), 2);
+    assert!(e.to_string().contains("small.mp4"), "{e}");
+    assert!(!ws.query_dir("small").join("trajectory.csv").exists());
+}

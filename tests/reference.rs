@@ -1,0 +1,104 @@
+//! Stage 1.1 on the shared `tiny` synthetic phantom, with the real COLMAP.
+
+mod common;
+
+use raul::colmap::model::Reconstruction;
+use raul::features::retrieval::{Index, Vocabulary};
+use raul::geometry::sim3::umeyama;
+use raul::pipeline::reference::{load_descriptors, SfmSummary};
+use raul::video::FrameSet;
+use raul::workspace::{read_json, Workspace};
+
+#[test]
+fn reference_registers_most_frames_where_they_truly_are() {
+    let config = common::tiny_reference();
+    let ws = Workspace::new(&config.phantom.workspace);
+    let summary: SfmSummary = read_json(&ws.reference_dir().join("summary.json")).unwrap();
+    println!(
+        "tiny reference: {}/{} frames ({:.1}%), {} points, {:.0} keypoints per frame, other models {:?}",
+        summary.registered, summary.frames, summary.registered_pct, summary.points, summary.mean_keypoints, summary.other_models
+    );
+    assert!(summary.registered_pct >= 90.0, "{summary:?}");
+
+    let model = Reconstruction::read(&ws.reference_model()).unwrap();
+    let set = FrameSet::load(&ws.frames_dir("reference")).unwrap();
+    let truth = common::truth_poses(&common::tiny_phantom(), "reference");
+    let (mut est, mut gt) = (Vec::new(), Vec::new());
+    for f in &set.frames {
+        if let Some(im) = model.image_by_name(&set.colmap_name(f)) {
+            est.push(im.center());
+            gt.push(common::truth_at(&truth, f.t_s));
+        }
+    }
+    let sim = umeyama(&est, &gt, true).unwrap();
+    let rmse = raul::geometry::sim3::alignment_rmse(&sim, &est, &gt);
+    let extent = common::extent(&gt);
+    println!(
+        "reference centre RMSE {rmse:.3} mm = {:.2}% of the {extent:.1} mm extent",
+        100.0 * rmse / extent
+    );
+    assert!(rmse < 0.02 * extent, "RMSE {rmse} mm, extent {extent} mm");
+}
+
+#[test]
+fn retrieval_finds_temporal_neighbours() {
+    let config = common::tiny_reference();
+    let ws = Workspace::new(&config.phantom.workspace);
+    let set = FrameSet::load(&ws.frames_dir("reference")).unwrap();
+    let db =
+        raul::colmap::database::Database::open(&ws.reference_dir().join("database.db")).unwrap();
+    let names: Vec<String> = set.frames.iter().map(|f| set.colmap_name(f)).collect();
+    let (_, desc) = load_descriptors(&db, &names).unwrap();
+    let voc = Vocabulary::load(&ws.reference_dir().join("vocabulary.bin")).unwrap();
+    let words: Vec<Vec<u32>> = desc.iter().map(|d| voc.words(d)).collect();
+    let index = Index::build(voc.num_words(), &words);
+    let (k, window) = (
+        config.retrieval.top_k_same_video as usize,
+        config.retrieval.temporal_window as usize,
+    );
+    let hits = words
+        .iter()
+        .enumerate()
+        .filter(|(i, w)| {
+            index
+                .top_k(w, k, |j| j == *i)
+                .iter()
+                .any(|(j, _)| j.abs_diff(*i) <= window)
+        })
+        .count();
+    let share = hits as f64 / words.len() as f64;
+    println!(
+        "retrieval: {:.1}% of reference frames have a temporal neighbour among their top {k}",
+        100.0 * share
+    );
+    assert!(share > 0.8, "{share}");
+}
+
+#[test]
+fn a_reference_that_does_not_reconstruct_says_what_to_try_and_keeps_its_features() {
+    // A peak threshold far too high: almost no features.
+    let config = common::tiny_workspace("reference_fails", |t| {
+        t + "\n[sift]\npeak_threshold = 0.2\n"
+    });
+    let ws = Workspace::new(&config.phantom.workspace);
+    let e = raul::pipeline::reference::run(
+        &config,
+        &ws,
+        &common::colmap(),
+        false,
+        &raul::pipeline::Progress::none(),
+    )
+    .unwrap_err();
+    let m = e.to_string();
+    println!("{m}");
+    assert_eq!(e.exit_code(), 2, "{m}");
+    assert!(
+        m.contains("does not reconstruct") && m.contains("peak_threshold"),
+        "{m}"
+    );
+    assert!(
+        ws.reference_dir().join("features.db").is_file(),
+        "features are kept for the next try"
+    );
+    assert!(ws.frames_dir("reference").join("000000.png").is_file());
+}
