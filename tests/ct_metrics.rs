@@ -49,9 +49,8 @@ fn reference_quality(config: &PhantomConfig, truth: &Sim3) -> (f64, f64) {
     )
 }
 
-/// The registration against the truth: scale and rotation close to the truth similarity when
-/// the reference is itself close to the truth (a distorted reconstruction has no single right
-/// similarity); the registered points on the surface in any case.
+/// The registration against the truth: scale and rotation close to the truth similarity, the
+/// registered points on the surface.
 fn check_registration(config: &PhantomConfig, r: &register::RegisterSummary) {
     let reg = &r.file.registration;
     let sim = reg.model_to_ct();
@@ -79,16 +78,14 @@ fn check_registration(config: &PhantomConfig, r: &register::RegisterSummary) {
     );
     assert!(reg.icp.converged);
     assert!(reg.accuracy.mean_point_error_mm < 0.05 * extent);
-    if ref_rmse < 0.02 * extent {
-        assert!(scale_err < 3.0, "scale error {scale_err}%");
-        assert!(rot_err < 3.0, "rotation error {rot_err} deg");
-    } else {
-        println!(
-            "note: the reference reconstruction is {:.1}% of its extent off the truth; scale and \
-         rotation are not compared",
-            100.0 * ref_rmse / extent
-        );
-    }
+    // The reference itself must be close to the truth (tests/reference.rs asserts the same),
+    // otherwise no similarity is the right one.
+    assert!(
+        ref_rmse < 0.02 * extent,
+        "reference {ref_rmse} mm off the truth over {extent} mm"
+    );
+    assert!(scale_err < 3.0, "scale error {scale_err}%");
+    assert!(rot_err < 3.0, "rotation error {rot_err} deg");
 }
 
 /// Every number in a JSON value is finite (serde_json writes NaN and ∞ as null: no nulls
@@ -170,10 +167,12 @@ fn register_centerline_localize_metrics_on_the_tiny_phantom() {
         .sqrt();
     let extent = common::extent(&gt);
     println!("p01 in CT: centre RMSE {rmse:.3} mm over a {extent:.1} mm extent");
-    let (ref_rmse, ref_extent) = reference_quality(&config, &model_to_ct_truth(&config));
-    if ref_rmse < 0.02 * ref_extent {
-        assert!(rmse < 0.05 * extent, "{rmse} mm");
-    }
+    // Through the estimated registration (landmarks + ICP), not the truth similarity: the
+    // registration's own error adds to the localization's. Under a millimetre in CT.
+    assert!(
+        rmse < 1.0,
+        "p01 centre RMSE in CT {rmse} mm over {extent} mm"
+    );
     // Up to date the second time; the trajectory is not rewritten.
     let again = register::run(&config, &ws, false, &Progress::none()).unwrap();
     assert!(again.up_to_date && again.trajectories_updated.is_empty());
