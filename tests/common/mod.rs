@@ -112,6 +112,8 @@ fn synth_key() -> String {
         .map(|e| e.unwrap().path())
         .collect();
     files.sort();
+    // This file too: it holds the options the fixture is generated with.
+    files.push(Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/common/mod.rs"));
     for f in files {
         h.update(std::fs::read(&f).unwrap_or_default());
     }
