@@ -116,20 +116,11 @@ fn run() -> raul::Result<()> {
     colmap.run_quiet(&ColmapCommand::new("exhaustive_matcher").path("database_path", &db))?;
     let ex_match = secs(t);
     let t = Instant::now();
-    let mapped = colmap.run_quiet(&reference::mapper_intrinsics_args(
-        ColmapCommand::new("mapper")
-            .path("database_path", &db)
-            .path("image_path", &ws.frames_root())
-            .path("output_path", &ex_dir.join("sparse"))
-            .opt(
-                "Mapper.init_min_tri_angle",
-                config.mapping.init_min_tri_angle_deg.to_string(),
-            )
-            .opt(
-                "Mapper.abs_pose_min_num_inliers",
-                config.mapping.abs_pose_min_num_inliers.to_string(),
-            ),
-        config.camera.calibrated,
+    let mapped = colmap.run_quiet(&reference::mapper_command(
+        &config,
+        &db,
+        &ws.frames_root(),
+        &ex_dir.join("sparse"),
     ));
     let ex_map = secs(t);
     let ex_registered = largest_model(&ex_dir.join("sparse"));

@@ -446,6 +446,50 @@ fn does_not_reconstruct(
     )
 }
 
+/// `colmap mapper` with the phantom's `[mapping]` options and fixed intrinsics when calibrated
+/// (the reference, the baseline and the benchmark's exhaustive-matching comparison all map alike).
+pub fn mapper_command(
+    config: &PhantomConfig,
+    database: &Path,
+    image_path: &Path,
+    output: &Path,
+) -> ColmapCommand {
+    let m = &config.mapping;
+    mapper_intrinsics_args(
+        ColmapCommand::new("mapper")
+            .path("database_path", database)
+            .path("image_path", image_path)
+            .path("output_path", output)
+            .opt(
+                "Mapper.min_num_matches",
+                config.matching.min_num_matches.to_string(),
+            )
+            .opt(
+                "Mapper.init_min_tri_angle",
+                m.init_min_tri_angle_deg.to_string(),
+            )
+            .opt(
+                "Mapper.abs_pose_min_num_inliers",
+                m.abs_pose_min_num_inliers.to_string(),
+            )
+            .opt("Mapper.min_model_size", m.min_model_size.to_string())
+            .opt(
+                "Mapper.ba_local_num_images",
+                m.ba_local_num_images.to_string(),
+            )
+            .opt(
+                "Mapper.ba_global_images_ratio",
+                m.ba_global_ratio.to_string(),
+            )
+            .opt(
+                "Mapper.ba_global_points_ratio",
+                m.ba_global_ratio.to_string(),
+            )
+            .opt("Mapper.num_threads", "-1"),
+        config.camera.calibrated,
+    )
+}
+
 #[allow(clippy::too_many_arguments)]
 fn map(
     config: &PhantomConfig,
@@ -459,42 +503,7 @@ fn map(
 ) -> Result<(Reconstruction, Vec<usize>)> {
     let sparse = fresh_temp_dir(&paths.dir.join("sparse"))?;
     let total = set.frames.len() as u64;
-    let cmd = mapper_intrinsics_args(
-        ColmapCommand::new("mapper")
-            .path("database_path", &paths.database())
-            .path("image_path", &ws.frames_root())
-            .path("output_path", &sparse)
-            .opt(
-                "Mapper.min_num_matches",
-                config.matching.min_num_matches.to_string(),
-            )
-            .opt(
-                "Mapper.init_min_tri_angle",
-                config.mapping.init_min_tri_angle_deg.to_string(),
-            )
-            .opt(
-                "Mapper.abs_pose_min_num_inliers",
-                config.mapping.abs_pose_min_num_inliers.to_string(),
-            )
-            .opt(
-                "Mapper.min_model_size",
-                config.mapping.min_model_size.to_string(),
-            )
-            .opt(
-                "Mapper.ba_local_num_images",
-                config.mapping.ba_local_num_images.to_string(),
-            )
-            .opt(
-                "Mapper.ba_global_images_ratio",
-                config.mapping.ba_global_ratio.to_string(),
-            )
-            .opt(
-                "Mapper.ba_global_points_ratio",
-                config.mapping.ba_global_ratio.to_string(),
-            )
-            .opt("Mapper.num_threads", "-1"),
-        config.camera.calibrated,
-    );
+    let cmd = mapper_command(config, &paths.database(), &ws.frames_root(), &sparse);
     let result = colmap.run(&cmd, &mut |p| {
         if let ColmapProgress::RegisteringImage { num_registered, .. } = p {
             progress.update("mapping", num_registered.min(total), total)
