@@ -48,6 +48,9 @@ pub enum Command {
     Centerline(CenterlineArgs),
     /// Navigation metrics (T, L, L_norm, T_adj, LDLJ_t, LDLJ_a) of the localized queries.
     Metrics(MetricsArgs),
+    /// Every stage of one phantom in order, skipping what is up to date (resumes after an
+    /// interruption): reference, register, centerline, localize every query, metrics.
+    Run(StageArgs),
 }
 
 #[derive(Debug, Args)]

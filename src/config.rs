@@ -281,6 +281,11 @@ pub struct MatchingOptions {
     pub max_error_px: f64,
     pub max_num_trials: u32,
     pub min_inlier_ratio: f64,
+    /// Verification runs as this many single-threaded COLMAP processes on fixed parts of the
+    /// pair list, side by side. COLMAP's own threads draw RANSAC samples in an order that
+    /// depends on timing, so its result (and every model built on it) changes from run to
+    /// run; single-threaded parts do not. The result depends on this number, not on the cores.
+    pub verification_jobs: u32,
 }
 
 impl Default for MatchingOptions {
@@ -292,6 +297,7 @@ impl Default for MatchingOptions {
             max_error_px: 4.0,
             max_num_trials: 20000,
             min_inlier_ratio: 0.1,
+            verification_jobs: 2,
         }
     }
 }
@@ -652,6 +658,12 @@ impl PhantomConfig {
         }
         if !(m.min_inlier_ratio >= 0.0 && m.min_inlier_ratio <= 1.0) {
             return Err(self.err("matching.min_inlier_ratio", "expected a ratio in [0, 1]"));
+        }
+        if m.verification_jobs == 0 || m.verification_jobs > 64 {
+            return Err(self.err(
+                "matching.verification_jobs",
+                format!("expected 1 to 64 processes, found {}", m.verification_jobs),
+            ));
         }
         if self.retrieval.top_k == 0 {
             return Err(self.err(

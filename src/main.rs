@@ -284,6 +284,7 @@ fn run(cli: &Cli, ui: Ui) -> Result<u8> {
         Command::Register(args) => register(args, ui),
         Command::Centerline(args) => centerline(args, ui),
         Command::Metrics(args) => metrics(args, ui),
+        Command::Run(args) => run_all(args, ui),
         Command::Baseline(args) => {
             let c = PhantomConfig::load(&args.config)?;
             let ws = Workspace::new(&c.phantom.workspace);
@@ -378,6 +379,68 @@ fn localize(cli_args: &cli::LocalizeArgs, ui: Ui) -> Result<u8> {
     }
     emit(ui, json!({ "ok": worst == 0, "queries": results }), || text);
     Ok(worst)
+}
+
+fn run_all(args: &cli::StageArgs, ui: Ui) -> Result<u8> {
+    let c = PhantomConfig::load(&args.config)?;
+    let ws = Workspace::new(&c.phantom.workspace);
+    let colmap = raul::colmap::runner::Colmap::find()?;
+    let _lock = ws.lock(&command_line())?;
+    let (progress, pb) = ui.progress(&c.phantom.name);
+    let s = pipeline::run::run(&c, &ws, &colmap, args.force, &progress);
+    pb.finish_and_clear();
+    let s = s?;
+    let code = s.exit_code();
+    emit(ui, json!({ "ok": code == 0, "run": s }), || {
+        let mut out = format!(
+            "{}: {} steps in {:.0} s, workspace {}\n",
+            s.phantom,
+            s.steps.len(),
+            s.seconds,
+            s.workspace.display()
+        );
+        for st in &s.steps {
+            use pipeline::run::StepStatus;
+            let what = match &st.status {
+                StepStatus::Done => "done".to_string(),
+                StepStatus::Skipped(why) => format!("skipped: {why}"),
+                StepStatus::Failed(e) => format!("FAILED: {e}"),
+            };
+            out += &format!("  {:<16} {:>7.1} s  {what}\n", st.name, st.seconds);
+        }
+        if let Some(r) = &s.reference {
+            out += &format!(
+                "reference: {}/{} frames ({:.1}%), {} points\n",
+                r.registered, r.frames, r.registered_pct, r.points
+            );
+        }
+        if let Some(l) = s.centerline_length_mm {
+            out += &format!("centerline: {l:.1} mm\n");
+        }
+        out += &format!(
+            "{:<10} {:<10} {:>9} {:>8} {:>8} {:>7} {:>9}\n",
+            "query", "group", "coverage", "LDLJ_t", "LDLJ_a", "L_norm", "T_adj s/mm"
+        );
+        let f = |v: Option<f64>, d: usize| v.map(|x| format!("{x:.d$}")).unwrap_or("-".into());
+        for q in &s.queries {
+            let m = q.metrics.as_ref();
+            out += &format!(
+                "{:<10} {:<10} {:>9} {:>8} {:>8} {:>7} {:>9}\n",
+                q.id,
+                q.group,
+                q.localization
+                    .as_ref()
+                    .map(|l| format!("{:.1}%", l.coverage_pct))
+                    .unwrap_or("-".into()),
+                f(m.and_then(|m| m.ldlj_t), 2),
+                f(m.and_then(|m| m.ldlj_a), 2),
+                f(m.and_then(|m| m.path_length_norm), 2),
+                f(m.and_then(|m| m.duration_adj_s_per_mm), 3),
+            );
+        }
+        out
+    });
+    Ok(code as u8)
 }
 
 fn register(args: &cli::StageArgs, ui: Ui) -> Result<u8> {

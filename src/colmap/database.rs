@@ -579,6 +579,137 @@ impl Database {
         Ok(())
     }
 
+    /// Give the images `names` the ids they hold between them in the order of `names`.
+    /// COLMAP's feature extractor writes images as its threads finish, so their ids (and with
+    /// them pair order, the mapper's choices and the model) change from run to run; after
+    /// this they do not. Only images without matches yet may be renumbered.
+    pub fn renumber_images_in_order(&mut self, names: &[String]) -> Result<()> {
+        let mut old = Vec::with_capacity(names.len());
+        for n in names {
+            let id = self.image_id(n)?.ok_or_else(|| {
+                Error::artifact(&self.path, format!("{n} is not in the database"))
+            })?;
+            old.push(id);
+        }
+        let mut target = old.clone();
+        target.sort_unstable();
+        if target == old {
+            return Ok(());
+        }
+        let matched: i64 = {
+            let ids: std::collections::HashSet<ImageId> = old.iter().copied().collect();
+            let mut n = 0;
+            for table in ["matches", "two_view_geometries"] {
+                let mut st = self
+                    .conn
+                    .prepare(&format!("SELECT pair_id FROM {table}"))
+                    .map_err(self.err())?;
+                let pids = st
+                    .query_map([], |r| r.get::<_, i64>(0))
+                    .map_err(self.err())?;
+                for pid in pids {
+                    let (a, b) = image_ids_from_pair_id(pid.map_err(self.err())?);
+                    if ids.contains(&a) || ids.contains(&b) {
+                        n += 1;
+                    }
+                }
+            }
+            n
+        };
+        if matched > 0 {
+            return Err(Error::Internal(format!(
+                "{}: cannot renumber images that already have {matched} matched pairs",
+                self.path.display()
+            )));
+        }
+        let offset: i64 = self
+            .conn
+            .query_row(
+                "SELECT COALESCE(MAX(image_id), 0) + 1 FROM images",
+                [],
+                |r| r.get(0),
+            )
+            .map_err(self.err())?;
+        self.conn
+            .execute_batch("PRAGMA foreign_keys=OFF")
+            .map_err(self.err())?;
+        let result = self.transaction(|db| {
+            for table in ["images", "keypoints", "descriptors"] {
+                let mut st = db
+                    .conn
+                    .prepare(&format!(
+                        "UPDATE {table} SET image_id = ?1 WHERE image_id = ?2"
+                    ))
+                    .map_err(db.err())?;
+                for (o, t) in old.iter().zip(&target) {
+                    st.execute([*t as i64 + offset, *o as i64])
+                        .map_err(db.err())?;
+                }
+                db.conn
+                    .execute(
+                        &format!(
+                            "UPDATE {table} SET image_id = image_id - ?1 WHERE image_id >= ?1"
+                        ),
+                        [offset],
+                    )
+                    .map_err(db.err())?;
+            }
+            let has_sequence: i64 = db
+                .conn
+                .query_row(
+                    "SELECT count(*) FROM sqlite_master WHERE name = 'sqlite_sequence'",
+                    [],
+                    |r| r.get(0),
+                )
+                .map_err(db.err())?;
+            if has_sequence > 0 {
+                db.conn
+                    .execute(
+                        "UPDATE sqlite_sequence SET seq = (SELECT MAX(image_id) FROM images) \
+                         WHERE name = 'images'",
+                        [],
+                    )
+                    .map_err(db.err())?;
+            }
+            Ok(())
+        });
+        let on = self
+            .conn
+            .execute_batch("PRAGMA foreign_keys=ON")
+            .map_err(self.err());
+        result.and(on)
+    }
+
+    /// Copy the two-view geometries of `pair_ids` from another database of the same images
+    /// (a verification part, see `pipeline::reference::verify`), replacing what is here.
+    pub fn copy_two_view_geometries_from(&mut self, other: &Path, pair_ids: &[i64]) -> Result<()> {
+        let path = self.path.clone();
+        let other_s = other
+            .to_str()
+            .ok_or_else(|| Error::input(other, "database path is not UTF-8"))?;
+        self.conn
+            .execute("ATTACH DATABASE ?1 AS part", [other_s])
+            .map_err(Error::db(&path))?;
+        let result = self.transaction(|db| {
+            let mut st = db
+                .conn
+                .prepare(
+                    "INSERT OR REPLACE INTO two_view_geometries \
+                     SELECT * FROM part.two_view_geometries WHERE pair_id = ?1",
+                )
+                .map_err(db.err())?;
+            for id in pair_ids {
+                st.execute([id]).map_err(db.err())?;
+            }
+            Ok(())
+        });
+        let detach = self
+            .conn
+            .execute_batch("DETACH DATABASE part")
+            .map_err(Error::db(&path));
+        result.and(detach)
+    }
+
     /// RAUL's provenance of raw matches: which stage wrote how many matches for a pair.
     /// COLMAP ignores tables it does not know.
     pub fn record_provenance(
@@ -701,6 +832,43 @@ mod tests {
         )
         .unwrap();
         p
+    }
+
+    #[test]
+    fn images_are_renumbered_in_the_given_order_with_their_features() {
+        let d = tempfile::tempdir().unwrap();
+        let mut db = Database::open(&schema_db(d.path())).unwrap();
+        let cam = Camera::new(CameraModel::Pinhole, 100, 100, vec![80.0, 80.0, 50.0, 50.0]);
+        // Written in "thread completion" order: 002, 000, 001 (ids 2, 3, 4 after a first).
+        let names: Vec<String> = ["f/000.png", "f/001.png", "f/002.png"]
+            .iter()
+            .map(|s| s.to_string())
+            .collect();
+        db.transaction(|db| {
+            let c = db.add_camera(&cam, true)?;
+            db.add_image("ref/000.png", c)?;
+            for (k, n) in [(2.0, "f/002.png"), (0.0, "f/000.png"), (1.0, "f/001.png")] {
+                let id = db.add_image(n, c)?;
+                db.write_keypoints(id, &Keypoints::from_xy([(k, k)]))?;
+            }
+            Ok(())
+        })
+        .unwrap();
+        db.renumber_images_in_order(&names).unwrap();
+        for (i, n) in names.iter().enumerate() {
+            let id = db.image_id(n).unwrap().unwrap();
+            assert_eq!(id, 2 + i as u32, "{n}");
+            let k = db.read_keypoints(id).unwrap().unwrap();
+            assert_eq!(k.xy(0), (i as f32, i as f32), "{n} keeps its keypoints");
+        }
+        assert_eq!(db.image_id("ref/000.png").unwrap(), Some(1));
+        // A new image continues after the last id.
+        assert_eq!(db.add_image("f/003.png", 1).unwrap(), 5);
+        // Images with matches are refused.
+        db.write_matches(1, 2, &[(0, 0)]).unwrap();
+        assert!(db
+            .renumber_images_in_order(&names[..2].iter().rev().cloned().collect::<Vec<_>>())
+            .is_err());
     }
 
     #[test]

@@ -135,7 +135,11 @@ pub fn extract_images(
     let _ = std::fs::remove_file(&list);
 
     // feature_extractor returns 0 even when it could not read images: check the artifact.
-    let db = Database::open(database)?;
+    let mut db = Database::open(database)?;
+    // Ids in frame order, whatever order COLMAP's threads finished in (reproducible runs).
+    if names.iter().all(|n| matches!(db.image_id(n), Ok(Some(_)))) {
+        db.renumber_images_in_order(names)?;
+    }
     if let CameraSource::New {
         calibrated: false, ..
     } = camera

@@ -8,24 +8,32 @@ pub mod localize;
 pub mod metrics;
 pub mod reference;
 pub mod register;
+pub mod run;
 
 type ReportFn = dyn Fn(&str, u64, u64) + Send + Sync;
 
 /// Where a long stage reports how far it is: `(phase, done, total)`.
+#[derive(Clone)]
 pub struct Progress {
-    report: Box<ReportFn>,
+    report: std::sync::Arc<ReportFn>,
 }
 
 impl Progress {
     pub fn new(report: impl Fn(&str, u64, u64) + Send + Sync + 'static) -> Self {
         Progress {
-            report: Box::new(report),
+            report: std::sync::Arc::new(report),
         }
     }
 
     /// Reports nowhere.
     pub fn none() -> Self {
         Progress::new(|_, _, _| {})
+    }
+
+    /// The same display, every phase prefixed (`"[3/9] localize p01: SIFT"`).
+    pub fn prefixed(&self, prefix: String) -> Progress {
+        let inner = self.report.clone();
+        Progress::new(move |phase, done, total| inner(&format!("{prefix}: {phase}"), done, total))
     }
 
     pub fn update(&self, phase: &str, done: u64, total: u64) {

@@ -398,25 +398,107 @@ pub fn verify(
     progress: &Progress,
 ) -> Result<()> {
     let m = &config.matching;
-    let cmd = ColmapCommand::new("matches_importer")
-        .path("database_path", database)
-        .path("match_list_path", pairs)
-        .opt("match_type", "pairs")
-        .opt("SiftMatching.max_error", m.max_error_px.to_string())
-        .opt("SiftMatching.max_num_trials", m.max_num_trials.to_string())
-        .opt(
-            "SiftMatching.min_inlier_ratio",
-            m.min_inlier_ratio.to_string(),
-        )
-        .opt(
-            "SiftMatching.min_num_inliers",
-            m.min_num_matches.to_string(),
-        );
-    colmap.run(&cmd, &mut |p| {
-        if let ColmapProgress::Matching { done, total } = p {
-            progress.update("verification", done, total)
+    let importer = |db: &Path, list: &Path| {
+        ColmapCommand::new("matches_importer")
+            .path("database_path", db)
+            .path("match_list_path", list)
+            .opt("match_type", "pairs")
+            .opt("SiftMatching.max_error", m.max_error_px.to_string())
+            .opt("SiftMatching.max_num_trials", m.max_num_trials.to_string())
+            .opt(
+                "SiftMatching.min_inlier_ratio",
+                m.min_inlier_ratio.to_string(),
+            )
+            .opt(
+                "SiftMatching.min_num_inliers",
+                m.min_num_matches.to_string(),
+            )
+            .opt("SiftMatching.num_threads", "1")
+    };
+    let text = std::fs::read_to_string(pairs).map_err(io_err(pairs))?;
+    let lines: Vec<&str> = text.lines().filter(|l| !l.trim().is_empty()).collect();
+    let jobs = (m.verification_jobs.max(1) as usize).min(lines.len().max(1));
+    if jobs == 1 {
+        colmap.run(&importer(database, pairs), &mut |p| {
+            if let ColmapProgress::Matching { done, total } = p {
+                progress.update("verification", done, total)
+            }
+        })?;
+        return Ok(());
+    }
+
+    // Fixed parts of the list, each verified by a single-threaded COLMAP on its own copy of
+    // the database, side by side; then their geometries are copied back.
+    let dir = database.with_extension("verify.tmp");
+    if dir.exists() {
+        std::fs::remove_dir_all(&dir).map_err(io_err(&dir))?;
+    }
+    std::fs::create_dir_all(&dir).map_err(io_err(&dir))?;
+    let mut parts = Vec::new();
+    for k in 0..jobs {
+        let chunk = &lines[k * lines.len() / jobs..(k + 1) * lines.len() / jobs];
+        let db = dir.join(format!("part{k}.db"));
+        std::fs::copy(database, &db).map_err(io_err(&db))?;
+        let list = dir.join(format!("part{k}.txt"));
+        write_atomic(&list, (chunk.join("\n") + "\n").as_bytes())?;
+        parts.push((db, list, chunk));
+    }
+    let total = lines.len() as u64;
+    let done: Vec<std::sync::atomic::AtomicU64> = (0..jobs)
+        .map(|_| std::sync::atomic::AtomicU64::new(0))
+        .collect();
+    let results: Vec<Result<()>> = std::thread::scope(|s| {
+        let handles: Vec<_> = parts
+            .iter()
+            .enumerate()
+            .map(|(k, (db, list, _))| {
+                let done = &done;
+                let cmd = importer(db, list);
+                s.spawn(move || {
+                    colmap
+                        .run(&cmd, &mut |p| {
+                            if let ColmapProgress::Matching { done: d, .. } = p {
+                                done[k].store(d, std::sync::atomic::Ordering::Relaxed);
+                                let sum: u64 = done
+                                    .iter()
+                                    .map(|x| x.load(std::sync::atomic::Ordering::Relaxed))
+                                    .sum();
+                                progress.update("verification", sum.min(total), total)
+                            }
+                        })
+                        .map(|_| ())
+                })
+            })
+            .collect();
+        handles
+            .into_iter()
+            .map(|h| {
+                h.join()
+                    .unwrap_or_else(|_| Err(Error::Internal("verification thread panicked".into())))
+            })
+            .collect()
+    });
+    for r in results {
+        r?;
+    }
+    let mut main = Database::open(database)?;
+    for (db, _, chunk) in &parts {
+        let mut ids = Vec::with_capacity(chunk.len());
+        for line in chunk.iter() {
+            let mut it = line.split_whitespace();
+            let (Some(a), Some(b)) = (it.next(), it.next()) else {
+                return Err(Error::artifact(pairs, format!("not a pair line: {line:?}")));
+            };
+            let id = |n: &str| {
+                main.image_id(n)?
+                    .ok_or_else(|| Error::artifact(pairs, format!("{n} is not in the database")))
+            };
+            ids.push(crate::colmap::database::pair_id(id(a)?, id(b)?));
         }
-    })?;
+        main.copy_two_view_geometries_from(db, &ids)?;
+    }
+    drop(main);
+    std::fs::remove_dir_all(&dir).map_err(io_err(&dir))?;
     Ok(())
 }
 

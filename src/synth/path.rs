@@ -335,7 +335,7 @@ fn keys_from_moves(cl: &Centerline, moves: &[Move], skill: &Skill) -> Vec<Key> {
     const STEP_MM: f64 = 0.2;
     const LOOKAHEAD_MM: f64 = 1.5;
     /// Turns at a junction spread over this much travel on either side.
-    const TURN_WINDOW_MM: f64 = 1.2;
+    const TURN_WINDOW_MM: f64 = 2.5;
     // (position, look, radius, pause before this key)
     let mut raw: Vec<(V3, V3, f64, f64)> = Vec::new();
     for m in moves {

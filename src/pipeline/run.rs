@@ -1,0 +1,195 @@
+//! `raul run`: every stage of one phantom in order — reference (with its frames), CT
+//! registration, centerline, the localization of every query, navigation metrics — each
+//! skipped when its record says it is up to date, so an interrupted run resumes where it
+//! stopped. A query that fails does not stop (or undo) the others; the run reports it and
+//! ends with the worst exit code.
+
+use std::time::Instant;
+
+use serde::Serialize;
+
+use crate::colmap::runner::Colmap;
+use crate::config::PhantomConfig;
+use crate::error::{Error, Result};
+use crate::pipeline::localize::{self, LocalizeRequest, LocalizeSummary};
+use crate::pipeline::{centerline, metrics, reference, register, Progress};
+use crate::workspace::Workspace;
+
+/// What happened to one step.
+#[derive(Debug, Clone, Serialize)]
+#[serde(rename_all = "snake_case", tag = "status", content = "detail")]
+pub enum StepStatus {
+    Done,
+    /// Not applicable to this phantom (the reason is given).
+    Skipped(String),
+    Failed(String),
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct Step {
+    pub name: String,
+    #[serde(flatten)]
+    pub status: StepStatus,
+    pub seconds: f64,
+    #[serde(skip)]
+    pub exit_code: i32,
+}
+
+/// One query's line of the run summary.
+#[derive(Debug, Clone, Serialize)]
+pub struct QueryLine {
+    pub id: String,
+    pub participant: String,
+    pub group: String,
+    pub localization: Option<LocalizeSummary>,
+    pub metrics: Option<crate::metrics::Metrics>,
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct RunSummary {
+    pub phantom: String,
+    pub workspace: std::path::PathBuf,
+    pub reference: Option<reference::SfmSummary>,
+    pub registration_scale: Option<f64>,
+    pub centerline_length_mm: Option<f64>,
+    pub steps: Vec<Step>,
+    pub queries: Vec<QueryLine>,
+    pub seconds: f64,
+}
+
+impl RunSummary {
+    /// 0 when every step worked (or did not apply), else the worst step's exit code.
+    pub fn exit_code(&self) -> i32 {
+        self.steps.iter().map(|s| s.exit_code).max().unwrap_or(0)
+    }
+}
+
+/// The steps `run` takes for this config, in order (for a progress display).
+pub fn step_names(config: &PhantomConfig) -> Vec<String> {
+    let mut v = vec!["reference".to_string()];
+    v.push("register".into());
+    v.push("centerline".into());
+    v.extend(config.query.iter().map(|q| format!("localize {}", q.id)));
+    v.push("metrics".into());
+    v
+}
+
+pub fn run(
+    config: &PhantomConfig,
+    ws: &Workspace,
+    colmap: &Colmap,
+    force: bool,
+    progress: &Progress,
+) -> Result<RunSummary> {
+    let started = Instant::now();
+    let names = step_names(config);
+    let total = names.len();
+    let mut steps: Vec<Step> = Vec::new();
+    // Progress of step k: "[k/N] name: phase".
+    let step_progress = |k: usize| progress.prefixed(format!("[{}/{}] {}", k + 1, total, names[k]));
+    let mut record = |name: &str, t: Instant, r: std::result::Result<StepStatus, Error>| {
+        let (status, code) = match r {
+            Ok(s) => (s, 0),
+            Err(e) => (StepStatus::Failed(e.to_string()), e.exit_code()),
+        };
+        tracing::info!("run: {name}: {status:?}");
+        steps.push(Step {
+            name: name.to_string(),
+            status,
+            seconds: t.elapsed().as_secs_f64(),
+            exit_code: code,
+        });
+    };
+
+    // The reference: without it nothing else can run, so its failure ends the run.
+    let t = Instant::now();
+    let p = step_progress(0);
+    let reference = reference::run(config, ws, colmap, force, &p)?;
+    record("reference", t, Ok(StepStatus::Done));
+
+    // CT registration and centerline, when the phantom has a CT.
+    let mut registration_scale = None;
+    let mut centerline_length_mm = None;
+    let t = Instant::now();
+    let r = match &config.ct {
+        None => Ok(StepStatus::Skipped("no [ct] section in the config".into())),
+        Some(ct) if ct.landmarks.is_empty() && ct.landmarks_file.is_none() => Ok(
+            StepStatus::Skipped("no CT landmarks (ct.landmarks or ct.landmarks_file)".into()),
+        ),
+        Some(_) => {
+            let p = step_progress(1);
+            register::run(config, ws, force, &p).map(|s| {
+                registration_scale = Some(s.file.registration.model_to_ct.scale);
+                StepStatus::Done
+            })
+        }
+    };
+    record("register", t, r);
+    let t = Instant::now();
+    let r = match &config.ct {
+        None => Ok(StepStatus::Skipped("no [ct] section in the config".into())),
+        Some(_) => {
+            let p = step_progress(2);
+            centerline::run(config, ws, force, &p).map(|s| {
+                centerline_length_mm = Some(s.total_length_mm);
+                StepStatus::Done
+            })
+        }
+    };
+    record("centerline", t, r);
+
+    // Every query; one failing does not stop the others.
+    let mut localizations = Vec::new();
+    for (i, q) in config.query.iter().enumerate() {
+        let t = Instant::now();
+        let p = step_progress(3 + i);
+        let req = LocalizeRequest::from_config(config, &q.id);
+        let r = localize::run(config, ws, colmap, &req, force, &p);
+        let r = r.map(|s| {
+            localizations.push(s);
+            StepStatus::Done
+        });
+        record(&format!("localize {}", q.id), t, r);
+    }
+
+    // Metrics of every localized query (they need the trajectory in the CT frame).
+    let t = Instant::now();
+    progress.update(&format!("[{total}/{total}] metrics"), 0, 1);
+    let mut query_metrics = Vec::new();
+    let r = if registration_scale.is_none() {
+        Ok(StepStatus::Skipped(
+            "the reference is not registered to a CT, so there is no trajectory in mm".into(),
+        ))
+    } else {
+        metrics::run(config, ws, None, force).map(|s| {
+            query_metrics = s.queries;
+            StepStatus::Done
+        })
+    };
+    record("metrics", t, r);
+
+    let queries = config
+        .query
+        .iter()
+        .map(|q| QueryLine {
+            id: q.id.clone(),
+            participant: q.participant.clone(),
+            group: q.group.clone(),
+            localization: localizations.iter().find(|s| s.query_id == q.id).cloned(),
+            metrics: query_metrics
+                .iter()
+                .find(|m| m.query_id == q.id)
+                .map(|m| m.metrics.clone()),
+        })
+        .collect();
+    Ok(RunSummary {
+        phantom: config.phantom.name.clone(),
+        workspace: ws.root().to_path_buf(),
+        reference: Some(reference),
+        registration_scale,
+        centerline_length_mm,
+        steps,
+        queries,
+        seconds: started.elapsed().as_secs_f64(),
+    })
+}
