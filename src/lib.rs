@@ -13,6 +13,8 @@ pub mod geometry;
 pub mod metrics;
 pub mod pipeline;
 pub mod process;
+pub mod stats;
+pub mod study;
 pub mod synth;
 pub mod tools;
 pub mod trajectory;
