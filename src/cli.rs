@@ -48,6 +48,18 @@ pub enum Command {
     Centerline(CenterlineArgs),
     /// Navigation metrics (T, L, L_norm, T_adj, LDLJ_t, LDLJ_a) of the localized queries.
     Metrics(MetricsArgs),
+    /// Skill study over phantoms: group statistics, Mann-Whitney U, figures, report.html.
+    Study(StudyArgs),
+}
+
+#[derive(Debug, Args)]
+pub struct StudyArgs {
+    /// Phantom configs (TOML) whose queries have metrics (`raul metrics`).
+    #[arg(required = true)]
+    pub configs: Vec<PathBuf>,
+    /// Output folder (replaced whole; created if missing).
+    #[arg(long)]
+    pub out: PathBuf,
 }
 
 #[derive(Debug, Args)]

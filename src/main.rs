@@ -284,6 +284,12 @@ fn run(cli: &Cli, ui: Ui) -> Result<u8> {
         Command::Register(args) => register(args, ui),
         Command::Centerline(args) => centerline(args, ui),
         Command::Metrics(args) => metrics(args, ui),
+        Command::Study(args) => {
+            let s = raul::study::run(&args.configs, &args.out)?;
+            let value = json!({ "ok": true, "study": s });
+            emit(ui, value, || raul::study::summary_text(&s));
+            Ok(0)
+        }
         Command::Baseline(args) => {
             let c = PhantomConfig::load(&args.config)?;
             let ws = Workspace::new(&c.phantom.workspace);

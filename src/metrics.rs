@@ -660,6 +660,28 @@ pub const METRICS_CSV_COLUMNS: [&str; 17] = [
     "split_s",
 ];
 
+/// The cells of `metrics` in `metrics.csv`: the columns after query, participant and group
+/// (empty for metrics that could not be computed).
+pub fn metrics_csv_fields(m: &Metrics) -> Vec<String> {
+    let opt = |v: Option<f64>| v.map(|x| x.to_string()).unwrap_or_default();
+    vec![
+        m.duration_s.to_string(),
+        m.path_length_mm.to_string(),
+        opt(m.centerline_length_mm),
+        opt(m.path_length_norm),
+        opt(m.duration_adj_s_per_mm),
+        opt(m.ldlj_t),
+        opt(m.ldlj_a),
+        m.rotation_total_rad.to_string(),
+        m.frames.total.to_string(),
+        m.frames.localized.to_string(),
+        m.frames.used.to_string(),
+        m.frames.rejected_jumps.to_string(),
+        m.gaps.interpolated_s.to_string(),
+        m.gaps.split_s.to_string(),
+    ]
+}
+
 /// `metrics.csv` of many queries (one row each, with participant and group); empty cells for
 /// metrics that could not be computed.
 pub fn write_metrics_csv(path: &Path, rows: &[MetricsRow]) -> Result<()> {
@@ -668,29 +690,14 @@ pub fn write_metrics_csv(path: &Path, rows: &[MetricsRow]) -> Result<()> {
     {
         let mut w = csv::Writer::from_writer(&mut buf);
         w.write_record(METRICS_CSV_COLUMNS).map_err(csv_err)?;
-        let opt = |v: Option<f64>| v.map(|x| x.to_string()).unwrap_or_default();
         for r in rows {
-            let m = r.metrics;
-            w.write_record([
+            let mut record = vec![
                 r.query_id.to_string(),
                 r.participant.to_string(),
                 r.group.to_string(),
-                m.duration_s.to_string(),
-                m.path_length_mm.to_string(),
-                opt(m.centerline_length_mm),
-                opt(m.path_length_norm),
-                opt(m.duration_adj_s_per_mm),
-                opt(m.ldlj_t),
-                opt(m.ldlj_a),
-                m.rotation_total_rad.to_string(),
-                m.frames.total.to_string(),
-                m.frames.localized.to_string(),
-                m.frames.used.to_string(),
-                m.frames.rejected_jumps.to_string(),
-                m.gaps.interpolated_s.to_string(),
-                m.gaps.split_s.to_string(),
-            ])
-            .map_err(csv_err)?;
+            ];
+            record.extend(metrics_csv_fields(r.metrics));
+            w.write_record(&record).map_err(csv_err)?;
         }
         w.flush()
             .map_err(|e| Error::Internal(format!("metrics CSV: {e}")))?;

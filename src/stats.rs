@@ -269,9 +269,8 @@ pub fn summarize(values: &[f64]) -> GroupSummary {
     }
     let n = values.len();
     let mean = values.iter().sum::<f64>() / n as f64;
-    let sd = (n >= 2).then(|| {
-        (values.iter().map(|v| (v - mean).powi(2)).sum::<f64>() / (n - 1) as f64).sqrt()
-    });
+    let sd = (n >= 2)
+        .then(|| (values.iter().map(|v| (v - mean).powi(2)).sum::<f64>() / (n - 1) as f64).sqrt());
     let mut sorted = values.to_vec();
     sorted.sort_by(f64::total_cmp);
     GroupSummary {
@@ -395,7 +394,11 @@ mod tests {
         let t = mann_whitney_u(&xr, &yr).unwrap();
         assert!(t.ties);
         assert_eq!(t.u1, 1260.5);
-        assert!(close(t.p_value, 0.14963181642601692, 1e-12), "{}", t.p_value);
+        assert!(
+            close(t.p_value, 0.14963181642601692, 1e-12),
+            "{}",
+            t.p_value
+        );
 
         // Well separated (y + 40): the paper's p < 1e-6 regime; erfc keeps the tail accurate.
         let ys: Vec<f64> = y.iter().map(|v| v + 40.0).collect();

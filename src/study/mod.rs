@@ -1,1 +1,650 @@
-//! placeholder
+//! `raul study CONFIG... --out DIR`: the skill study over many phantoms (paper §Comparison of
+//! Metrics Across Skill Levels, Table II, Figs. 4–6; DESIGN.md §7).
+//!
+//! It reads what `raul metrics` wrote (`queries/<id>/metrics.json`, and `trajectory.csv` for
+//! the trajectory figures) for every query of every given phantom, and writes into DIR:
+//! `study.json` (everything), `metrics.csv` (one row per query), `table2.md` (mean ± SD per
+//! group and the Mann-Whitney U tests), `figures/` (PNG and SVG) and `report.html` (one
+//! self-contained page). DIR is built in a temporary sibling folder and moved into place whole,
+//! so an interrupted study never leaves a half-written DIR.
+
+pub mod figures;
+pub mod report;
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+
+use serde::{Deserialize, Serialize};
+
+use crate::config::PhantomConfig;
+use crate::error::{io_err, Error, Result};
+use crate::metrics::{Conventions, Metrics, METRICS_CSV_COLUMNS};
+use crate::stats::{self, GroupSummary, MannWhitney};
+use crate::trajectory::Trajectory;
+use crate::workspace::{fresh_temp_dir, read_json, replace_dir, Workspace};
+
+/// The skill groups of the paper, in the order of its table.
+pub const GROUPS: [&str; 3] = ["expert", "high_pgy", "low_pgy"];
+
+/// The two groups compared by the U test, in the order passed to it: U₁ is low PGY's, so
+/// r > 0 means low PGY values tend to be larger — the sign the paper reports (r = +0.58 for
+/// LDLJ_t with high PGY lower). Lower is better for all four metrics.
+pub const COMPARED: (&str, &str) = ("low_pgy", "high_pgy");
+
+/// How a group is written for people.
+pub fn group_label(group: &str) -> String {
+    match group {
+        "expert" => "Expert".into(),
+        "high_pgy" => "High PGY".into(),
+        "low_pgy" => "Low PGY".into(),
+        other => other.to_string(),
+    }
+}
+
+/// The four metrics of Table II.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum StudyMetric {
+    LdljT,
+    LdljA,
+    LNorm,
+    TAdj,
+}
+
+impl StudyMetric {
+    pub const ALL: [StudyMetric; 4] = [
+        StudyMetric::LdljT,
+        StudyMetric::LdljA,
+        StudyMetric::LNorm,
+        StudyMetric::TAdj,
+    ];
+
+    /// Key in `study.json` and file names (the `metrics.json` field it comes from).
+    pub fn key(self) -> &'static str {
+        match self {
+            StudyMetric::LdljT => "ldlj_t",
+            StudyMetric::LdljA => "ldlj_a",
+            StudyMetric::LNorm => "path_length_norm",
+            StudyMetric::TAdj => "duration_adj_s_per_mm",
+        }
+    }
+
+    pub fn label(self) -> &'static str {
+        match self {
+            StudyMetric::LdljT => "LDLJ_t",
+            StudyMetric::LdljA => "LDLJ_a",
+            StudyMetric::LNorm => "L_norm",
+            StudyMetric::TAdj => "T_adj (s/mm)",
+        }
+    }
+
+    /// The row name of Table II.
+    pub fn description(self) -> &'static str {
+        match self {
+            StudyMetric::LdljT => "Translational LDLJ",
+            StudyMetric::LdljA => "Angular LDLJ",
+            StudyMetric::LNorm => "Normalized path length",
+            StudyMetric::TAdj => "Centerline-adjusted duration",
+        }
+    }
+
+    /// Decimals in tables (those of the paper's Table II).
+    pub fn decimals(self) -> usize {
+        match self {
+            StudyMetric::LdljT | StudyMetric::LdljA => 1,
+            StudyMetric::LNorm | StudyMetric::TAdj => 2,
+        }
+    }
+
+    pub fn value(self, m: &Metrics) -> Option<f64> {
+        match self {
+            StudyMetric::LdljT => m.ldlj_t,
+            StudyMetric::LdljA => m.ldlj_a,
+            StudyMetric::LNorm => m.path_length_norm,
+            StudyMetric::TAdj => m.duration_adj_s_per_mm,
+        }
+        .filter(|v| v.is_finite())
+    }
+}
+
+/// One query of the study.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct StudyQuery {
+    pub phantom: String,
+    pub query: String,
+    pub participant: String,
+    pub group: String,
+    /// Localized frames / all frames of the video.
+    pub coverage: f64,
+    pub metrics_json: PathBuf,
+    pub trajectory_csv: PathBuf,
+    /// The trajectory figure (PNG, relative to DIR), if it could be drawn.
+    pub trajectory_figure: Option<String>,
+    pub metrics: Metrics,
+    pub warnings: Vec<String>,
+}
+
+/// One phantom of the study.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct StudyPhantom {
+    pub name: String,
+    pub config: PathBuf,
+    pub workspace: PathBuf,
+    pub ct_mesh: Option<PathBuf>,
+    pub queries: usize,
+    /// Queries of the config without `metrics.json` (left out of the study).
+    pub without_metrics: Vec<String>,
+}
+
+/// Mean ± SD (and quartiles) of each metric in one group.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct GroupStats {
+    pub group: String,
+    pub label: String,
+    pub queries: usize,
+    /// Keyed by [`StudyMetric::key`].
+    pub metrics: BTreeMap<String, GroupSummary>,
+}
+
+/// The Mann-Whitney U test of one metric.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct Comparison {
+    pub metric: String,
+    /// First sample (its U is U₁).
+    pub first_group: String,
+    pub second_group: String,
+    pub n_first: usize,
+    pub n_second: usize,
+    pub test: Option<MannWhitney>,
+    /// Why there is no test (an empty group).
+    pub message: Option<String>,
+}
+
+/// The conventions the study's numbers depend on.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct StudyConventions {
+    pub summary: String,
+    pub test: String,
+    pub rank_biserial: String,
+    pub stars: String,
+    pub box_plots: String,
+    pub trajectory_figures: String,
+    /// The distinct metrics conventions of the queries' `metrics.json` (normally one).
+    pub metrics: Vec<Conventions>,
+}
+
+/// Paths written.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct StudyFiles {
+    pub study_json: PathBuf,
+    pub metrics_csv: PathBuf,
+    pub table2_md: PathBuf,
+    pub report_html: PathBuf,
+    /// Every figure, relative to DIR (PNG and SVG).
+    pub figures: Vec<String>,
+}
+
+/// Everything `raul study` found and computed (`study.json`).
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct Study {
+    pub raul_version: String,
+    pub out: PathBuf,
+    pub phantoms: Vec<StudyPhantom>,
+    pub groups: Vec<GroupStats>,
+    pub comparisons: Vec<Comparison>,
+    pub queries: Vec<StudyQuery>,
+    pub conventions: StudyConventions,
+    pub files: StudyFiles,
+    pub warnings: Vec<String>,
+}
+
+/// Groups present in `queries`: the paper's three first (when present), then others in order
+/// of appearance.
+fn groups_of(queries: &[StudyQuery]) -> Vec<String> {
+    let mut out: Vec<String> = GROUPS
+        .iter()
+        .filter(|g| queries.iter().any(|q| q.group == **g))
+        .map(|g| g.to_string())
+        .collect();
+    for q in queries {
+        if !out.contains(&q.group) {
+            out.push(q.group.clone());
+        }
+    }
+    out
+}
+
+/// The values of `metric` in `group`, and how many queries of the group lack it.
+pub fn group_values(queries: &[StudyQuery], group: &str, metric: StudyMetric) -> (Vec<f64>, usize) {
+    let mut missing = 0;
+    let mut v = Vec::new();
+    for q in queries.iter().filter(|q| q.group == group) {
+        match metric.value(&q.metrics) {
+            Some(x) => v.push(x),
+            None => missing += 1,
+        }
+    }
+    (v, missing)
+}
+
+fn group_stats(queries: &[StudyQuery], warnings: &mut Vec<String>) -> Vec<GroupStats> {
+    groups_of(queries)
+        .into_iter()
+        .map(|g| {
+            let mut metrics = BTreeMap::new();
+            for m in StudyMetric::ALL {
+                let (v, missing) = group_values(queries, &g, m);
+                if missing > 0 {
+                    warnings.push(format!(
+                        "{}: {missing} quer(ies) without {} (left out of its statistics)",
+                        group_label(&g),
+                        m.label()
+                    ));
+                }
+                metrics.insert(m.key().to_string(), stats::summarize(&v));
+            }
+            GroupStats {
+                label: group_label(&g),
+                queries: queries.iter().filter(|q| q.group == g).count(),
+                group: g,
+                metrics,
+            }
+        })
+        .collect()
+}
+
+fn comparisons(queries: &[StudyQuery]) -> Vec<Comparison> {
+    let (a, b) = COMPARED;
+    StudyMetric::ALL
+        .into_iter()
+        .map(|m| {
+            let (x, _) = group_values(queries, a, m);
+            let (y, _) = group_values(queries, b, m);
+            let (test, message) = match stats::mann_whitney_u(&x, &y) {
+                Ok(mut t) => {
+                    for n in t.notes.iter_mut() {
+                        *n = n
+                            .replace("the first sample", &group_label(a))
+                            .replace("the second sample", &group_label(b));
+                    }
+                    (Some(t), None)
+                }
+                Err(stats::StatsError::EmptySample { which }) => {
+                    let g = if which == "first" { a } else { b };
+                    (
+                        None,
+                        Some(format!(
+                            "no test: {} has no {} value (n = 0)",
+                            group_label(g),
+                            m.label()
+                        )),
+                    )
+                }
+                Err(e) => (None, Some(format!("no test: {e}"))),
+            };
+            Comparison {
+                metric: m.key().to_string(),
+                first_group: a.to_string(),
+                second_group: b.to_string(),
+                n_first: x.len(),
+                n_second: y.len(),
+                test,
+                message,
+            }
+        })
+        .collect()
+}
+
+fn conventions(queries: &[StudyQuery]) -> StudyConventions {
+    let mut metrics: Vec<Conventions> = Vec::new();
+    for q in queries {
+        if !metrics.contains(&q.metrics.conventions) {
+            metrics.push(q.metrics.conventions.clone());
+        }
+    }
+    StudyConventions {
+        summary: "per group: mean ± sample SD (n − 1 denominator); SD is not given for a single \
+                  value; queries whose metric could not be computed are left out of that metric"
+            .into(),
+        test: format!(
+            "Mann-Whitney U, two-sided, {} (first sample, U = U1) vs {}, one value per query; \
+             method as scipy >= 1.7 `auto`: exact null distribution when there are no ties and \
+             not both groups have more than 8 values, else the normal approximation with tie \
+             correction and continuity correction; p = 2 P(U >= max(U1, U2)), at most 1",
+            COMPARED.0, COMPARED.1
+        ),
+        rank_biserial: format!(
+            "r = 2 U1 / (n1 n2) - 1 = P({a} > {b}) - P({a} < {b}) (ties count 1/2): r > 0 means \
+             {a} values tend to be larger (worse: lower is better for all four metrics)",
+            a = COMPARED.0,
+            b = COMPARED.1
+        ),
+        stars: "*** p < 0.001, ** p < 0.01, * p < 0.05, n.s. otherwise (the paper's Figs. 5-6)"
+            .into(),
+        box_plots: "box from the first to the third quartile (linear interpolation, numpy's \
+                    default), line at the median, whiskers to the most extreme value within 1.5 \
+                    IQR of the box, every query as a point (horizontal jitter only)"
+            .into(),
+        trajectory_figures: "camera centres of the localized frames in the CT frame (mm), \
+                             projected onto the x-z (coronal for RAS/LPS CT) and y-z (sagittal) \
+                             planes over the silhouette of the CT mesh; colour = time; a dashed \
+                             grey chord joins the ends of every run of frames that were not \
+                             localized"
+            .into(),
+        metrics,
+    }
+}
+
+/// A file-name-safe form of `s`.
+fn slug(s: &str) -> String {
+    s.chars()
+        .map(|c| {
+            if c.is_ascii_alphanumeric() || c == '-' || c == '_' {
+                c
+            } else {
+                '_'
+            }
+        })
+        .collect()
+}
+
+fn older_than(a: &Path, b: &Path) -> bool {
+    let m = |p: &Path| std::fs::metadata(p).and_then(|m| m.modified()).ok();
+    matches!((m(a), m(b)), (Some(x), Some(y)) if x < y)
+}
+
+/// Read the queries of the phantoms: what `raul metrics` wrote.
+fn gather(configs: &[PathBuf]) -> Result<(Vec<StudyPhantom>, Vec<StudyQuery>, Vec<String>)> {
+    let mut phantoms: Vec<StudyPhantom> = Vec::new();
+    let mut queries = Vec::new();
+    let mut warnings = Vec::new();
+    let mut seen: Vec<PathBuf> = Vec::new();
+    for path in configs {
+        let config = PhantomConfig::load(path)?;
+        let canonical = path.canonicalize().map_err(io_err(path))?;
+        if seen.contains(&canonical) {
+            return Err(Error::input(path, "given twice: each phantom counts once"));
+        }
+        seen.push(canonical);
+        let ws = Workspace::new(&config.phantom.workspace);
+        let mut name = config.phantom.name.clone();
+        if phantoms.iter().any(|p| p.name == name) {
+            let n = phantoms.len() + 1;
+            warnings.push(format!(
+                "{}: phantom name \"{name}\" is used by an earlier config; called \"{name}-{n}\" \
+                 here",
+                path.display()
+            ));
+            name = format!("{name}-{n}");
+        }
+        let mut without = Vec::new();
+        let mut found = 0;
+        for q in &config.query {
+            let json = ws.metrics_json(&q.id);
+            let trajectory = ws.trajectory_csv(&q.id);
+            if !json.is_file() {
+                without.push(q.id.clone());
+                continue;
+            }
+            let metrics: Metrics = read_json(&json)?;
+            let mut qw = Vec::new();
+            if older_than(&json, &trajectory) {
+                qw.push(format!(
+                    "metrics.json is older than trajectory.csv: rerun `raul metrics {} --query {}`",
+                    path.display(),
+                    q.id
+                ));
+            }
+            let coverage = if metrics.frames.total > 0 {
+                metrics.frames.localized as f64 / metrics.frames.total as f64
+            } else {
+                0.0
+            };
+            for w in &metrics.warnings {
+                qw.push(w.clone());
+            }
+            found += 1;
+            queries.push(StudyQuery {
+                phantom: name.clone(),
+                query: q.id.clone(),
+                participant: q.participant.clone(),
+                group: q.group.clone(),
+                coverage,
+                metrics_json: json,
+                trajectory_csv: trajectory,
+                trajectory_figure: None,
+                metrics,
+                warnings: qw,
+            });
+        }
+        if found == 0 {
+            return Err(Error::input(
+                path,
+                format!(
+                    "no query of phantom \"{}\" has metrics (no {}): run `raul metrics {}` first",
+                    config.phantom.name,
+                    ws.query_dir("<id>").join("metrics.json").display(),
+                    path.display()
+                ),
+            ));
+        }
+        if !without.is_empty() {
+            warnings.push(format!(
+                "{}: quer(ies) without metrics.json left out: {}",
+                name,
+                without.join(", ")
+            ));
+        }
+        phantoms.push(StudyPhantom {
+            name,
+            config: config.source.clone(),
+            workspace: config.phantom.workspace.clone(),
+            ct_mesh: config.ct.as_ref().map(|c| c.mesh.clone()),
+            queries: config.query.len(),
+            without_metrics: without,
+        });
+    }
+    Ok((phantoms, queries, warnings))
+}
+
+/// The folder DIR may be replaced only if it is absent, empty or an earlier study.
+fn check_out(out: &Path) -> Result<()> {
+    if !out.exists() {
+        return Ok(());
+    }
+    if !out.is_dir() {
+        return Err(Error::input(out, "exists and is not a folder"));
+    }
+    let empty = std::fs::read_dir(out)
+        .map_err(io_err(out))?
+        .next()
+        .is_none();
+    if empty || out.join("study.json").is_file() {
+        Ok(())
+    } else {
+        Err(Error::input(
+            out,
+            "exists and is not a RAUL study folder (no study.json): it would be replaced; choose \
+             another --out",
+        ))
+    }
+}
+
+/// `raul study CONFIG... --out DIR`.
+pub fn run(configs: &[PathBuf], out: &Path) -> Result<Study> {
+    if configs.is_empty() {
+        return Err(Error::input(out, "no phantom config given"));
+    }
+    check_out(out)?;
+    let (phantoms, mut queries, mut warnings) = gather(configs)?;
+    let groups = group_stats(&queries, &mut warnings);
+    let comparisons = comparisons(&queries);
+    for g in GROUPS {
+        if !queries.iter().any(|q| q.group == g) {
+            warnings.push(format!("no {} query in the study", group_label(g)));
+        }
+    }
+    let conventions = conventions(&queries);
+    if conventions.metrics.len() > 1 {
+        warnings.push(format!(
+            "the queries' metrics were computed with {} different conventions (see \
+             conventions.metrics): rerun `raul metrics --force` with one config",
+            conventions.metrics.len()
+        ));
+    }
+
+    let tmp = fresh_temp_dir(out)?;
+    let result = (|| -> Result<Study> {
+        let fig_dir = tmp.join("figures");
+        std::fs::create_dir_all(&fig_dir).map_err(io_err(&fig_dir))?;
+        let mut figure_files = Vec::new();
+        // Box plots, one per metric.
+        for m in StudyMetric::ALL {
+            let stem = format!("box_{}", m.key());
+            let data = figures::BoxPlotData::new(&queries, &comparisons, m);
+            figures::write_box_plot(&fig_dir, &stem, &data)?;
+            figure_files.push(format!("figures/{stem}.png"));
+            figure_files.push(format!("figures/{stem}.svg"));
+        }
+        // Trajectories over the CT silhouette, one per query.
+        let mut meshes: BTreeMap<PathBuf, Option<figures::Silhouettes>> = BTreeMap::new();
+        for q in queries.iter_mut() {
+            let phantom = phantoms
+                .iter()
+                .find(|p| p.name == q.phantom)
+                .ok_or_else(|| Error::Internal(format!("phantom {} vanished", q.phantom)))?;
+            let silhouettes = match &phantom.ct_mesh {
+                Some(mesh) => meshes
+                    .entry(mesh.clone())
+                    .or_insert_with(|| match figures::Silhouettes::of_mesh(mesh) {
+                        Ok(s) => Some(s),
+                        Err(e) => {
+                            warnings.push(format!("{}: no CT silhouette: {e}", phantom.name));
+                            None
+                        }
+                    })
+                    .as_ref(),
+                None => None,
+            };
+            let trajectory = match Trajectory::read_csv(&q.trajectory_csv) {
+                Ok(t) if t.has_ct_poses() => t,
+                Ok(_) => {
+                    q.warnings
+                        .push("trajectory.csv has no CT poses: no trajectory figure".into());
+                    continue;
+                }
+                Err(e) => {
+                    q.warnings.push(format!("no trajectory figure: {e}"));
+                    continue;
+                }
+            };
+            let stem = format!("trajectory_{}_{}", slug(&q.phantom), slug(&q.query));
+            let title = format!(
+                "{} / {} ({}, {}): {:.0}% of frames localized",
+                q.phantom,
+                q.query,
+                q.participant,
+                group_label(&q.group),
+                100.0 * q.coverage
+            );
+            figures::write_trajectory_plot(&fig_dir, &stem, &title, &trajectory, silhouettes)?;
+            q.trajectory_figure = Some(format!("figures/{stem}.png"));
+            figure_files.push(format!("figures/{stem}.png"));
+            figure_files.push(format!("figures/{stem}.svg"));
+        }
+
+        let files = StudyFiles {
+            study_json: out.join("study.json"),
+            metrics_csv: out.join("metrics.csv"),
+            table2_md: out.join("table2.md"),
+            report_html: out.join("report.html"),
+            figures: figure_files,
+        };
+        let study = Study {
+            raul_version: env!("CARGO_PKG_VERSION").to_string(),
+            out: out.to_path_buf(),
+            phantoms,
+            groups,
+            comparisons,
+            queries,
+            conventions,
+            files,
+            warnings,
+        };
+        write_metrics_csv(&tmp.join("metrics.csv"), &study.queries)?;
+        write_file(
+            &tmp.join("table2.md"),
+            report::table2_markdown(&study).as_bytes(),
+        )?;
+        write_file(
+            &tmp.join("report.html"),
+            report::html(&study, &tmp)?.as_bytes(),
+        )?;
+        let mut json =
+            serde_json::to_vec_pretty(&study).map_err(|e| Error::Internal(e.to_string()))?;
+        json.push(b'\n');
+        write_file(&tmp.join("study.json"), &json)?;
+        Ok(study)
+    })();
+    match result {
+        Ok(study) => {
+            replace_dir(&tmp, out)?;
+            Ok(study)
+        }
+        Err(e) => {
+            let _ = std::fs::remove_dir_all(&tmp);
+            Err(e)
+        }
+    }
+}
+
+/// A file inside the temporary study folder (made whole by the folder's rename).
+fn write_file(path: &Path, bytes: &[u8]) -> Result<()> {
+    std::fs::write(path, bytes).map_err(io_err(path))
+}
+
+/// The columns of the study's `metrics.csv`: phantom first, then those of a phantom's
+/// `metrics.csv`, then coverage.
+pub fn metrics_csv_columns() -> Vec<&'static str> {
+    let mut c = vec!["phantom"];
+    c.extend(METRICS_CSV_COLUMNS);
+    c.push("coverage");
+    c
+}
+
+fn write_metrics_csv(path: &Path, queries: &[StudyQuery]) -> Result<()> {
+    let csv_err = |e: csv::Error| Error::Internal(format!("study metrics CSV: {e}"));
+    let mut w = csv::Writer::from_path(path).map_err(csv_err)?;
+    w.write_record(metrics_csv_columns()).map_err(csv_err)?;
+    for q in queries {
+        let mut row = vec![
+            q.phantom.clone(),
+            q.query.clone(),
+            q.participant.clone(),
+            q.group.clone(),
+        ];
+        row.extend(crate::metrics::metrics_csv_fields(&q.metrics));
+        row.push(q.coverage.to_string());
+        w.write_record(&row).map_err(csv_err)?;
+    }
+    w.flush().map_err(io_err(path))
+}
+
+/// The text `raul study` prints.
+pub fn summary_text(s: &Study) -> String {
+    let mut out = report::table2_markdown(s);
+    out += &format!(
+        "\n{} queries of {} phantom(s)\n",
+        s.queries.len(),
+        s.phantoms.len()
+    );
+    for w in &s.warnings {
+        out += &format!("warning: {w}\n");
+    }
+    out += &format!(
+        "report {}\n{} figures in {}\n",
+        s.files.report_html.display(),
+        s.files.figures.len(),
+        s.out.join("figures").display()
+    );
+    out
+}

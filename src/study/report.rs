@@ -1,0 +1,361 @@
+//! `table2.md` (the paper's Table II with the U tests) and `report.html`: one self-contained
+//! page (figures embedded as base64 PNG) with the tables, figures, coverage per query and the
+//! conventions used.
+
+use std::path::Path;
+
+use base64::Engine;
+
+use super::figures::format_p;
+use super::{group_label, Study, StudyMetric, COMPARED};
+use crate::error::{io_err, Result};
+use crate::stats::{format_mean_sd, stars};
+
+/// The U test of `metric` as table cells: U, p (with stars), r, n per group.
+fn test_cells(s: &Study, metric: StudyMetric) -> [String; 4] {
+    let Some(c) = s.comparisons.iter().find(|c| c.metric == metric.key()) else {
+        return ["–".into(), "–".into(), "–".into(), "–".into()];
+    };
+    let n = format!("{} / {}", c.n_first, c.n_second);
+    match &c.test {
+        Some(t) => [
+            format!("{}", t.u1),
+            format!("{} {}", format_p(t.p_value), stars(t.p_value)),
+            format!("{:+.2}", t.rank_biserial),
+            n,
+        ],
+        None => [
+            "–".into(),
+            c.message.clone().unwrap_or_else(|| "no test".into()),
+            "–".into(),
+            n,
+        ],
+    }
+}
+
+/// Table II as Markdown: mean ± SD per group, then U (low PGY's U₁), p, r and n.
+pub fn table2_markdown(s: &Study) -> String {
+    let mut out = String::from(
+        "# Skill metrics by group (Table II)\n\nMean ± SD per group; lower is better for every \
+         metric.\n",
+    );
+    out += &format!(
+        "Mann-Whitney U (two-sided) of {} vs {}: U = U₁ of {}, r = 2U₁/(n₁n₂) − 1 (r > 0: {} \
+         larger).\n\n",
+        group_label(COMPARED.0),
+        group_label(COMPARED.1),
+        group_label(COMPARED.0),
+        group_label(COMPARED.0)
+    );
+    out += "| Metric |";
+    for g in &s.groups {
+        out += &format!(" {} (n = {}) |", g.label, g.queries);
+    }
+    out += &format!(
+        " U | p | r | n ({} / {}) |\n|---|",
+        group_label(COMPARED.0),
+        group_label(COMPARED.1)
+    );
+    for _ in &s.groups {
+        out += "---|";
+    }
+    out += "---|---|---|---|\n";
+    for m in StudyMetric::ALL {
+        out += &format!("| {} {} |", m.description(), m.label());
+        for g in &s.groups {
+            let cell = g
+                .metrics
+                .get(m.key())
+                .map(|x| format_mean_sd(x, m.decimals()))
+                .unwrap_or_else(|| "–".into());
+            out += &format!(" {cell} |");
+        }
+        for c in test_cells(s, m) {
+            out += &format!(" {c} |");
+        }
+        out += "\n";
+    }
+    let notes: Vec<String> = s
+        .comparisons
+        .iter()
+        .filter_map(|c| c.test.as_ref().map(|t| (c, t)))
+        .flat_map(|(c, t)| {
+            t.notes
+                .iter()
+                .map(move |n| format!("{}: {n} ({})", c.metric, method_name(t)))
+        })
+        .collect();
+    if !notes.is_empty() {
+        out += "\nNotes:\n";
+        for n in notes {
+            out += &format!("- {n}\n");
+        }
+    }
+    out
+}
+
+fn method_name(t: &crate::stats::MannWhitney) -> &'static str {
+    match t.method {
+        crate::stats::MwuMethod::Exact => "exact",
+        _ => "normal approximation",
+    }
+}
+
+fn esc(s: &str) -> String {
+    s.replace('&', "&amp;")
+        .replace('<', "&lt;")
+        .replace('>', "&gt;")
+        .replace('"', "&quot;")
+}
+
+fn img(dir: &Path, rel_png: &str, alt: &str) -> Result<String> {
+    let path = dir.join(rel_png);
+    let bytes = std::fs::read(&path).map_err(io_err(&path))?;
+    let b64 = base64::engine::general_purpose::STANDARD.encode(bytes);
+    let svg = rel_png.trim_end_matches(".png").to_string() + ".svg";
+    Ok(format!(
+        "<figure><img src=\"data:image/png;base64,{b64}\" alt=\"{}\" data-file=\"{}\">\
+         <figcaption>{} — <code>{}</code>, <code>{}</code></figcaption></figure>\n",
+        esc(alt),
+        esc(rel_png),
+        esc(alt),
+        esc(rel_png),
+        esc(&svg)
+    ))
+}
+
+fn opt(v: Option<f64>, d: usize) -> String {
+    v.map_or("–".into(), |x| format!("{x:.d$}"))
+}
+
+/// The report page; `dir` holds the figures (the study folder being written).
+pub fn html(s: &Study, dir: &Path) -> Result<String> {
+    let mut h = String::from(
+        "<!DOCTYPE html>\n<html lang=\"en\"><head><meta charset=\"utf-8\">\
+         <title>RAUL skill study</title>\n<style>\
+         body{font-family:sans-serif;max-width:1180px;margin:24px auto;padding:0 12px;color:#222}\
+         table{border-collapse:collapse;margin:8px 0 16px}th,td{border:1px solid #bbb;padding:4px 8px;text-align:right}\
+         th{background:#eef}td:first-child,th:first-child{text-align:left}\
+         .grid{display:grid;grid-template-columns:1fr 1fr;gap:8px}figure{margin:8px 0}\
+         figure img{max-width:100%;border:1px solid #ddd}figcaption{font-size:12px;color:#555}\
+         .warn{color:#a40}code{font-size:12px}dt{font-weight:bold;margin-top:6px}\
+         </style></head><body>\n<h1>RAUL skill study</h1>\n",
+    );
+    h += &format!(
+        "<p>{} queries of {} phantom(s); raul {}.</p>\n",
+        s.queries.len(),
+        s.phantoms.len(),
+        esc(&s.raul_version)
+    );
+    h +=
+        "<table><tr><th>Phantom</th><th>Config</th><th>Queries</th><th>Without metrics</th></tr>\n";
+    for p in &s.phantoms {
+        h += &format!(
+            "<tr><td>{}</td><td><code>{}</code></td><td>{}</td><td>{}</td></tr>\n",
+            esc(&p.name),
+            esc(&p.config.display().to_string()),
+            p.queries,
+            esc(&p.without_metrics.join(", "))
+        );
+    }
+    h += "</table>\n";
+
+    // Table II.
+    h += "<h2>Skill metrics by group (Table II)</h2>\n<p>Mean ± SD; lower is better for every metric. \
+          Mann-Whitney U, two-sided, ";
+    h += &format!(
+        "{} vs {} (U = U₁ of {}; r &gt; 0: {} larger).</p>\n<table><tr><th>Metric</th>",
+        group_label(COMPARED.0),
+        group_label(COMPARED.1),
+        group_label(COMPARED.0),
+        group_label(COMPARED.0)
+    );
+    for g in &s.groups {
+        h += &format!("<th>{} (n = {})</th>", esc(&g.label), g.queries);
+    }
+    h += &format!(
+        "<th>U</th><th>p</th><th>r</th><th>n ({} / {})</th></tr>\n",
+        group_label(COMPARED.0),
+        group_label(COMPARED.1)
+    );
+    for m in StudyMetric::ALL {
+        h += &format!("<tr><td>{} {}</td>", m.description(), esc(m.label()));
+        for g in &s.groups {
+            let cell = g
+                .metrics
+                .get(m.key())
+                .map(|x| format_mean_sd(x, m.decimals()))
+                .unwrap_or_else(|| "–".into());
+            h += &format!("<td>{}</td>", esc(&cell));
+        }
+        for c in test_cells(s, m) {
+            h += &format!("<td>{}</td>", esc(&c));
+        }
+        h += "</tr>\n";
+    }
+    h += "</table>\n";
+    let notes: Vec<String> = s
+        .comparisons
+        .iter()
+        .filter_map(|c| c.test.as_ref().map(|t| (c, t)))
+        .flat_map(|(c, t)| {
+            t.notes.iter().map(move |n| {
+                format!(
+                    "{}: {n} ({}, z = {})",
+                    c.metric,
+                    method_name(t),
+                    opt(t.z, 3)
+                )
+            })
+        })
+        .collect();
+    if !notes.is_empty() {
+        h += "<ul>";
+        for n in notes {
+            h += &format!("<li>{}</li>", esc(&n));
+        }
+        h += "</ul>\n";
+    }
+
+    // Box plots.
+    h += "<h2>Metrics across skill groups (Figs. 5–6)</h2>\n<div class=\"grid\">\n";
+    for m in StudyMetric::ALL {
+        h += &img(
+            dir,
+            &format!("figures/box_{}.png", m.key()),
+            &format!("{} across skill groups", m.label()),
+        )?;
+    }
+    h += "</div>\n";
+
+    // Per query.
+    h += "<h2>Queries: metrics and coverage</h2>\n<table><tr><th>Phantom</th><th>Query</th>\
+          <th>Participant</th><th>Group</th><th>Coverage</th><th>Frames</th><th>T (s)</th>\
+          <th>L (mm)</th><th>L_norm</th><th>T_adj (s/mm)</th><th>LDLJ_t</th><th>LDLJ_a</th>\
+          <th>Interpolated (s)</th><th>Split (s)</th></tr>\n";
+    for q in &s.queries {
+        let m = &q.metrics;
+        h += &format!(
+            "<tr><td>{}</td><td>{}</td><td>{}</td><td>{}</td><td>{:.1}%</td><td>{}/{}</td>\
+             <td>{:.2}</td><td>{:.2}</td><td>{}</td><td>{}</td><td>{}</td><td>{}</td><td>{:.2}</td><td>{:.2}</td></tr>\n",
+            esc(&q.phantom),
+            esc(&q.query),
+            esc(&q.participant),
+            esc(&group_label(&q.group)),
+            100.0 * q.coverage,
+            m.frames.localized,
+            m.frames.total,
+            m.duration_s,
+            m.path_length_mm,
+            opt(m.path_length_norm, 3),
+            opt(m.duration_adj_s_per_mm, 4),
+            opt(m.ldlj_t, 2),
+            opt(m.ldlj_a, 2),
+            m.gaps.interpolated_s,
+            m.gaps.split_s,
+        );
+    }
+    h += "</table>\n";
+    let query_warnings: Vec<String> = s
+        .queries
+        .iter()
+        .flat_map(|q| {
+            q.warnings
+                .iter()
+                .map(move |w| format!("{} / {}: {w}", q.phantom, q.query))
+        })
+        .collect();
+    if !query_warnings.is_empty() {
+        h += "<ul class=\"warn\">";
+        for w in query_warnings {
+            h += &format!("<li>{}</li>", esc(&w));
+        }
+        h += "</ul>\n";
+    }
+
+    // Trajectories.
+    h += "<h2>Trajectories in the CT frame (Fig. 4)</h2>\n";
+    for q in &s.queries {
+        if let Some(f) = &q.trajectory_figure {
+            h += &img(
+                dir,
+                f,
+                &format!(
+                    "{} / {} ({}, {})",
+                    q.phantom,
+                    q.query,
+                    q.participant,
+                    group_label(&q.group)
+                ),
+            )?;
+        } else {
+            h += &format!(
+                "<p class=\"warn\">{} / {}: no trajectory figure.</p>\n",
+                esc(&q.phantom),
+                esc(&q.query)
+            );
+        }
+    }
+
+    // Conventions.
+    let c = &s.conventions;
+    h += "<h2>Conventions</h2>\n<dl>\n";
+    for (k, v) in [
+        ("Group summaries", &c.summary),
+        ("Test", &c.test),
+        ("Rank-biserial r", &c.rank_biserial),
+        ("Stars", &c.stars),
+        ("Box plots", &c.box_plots),
+        ("Trajectory figures", &c.trajectory_figures),
+    ] {
+        h += &format!("<dt>{k}</dt><dd>{}</dd>\n", esc(v));
+    }
+    for (i, m) in c.metrics.iter().enumerate() {
+        let title = if c.metrics.len() > 1 {
+            format!("Metrics conventions ({} of {})", i + 1, c.metrics.len())
+        } else {
+            "Metrics conventions (from metrics.json)".into()
+        };
+        h += &format!("<dt>{title}</dt><dd><ul>");
+        let lowpass = match &m.lowpass {
+            Some(f) => format!(
+                "{} order {} at {} Hz, {}",
+                f.kind, f.order, f.cutoff_hz, f.zero_phase
+            ),
+            None => "none".into(),
+        };
+        for (k, v) in [
+            ("LDLJ", m.ldlj.clone()),
+            ("sign", m.ldlj_sign.clone()),
+            ("duration", m.duration.clone()),
+            ("path length", m.path_length.clone()),
+            ("angular", m.angular.clone()),
+            ("derivatives", m.derivatives.clone()),
+            (
+                "rates and limits",
+                format!(
+                    "resample_hz {}, max_gap_s {}, max_speed_mm_s {}",
+                    m.resample_hz, m.max_gap_s, m.max_speed_mm_s
+                ),
+            ),
+            ("low-pass", lowpass),
+            ("gaps", m.gaps.clone()),
+            ("jumps", m.jumps.clone()),
+        ] {
+            h += &format!("<li><b>{k}</b>: {}</li>", esc(&v));
+        }
+        h += "</ul></dd>\n";
+    }
+    h += "</dl>\n";
+    if !s.warnings.is_empty() {
+        h += "<h2>Warnings</h2>\n<ul class=\"warn\">";
+        for w in &s.warnings {
+            h += &format!("<li>{}</li>", esc(w));
+        }
+        h += "</ul>\n";
+    }
+    h += "<h2>Files</h2>\n<p><code>study.json</code>, <code>metrics.csv</code>, \
+          <code>table2.md</code> and <code>figures/</code> (PNG and SVG) next to this page.</p>\n\
+          </body></html>\n";
+    Ok(h)
+}

@@ -1,0 +1,232 @@
+//! `raul study` on two `tiny` synthetic phantoms, without COLMAP: each query's trajectory is the
+//! phantom's TRUTH (truth/<id>_poses.csv, camera-to-CT in mm) written in the trajectory format,
+//! with a few frames marked as not localized; then the real `raul centerline` and `raul metrics`
+//! run on it, and `raul study` reads what they wrote.
+
+mod common;
+
+use std::path::{Path, PathBuf};
+
+use nalgebra::Point3;
+use raul::geometry::pose::CameraToWorld;
+use raul::trajectory::{LocalizationStage, Localized, Trajectory, TrajectoryFrame};
+
+/// A config of `phantom_dir` (written next to its `phantom.toml`, so relative paths resolve)
+/// with its workspace in `workspace`, and `edit` applied to the text.
+fn config_with_workspace(
+    phantom_dir: &Path,
+    name: &str,
+    workspace: &Path,
+    edit: impl Fn(String) -> String,
+) -> PathBuf {
+    let text = std::fs::read_to_string(phantom_dir.join("phantom.toml")).unwrap();
+    let text = text.replace(
+        "workspace = \"workspace\"",
+        &format!("workspace = \"{}\"", workspace.display()),
+    );
+    let path = phantom_dir.join(format!("phantom-{name}.toml"));
+    std::fs::write(&path, edit(text)).unwrap();
+    path
+}
+
+/// The truth poses of `video` as a trajectory in the CT frame (the model frame is the CT frame
+/// here), frames `gap` not localized.
+fn truth_trajectory(phantom_dir: &Path, video: &str, gap: std::ops::Range<usize>) -> Trajectory {
+    let truth = common::truth_poses(phantom_dir, video);
+    Trajectory::new(
+        truth
+            .iter()
+            .enumerate()
+            .map(|(i, (t, p, q))| TrajectoryFrame {
+                frame: format!("{i:06}.png"),
+                t_s: *t,
+                localization: (!gap.contains(&i)).then(|| {
+                    let c2w = CameraToWorld::from_center_rotation(Point3::from(p.coords), *q);
+                    Localized {
+                        stage: LocalizationStage::Initial,
+                        inliers: 100,
+                        world_to_camera: c2w.inverse(),
+                        camera_to_ct: Some(c2w),
+                    }
+                }),
+            })
+            .collect(),
+    )
+}
+
+/// Trajectories from the truth, then the real `raul centerline` and `raul metrics`.
+fn prepare(config: &Path, phantom_dir: &Path, gaps: &[std::ops::Range<usize>]) {
+    let c = raul::config::PhantomConfig::load(config).unwrap();
+    let ws = raul::workspace::Workspace::new(&c.phantom.workspace);
+    for (q, gap) in c.query.iter().zip(gaps) {
+        let t = truth_trajectory(phantom_dir, &q.id, gap.clone());
+        t.write_csv(&ws.trajectory_csv(&q.id)).unwrap();
+    }
+    let cfg = config.to_str().unwrap();
+    let (rc, _, err) = common::raul_run(&["centerline", cfg]);
+    assert_eq!(rc, 0, "{err}");
+    let (rc, out, err) = common::raul_run(&["metrics", cfg]);
+    assert_eq!(rc, 0, "{err}");
+    println!("{out}");
+}
+
+#[test]
+fn study_of_two_tiny_phantoms_writes_every_file() {
+    let scratch = common::scratch("study");
+    // Phantom A: the shared tiny phantom (seed 7; its cached workspace is left alone).
+    let a_dir = common::tiny_phantom();
+    let a_cfg = config_with_workspace(&a_dir, "study", &scratch.join("ws-a"), |t| t);
+    // Phantom B: another seed, through the CLI; its expert query relabelled high PGY so the
+    // study has all three groups (labels are config data).
+    let b_dir = scratch.join("phantom-b");
+    let (rc, _, err) = common::raul_run(&[
+        "synth",
+        "--preset",
+        "tiny",
+        "--seed",
+        "8",
+        "--out",
+        b_dir.to_str().unwrap(),
+    ]);
+    assert_eq!(rc, 0, "{err}");
+    let b_cfg = config_with_workspace(&b_dir, "study", &scratch.join("ws-b"), |t| {
+        t.replacen("group = \"expert\"", "group = \"high_pgy\"", 1)
+    });
+    prepare(&a_cfg, &a_dir, &[10..14, 20..23]);
+    prepare(&b_cfg, &b_dir, &[5..9, 30..31]);
+
+    let out = scratch.join("study-out");
+    let (rc, stdout, err) = common::raul_run(&[
+        "study",
+        a_cfg.to_str().unwrap(),
+        b_cfg.to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+        "--json",
+    ]);
+    assert_eq!(rc, 0, "{err}");
+    let v: serde_json::Value = serde_json::from_str(stdout.trim()).unwrap();
+    assert_eq!(v["ok"], true);
+    let study = &v["study"];
+    assert_eq!(study["queries"].as_array().unwrap().len(), 4);
+
+    // Every file.
+    for f in ["study.json", "metrics.csv", "table2.md", "report.html"] {
+        assert!(out.join(f).is_file(), "{f} missing");
+    }
+    let figures: Vec<String> = study["files"]["figures"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|f| f.as_str().unwrap().to_string())
+        .collect();
+    // 4 box plots + 4 trajectories, PNG and SVG each.
+    assert_eq!(figures.len(), 16, "{figures:?}");
+    for f in &figures {
+        let p = out.join(f);
+        assert!(
+            p.is_file() && std::fs::metadata(&p).unwrap().len() > 1000,
+            "{f}"
+        );
+    }
+    // report.html embeds every PNG and names every figure.
+    let html = std::fs::read_to_string(out.join("report.html")).unwrap();
+    for f in figures.iter().filter(|f| f.ends_with(".png")) {
+        assert!(
+            html.contains(&format!("data-file=\"{f}\"")),
+            "{f} not in report"
+        );
+        let svg = f.trim_end_matches(".png").to_string() + ".svg";
+        assert!(html.contains(&svg), "{svg} not in report");
+    }
+    assert_eq!(
+        html.matches("src=\"data:image/png;base64,").count(),
+        8,
+        "8 embedded images"
+    );
+    // No NaN or infinity in the text (the base64 images left out).
+    let text: String = html
+        .split("base64,")
+        .map(|part| part.split_once('"').map_or(part, |(_, rest)| rest))
+        .collect();
+    assert!(!text.contains("NaN") && !text.contains("inf"), "{text}");
+    for h in ["Table II", "Conventions", "Coverage", "Mann-Whitney"] {
+        assert!(html.contains(h), "{h}");
+    }
+
+    // metrics.csv: one row per query, with phantom, group and coverage.
+    let csv = std::fs::read_to_string(out.join("metrics.csv")).unwrap();
+    let lines: Vec<&str> = csv.lines().collect();
+    assert_eq!(lines.len(), 5, "{csv}");
+    assert!(lines[0].starts_with("phantom,query,participant,group,"));
+    assert!(lines[0].ends_with(",coverage"));
+    assert!(lines.iter().any(|l| l.contains(",high_pgy,")));
+    // Coverage of A's p01: frames 10..14 are not localized.
+    let a_p01 = &study["queries"][0];
+    let total = a_p01["metrics"]["frames"]["total"].as_f64().unwrap();
+    let cov = a_p01["coverage"].as_f64().unwrap();
+    assert!(((total - 4.0) / total - cov).abs() < 1e-9, "{cov}");
+
+    // Table II: three groups, single-member groups said so, and the U test (1 high vs 2 low:
+    // exact, p can not be small).
+    let table = std::fs::read_to_string(out.join("table2.md")).unwrap();
+    println!("{table}");
+    assert!(table.contains("Expert (n = 1)") && table.contains("High PGY (n = 1)"));
+    assert!(table.contains("Low PGY (n = 2)"));
+    assert!(table.contains("no SD"), "{table}");
+    assert!(!table.contains("NaN"));
+    let cmp = &study["comparisons"][0];
+    assert_eq!(cmp["metric"], "ldlj_t");
+    assert_eq!(cmp["first_group"], "low_pgy");
+    assert_eq!(
+        (cmp["n_first"].as_u64(), cmp["n_second"].as_u64()),
+        (Some(2), Some(1))
+    );
+    assert_eq!(cmp["test"]["method"], "exact");
+    let p = cmp["test"]["p_value"].as_f64().unwrap();
+    assert!(p > 0.5 && p <= 1.0, "{p}");
+
+    // Again into the same folder: replaced whole. A folder that is not a study is refused.
+    let (rc, _, err) = common::raul_run(&[
+        "study",
+        a_cfg.to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    assert_eq!(rc, 0, "{err}");
+    let csv = std::fs::read_to_string(out.join("metrics.csv")).unwrap();
+    assert_eq!(csv.lines().count(), 3);
+    assert!(!out.join("figures/trajectory_synth-tiny-8_p01.png").exists());
+    let (rc, _, err) = common::raul_run(&[
+        "study",
+        a_cfg.to_str().unwrap(),
+        "--out",
+        scratch.to_str().unwrap(),
+    ]);
+    assert_eq!(rc, 2);
+    assert!(err.contains("not a RAUL study folder"), "{err}");
+}
+
+#[test]
+fn study_without_metrics_is_a_clear_error_and_writes_nothing() {
+    let scratch = common::scratch("study_no_metrics");
+    let a_dir = common::tiny_phantom();
+    let cfg = config_with_workspace(&a_dir, "study-empty", &scratch.join("ws"), |t| t);
+    let out = scratch.join("out");
+    let (rc, _, err) = common::raul_run(&[
+        "study",
+        cfg.to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    assert_eq!(rc, 2, "{err}");
+    assert!(err.contains("raul metrics"), "{err}");
+    assert!(!out.exists());
+    // No leftover temporary folder either.
+    let left: Vec<_> = std::fs::read_dir(&scratch)
+        .unwrap()
+        .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+        .filter(|n| n.contains("out"))
+        .collect();
+    assert!(left.is_empty(), "{left:?}");
+}
