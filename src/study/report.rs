@@ -199,13 +199,9 @@ pub fn html(s: &Study, dir: &Path) -> Result<String> {
         .iter()
         .filter_map(|c| c.test.as_ref().map(|t| (c, t)))
         .flat_map(|(c, t)| {
-            t.notes.iter().map(move |n| {
-                format!(
-                    "{}: {n} ({}, z = {})",
-                    c.metric,
-                    method_name(t),
-                    opt(t.z, 3)
-                )
+            t.notes.iter().map(move |n| match t.z {
+                Some(z) => format!("{}: {n} ({}, z = {z:.3})", c.metric, method_name(t)),
+                None => format!("{}: {n} ({})", c.metric, method_name(t)),
             })
         })
         .collect();
