@@ -648,3 +648,109 @@ pub fn summary_text(s: &Study) -> String {
     );
     out
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::metrics::compute_metrics;
+    use crate::trajectory::TrajectoryFrame;
+
+    /// Metrics of an empty trajectory, with the four study metrics set.
+    fn metrics(v: [Option<f64>; 4]) -> Metrics {
+        let mut m = compute_metrics(
+            &Trajectory::new(Vec::<TrajectoryFrame>::new()),
+            Some(100.0),
+            &Default::default(),
+        )
+        .unwrap();
+        (
+            m.ldlj_t,
+            m.ldlj_a,
+            m.path_length_norm,
+            m.duration_adj_s_per_mm,
+        ) = (v[0], v[1], v[2], v[3]);
+        m
+    }
+
+    fn query(group: &str, id: &str, v: [Option<f64>; 4]) -> StudyQuery {
+        StudyQuery {
+            phantom: "ph".into(),
+            query: id.into(),
+            participant: id.to_uppercase(),
+            group: group.into(),
+            coverage: 1.0,
+            metrics_json: PathBuf::new(),
+            trajectory_csv: PathBuf::new(),
+            trajectory_figure: None,
+            metrics: metrics(v),
+            warnings: Vec::new(),
+        }
+    }
+
+    #[test]
+    fn groups_in_table_order_and_tests_low_vs_high() {
+        let s = |x: f64| [Some(x), Some(x + 1.0), Some(x / 10.0), Some(x / 100.0)];
+        let qs = vec![
+            query("low_pgy", "a", s(30.0)),
+            query("resident", "b", s(20.0)),
+            query("high_pgy", "c", s(10.0)),
+            query("low_pgy", "d", s(31.0)),
+            query("expert", "e", s(5.0)),
+            query("high_pgy", "f", s(11.0)),
+            query("high_pgy", "g", [Some(12.0), None, None, None]),
+        ];
+        assert_eq!(
+            groups_of(&qs),
+            vec!["expert", "high_pgy", "low_pgy", "resident"]
+        );
+        let mut warnings = Vec::new();
+        let g = group_stats(&qs, &mut warnings);
+        assert_eq!(g[1].queries, 3);
+        assert_eq!(g[1].metrics["ldlj_t"].n, 3);
+        assert_eq!(g[1].metrics["ldlj_a"].n, 2);
+        assert!(
+            warnings.iter().any(|w| w.contains("High PGY: 1 quer")),
+            "{warnings:?}"
+        );
+        let c = comparisons(&qs);
+        let t = c[0].test.as_ref().unwrap();
+        // Low PGY first: both low values above every high one → U₁ = n₁n₂, r = +1.
+        assert_eq!((c[0].n_first, c[0].n_second), (2, 3));
+        assert_eq!(t.u1, 6.0);
+        assert_eq!(t.rank_biserial, 1.0);
+        assert!((t.p_value - 0.2).abs() < 1e-12, "{}", t.p_value);
+    }
+
+    #[test]
+    fn an_empty_group_gives_a_message_not_nan() {
+        let qs = vec![
+            query("low_pgy", "a", [Some(30.0); 4]),
+            query("expert", "b", [Some(20.0); 4]),
+        ];
+        let c = comparisons(&qs);
+        assert!(c.iter().all(|c| c.test.is_none()));
+        assert_eq!(
+            c[0].message.as_deref(),
+            Some("no test: High PGY has no LDLJ_t value (n = 0)")
+        );
+        let mut w = Vec::new();
+        let g = group_stats(&qs, &mut w);
+        assert_eq!(
+            stats::format_mean_sd(&g[0].metrics["ldlj_t"], 1),
+            "20.0 (n = 1, no SD)"
+        );
+    }
+
+    #[test]
+    fn out_folder_is_replaced_only_when_it_is_a_study() {
+        let d = tempfile::tempdir().unwrap();
+        assert!(check_out(&d.path().join("new")).is_ok());
+        assert!(check_out(d.path()).is_ok()); // empty
+        std::fs::write(d.path().join("notes.txt"), "mine").unwrap();
+        let e = check_out(d.path()).unwrap_err();
+        assert_eq!(e.exit_code(), 2);
+        std::fs::write(d.path().join("study.json"), "{}").unwrap();
+        assert!(check_out(d.path()).is_ok());
+        assert_eq!(slug("a b/c-d_e"), "a_b_c-d_e");
+    }
+}
