@@ -186,6 +186,10 @@ fn study_of_two_tiny_phantoms_writes_every_file() {
     let p = cmp["test"]["p_value"].as_f64().unwrap();
     assert!(p > 0.5 && p <= 1.0, "{p}");
 
+    // A leftover of a killed run (its pid is gone) is cleaned up by the next run.
+    let stale = scratch.join(".study-out.tmp-999999999");
+    std::fs::create_dir_all(stale.join("figures")).unwrap();
+
     // Again into the same folder: replaced whole. A folder that is not a study is refused.
     let (rc, _, err) = common::raul_run(&[
         "study",
@@ -197,6 +201,7 @@ fn study_of_two_tiny_phantoms_writes_every_file() {
     let csv = std::fs::read_to_string(out.join("metrics.csv")).unwrap();
     assert_eq!(csv.lines().count(), 3);
     assert!(!out.join("figures/trajectory_synth-tiny-8_p01.png").exists());
+    assert!(!stale.exists());
     let (rc, _, err) = common::raul_run(&[
         "study",
         a_cfg.to_str().unwrap(),

@@ -492,6 +492,7 @@ pub fn run(configs: &[PathBuf], out: &Path) -> Result<Study> {
         ));
     }
 
+    remove_stale_siblings(out);
     let tmp = fresh_temp_dir(out)?;
     let result = (|| -> Result<Study> {
         let fig_dir = tmp.join("figures");
@@ -593,6 +594,35 @@ pub fn run(configs: &[PathBuf], out: &Path) -> Result<Study> {
         Err(e) => {
             let _ = std::fs::remove_dir_all(&tmp);
             Err(e)
+        }
+    }
+}
+
+/// Remove `.DIR.tmp-PID` and `.DIR.old-PID` folders of earlier study runs that were killed
+/// (their process is gone), so they do not pile up next to DIR.
+fn remove_stale_siblings(out: &Path) {
+    let (Some(parent), Some(name)) = (out.parent(), out.file_name()) else {
+        return;
+    };
+    let parent = if parent.as_os_str().is_empty() {
+        Path::new(".")
+    } else {
+        parent
+    };
+    let name = name.to_string_lossy();
+    let Ok(entries) = std::fs::read_dir(parent) else {
+        return;
+    };
+    for e in entries.flatten() {
+        let file = e.file_name().to_string_lossy().into_owned();
+        let pid = [".tmp-", ".old-"].iter().find_map(|tag| {
+            file.strip_prefix(&format!(".{name}{tag}"))
+                .and_then(|p| p.parse::<u32>().ok())
+        });
+        if let Some(pid) = pid {
+            if pid != std::process::id() && !Path::new(&format!("/proc/{pid}")).exists() {
+                let _ = std::fs::remove_dir_all(e.path());
+            }
         }
     }
 }

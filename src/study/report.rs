@@ -61,7 +61,7 @@ pub fn table2_markdown(s: &Study) -> String {
     }
     out += "---|---|---|---|\n";
     for m in StudyMetric::ALL {
-        out += &format!("| {} {} |", m.description(), m.label());
+        out += &format!("| {} ({}) |", m.description(), m.label());
         for g in &s.groups {
             let cell = g
                 .metrics
@@ -179,7 +179,7 @@ pub fn html(s: &Study, dir: &Path) -> Result<String> {
         group_label(COMPARED.1)
     );
     for m in StudyMetric::ALL {
-        h += &format!("<tr><td>{} {}</td>", m.description(), esc(m.label()));
+        h += &format!("<tr><td>{} ({})</td>", m.description(), esc(m.label()));
         for g in &s.groups {
             let cell = g
                 .metrics
