@@ -488,6 +488,31 @@ mod tests {
         }
     }
 
+    /// The exact distribution against brute force: every choice of which m of m + n distinct
+    /// ranks belong to the first sample.
+    #[test]
+    fn null_distribution_matches_enumeration() {
+        for (m, n) in [(1, 4), (3, 4), (4, 6), (5, 5)] {
+            let mut counts = vec![0.0; m * n + 1];
+            for mask in 0u32..(1 << (m + n)) {
+                if mask.count_ones() as usize != m {
+                    continue;
+                }
+                let x: Vec<f64> = (0..m + n)
+                    .filter(|i| mask & (1 << i) != 0)
+                    .map(|i| i as f64)
+                    .collect();
+                let y: Vec<f64> = (0..m + n)
+                    .filter(|i| mask & (1 << i) == 0)
+                    .map(|i| i as f64)
+                    .collect();
+                let u1 = mann_whitney_u(&x, &y).unwrap().u1;
+                counts[u1 as usize] += 1.0;
+            }
+            assert_eq!(u_null_counts(m, n), counts, "{m} {n}");
+        }
+    }
+
     #[test]
     fn summary_statistics() {
         let s = summarize(&[1.0, 2.0, 3.0, 4.0]);
