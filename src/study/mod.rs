@@ -68,12 +68,31 @@ impl StudyMetric {
         }
     }
 
+    /// The symbol, as in the paper.
+    pub fn symbol(self) -> &'static str {
+        match self {
+            StudyMetric::LdljT => "LDLJ_t",
+            StudyMetric::LdljA => "LDLJ_a",
+            StudyMetric::LNorm => "L_norm",
+            StudyMetric::TAdj => "T_adj",
+        }
+    }
+
+    /// The symbol with its unit (axis titles).
     pub fn label(self) -> &'static str {
         match self {
             StudyMetric::LdljT => "LDLJ_t",
             StudyMetric::LdljA => "LDLJ_a",
             StudyMetric::LNorm => "L_norm",
             StudyMetric::TAdj => "T_adj (s/mm)",
+        }
+    }
+
+    /// "LDLJ_t", "T_adj, s/mm": the symbol and unit inside the parentheses of a table row.
+    pub fn label_with_unit_in_parens(self) -> String {
+        match self {
+            StudyMetric::TAdj => "T_adj, s/mm".into(),
+            m => m.symbol().into(),
         }
     }
 
@@ -197,14 +216,10 @@ pub struct Study {
     pub warnings: Vec<String>,
 }
 
-/// Groups present in `queries`: the paper's three first (when present), then others in order
-/// of appearance.
+/// The groups of the study: the paper's three always (an absent one shows as n = 0), then
+/// others in order of appearance.
 fn groups_of(queries: &[StudyQuery]) -> Vec<String> {
-    let mut out: Vec<String> = GROUPS
-        .iter()
-        .filter(|g| queries.iter().any(|q| q.group == **g))
-        .map(|g| g.to_string())
-        .collect();
+    let mut out: Vec<String> = GROUPS.iter().map(|g| g.to_string()).collect();
     for q in queries {
         if !out.contains(&q.group) {
             out.push(q.group.clone());
@@ -237,7 +252,7 @@ fn group_stats(queries: &[StudyQuery], warnings: &mut Vec<String>) -> Vec<GroupS
                     warnings.push(format!(
                         "{}: {missing} quer(ies) without {} (left out of its statistics)",
                         group_label(&g),
-                        m.label()
+                        m.symbol()
                     ));
                 }
                 metrics.insert(m.key().to_string(), stats::summarize(&v));
@@ -275,7 +290,7 @@ fn comparisons(queries: &[StudyQuery]) -> Vec<Comparison> {
                         Some(format!(
                             "no test: {} has no {} value (n = 0)",
                             group_label(g),
-                            m.label()
+                            m.symbol()
                         )),
                     )
                 }
@@ -733,6 +748,8 @@ mod tests {
             groups_of(&qs),
             vec!["expert", "high_pgy", "low_pgy", "resident"]
         );
+        // The paper's three groups always appear.
+        assert_eq!(groups_of(&qs[..1]), vec!["expert", "high_pgy", "low_pgy"]);
         let mut warnings = Vec::new();
         let g = group_stats(&qs, &mut warnings);
         assert_eq!(g[1].queries, 3);

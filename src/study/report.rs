@@ -24,12 +24,8 @@ fn test_cells(s: &Study, metric: StudyMetric) -> [String; 4] {
             format!("{:+.2}", t.rank_biserial),
             n,
         ],
-        None => [
-            "–".into(),
-            c.message.clone().unwrap_or_else(|| "no test".into()),
-            "–".into(),
-            n,
-        ],
+        // Why: in the notes under the table.
+        None => ["–".into(), "no test".into(), "–".into(), n],
     }
 }
 
@@ -61,7 +57,11 @@ pub fn table2_markdown(s: &Study) -> String {
     }
     out += "---|---|---|---|\n";
     for m in StudyMetric::ALL {
-        out += &format!("| {} ({}) |", m.description(), m.label());
+        out += &format!(
+            "| {} ({}) |",
+            m.description(),
+            m.label_with_unit_in_parens()
+        );
         for g in &s.groups {
             let cell = g
                 .metrics
@@ -75,7 +75,7 @@ pub fn table2_markdown(s: &Study) -> String {
         }
         out += "\n";
     }
-    let notes: Vec<String> = s
+    let mut notes: Vec<String> = s
         .comparisons
         .iter()
         .filter_map(|c| c.test.as_ref().map(|t| (c, t)))
@@ -85,6 +85,7 @@ pub fn table2_markdown(s: &Study) -> String {
                 .map(move |n| format!("{}: {n} ({})", c.metric, method_name(t)))
         })
         .collect();
+    notes.extend(untested(s));
     if !notes.is_empty() {
         out += "\nNotes:\n";
         for n in notes {
@@ -92,6 +93,14 @@ pub fn table2_markdown(s: &Study) -> String {
         }
     }
     out
+}
+
+/// Why a metric has no test.
+fn untested(s: &Study) -> Vec<String> {
+    s.comparisons
+        .iter()
+        .filter_map(|c| c.message.as_ref().map(|m| format!("{}: {m}", c.metric)))
+        .collect()
 }
 
 fn method_name(t: &crate::stats::MannWhitney) -> &'static str {
@@ -134,7 +143,7 @@ pub fn html(s: &Study, dir: &Path) -> Result<String> {
         "<!DOCTYPE html>\n<html lang=\"en\"><head><meta charset=\"utf-8\">\
          <title>RAUL skill study</title>\n<style>\
          body{font-family:sans-serif;max-width:1180px;margin:24px auto;padding:0 12px;color:#222}\
-         table{border-collapse:collapse;margin:8px 0 16px}th,td{border:1px solid #bbb;padding:4px 8px;text-align:right}\
+         table{border-collapse:collapse;margin:8px 0 16px}th,td{border:1px solid #bbb;padding:4px 8px;text-align:right}td{white-space:nowrap}\
          th{background:#eef}td:first-child,th:first-child{text-align:left}\
          .grid{display:grid;grid-template-columns:1fr 1fr;gap:8px}figure{margin:8px 0}\
          figure img{max-width:100%;border:1px solid #ddd}figcaption{font-size:12px;color:#555}\
@@ -179,7 +188,11 @@ pub fn html(s: &Study, dir: &Path) -> Result<String> {
         group_label(COMPARED.1)
     );
     for m in StudyMetric::ALL {
-        h += &format!("<tr><td>{} ({})</td>", m.description(), esc(m.label()));
+        h += &format!(
+            "<tr><td>{} ({})</td>",
+            m.description(),
+            esc(&m.label_with_unit_in_parens())
+        );
         for g in &s.groups {
             let cell = g
                 .metrics
@@ -194,7 +207,7 @@ pub fn html(s: &Study, dir: &Path) -> Result<String> {
         h += "</tr>\n";
     }
     h += "</table>\n";
-    let notes: Vec<String> = s
+    let mut notes: Vec<String> = s
         .comparisons
         .iter()
         .filter_map(|c| c.test.as_ref().map(|t| (c, t)))
@@ -205,6 +218,7 @@ pub fn html(s: &Study, dir: &Path) -> Result<String> {
             })
         })
         .collect();
+    notes.extend(untested(s));
     if !notes.is_empty() {
         h += "<ul>";
         for n in notes {
