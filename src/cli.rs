@@ -51,6 +51,18 @@ pub enum Command {
     /// Every stage of one phantom in order, skipping what is up to date (resumes after an
     /// interruption): reference, register, centerline, localize every query, metrics.
     Run(StageArgs),
+    /// Skill study over phantoms: group statistics, Mann-Whitney U, figures, report.html.
+    Study(StudyArgs),
+}
+
+#[derive(Debug, Args)]
+pub struct StudyArgs {
+    /// Phantom configs (TOML) whose queries have metrics (`raul metrics`).
+    #[arg(required = true)]
+    pub configs: Vec<PathBuf>,
+    /// Output folder (replaced whole; created if missing).
+    #[arg(long)]
+    pub out: PathBuf,
 }
 
 #[derive(Debug, Args)]
