@@ -46,6 +46,8 @@ pub struct PhantomConfig {
     pub registration: RegistrationOptions,
     #[serde(default)]
     pub centerline: crate::anatomy::CenterlineOptions,
+    #[serde(default)]
+    pub evaluation: EvaluationOptions,
 }
 
 #[derive(Debug, Clone, Serialize, Deserialize)]
@@ -439,6 +441,39 @@ impl RegistrationOptions {
     }
 }
 
+/// Accuracy against EM tracking (`raul evaluate`, DESIGN.md §6).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct EvaluationOptions {
+    /// The scope's sensor among the export's tools: part of its port label, tool id or serial
+    /// number (case-insensitive); none: the export must have one tool.
+    pub em_tool: Option<String>,
+    /// Sample times: `auto` (the time column if any, else frame / em_rate_hz), `column`, `frame`.
+    pub em_time: crate::evaluation::em::EmTimeSource,
+    /// Tracker rate for times from frame numbers (NDI Aurora: 40 Hz).
+    pub em_rate_hz: f64,
+    /// A frame is paired with the EM samples around its EM time only if both are this close.
+    pub max_time_diff_s: f64,
+    /// Also estimate the time offset from the speed profiles and report it next to the
+    /// configured one (the configured one is used).
+    pub estimate_offset: bool,
+    /// The estimate is searched within the configured offset ± this (s).
+    pub offset_search_s: f64,
+}
+
+impl Default for EvaluationOptions {
+    fn default() -> Self {
+        EvaluationOptions {
+            em_tool: None,
+            em_time: Default::default(),
+            em_rate_hz: 40.0,
+            max_time_diff_s: 0.05,
+            estimate_offset: true,
+            offset_search_s: 5.0,
+        }
+    }
+}
+
 impl PhantomConfig {
     /// Read, validate and resolve a phantom config.
     pub fn load(path: &Path) -> Result<PhantomConfig> {
@@ -741,6 +776,16 @@ impl PhantomConfig {
                     "registration.max_correspondence_mm",
                     format!("expected mm > 0, found {d}"),
                 ));
+            }
+        }
+        let ev = &self.evaluation;
+        for (key, value) in [
+            ("evaluation.em_rate_hz", ev.em_rate_hz),
+            ("evaluation.max_time_diff_s", ev.max_time_diff_s),
+            ("evaluation.offset_search_s", ev.offset_search_s),
+        ] {
+            if !(value.is_finite() && value > 0.0) {
+                return Err(self.err(key, format!("expected a number > 0, found {value}")));
             }
         }
         let cl = &self.centerline;

@@ -8,6 +8,7 @@ pub mod colmap;
 pub mod config;
 pub mod doctor;
 pub mod error;
+pub mod evaluation;
 pub mod features;
 pub mod geometry;
 pub mod metrics;
