@@ -48,6 +48,9 @@ pub enum Command {
     Centerline(CenterlineArgs),
     /// Navigation metrics (T, L, L_norm, T_adj, LDLJ_t, LDLJ_a) of the localized queries.
     Metrics(MetricsArgs),
+    /// Accuracy of the localized queries against their EM tracking (translation and
+    /// rotation RMSE, coverage); --query: one query (default: every one with an EM export).
+    Evaluate(MetricsArgs),
 }
 
 #[derive(Debug, Args)]

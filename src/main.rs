@@ -284,6 +284,7 @@ fn run(cli: &Cli, ui: Ui) -> Result<u8> {
         Command::Register(args) => register(args, ui),
         Command::Centerline(args) => centerline(args, ui),
         Command::Metrics(args) => metrics(args, ui),
+        Command::Evaluate(args) => evaluate(args, ui),
         Command::Baseline(args) => {
             let c = PhantomConfig::load(&args.config)?;
             let ws = Workspace::new(&c.phantom.workspace);
@@ -506,6 +507,37 @@ fn metrics(args: &cli::MetricsArgs, ui: Ui) -> Result<u8> {
             out += &format!("not localized yet: {}\n", s.not_localized.join(", "));
         }
         out += &format!("{}\n", s.csv.display());
+        out
+    });
+    Ok(0)
+}
+
+fn evaluate(args: &cli::MetricsArgs, ui: Ui) -> Result<u8> {
+    let c = PhantomConfig::load(&args.config)?;
+    let ws = Workspace::new(&c.phantom.workspace);
+    let _lock = ws.lock(&command_line())?;
+    let s = pipeline::evaluate::run(&c, &ws, args.query.as_deref(), args.force)?;
+    emit(ui, json!({ "ok": true, "summary": s }), || {
+        let mut out = pipeline::evaluate::table(&s);
+        for q in &s.queries {
+            let e = &q.evaluation;
+            if let Some(r) = &e.reconstruction {
+                out += &format!(
+                    "{}: reference reconstruction: mean point error {:.3} mm, HD95 {:.3} mm\n",
+                    q.query_id, r.mean_point_error_mm, r.hd95_mm
+                );
+            }
+            for w in &e.warnings {
+                out += &format!("warning: {}: {w}\n", q.query_id);
+            }
+            out += &format!("  {}\n  {}\n", q.json.display(), e.errors_csv.display());
+        }
+        if !s.without_em.is_empty() {
+            out += &format!("no EM export: {}\n", s.without_em.join(", "));
+        }
+        if !s.not_localized.is_empty() {
+            out += &format!("not localized yet: {}\n", s.not_localized.join(", "));
+        }
         out
     });
     Ok(0)

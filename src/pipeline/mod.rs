@@ -3,6 +3,7 @@
 
 pub mod baseline;
 pub mod centerline;
+pub mod evaluate;
 pub mod frames;
 pub mod localize;
 pub mod metrics;
