@@ -250,7 +250,9 @@ fn em_export_parses_and_matches_the_truth() {
             .iter()
             .find(|t| t["query"] == v.id.as_str())
             .unwrap();
-        let tools = em::read_ndi_csv(v.em.as_ref().unwrap()).unwrap();
+        let tools = raul::evaluation::em::read_em_export(v.em.as_ref().unwrap())
+            .unwrap()
+            .tools;
         assert_eq!(tools.len(), 1);
         let samples = &tools[0].samples;
         let offset = t["em_time_offset_s"].as_f64().unwrap();

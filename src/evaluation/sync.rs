@@ -63,7 +63,7 @@ impl SpeedProfile {
     /// Linear interpolation between defined grid values.
     pub fn at(&self, t: f64) -> Option<f64> {
         let x = (t - self.t0) / self.step;
-        if !(x >= 0.0) {
+        if x.is_nan() || x < 0.0 {
             return None;
         }
         let k = x.floor() as usize;
