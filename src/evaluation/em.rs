@@ -663,6 +663,43 @@ mod tests {
     }
 
     #[test]
+    fn reads_what_the_synthetic_phantom_writes() {
+        use crate::synth::em::{
+            rotation_from_axis, write_ndi_csv, EmPose as SynthPose, EmSample as SynthSample,
+        };
+        let axis = Vector3::new(0.1, 0.2, 0.9).normalize();
+        let samples = vec![
+            SynthSample {
+                frame: 100,
+                time_s: None,
+                pose: Some(SynthPose {
+                    rotation: rotation_from_axis(&axis),
+                    position_mm: Vector3::new(1.5, -2.25, 300.125),
+                    error: 0.12,
+                }),
+                state: "OK".into(),
+            },
+            SynthSample {
+                frame: 101,
+                time_s: None,
+                pose: None,
+                state: "Missing".into(),
+            },
+        ];
+        let e = export(&write_ndi_csv("Port 0x0A: Aurora 5DOF", &samples));
+        assert_eq!(e.layout, EmLayout::NdiTrack);
+        let t = e.tool(None).unwrap();
+        assert_eq!(t.port, "Port 0x0A: Aurora 5DOF");
+        assert_eq!(t.samples.len(), 2);
+        let p = t.samples[0].pose.unwrap();
+        assert!((p.position_mm - Vector3::new(1.5, -2.25, 300.125)).norm() < 1e-9);
+        assert!(p.axis().angle(&axis) < 1e-6);
+        assert!(t.samples[1].pose.is_none());
+        assert_eq!(t.samples[1].state, "Missing");
+        assert_eq!(t.samples[1].frame, 101);
+    }
+
+    #[test]
     fn time_going_back_is_an_error_and_repeated_frames_are_dropped() {
         let text = "Tools,Port:01,Frame,Face,State,Q0,Qx,Qy,Qz,Tx,Ty,Tz,Error\n\
                     1,Port:01,10,1,OK,1,0,0,0,1,2,3,0.1\n\

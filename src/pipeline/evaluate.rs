@@ -458,3 +458,51 @@ pub fn table(s: &EvaluateSummary) -> String {
     }
     out
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    const CONFIG: &str = r#"
+[phantom]
+name = "p"
+[camera]
+model = "PINHOLE"
+params = [200.0, 200.0, 160.0, 160.0]
+width = 320
+height = 320
+[reference]
+video = "ref.mp4"
+"#;
+
+    #[test]
+    fn evaluation_section_defaults_and_errors_name_the_key() {
+        let d = tempfile::tempdir().unwrap();
+        std::fs::write(d.path().join("ref.mp4"), b"x").unwrap();
+        let parse = |extra: &str| {
+            PhantomConfig::from_toml(&format!("{CONFIG}{extra}"), &d.path().join("p.toml"))
+        };
+        let c = parse("").unwrap();
+        assert_eq!(c.evaluation, crate::config::EvaluationOptions::default());
+        assert!(c.evaluation.estimate_offset && c.evaluation.em_rate_hz == 40.0);
+        let c = parse("[evaluation]\nem_tool = \"0x0A\"\nem_time = \"frame\"\n").unwrap();
+        assert_eq!(c.evaluation.em_tool.as_deref(), Some("0x0A"));
+        assert_eq!(
+            c.evaluation.em_time,
+            crate::evaluation::em::EmTimeSource::Frame
+        );
+        for (extra, key) in [
+            ("[evaluation]\nem_rate_hz = 0.0\n", "evaluation.em_rate_hz"),
+            (
+                "[evaluation]\nmax_time_diff_s = -1.0\n",
+                "evaluation.max_time_diff_s",
+            ),
+            ("[evaluation]\nem_time = \"clock\"\n", "evaluation.em_time"),
+            ("[evaluation]\nem_tools = \"x\"\n", "evaluation"),
+        ] {
+            let e = parse(extra).unwrap_err();
+            assert_eq!(e.exit_code(), 2);
+            assert!(e.to_string().contains(key), "{key}: {e}");
+        }
+    }
+}
