@@ -5,13 +5,29 @@
 
 mod common;
 
+use std::path::Path;
+use std::process::Command;
+
 use raul::pipeline::localize::{self, LocalizeRequest};
 use raul::pipeline::{evaluate, register, Progress};
 use raul::trajectory::Trajectory;
 use raul::workspace::Workspace;
 
+/// Run a copy of this build's `raul` taken when the test started: the target folder may be
+/// shared with other checkouts, whose builds replace `target/debug/raul` while COLMAP runs.
+fn raul_copy(bin: &Path, args: &[&str]) -> (i32, String, String) {
+    let out = Command::new(bin).args(args).output().expect("raul runs");
+    (
+        out.status.code().unwrap_or(-1),
+        String::from_utf8_lossy(&out.stdout).into_owned(),
+        String::from_utf8_lossy(&out.stderr).into_owned(),
+    )
+}
+
 #[test]
 fn evaluate_the_full_configuration_on_the_tiny_phantom() {
+    let bin = common::scratch("evaluate_tiny_bin").join("raul");
+    std::fs::copy(env!("CARGO_BIN_EXE_raul"), &bin).unwrap();
     let config = common::tiny_workspace("evaluate_tiny", |t| t);
     let ws = Workspace::new(&config.phantom.workspace);
     let phantom = common::tiny_phantom();
@@ -101,12 +117,12 @@ fn evaluate_the_full_configuration_on_the_tiny_phantom() {
 
     // Through the binary: wired, --json, up to date the second time; a query without a
     // trajectory is an input error naming what to run.
-    let (rc, out, err) = common::raul_run(&["evaluate", &cfg, "--query", "p01", "--json"]);
+    let (rc, out, err) = raul_copy(&bin, &["evaluate", &cfg, "--query", "p01", "--json"]);
     assert_eq!(rc, 0, "{err}");
     let v: serde_json::Value = serde_json::from_str(out.trim()).unwrap();
     assert_eq!(v["summary"]["queries"][0]["up_to_date"], true);
     assert!(v["summary"]["queries"][0]["evaluation"]["translation_rmse_mm"].is_number());
-    let (rc, out, err) = common::raul_run(&["evaluate", &cfg, "--query", "p02"]);
+    let (rc, out, err) = raul_copy(&bin, &["evaluate", &cfg, "--query", "p02"]);
     assert_eq!(rc, 2, "{out}");
     assert!(err.contains("raul localize"), "{err}");
 }
