@@ -663,6 +663,23 @@ mod tests {
     }
 
     #[test]
+    fn capi_variant_with_timespec_columns() {
+        let text = "ToolCount,ToolInfo,Frame#,PortHandle,Face#,timespec_s,timespec_ns,TransformStatus,Q0,Qx,Qy,Qz,Tx,Ty,Tz,Error,#Markers\n\
+                    1,610066 s/n:1,7,Port:10,0,1700000000,250000000,Enabled,1,0,0,0,1,2,3,0.1,0\n\
+                    1,610066 s/n:1,8,Port:10,0,1700000000,275000000,Enabled,1,0,0,0,1,2,3,0.1,0\n";
+        let e = export(text);
+        assert_eq!(e.layout, EmLayout::Capi);
+        let t = e.tool(None).unwrap();
+        assert!(t.has_time_column);
+        let track = t
+            .track(Path::new("x.csv"), EmTimeSource::Auto, 40.0)
+            .unwrap();
+        assert_eq!(track.time_source, "column");
+        assert!((track.times_s[1] - track.times_s[0] - 0.025).abs() < 1e-6);
+        assert!((track.times_s[0] - 1_700_000_000.25).abs() < 1e-6);
+    }
+
+    #[test]
     fn reads_what_the_synthetic_phantom_writes() {
         use crate::synth::em::{
             rotation_from_axis, write_ndi_csv, EmPose as SynthPose, EmSample as SynthSample,
