@@ -51,6 +51,9 @@ pub enum Command {
     /// Accuracy of the localized queries against their EM tracking (translation and
     /// rotation RMSE, coverage); --query: one query (default: every one with an EM export).
     Evaluate(MetricsArgs),
+    /// Every stage of one phantom in order, skipping what is up to date (resumes after an
+    /// interruption): reference, register, centerline, localize every query, metrics.
+    Run(StageArgs),
 }
 
 #[derive(Debug, Args)]
