@@ -52,10 +52,27 @@ pub enum Command {
     /// rotation RMSE, coverage); --query: one query (default: every one with an EM export).
     Evaluate(MetricsArgs),
     /// Every stage of one phantom in order, skipping what is up to date (resumes after an
-    /// interruption): reference, register, centerline, localize every query, metrics.
+    /// interruption): reference, register, centerline, localize every query, metrics,
+    /// evaluate (where EM exists).
     Run(StageArgs),
     /// Skill study over phantoms: group statistics, Mann-Whitney U, figures, report.html.
     Study(StudyArgs),
+    /// The paper's Table I: plain SfM, reference-assisted, + rotation refinement on every
+    /// EM-tracked query, evaluated against EM.
+    Ablation(AblationArgs),
+}
+
+#[derive(Debug, Args)]
+pub struct AblationArgs {
+    /// Phantom configs (TOML) whose references are reconstructed and registered to the CT.
+    #[arg(required = true)]
+    pub configs: Vec<PathBuf>,
+    /// Output folder for table1.md, table1.csv and table1.json.
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Redo even what is up to date.
+    #[arg(long)]
+    pub force: bool,
 }
 
 #[derive(Debug, Args)]

@@ -286,6 +286,26 @@ fn run(cli: &Cli, ui: Ui) -> Result<u8> {
         Command::Metrics(args) => metrics(args, ui),
         Command::Evaluate(args) => evaluate(args, ui),
         Command::Run(args) => run_all(args, ui),
+        Command::Ablation(args) => {
+            let colmap = raul::colmap::runner::Colmap::find()?;
+            let (progress, pb) = ui.progress("ablation");
+            let s =
+                pipeline::ablation::run(&args.configs, &args.out, &colmap, args.force, &progress);
+            pb.finish_and_clear();
+            let s = s?;
+            emit(ui, json!({ "ok": true, "ablation": s }), || {
+                format!(
+                    "{}\n{} explorations x {} configurations; {}, {}, {}\n",
+                    pipeline::ablation::markdown_table(&s.table),
+                    s.rows.len() / pipeline::ablation::CONFIGURATIONS.len(),
+                    pipeline::ablation::CONFIGURATIONS.len(),
+                    s.markdown.display(),
+                    s.csv.display(),
+                    s.json.display()
+                )
+            });
+            Ok(0)
+        }
         Command::Study(args) => {
             let s = raul::study::run(&args.configs, &args.out)?;
             let value = json!({ "ok": true, "study": s });
@@ -425,14 +445,14 @@ fn run_all(args: &cli::StageArgs, ui: Ui) -> Result<u8> {
             out += &format!("centerline: {l:.1} mm\n");
         }
         out += &format!(
-            "{:<10} {:<10} {:>9} {:>8} {:>8} {:>7} {:>9}\n",
-            "query", "group", "coverage", "LDLJ_t", "LDLJ_a", "L_norm", "T_adj s/mm"
+            "{:<10} {:<10} {:>9} {:>8} {:>8} {:>7} {:>10} {:>11}\n",
+            "query", "group", "coverage", "LDLJ_t", "LDLJ_a", "L_norm", "T_adj s/mm", "EM RMSE mm"
         );
         let f = |v: Option<f64>, d: usize| v.map(|x| format!("{x:.d$}")).unwrap_or("-".into());
         for q in &s.queries {
             let m = q.metrics.as_ref();
             out += &format!(
-                "{:<10} {:<10} {:>9} {:>8} {:>8} {:>7} {:>9}\n",
+                "{:<10} {:<10} {:>9} {:>8} {:>8} {:>7} {:>10} {:>11}\n",
                 q.id,
                 q.group,
                 q.localization
@@ -443,6 +463,7 @@ fn run_all(args: &cli::StageArgs, ui: Ui) -> Result<u8> {
                 f(m.and_then(|m| m.ldlj_a), 2),
                 f(m.and_then(|m| m.path_length_norm), 2),
                 f(m.and_then(|m| m.duration_adj_s_per_mm), 3),
+                f(q.evaluation.as_ref().map(|e| e.translation_rmse_mm), 3),
             );
         }
         out

@@ -7,21 +7,6 @@ use std::path::Path;
 use std::process::Stdio;
 use std::time::{Duration, Instant};
 
-/// The tiny phantom's config with only query p01 (a run with one query is enough here).
-fn only_p01(text: String) -> String {
-    match text.find("[[query]]\nid = \"p02\"") {
-        Some(i) => {
-            let rest = &text[i + 1..];
-            let end = rest
-                .find("\n[")
-                .map(|j| i + 1 + j + 1)
-                .unwrap_or(text.len());
-            format!("{}{}", &text[..i], &text[end..])
-        }
-        None => text,
-    }
-}
-
 fn trajectory(ws: &Path) -> String {
     std::fs::read_to_string(ws.join("queries/p01/trajectory.csv"))
         .unwrap_or_else(|e| panic!("{}: {e}", ws.display()))
@@ -29,8 +14,8 @@ fn trajectory(ws: &Path) -> String {
 
 #[test]
 fn interrupted_run_resumes_to_the_same_trajectory() {
-    let whole = common::tiny_workspace("run_whole", only_p01);
-    let cut = common::tiny_workspace("run_interrupted", only_p01);
+    let whole = common::tiny_workspace("run_whole", common::only_p01);
+    let cut = common::tiny_workspace("run_interrupted", common::only_p01);
     assert_eq!(whole.query.len(), 1, "the config keeps only p01");
 
     // Uninterrupted.
@@ -66,9 +51,13 @@ fn interrupted_run_resumes_to_the_same_trajectory() {
         .stderr(Stdio::null())
         .spawn()
         .unwrap();
-    let qdir = cut.phantom.workspace.join("queries/p01");
+    // The localization's scratch database appears once it has started.
+    let work = cut
+        .phantom
+        .workspace
+        .join("tmp/localize-queries_p01/database.db");
     let t = Instant::now();
-    while !qdir.exists() && t.elapsed() < Duration::from_secs(600) {
+    while !work.exists() && t.elapsed() < Duration::from_secs(600) {
         if let Some(status) = child.try_wait().unwrap() {
             panic!("raul run ended ({status}) before localization started");
         }

@@ -585,7 +585,13 @@ fn map(
 ) -> Result<(Reconstruction, Vec<usize>)> {
     let sparse = fresh_temp_dir(&paths.dir.join("sparse"))?;
     let total = set.frames.len() as u64;
-    let cmd = mapper_command(config, &paths.database(), &ws.frames_root(), &sparse);
+    // COLMAP writes to every database it opens (schema version, journal), so the mapper gets
+    // a copy: the database stays the bytes the next stages' records were computed from.
+    let db_copy = sparse.join("mapper.db");
+    std::fs::copy(paths.database(), &db_copy).map_err(io_err(&db_copy))?;
+    let out = sparse.join("models");
+    std::fs::create_dir_all(&out).map_err(io_err(&out))?;
+    let cmd = mapper_command(config, &db_copy, &ws.frames_root(), &out);
     let result = colmap.run(&cmd, &mut |p| {
         if let ColmapProgress::RegisteringImage { num_registered, .. } = p {
             progress.update("mapping", num_registered.min(total), total)
@@ -604,10 +610,7 @@ fn map(
         return Err(e);
     }
     let mut models = Vec::new();
-    for entry in std::fs::read_dir(&sparse)
-        .map_err(io_err(&sparse))?
-        .flatten()
-    {
+    for entry in std::fs::read_dir(&out).map_err(io_err(&out))?.flatten() {
         if entry.path().join("images.bin").is_file() {
             models.push(Reconstruction::read(&entry.path())?);
         }

@@ -1,5 +1,6 @@
 //! `raul run`: every stage of one phantom in order — reference (with its frames), CT
-//! registration, centerline, the localization of every query, navigation metrics — each
+//! registration, centerline, the localization of every query, navigation metrics, accuracy
+//! against EM tracking where a query has an export — each
 //! skipped when its record says it is up to date, so an interrupted run resumes where it
 //! stopped. A query that fails does not stop (or undo) the others; the run reports it and
 //! ends with the worst exit code.
@@ -12,7 +13,7 @@ use crate::colmap::runner::Colmap;
 use crate::config::PhantomConfig;
 use crate::error::{Error, Result};
 use crate::pipeline::localize::{self, LocalizeRequest, LocalizeSummary};
-use crate::pipeline::{centerline, metrics, reference, register, Progress};
+use crate::pipeline::{centerline, evaluate, metrics, reference, register, Progress};
 use crate::workspace::Workspace;
 
 /// What happened to one step.
@@ -43,6 +44,7 @@ pub struct QueryLine {
     pub group: String,
     pub localization: Option<LocalizeSummary>,
     pub metrics: Option<crate::metrics::Metrics>,
+    pub evaluation: Option<evaluate::Evaluation>,
 }
 
 #[derive(Debug, Clone, Serialize)]
@@ -71,6 +73,7 @@ pub fn step_names(config: &PhantomConfig) -> Vec<String> {
     v.push("centerline".into());
     v.extend(config.query.iter().map(|q| format!("localize {}", q.id)));
     v.push("metrics".into());
+    v.push("evaluate".into());
     v
 }
 
@@ -154,7 +157,7 @@ pub fn run(
 
     // Metrics of every localized query (they need the trajectory in the CT frame).
     let t = Instant::now();
-    progress.update(&format!("[{total}/{total}] metrics"), 0, 1);
+    progress.update(&format!("[{}/{total}] metrics", total - 1), 0, 1);
     let mut query_metrics = Vec::new();
     let r = if registration_scale.is_none() {
         Ok(StepStatus::Skipped(
@@ -168,6 +171,28 @@ pub fn run(
     };
     record("metrics", t, r);
 
+    // Accuracy against EM tracking, for the queries that have an export.
+    let t = Instant::now();
+    progress.update(&format!("[{total}/{total}] evaluate"), 0, 1);
+    let mut evaluations = Vec::new();
+    let r = if !config.query.iter().any(|q| q.em.is_some()) {
+        Ok(StepStatus::Skipped(
+            "no query has an EM export (query.em)".into(),
+        ))
+    } else if registration_scale.is_none() {
+        Ok(StepStatus::Skipped(
+            "the reference is not registered to a CT, so there is no trajectory in mm".into(),
+        ))
+    } else if localizations.is_empty() {
+        Ok(StepStatus::Skipped("no query was localized".into()))
+    } else {
+        evaluate::run(config, ws, None, force).map(|s| {
+            evaluations = s.queries;
+            StepStatus::Done
+        })
+    };
+    record("evaluate", t, r);
+
     let queries = config
         .query
         .iter()
@@ -180,6 +205,10 @@ pub fn run(
                 .iter()
                 .find(|m| m.query_id == q.id)
                 .map(|m| m.metrics.clone()),
+            evaluation: evaluations
+                .iter()
+                .find(|e| e.query_id == q.id)
+                .map(|e| e.evaluation.clone()),
         })
         .collect();
     Ok(RunSummary {

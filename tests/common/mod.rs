@@ -236,3 +236,18 @@ pub fn extent(points: &[nalgebra::Point3<f64>]) -> f64 {
         .fold(nalgebra::Vector3::repeat(f64::MIN), |a, p| a.sup(&p.coords));
     (hi - lo).norm()
 }
+
+/// The tiny phantom's config with only query p01 (a run with one query is enough here).
+pub fn only_p01(text: String) -> String {
+    match text.find("[[query]]\nid = \"p02\"") {
+        Some(i) => {
+            let rest = &text[i + 1..];
+            let end = rest
+                .find("\n[")
+                .map(|j| i + 1 + j + 1)
+                .unwrap_or(text.len());
+            format!("{}{}", &text[..i], &text[end..])
+        }
+        None => text,
+    }
+}

@@ -1,0 +1,392 @@
+//! `raul ablation CONFIG... --out DIR`: the paper's Table I. For every query with an EM export
+//! of the given phantoms, three configurations on the same video:
+//! - `sfm`: plain structure from motion on the query alone (`raul baseline`), largest model;
+//! - `reference`: localized against the reference, no rotation refinement;
+//! - `reference+rotation`: the same with rotation refinement (Stage 2).
+//!
+//! Each is evaluated against the EM track (`raul evaluate`'s conventions). The baseline's model
+//! has its own arbitrary scale and frame, so its errors come from the Sim3 alignment; the
+//! reference-assisted rows use the rigid SE3 alignment of the trajectory in CT millimetres
+//! (their Sim3 numbers are in the CSV too). Mean point error and HD95 are the reference
+//! reconstruction's, from the CT registration (the baseline's own model is not registered to
+//! the CT, so it has none).
+
+use std::path::{Path, PathBuf};
+
+use serde::Serialize;
+
+use crate::colmap::runner::Colmap;
+use crate::config::PhantomConfig;
+use crate::error::{Error, Result};
+use crate::evaluation::em::read_em_export;
+use crate::evaluation::evaluate_trajectory;
+use crate::geometry::sim3::Sim3;
+use crate::pipeline::evaluate::{self, EvaluationOutputs};
+use crate::pipeline::localize::{self, LocalizeRequest, QueryPaths};
+use crate::pipeline::{baseline, Progress};
+use crate::trajectory::Trajectory;
+use crate::workspace::{write_atomic, write_json_atomic, Workspace};
+
+pub const CONFIGURATIONS: [&str; 3] = ["sfm", "reference", "reference+rotation"];
+
+/// One exploration under one configuration.
+#[derive(Debug, Clone, Serialize)]
+pub struct AblationRow {
+    pub phantom: String,
+    pub query: String,
+    pub group: String,
+    pub configuration: String,
+    pub frames: usize,
+    pub localized: usize,
+    pub coverage_pct: f64,
+    /// The headline alignment: `sim3` for the baseline, `se3` otherwise.
+    pub alignment: String,
+    pub translation_rmse_mm: f64,
+    pub translation_max_mm: f64,
+    pub translation_rmse_sim3_mm: f64,
+    pub rotation_rmse_deg: f64,
+    pub mean_point_error_mm: Option<f64>,
+    pub hd95_mm: Option<f64>,
+    pub trajectory: PathBuf,
+}
+
+/// Mean ± SD (n − 1) across explorations.
+#[derive(Debug, Clone, Copy, Serialize)]
+pub struct MeanSd {
+    pub mean: f64,
+    pub sd: Option<f64>,
+    pub n: usize,
+}
+
+impl MeanSd {
+    fn of(v: &[f64]) -> Option<MeanSd> {
+        if v.is_empty() {
+            return None;
+        }
+        let n = v.len();
+        let mean = v.iter().sum::<f64>() / n as f64;
+        let sd = (n > 1)
+            .then(|| (v.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / (n - 1) as f64).sqrt());
+        Some(MeanSd { mean, sd, n })
+    }
+
+    fn show(m: Option<MeanSd>, digits: usize) -> String {
+        match m {
+            None => "–".into(),
+            Some(m) => match m.sd {
+                Some(sd) => format!("{:.digits$} ± {:.digits$}", m.mean, sd),
+                None => format!("{:.digits$}", m.mean),
+            },
+        }
+    }
+}
+
+/// One row of Table I.
+#[derive(Debug, Clone, Serialize)]
+pub struct TableRow {
+    pub configuration: String,
+    pub explorations: usize,
+    pub translation_rmse_mm: Option<MeanSd>,
+    pub rotation_rmse_deg: Option<MeanSd>,
+    pub coverage_pct: Option<MeanSd>,
+    pub mean_point_error_mm: Option<MeanSd>,
+    pub hd95_mm: Option<MeanSd>,
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct AblationSummary {
+    pub table: Vec<TableRow>,
+    pub rows: Vec<AblationRow>,
+    /// Queries left out (no EM export), as `phantom/query`.
+    pub without_em: Vec<String>,
+    pub markdown: PathBuf,
+    pub csv: PathBuf,
+    pub json: PathBuf,
+    pub conventions: Vec<String>,
+}
+
+fn conventions() -> Vec<String> {
+    vec![
+        "sfm: plain SfM on the query alone (largest model); its errors from the Sim3 alignment to EM (its scale is arbitrary)".into(),
+        "reference, reference+rotation: localized against the fixed reference, trajectory in CT mm; errors from the rigid SE3 alignment to EM".into(),
+        "translation RMSE: camera centres vs EM positions at matching times (mm); rotation RMSE: viewing direction, roll excluded (degrees)".into(),
+        "coverage: localized frames / all frames of the clip".into(),
+        "mean point error, HD95: the reference reconstruction vs the CT surface after registration (HD95 symmetric: max of the two directed 95th percentiles)".into(),
+        "mean ± SD (n − 1) across explorations".into(),
+    ]
+}
+
+/// Run the three configurations on every EM-tracked query of `configs` and write Table I.
+pub fn run(
+    configs: &[PathBuf],
+    out: &Path,
+    colmap: &Colmap,
+    force: bool,
+    progress: &Progress,
+) -> Result<AblationSummary> {
+    let mut loaded = Vec::new();
+    for c in configs {
+        loaded.push(PhantomConfig::load(c)?);
+    }
+    let mut rows = Vec::new();
+    let mut without_em = Vec::new();
+    let total: usize = loaded
+        .iter()
+        .map(|c| c.query.iter().filter(|q| q.em.is_some()).count() * 3)
+        .sum();
+    if total == 0 {
+        return Err(Error::input(
+            &configs[0],
+            "no query of these phantoms has an EM export (query.em): nothing to evaluate",
+        ));
+    }
+    let mut done = 0usize;
+    for config in &loaded {
+        let ws = Workspace::new(&config.phantom.workspace);
+        let _lock = ws.lock(&format!("raul ablation {}", config.source.display()))?;
+        let accuracy = evaluate::reconstruction_accuracy(&ws)?;
+        if accuracy.is_none() {
+            return Err(Error::input(
+                ws.model_to_ct_json(),
+                format!(
+                    "the reference is not registered to the CT; run `raul register {}` (or `raul run`) first",
+                    config.source.display()
+                ),
+            ));
+        }
+        for q in &config.query {
+            let Some(em) = &q.em else {
+                without_em.push(format!("{}/{}", config.phantom.name, q.id));
+                continue;
+            };
+            for (k, name) in CONFIGURATIONS.iter().enumerate() {
+                let p = progress.prefixed(format!(
+                    "[{}/{total}] {} {} {name}",
+                    done + 1,
+                    config.phantom.name,
+                    q.id
+                ));
+                let row = match k {
+                    0 => {
+                        baseline::run(config, &ws, colmap, &q.id, force, &p)?;
+                        let path = baseline::trajectory_csv(&ws, &q.id);
+                        // Its own frame and scale: evaluated as if it were CT, by Sim3.
+                        let traj =
+                            Trajectory::read_csv(&path)?.with_model_to_ct(Some(&Sim3::identity()));
+                        let export = read_em_export(em)?;
+                        let opts = &config.evaluation;
+                        let track = export.tool(opts.em_tool.as_deref())?.track(
+                            em,
+                            opts.em_time,
+                            opts.em_rate_hz,
+                        )?;
+                        let e = evaluate_trajectory(
+                            &traj,
+                            &track,
+                            q.em_time_offset_s,
+                            opts.max_time_diff_s,
+                        )
+                        .map_err(|e| Error::input(&path, e.to_string()))?;
+                        AblationRow {
+                            phantom: config.phantom.name.clone(),
+                            query: q.id.clone(),
+                            group: q.group.clone(),
+                            configuration: name.to_string(),
+                            frames: traj.frames.len(),
+                            localized: traj.num_localized(),
+                            coverage_pct: 100.0 * traj.coverage(),
+                            alignment: "sim3".into(),
+                            translation_rmse_mm: e.sim3.translation_error_mm.rmse,
+                            translation_max_mm: e.sim3.translation_error_mm.max,
+                            translation_rmse_sim3_mm: e.sim3.translation_error_mm.rmse,
+                            rotation_rmse_deg: e.viewing_direction_error_deg.rmse,
+                            mean_point_error_mm: None,
+                            hd95_mm: None,
+                            trajectory: path,
+                        }
+                    }
+                    _ => {
+                        let mut req = LocalizeRequest::from_config(config, &q.id);
+                        req.rotation_refinement = k == 2;
+                        localize::run(config, &ws, colmap, &req, force, &p)?;
+                        let dir = QueryPaths::new(&ws, config, &req);
+                        let path = dir.trajectory_csv();
+                        let outputs = EvaluationOutputs {
+                            json: dir.dir.join("ablation_evaluation.json"),
+                            csv: dir.dir.join("ablation_evaluation_frames.csv"),
+                            em_tum: None,
+                        };
+                        let e = evaluate::evaluate_file(config, &ws, q, &path, &outputs)?;
+                        AblationRow {
+                            phantom: config.phantom.name.clone(),
+                            query: q.id.clone(),
+                            group: q.group.clone(),
+                            configuration: name.to_string(),
+                            frames: e.frames.total,
+                            localized: e.frames.localized,
+                            coverage_pct: 100.0 * e.coverage,
+                            alignment: "se3".into(),
+                            translation_rmse_mm: e.translation_rmse_mm,
+                            translation_max_mm: e.translation_max_mm,
+                            translation_rmse_sim3_mm: e.sim3.translation_error_mm.rmse,
+                            rotation_rmse_deg: e.rotation_rmse_deg,
+                            mean_point_error_mm: accuracy.as_ref().map(|a| a.mean_point_error_mm),
+                            hd95_mm: accuracy.as_ref().map(|a| a.hd95_mm),
+                            trajectory: path,
+                        }
+                    }
+                };
+                tracing::info!(
+                    "ablation {} {} {name}: coverage {:.1}%, translation RMSE {:.3} mm",
+                    config.phantom.name,
+                    q.id,
+                    row.coverage_pct,
+                    row.translation_rmse_mm
+                );
+                rows.push(row);
+                done += 1;
+            }
+        }
+    }
+    let table = table(&rows);
+    std::fs::create_dir_all(out).map_err(crate::error::io_err(out))?;
+    let markdown = out.join("table1.md");
+    let csv = out.join("table1.csv");
+    let json = out.join("table1.json");
+    write_atomic(&markdown, markdown_table(&table).as_bytes())?;
+    write_atomic(&csv, csv_rows(&rows).as_bytes())?;
+    let summary = AblationSummary {
+        table,
+        rows,
+        without_em,
+        markdown,
+        csv,
+        json: json.clone(),
+        conventions: conventions(),
+    };
+    write_json_atomic(&json, &summary)?;
+    Ok(summary)
+}
+
+/// Table I rows (one per configuration, in order) from the per-exploration rows.
+pub fn table(rows: &[AblationRow]) -> Vec<TableRow> {
+    CONFIGURATIONS
+        .iter()
+        .map(|c| {
+            let r: Vec<&AblationRow> = rows.iter().filter(|r| r.configuration == *c).collect();
+            let col = |f: &dyn Fn(&AblationRow) -> Option<f64>| {
+                MeanSd::of(&r.iter().filter_map(|x| f(x)).collect::<Vec<_>>())
+            };
+            TableRow {
+                configuration: c.to_string(),
+                explorations: r.len(),
+                translation_rmse_mm: col(&|x| Some(x.translation_rmse_mm)),
+                rotation_rmse_deg: col(&|x| Some(x.rotation_rmse_deg)),
+                coverage_pct: col(&|x| Some(x.coverage_pct)),
+                mean_point_error_mm: col(&|x| x.mean_point_error_mm),
+                hd95_mm: col(&|x| x.hd95_mm),
+            }
+        })
+        .collect()
+}
+
+pub fn markdown_table(table: &[TableRow]) -> String {
+    let mut s = String::from(
+        "| configuration | explorations | translation RMSE (mm) | rotation RMSE (°) | coverage (%) | mean point error (mm) | HD95 (mm) |\n|---|---:|---:|---:|---:|---:|---:|\n",
+    );
+    for r in table {
+        s += &format!(
+            "| {} | {} | {} | {} | {} | {} | {} |\n",
+            r.configuration,
+            r.explorations,
+            MeanSd::show(r.translation_rmse_mm, 3),
+            MeanSd::show(r.rotation_rmse_deg, 2),
+            MeanSd::show(r.coverage_pct, 1),
+            MeanSd::show(r.mean_point_error_mm, 3),
+            MeanSd::show(r.hd95_mm, 3),
+        );
+    }
+    s += "\nMean ± SD across explorations. sfm: Sim3 alignment (its scale is arbitrary); the others: SE3 in CT mm. Rotation: viewing direction, roll excluded.\n";
+    s
+}
+
+fn csv_rows(rows: &[AblationRow]) -> String {
+    let mut s = String::from("phantom,query,group,configuration,frames,localized,coverage_pct,alignment,translation_rmse_mm,translation_max_mm,translation_rmse_sim3_mm,rotation_rmse_deg,mean_point_error_mm,hd95_mm\n");
+    let opt = |v: Option<f64>| v.map(|x| x.to_string()).unwrap_or_default();
+    for r in rows {
+        s += &format!(
+            "{},{},{},{},{},{},{},{},{},{},{},{},{},{}\n",
+            r.phantom,
+            r.query,
+            r.group,
+            r.configuration,
+            r.frames,
+            r.localized,
+            r.coverage_pct,
+            r.alignment,
+            r.translation_rmse_mm,
+            r.translation_max_mm,
+            r.translation_rmse_sim3_mm,
+            r.rotation_rmse_deg,
+            opt(r.mean_point_error_mm),
+            opt(r.hd95_mm)
+        );
+    }
+    s
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn row(c: &str, rmse: f64, cov: f64) -> AblationRow {
+        AblationRow {
+            phantom: "A".into(),
+            query: "q".into(),
+            group: "expert".into(),
+            configuration: c.into(),
+            frames: 10,
+            localized: 5,
+            coverage_pct: cov,
+            alignment: "se3".into(),
+            translation_rmse_mm: rmse,
+            translation_max_mm: rmse,
+            translation_rmse_sim3_mm: rmse,
+            rotation_rmse_deg: 1.0,
+            mean_point_error_mm: (c != "sfm").then_some(0.25),
+            hd95_mm: (c != "sfm").then_some(1.0),
+            trajectory: PathBuf::new(),
+        }
+    }
+
+    #[test]
+    fn table_has_one_row_per_configuration_with_mean_and_sd() {
+        let rows = vec![
+            row("sfm", 1.0, 40.0),
+            row("sfm", 3.0, 60.0),
+            row("reference", 0.5, 80.0),
+            row("reference+rotation", 0.4, 90.0),
+            row("reference+rotation", 0.6, 100.0),
+        ];
+        let t = table(&rows);
+        assert_eq!(t.len(), 3);
+        assert_eq!(t[0].configuration, "sfm");
+        let m = t[0].translation_rmse_mm.unwrap();
+        assert_eq!((m.mean, m.n), (2.0, 2));
+        assert!((m.sd.unwrap() - 2f64.sqrt()).abs() < 1e-12);
+        assert!(
+            t[0].mean_point_error_mm.is_none(),
+            "the baseline has no CT accuracy"
+        );
+        assert_eq!(
+            t[1].translation_rmse_mm.unwrap().sd,
+            None,
+            "one exploration: no SD"
+        );
+        assert_eq!(t[2].coverage_pct.unwrap().mean, 95.0);
+        let md = markdown_table(&t);
+        assert_eq!(md.lines().filter(|l| l.starts_with("| ")).count(), 4);
+        assert!(md.contains("| sfm | 2 | 2.000 ± 1.414 |"), "{md}");
+        assert!(md.contains("| reference | 1 | 0.500 |"), "{md}");
+    }
+}
