@@ -7,6 +7,8 @@ use std::path::Path;
 use std::process::Stdio;
 use std::time::{Duration, Instant};
 
+use raul::trajectory::Trajectory;
+
 fn trajectory(ws: &Path) -> String {
     std::fs::read_to_string(ws.join("queries/p01/trajectory.csv"))
         .unwrap_or_else(|e| panic!("{}: {e}", ws.display()))
@@ -78,11 +80,30 @@ fn interrupted_run_resumes_to_the_same_trajectory() {
     let (code, out, err) = common::raul_run(&["run", cut.source.to_str().unwrap()]);
     assert_eq!(code, 0, "resumed raul run: {out}\n{err}");
     let b = trajectory(&cut.phantom.workspace);
-    let rows = |s: &str| s.lines().count() - 1;
+    // The same frames localized the same way, at the same place. COLMAP's multi-threaded
+    // bundle adjustment sums in thread order, so poses agree to rounding, not bit for bit.
+    let ta =
+        Trajectory::read_csv(&whole.phantom.workspace.join("queries/p01/trajectory.csv")).unwrap();
+    let tb =
+        Trajectory::read_csv(&cut.phantom.workspace.join("queries/p01/trajectory.csv")).unwrap();
+    assert_eq!(ta.frames.len(), tb.frames.len(), "{a}\n---\n{b}");
+    let mut worst_mm = 0.0f64;
+    let mut worst_deg = 0.0f64;
+    for (fa, fb) in ta.frames.iter().zip(&tb.frames) {
+        assert_eq!(fa.frame, fb.frame);
+        assert_eq!(fa.localized(), fb.localized(), "frame {}", fa.frame);
+        let (Some(la), Some(lb)) = (fa.localization, fb.localization) else {
+            continue;
+        };
+        assert_eq!(la.stage, lb.stage, "frame {}", fa.frame);
+        let (pa, pb) = (la.camera_to_ct.unwrap(), lb.camera_to_ct.unwrap());
+        worst_mm = worst_mm.max((pa.center() - pb.center()).norm());
+        worst_deg = worst_deg.max(pa.rotation().angle_to(&pb.rotation()).to_degrees());
+    }
     println!(
-        "uninterrupted and resumed trajectories: {} and {} rows",
-        rows(&a),
-        rows(&b)
+        "uninterrupted vs resumed: {} frames each, largest centre difference {worst_mm:.2e} mm, rotation {worst_deg:.2e} deg",
+        ta.frames.len()
     );
-    assert_eq!(a, b, "the resumed run gives the same trajectory");
+    assert!(worst_mm < 0.01, "centres differ by {worst_mm} mm");
+    assert!(worst_deg < 0.1, "rotations differ by {worst_deg} deg");
 }
