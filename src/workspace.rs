@@ -101,7 +101,12 @@ impl Workspace {
     pub fn stage(&self, name: &str, inputs: &[&Path], options: &impl Serialize) -> Result<Stage> {
         let mut fingerprints = Vec::with_capacity(inputs.len());
         for p in inputs {
-            fingerprints.push(InputFingerprint::of(p)?);
+            let mut f = InputFingerprint::of(p)?;
+            // Inside the workspace, relative: a copied or moved workspace stays up to date.
+            if let Ok(rel) = f.path.strip_prefix(&self.root) {
+                f.path = rel.to_path_buf();
+            }
+            fingerprints.push(f);
         }
         let options = serde_json::to_value(options).map_err(|e| Error::Internal(e.to_string()))?;
         Ok(Stage {
@@ -441,6 +446,30 @@ impl Drop for WorkspaceLock {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_copied_workspace_keeps_its_finished_stages() {
+        let d = tempfile::tempdir().unwrap();
+        let ws = Workspace::new(d.path().join("a"));
+        let input = ws.root().join("frames/in.txt");
+        fs::create_dir_all(input.parent().unwrap()).unwrap();
+        fs::write(&input, "a").unwrap();
+        let out = ws.root().join("out.txt");
+        write_atomic(&out, b"result").unwrap();
+        ws.stage("demo", &[&input], &1)
+            .unwrap()
+            .finish(&[&out])
+            .unwrap();
+        // Copy the whole workspace elsewhere.
+        let b = Workspace::new(d.path().join("b"));
+        for f in ["frames/in.txt", "out.txt", "stages/demo.json"] {
+            let to = b.root().join(f);
+            fs::create_dir_all(to.parent().unwrap()).unwrap();
+            fs::copy(ws.root().join(f), to).unwrap();
+        }
+        let input_b = b.root().join("frames/in.txt");
+        assert!(b.stage("demo", &[&input_b], &1).unwrap().is_done());
+    }
 
     #[test]
     fn stage_is_skipped_until_inputs_or_options_change() {

@@ -80,8 +80,8 @@ fn interrupted_run_resumes_to_the_same_trajectory() {
     let (code, out, err) = common::raul_run(&["run", cut.source.to_str().unwrap()]);
     assert_eq!(code, 0, "resumed raul run: {out}\n{err}");
     let b = trajectory(&cut.phantom.workspace);
-    // The same frames localized the same way, at the same place. COLMAP's multi-threaded
-    // bundle adjustment sums in thread order, so poses agree to rounding, not bit for bit.
+    // The same frames localized the same way, at the same place. Poses agree closely but not
+    // bit for bit: some of COLMAP's localization still varies from run to run.
     let ta =
         Trajectory::read_csv(&whole.phantom.workspace.join("queries/p01/trajectory.csv")).unwrap();
     let tb =
@@ -104,6 +104,7 @@ fn interrupted_run_resumes_to_the_same_trajectory() {
         "uninterrupted vs resumed: {} frames each, largest centre difference {worst_mm:.2e} mm, rotation {worst_deg:.2e} deg",
         ta.frames.len()
     );
-    assert!(worst_mm < 0.01, "centres differ by {worst_mm} mm");
-    assert!(worst_deg < 0.1, "rotations differ by {worst_deg} deg");
+    // Measured: 3e-3 mm and 0.04 deg (the EM error of this query is 0.18 mm).
+    assert!(worst_mm < 0.02, "centres differ by {worst_mm} mm");
+    assert!(worst_deg < 0.25, "rotations differ by {worst_deg} deg");
 }

@@ -749,6 +749,9 @@ fn localization_mapper_args(cmd: ColmapCommand, config: &PhantomConfig) -> Colma
             "Mapper.min_num_matches",
             config.matching.min_num_matches.to_string(),
         )
+        // Bundle adjustment on one thread: ceres sums over its threads in the order they
+        // finish, so with more the same inputs give trajectories that differ in rounding.
+        .opt("Mapper.num_threads", "1")
 }
 
 /// `register`: rounds of `image_registrator` + `point_triangulator` until a round adds no
@@ -796,6 +799,7 @@ fn register_rounds(
                 .path("input_path", &registered)
                 .path("output_path", &triangulated)
                 .opt("clear_points", "0")
+                .opt("Mapper.num_threads", "1")
                 .opt("Mapper.ba_refine_focal_length", "0")
                 .opt("Mapper.ba_refine_principal_point", "0")
                 .opt("Mapper.ba_refine_extra_params", "0"),
