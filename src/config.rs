@@ -945,6 +945,23 @@ impl PhantomConfig {
             .collect()
     }
 
+    /// The query with this id, or an input error that lists the queries.
+    pub fn query_by_id(&self, id: &str) -> Result<&QueryVideo> {
+        self.query.iter().find(|q| q.id == id).ok_or_else(|| {
+            Error::input(
+                &self.source,
+                format!(
+                    "no query with id \"{id}\"; the queries are: {}",
+                    self.query
+                        .iter()
+                        .map(|q| q.id.as_str())
+                        .collect::<Vec<_>>()
+                        .join(", ")
+                ),
+            )
+        })
+    }
+
     pub fn video_source(&self, id: &str) -> Result<VideoSource> {
         if id == REFERENCE_ID {
             return Ok(self.reference.clone());

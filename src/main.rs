@@ -338,22 +338,7 @@ fn localize(cli_args: &cli::LocalizeArgs, ui: Ui) -> Result<u8> {
     let c = PhantomConfig::load(&cli_args.config)?;
     let ws = Workspace::new(&c.phantom.workspace);
     let ids: Vec<String> = match &cli_args.query {
-        Some(id) => {
-            if !c.query.iter().any(|q| &q.id == id) {
-                return Err(Error::input(
-                    &c.source,
-                    format!(
-                        "no query with id \"{id}\"; the queries are: {}",
-                        c.query
-                            .iter()
-                            .map(|q| q.id.as_str())
-                            .collect::<Vec<_>>()
-                            .join(", ")
-                    ),
-                ));
-            }
-            vec![id.clone()]
-        }
+        Some(id) => vec![c.query_by_id(id)?.id.clone()],
         None => c.query.iter().map(|q| q.id.clone()).collect(),
     };
     let colmap = raul::colmap::runner::Colmap::find()?;

@@ -322,20 +322,7 @@ pub fn run(
     force: bool,
 ) -> Result<EvaluateSummary> {
     let queries: Vec<&QueryVideo> = match query {
-        Some(id) => vec![config.query.iter().find(|q| q.id == id).ok_or_else(|| {
-            Error::input(
-                &config.source,
-                format!(
-                    "no query with id \"{id}\"; the queries are: {}",
-                    config
-                        .query
-                        .iter()
-                        .map(|q| q.id.as_str())
-                        .collect::<Vec<_>>()
-                        .join(", ")
-                ),
-            )
-        })?],
+        Some(id) => vec![config.query_by_id(id)?],
         None => config.query.iter().collect(),
     };
     let mut summary = EvaluateSummary {

@@ -81,23 +81,7 @@ pub fn run(
     force: bool,
 ) -> Result<MetricsSummary> {
     let ids: Vec<&str> = match query {
-        Some(id) => {
-            if !config.query.iter().any(|q| q.id == id) {
-                return Err(Error::input(
-                    &config.source,
-                    format!(
-                        "no query with id \"{id}\"; the queries are: {}",
-                        config
-                            .query
-                            .iter()
-                            .map(|q| q.id.as_str())
-                            .collect::<Vec<_>>()
-                            .join(", ")
-                    ),
-                ));
-            }
-            vec![id]
-        }
+        Some(id) => vec![config.query_by_id(id)?.id.as_str()],
         None => config.query.iter().map(|q| q.id.as_str()).collect(),
     };
     let centerline = centerline_length(ws)?;
