@@ -6,28 +6,12 @@ mod common;
 
 use raul::colmap::model::Reconstruction;
 use raul::config::PhantomConfig;
-use raul::geometry::sim3::{umeyama, Sim3};
+use raul::geometry::sim3::Sim3;
 use raul::pipeline::localize::{self, LocalizeRequest};
 use raul::pipeline::{centerline, metrics, register, Progress};
 use raul::trajectory::Trajectory;
 use raul::video::FrameSet;
 use raul::workspace::Workspace;
-
-/// The similarity that puts the reference model into CT, from the reference's truth poses.
-fn model_to_ct_truth(config: &PhantomConfig) -> Sim3 {
-    let ws = Workspace::new(&config.phantom.workspace);
-    let model = Reconstruction::read(&ws.reference_model()).unwrap();
-    let set = FrameSet::load(&ws.frames_dir("reference")).unwrap();
-    let truth = common::truth_poses(&common::tiny_phantom(), "reference");
-    let (mut est, mut gt) = (Vec::new(), Vec::new());
-    for f in &set.frames {
-        if let Some(im) = model.image_by_name(&set.colmap_name(f)) {
-            est.push(im.center());
-            gt.push(common::truth_at(&truth, f.t_s));
-        }
-    }
-    umeyama(&est, &gt, true).unwrap()
-}
 
 /// How far the reference reconstruction itself is from the truth: RMSE (mm) of its camera
 /// centres after the truth similarity, and the extent of the truth centres.
@@ -54,7 +38,7 @@ fn reference_quality(config: &PhantomConfig, truth: &Sim3) -> (f64, f64) {
 fn check_registration(config: &PhantomConfig, r: &register::RegisterSummary) {
     let reg = &r.file.registration;
     let sim = reg.model_to_ct();
-    let truth = model_to_ct_truth(config);
+    let truth = common::model_to_ct_truth(config);
     let (ref_rmse, extent) = reference_quality(config, &truth);
     let scale_err = 100.0 * (sim.scale / truth.scale - 1.0).abs();
     let rot_err = sim.rotation.angle_to(&truth.rotation).to_degrees();

@@ -7,7 +7,6 @@ use std::path::Path;
 
 use raul::colmap::model::Reconstruction;
 use raul::config::{LocalizationStrategy, PhantomConfig};
-use raul::geometry::sim3::{umeyama, Sim3};
 use raul::pipeline::localize::{self, LocalizeRequest, LocalizeSummary, QueryPaths};
 use raul::pipeline::Progress;
 use raul::video::FrameSet;
@@ -34,22 +33,6 @@ fn localize(
         &Progress::none(),
     )
     .unwrap_or_else(|e| panic!("localize {query}: {e}"))
-}
-
-/// The similarity that puts the reference model into CT, from the reference's truth poses.
-fn model_to_ct_truth(config: &PhantomConfig) -> Sim3 {
-    let ws = Workspace::new(&config.phantom.workspace);
-    let model = Reconstruction::read(&ws.reference_model()).unwrap();
-    let set = FrameSet::load(&ws.frames_dir("reference")).unwrap();
-    let truth = common::truth_poses(&common::tiny_phantom(), "reference");
-    let (mut est, mut gt) = (Vec::new(), Vec::new());
-    for f in &set.frames {
-        if let Some(im) = model.image_by_name(&set.colmap_name(f)) {
-            est.push(im.center());
-            gt.push(common::truth_at(&truth, f.t_s));
-        }
-    }
-    umeyama(&est, &gt, true).unwrap()
 }
 
 fn dir_digest(dir: &Path) -> Vec<(String, Vec<u8>)> {
@@ -89,7 +72,7 @@ fn localized_query_is_accurate_and_the_reference_is_untouched() {
     assert!(s.coverage_pct >= 80.0, "{s:?}");
 
     // Query centres through the reference's truth similarity, against the query's truth.
-    let sim = model_to_ct_truth(&config);
+    let sim = common::model_to_ct_truth(&config);
     let req = LocalizeRequest::from_config(&config, "p01");
     let model = Reconstruction::read(&QueryPaths::new(&ws, &config, &req).model()).unwrap();
     let set = FrameSet::load(&ws.frames_dir("p01")).unwrap();

@@ -251,3 +251,19 @@ pub fn only_p01(text: String) -> String {
         None => text,
     }
 }
+
+/// The similarity that puts the reference model into CT, from the reference's truth poses.
+pub fn model_to_ct_truth(config: &PhantomConfig) -> raul::geometry::sim3::Sim3 {
+    let ws = raul::workspace::Workspace::new(&config.phantom.workspace);
+    let model = raul::colmap::model::Reconstruction::read(&ws.reference_model()).unwrap();
+    let set = raul::video::FrameSet::load(&ws.frames_dir("reference")).unwrap();
+    let truth = truth_poses(&tiny_phantom(), "reference");
+    let (mut est, mut gt) = (Vec::new(), Vec::new());
+    for f in &set.frames {
+        if let Some(im) = model.image_by_name(&set.colmap_name(f)) {
+            est.push(im.center());
+            gt.push(truth_at(&truth, f.t_s));
+        }
+    }
+    raul::geometry::sim3::umeyama(&est, &gt, true).unwrap()
+}
