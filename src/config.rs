@@ -258,6 +258,10 @@ pub struct RetrievalOptions {
     pub top_k: u32,
     /// Extra non-consecutive frames of the same video retrieved for each frame.
     pub top_k_same_video: u32,
+    /// For query videos: consecutive query frames matched to each query frame.
+    pub query_temporal_window: u32,
+    /// For query videos: extra non-consecutive query frames retrieved for each query frame.
+    pub query_top_k_same_video: u32,
 }
 
 impl Default for RetrievalOptions {
@@ -267,6 +271,8 @@ impl Default for RetrievalOptions {
             vocabulary_size: 1024,
             top_k: 10,
             top_k_same_video: 5,
+            query_temporal_window: 10,
+            query_top_k_same_video: 5,
         }
     }
 }
@@ -277,10 +283,18 @@ pub struct MatchingOptions {
     /// Lowe ratio test.
     pub max_ratio: f64,
     pub mutual: bool,
-    /// Pairs with fewer matches are not written.
+    /// Pairs with fewer raw matches are neither written nor verified. Measured on the demo
+    /// phantom's p01 query (800 pairs): none of the pairs with 15–19 raw matches verified,
+    /// and each cost a full RANSAC run.
     pub min_num_matches: u32,
+    /// Verified matches (inliers) a pair needs to count (COLMAP `SiftMatching.min_num_inliers`
+    /// and `Mapper.min_num_matches`).
+    pub min_num_inliers: u32,
     /// Geometric verification (COLMAP `SiftMatching.*`).
     pub max_error_px: f64,
+    /// RANSAC trials per model at most. Pairs that verify stop far earlier; the ones that do
+    /// not run them all. Measured on demo p01 (678 pairs): 20000 → 2000 trials verified the
+    /// same 553 pairs (62758 vs 62746 inliers) in 64% of the time.
     pub max_num_trials: u32,
     pub min_inlier_ratio: f64,
     /// Verification runs as this many single-threaded COLMAP processes on fixed parts of the
@@ -295,9 +309,10 @@ impl Default for MatchingOptions {
         MatchingOptions {
             max_ratio: 0.8,
             mutual: true,
-            min_num_matches: 15,
+            min_num_matches: 20,
+            min_num_inliers: 15,
             max_error_px: 4.0,
-            max_num_trials: 20000,
+            max_num_trials: 2000,
             min_inlier_ratio: 0.1,
             verification_jobs: 2,
         }
@@ -315,10 +330,11 @@ pub struct MappingOptions {
     pub abs_pose_min_num_inliers: u32,
     /// Smallest model kept (frames).
     pub min_model_size: u32,
-    /// Images in COLMAP's local bundle adjustment (COLMAP: 6). More images hold the scale
-    /// along a lumen, where forward motion makes it drift.
+    /// Images in COLMAP's local bundle adjustment (COLMAP's 6). Measured on the demo
+    /// reference: 20 images (with `ba_global_ratio` 1.05) took 4x the mapping time for the
+    /// same centre accuracy; more may still hold the scale of a reference that drifts.
     pub ba_local_num_images: u32,
-    /// Global bundle adjustment after the model grew by this ratio (COLMAP: 1.1).
+    /// Global bundle adjustment after the model grew by this ratio (COLMAP's 1.1).
     pub ba_global_ratio: f64,
 }
 
@@ -328,8 +344,8 @@ impl Default for MappingOptions {
             init_min_tri_angle_deg: 4.0,
             abs_pose_min_num_inliers: 15,
             min_model_size: 10,
-            ba_local_num_images: 20,
-            ba_global_ratio: 1.05,
+            ba_local_num_images: 6,
+            ba_global_ratio: 1.1,
         }
     }
 }
@@ -693,6 +709,15 @@ impl PhantomConfig {
         }
         if !(m.min_inlier_ratio >= 0.0 && m.min_inlier_ratio <= 1.0) {
             return Err(self.err("matching.min_inlier_ratio", "expected a ratio in [0, 1]"));
+        }
+        if m.min_num_inliers < 8 || m.min_num_inliers > m.min_num_matches {
+            return Err(self.err(
+                "matching.min_num_inliers",
+                format!(
+                    "expected 8 to matching.min_num_matches ({}) verified matches, found {}",
+                    m.min_num_matches, m.min_num_inliers
+                ),
+            ));
         }
         if m.verification_jobs == 0 || m.verification_jobs > 64 {
             return Err(self.err(

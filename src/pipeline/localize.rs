@@ -305,8 +305,8 @@ pub fn run(
     let (qq, _) = frame_pairs(
         &q_words,
         &q_index,
-        r.temporal_window as usize,
-        r.top_k_same_video as usize,
+        r.query_temporal_window as usize,
+        r.query_top_k_same_video as usize,
     );
     let mut qr = Vec::new();
     for (i, w) in q_words.iter().enumerate() {
@@ -747,7 +747,7 @@ fn localization_mapper_args(cmd: ColmapCommand, config: &PhantomConfig) -> Colma
         )
         .opt(
             "Mapper.min_num_matches",
-            config.matching.min_num_matches.to_string(),
+            config.matching.min_num_inliers.to_string(),
         )
         // Bundle adjustment on one thread: ceres sums over its threads in the order they
         // finish, so with more the same inputs give trajectories that differ in rounding.
@@ -792,20 +792,8 @@ fn register_rounds(
                 }
             },
         )?;
-        colmap.run(
-            &ColmapCommand::new("point_triangulator")
-                .path("database_path", db_path)
-                .path("image_path", &ws.frames_root())
-                .path("input_path", &registered)
-                .path("output_path", &triangulated)
-                .opt("clear_points", "0")
-                .opt("Mapper.num_threads", "1")
-                .opt("Mapper.ba_refine_focal_length", "0")
-                .opt("Mapper.ba_refine_principal_point", "0")
-                .opt("Mapper.ba_refine_extra_params", "0"),
-            &mut |_| {},
-        )?;
-        let next = Reconstruction::read(&triangulated)?;
+        // Which query frames this round registered (image_registrator only adds poses).
+        let next = Reconstruction::read(&registered)?;
         let mut added = 0;
         for id in next.images.keys() {
             if queries.contains(id) && !round_of.contains_key(id) {
@@ -824,11 +812,29 @@ fn register_rounds(
             registered = round_of.len(),
             "registration round"
         );
-        model = next;
-        current = triangulated;
-        if added == 0 {
+        if added == 0 || round == config.localization.max_rounds as usize {
+            // No next round to triangulate for (the poses are final).
+            model = next;
             break;
         }
+        // Points from the new frames, so that frames seeing only other query frames can
+        // register in the next round. This re-triangulates every registered frame (poses
+        // fixed): the round's largest cost, so it is skipped when nothing was added.
+        colmap.run(
+            &ColmapCommand::new("point_triangulator")
+                .path("database_path", db_path)
+                .path("image_path", &ws.frames_root())
+                .path("input_path", &registered)
+                .path("output_path", &triangulated)
+                .opt("clear_points", "0")
+                .opt("Mapper.num_threads", "1")
+                .opt("Mapper.ba_refine_focal_length", "0")
+                .opt("Mapper.ba_refine_principal_point", "0")
+                .opt("Mapper.ba_refine_extra_params", "0"),
+            &mut |_| {},
+        )?;
+        model = Reconstruction::read(&triangulated)?;
+        current = triangulated;
     }
     Ok((model, round_of))
 }

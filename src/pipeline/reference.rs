@@ -186,7 +186,13 @@ pub fn reconstruct(
     let stage = ws.stage(
         &stage_name("matches"),
         &[&paths.features_db()],
-        &(&config.retrieval, &config.matching),
+        // Only the options the reference uses (`top_k` and `query_*` are for queries).
+        &(
+            config.retrieval.temporal_window,
+            config.retrieval.vocabulary_size,
+            config.retrieval.top_k_same_video,
+            &config.matching,
+        ),
     )?;
     let matching: MatchingSummary = if !force && stage.is_done() {
         read_json(&paths.matches_json())?
@@ -213,7 +219,7 @@ pub fn reconstruct(
         &[&paths.database()],
         &(
             config.camera.calibrated,
-            config.matching.min_num_matches,
+            config.matching.min_num_inliers,
             &config.mapping,
         ),
     )?;
@@ -411,7 +417,7 @@ pub fn verify(
             )
             .opt(
                 "SiftMatching.min_num_inliers",
-                m.min_num_matches.to_string(),
+                m.min_num_inliers.to_string(),
             )
             .opt("SiftMatching.num_threads", "1")
     };
@@ -544,7 +550,7 @@ pub fn mapper_command(
             .path("output_path", output)
             .opt(
                 "Mapper.min_num_matches",
-                config.matching.min_num_matches.to_string(),
+                config.matching.min_num_inliers.to_string(),
             )
             .opt(
                 "Mapper.init_min_tri_angle",
