@@ -1,18 +1,26 @@
-//! RAUL's benchmark (run through `scripts/bench`): the reference reconstruction and every
-//! query's localization on a synthetic phantom, each against a baseline measured in the same
-//! run, reported as ratios.
+//! RAUL's benchmark (run through `scripts/bench`): every phantom of a synthetic preset end to
+//! end — reference, CT registration, each query under the three configurations of the paper's
+//! Table I — each against a baseline measured in the same run, reported as ratios.
 //!
 //! `cargo run --release --example bench -- [--preset tiny|demo|bench] [--seed N] [--out DIR]
-//!  [--queries N] [--mapper]`
+//!  [--phantoms N] [--queries N] [--mapper] [--exhaustive | --no-exhaustive]`
 //!
 //! Lines:
-//! - reference: seconds per frame for extraction, retrieval, matching, verification, mapping;
-//!   the same reference with COLMAP's `exhaustive_matcher` instead of RAUL's pairs and matching
-//!   (the ratio to beat);
-//! - per query: coverage of the plain-SfM baseline, reference-assisted (no rotation refinement)
-//!   and + rotation refinement (and the `mapper` strategy with `--mapper`); seconds per frame by
-//!   stage; RAUL's matching + verification against COLMAP's matcher + verification on the same
-//!   pairs (`matches_importer` matching from descriptors).
+//! - per phantom, reference: seconds per frame for extraction, retrieval, matching,
+//!   verification, mapping; the same reference with COLMAP's `exhaustive_matcher` instead of
+//!   RAUL's pairs and matching (the ratio to beat; by default only for references of at most
+//!   400 frames, as it grows with the square of the frames); the CT registration's accuracy;
+//! - per query: coverage of the plain-SfM baseline, reference-assisted (no rotation
+//!   refinement) and + rotation refinement (and the `mapper` strategy with `--mapper`);
+//!   seconds per frame by stage; for each phantom's first query, RAUL's matching +
+//!   verification against COLMAP's matcher + verification on the same pairs;
+//! - Table I over all queries (`raul ablation` on the same workspaces: `table1.md/csv/json`),
+//!   next to the paper's values;
+//! - one summary line: coverage, translation RMSE and seconds per frame of the full
+//!   configuration.
+//!
+//! `--phantoms` and `--queries` render and run only the first ones (each exactly as in the
+//! whole preset).
 
 use std::path::{Path, PathBuf};
 use std::time::Instant;
@@ -20,10 +28,18 @@ use std::time::Instant;
 use raul::colmap::runner::{Colmap, ColmapCommand};
 use raul::config::{LocalizationStrategy, PhantomConfig};
 use raul::pipeline::localize::{self, LocalizeRequest, QueryPaths};
-use raul::pipeline::{baseline, reference, Progress};
-use raul::synth::{generate, Preset, SynthOptions};
+use raul::pipeline::{ablation, baseline, evaluate, reference, register, Progress};
+use raul::synth::{generate, Preset, SynthOptions, SynthSummary};
 use raul::workspace::Workspace;
 use serde_json::json;
+
+const PAPER_TABLE_I: &str = "\
+| configuration (paper, 9 phantoms, EM) | translation RMSE (mm) | rotation RMSE (°) | coverage (%) | mean point error (mm) | HD95 (mm) |
+|---|---:|---:|---:|---:|---:|
+| SfM pipeline | 0.6 ± 0.2 | 6.3 ± 1.8 | 50.5 ± 14.9 | 0.8 ± 0.2 | 37.8 ± 21.8 |
+| reference-assisted | 0.5 ± 0.1 | 7.2 ± 1.8 | 80.2 ± 10.0 | 0.8 ± 0.1 | 19.9 ± 20.0 |
+| reference-assisted + rotation refinement (RAUL) | 0.5 ± 0.1 | 7.6 ± 1.6 | 86.1 ± 7.2 | 0.8 ± 0.2 | 20.0 ± 20.0 |
+";
 
 fn arg(args: &[String], name: &str) -> Option<String> {
     args.iter()
@@ -51,166 +67,312 @@ fn run() -> raul::Result<()> {
     let seed: u64 = arg(&args, "--seed")
         .and_then(|s| s.parse().ok())
         .unwrap_or(1);
+    let max_phantoms: Option<usize> = arg(&args, "--phantoms").and_then(|s| s.parse().ok());
+    let max_queries: Option<usize> = arg(&args, "--queries").and_then(|s| s.parse().ok());
+    let limits = match (max_phantoms, max_queries) {
+        (None, None) => String::new(),
+        (p, q) => format!(
+            "-p{}q{}",
+            p.map_or("all".into(), |n| n.to_string()),
+            q.map_or("all".into(), |n| n.to_string())
+        ),
+    };
     let out = PathBuf::from(
-        arg(&args, "--out").unwrap_or_else(|| format!("target/bench/{preset}-{seed}")),
+        arg(&args, "--out").unwrap_or_else(|| format!("target/bench/{preset}-{seed}{limits}")),
     );
-    let max_queries: usize = arg(&args, "--queries")
-        .and_then(|s| s.parse().ok())
-        .unwrap_or(usize::MAX);
     let with_mapper = args.iter().any(|a| a == "--mapper");
+    let exhaustive = if args.iter().any(|a| a == "--exhaustive") {
+        Some(true)
+    } else if args.iter().any(|a| a == "--no-exhaustive") {
+        Some(false)
+    } else {
+        None
+    };
     let colmap = Colmap::find()?;
+    let bench_t = Instant::now();
 
-    // The phantom (generated once per preset and seed, kept between runs).
-    let t = Instant::now();
-    if !out.join("phantom.toml").is_file() {
-        eprintln!("generating the {preset} phantom in {}", out.display());
+    // The phantoms (generated once per preset, seed and limits, kept between runs).
+    let summary_path = out.join("synth_summary.json");
+    if !summary_path.is_file() {
+        eprintln!("generating the {preset} phantom(s) in {}", out.display());
+        let t = Instant::now();
         generate(
             &SynthOptions {
                 preset,
                 seed,
                 out: out.clone(),
                 contact_sheet: true,
+                phantoms: max_phantoms,
+                queries: max_queries,
             },
             &|_, _, _| {},
         )?;
-        eprintln!("  {:.1} s", secs(t));
+        println!("synth: {:.1} s", secs(t));
     }
-    let config_path = out.join("phantom.toml");
-    let config = PhantomConfig::load(&config_path)?;
-    // A fresh workspace every run: everything below is measured, not skipped.
-    let ws_dir = out.join("bench-workspace");
-    let _ = std::fs::remove_dir_all(&ws_dir);
-    let text = std::fs::read_to_string(&config_path).map_err(raul::error::io_err(&config_path))?;
-    let bench_cfg = out.join("phantom-bench.toml");
-    std::fs::write(
-        &bench_cfg,
-        text.replace(
-            "workspace = \"workspace\"",
-            &format!("workspace = \"{}\"", ws_dir.display()),
-        ),
-    )
-    .map_err(raul::error::io_err(&bench_cfg))?;
-    let config = PhantomConfig::load(&bench_cfg).unwrap_or(config);
-    let ws = Workspace::new(&config.phantom.workspace);
-    let none = Progress::none();
+    let text =
+        std::fs::read_to_string(&summary_path).map_err(raul::error::io_err(&summary_path))?;
+    let synth: SynthSummary = serde_json::from_str(&text)
+        .map_err(|e| raul::Error::artifact(&summary_path, e.to_string()))?;
 
-    // ---- reference: RAUL ----
+    let mut report = json!({
+        "preset": preset.to_string(), "seed": seed, "phantoms": [],
+    });
+    let mut bench_configs = Vec::new();
+    let mut full_s = 0.0;
+    let mut full_frames = 0usize;
+    for phantom in &synth.phantoms {
+        // The phantom's folder under `out` (the summary's paths are relative to where it ran).
+        let dir = match phantom.dir.file_name() {
+            Some(name) if phantom.dir != synth.out => out.join(name),
+            _ => out.clone(),
+        };
+        let (config, ws) = bench_workspace(&dir.join("phantom.toml"), max_queries)?;
+        println!("# phantom {}", config.phantom.name);
+        let none = Progress::none();
+
+        // ---- reference: RAUL ----
+        let t = Instant::now();
+        let r = reference::run(&config, &ws, &colmap, false, &none)?;
+        let raul_total = secs(t);
+        let n = r.frames as f64;
+        let s = &r.seconds;
+        println!("## reference ({} frames)", r.frames);
+        println!(
+            "RAUL:   {}/{} registered ({:.1}%), s/frame: extraction {:.3}, vocabulary {:.3}, retrieval {:.3}, matching {:.3}, verification {:.3}, mapping {:.3}; total {:.1} s",
+            r.registered, r.frames, r.registered_pct, s.extraction / n, s.vocabulary / n, s.retrieval / n, s.matching / n, s.verification / n, s.mapping / n, raul_total
+        );
+        let mut phantom_report = json!({
+            "name": config.phantom.name, "reference": { "raul": r, "raul_total_s": raul_total },
+            "queries": [],
+        });
+
+        // ---- reference: COLMAP exhaustive matcher on the same features ----
+        if exhaustive.unwrap_or(r.frames <= 400) {
+            let (registered, matching_s, mapping_s, failed) =
+                exhaustive_reference(&colmap, &config, &ws, &bench_dir(&config, "exhaustive"))?;
+            let raul_assoc = s.vocabulary + s.retrieval + s.matching + s.verification;
+            println!(
+                "COLMAP exhaustive: {}/{} registered{}, s/frame: matching+verification {:.3}, mapping {:.3}",
+                registered,
+                r.frames,
+                if failed { " (mapper failed)" } else { "" },
+                matching_s / n,
+                mapping_s / n
+            );
+            println!(
+                "ratio: RAUL pairs+matching+verification / COLMAP exhaustive matching = {:.3} ({:.1} s vs {:.1} s)",
+                raul_assoc / matching_s.max(1e-9),
+                raul_assoc,
+                matching_s
+            );
+            phantom_report["reference"]["colmap_exhaustive"] = json!({
+                "registered": registered, "matching_s": matching_s, "mapping_s": mapping_s });
+        } else {
+            println!(
+                "COLMAP exhaustive: skipped ({} frames; --exhaustive runs it)",
+                r.frames
+            );
+        }
+
+        // ---- CT registration ----
+        let t = Instant::now();
+        register::run(&config, &ws, false, &none)?;
+        if let Some(a) = evaluate::reconstruction_accuracy(&ws)? {
+            println!(
+                "CT registration: mean point error {:.3} mm, HD95 {:.3} mm ({:.1} s)",
+                a.mean_point_error_mm,
+                a.hd95_mm,
+                secs(t)
+            );
+            phantom_report["reference"]["accuracy"] = json!(a);
+        }
+
+        // ---- queries ----
+        for (qi, q) in config.query.iter().enumerate() {
+            let id = &q.id;
+            println!("## query {id} ({})", q.group);
+            let t = Instant::now();
+            let base = baseline::run(&config, &ws, &colmap, id, false, &none);
+            let base_s = secs(t);
+            match &base {
+                Ok(b) => println!(
+                    "baseline (SfM alone): {}/{} ({:.1}%) in {:.1} s",
+                    b.registered, b.frames, b.registered_pct, base_s
+                ),
+                Err(e) => println!("baseline (SfM alone): failed: {e}"),
+            }
+            let mut variants = Vec::new();
+            let mut strategies = vec![LocalizationStrategy::Register];
+            if with_mapper {
+                strategies.push(LocalizationStrategy::Mapper);
+            }
+            for strategy in strategies {
+                for rotation in [false, true] {
+                    let req = LocalizeRequest {
+                        query_id: id.clone(),
+                        rotation_refinement: rotation,
+                        strategy,
+                    };
+                    let t = Instant::now();
+                    let s = localize::run(&config, &ws, &colmap, &req, false, &none)?;
+                    let wall = secs(t);
+                    let k = s.frames as f64;
+                    let sec = &s.seconds;
+                    println!(
+                        "{:?}{}: {}/{} ({:.1}%; {} initial, {} rotation-refined, {} indirect), s/frame: extraction {:.3}, retrieval {:.3}, matching {:.3}, verification {:.3}, rotation {:.3}, localization {:.3}; total {:.1} s",
+                        strategy,
+                        if rotation { " + rotation refinement" } else { " reference-assisted" },
+                        s.localized, s.frames, s.coverage_pct, s.initial, s.rotation_refined, s.indirect,
+                        sec.extraction / k, sec.retrieval / k, sec.matching / k, sec.verification / k, sec.rotation_refinement / k, sec.localization / k, wall
+                    );
+                    if strategy == LocalizationStrategy::Register && rotation {
+                        full_s += wall;
+                        full_frames += s.frames;
+                    }
+                    if strategy == LocalizationStrategy::Register && !rotation && qi == 0 {
+                        let (colmap_s, raul_s) = colmap_matcher_on_same_pairs(
+                            &colmap,
+                            &QueryPaths::new(&ws, &config, &req),
+                            sec.matching + sec.verification,
+                        )?;
+                        println!(
+                            "ratio: COLMAP matcher+verification / RAUL matching+verification on the same {} pairs = {:.2} ({:.1} s vs {:.1} s)",
+                            s.pairs_query_query + s.pairs_query_reference,
+                            colmap_s / raul_s.max(1e-9),
+                            colmap_s,
+                            raul_s
+                        );
+                        variants.push(
+                            json!({ "colmap_matcher_s": colmap_s, "raul_matching_s": raul_s }),
+                        );
+                    }
+                    variants.push(json!({ "summary": s, "wall_s": wall }));
+                }
+            }
+            phantom_report["queries"]
+                .as_array_mut()
+                .unwrap()
+                .push(json!({
+                "id": id, "group": q.group,
+                "baseline": base.as_ref().ok(), "baseline_s": base_s, "localization": variants }));
+        }
+        report["phantoms"]
+            .as_array_mut()
+            .unwrap()
+            .push(phantom_report);
+        bench_configs.push(config.source.clone());
+    }
+
+    // ---- Table I (the stages above are done; `raul ablation` evaluates them) ----
+    let table_dir = out.join("table1");
     let t = Instant::now();
-    let r = reference::run(&config, &ws, &colmap, false, &none)?;
-    let raul_total = secs(t);
-    let n = r.frames as f64;
-    let s = &r.seconds;
-    println!("## reference ({} frames)", r.frames);
+    let table = ablation::run(
+        &bench_configs,
+        &table_dir,
+        &colmap,
+        false,
+        &Progress::none(),
+    )?;
     println!(
-        "RAUL:   {}/{} registered ({:.1}%), s/frame: extraction {:.3}, vocabulary {:.3}, retrieval {:.3}, matching {:.3}, verification {:.3}, mapping {:.3}; total {:.1} s",
-        r.registered, r.frames, r.registered_pct, s.extraction / n, s.vocabulary / n, s.retrieval / n, s.matching / n, s.verification / n, s.mapping / n, raul_total
+        "## Table I ({} phantom(s), seed {seed}; {:.1} s)",
+        bench_configs.len(),
+        secs(t)
     );
+    print!(
+        "{}",
+        std::fs::read_to_string(&table.markdown).map_err(raul::error::io_err(&table.markdown))?
+    );
+    println!("\nThe paper's Table I (real phantoms, for comparison):\n{PAPER_TABLE_I}");
+    report["table1"] = json!(table);
+    let p = out.join("bench.json");
+    raul::workspace::write_json_atomic(&p, &report)?;
+    println!("written {} and {}", p.display(), table.markdown.display());
+    let full = table
+        .table
+        .iter()
+        .find(|r| r.configuration == ablation::CONFIGURATIONS[2]);
+    let show = |m: Option<&ablation::MeanSd>, d: usize| {
+        m.map_or("–".to_string(), |m| format!("{:.d$}", m.mean))
+    };
+    println!(
+        "bench {preset} seed {seed}: RAUL coverage {}%, translation RMSE {} mm, {:.2} s per query frame ({} explorations, {} frames); whole bench {:.0} s",
+        show(full.and_then(|r| r.coverage_pct.as_ref()), 1),
+        show(full.and_then(|r| r.translation_rmse_mm.as_ref()), 3),
+        full_s / full_frames.max(1) as f64,
+        full.map_or(0, |r| r.explorations),
+        full_frames,
+        secs(bench_t)
+    );
+    Ok(())
+}
 
-    // ---- reference: COLMAP exhaustive matcher on the same features ----
-    let ex_dir = out.join("bench-exhaustive");
-    let _ = std::fs::remove_dir_all(&ex_dir);
-    std::fs::create_dir_all(ex_dir.join("sparse")).map_err(raul::error::io_err(&ex_dir))?;
-    let db = ex_dir.join("database.db");
+/// A copy of the phantom's config with its own workspace (fresh every run: everything is
+/// measured, nothing skipped) and only the first `max_queries` queries.
+fn bench_workspace(
+    config_path: &Path,
+    max_queries: Option<usize>,
+) -> raul::Result<(PhantomConfig, Workspace)> {
+    let dir = config_path.parent().unwrap_or(Path::new("."));
+    let ws_dir = dir.join("bench-workspace");
+    let _ = std::fs::remove_dir_all(&ws_dir);
+    let text = std::fs::read_to_string(config_path).map_err(raul::error::io_err(config_path))?;
+    let mut doc: toml::Table = text
+        .parse()
+        .map_err(|e: toml::de::Error| raul::Error::artifact(config_path, e.to_string()))?;
+    if let Some(toml::Value::Table(p)) = doc.get_mut("phantom") {
+        p.insert(
+            "workspace".into(),
+            toml::Value::String("bench-workspace".into()),
+        );
+    }
+    if let (Some(n), Some(toml::Value::Array(q))) = (max_queries, doc.get_mut("query")) {
+        q.truncate(n);
+    }
+    let bench_cfg = dir.join("phantom-bench.toml");
+    let text = toml::to_string(&doc).map_err(|e| raul::Error::Internal(e.to_string()))?;
+    raul::workspace::write_atomic(&bench_cfg, text.as_bytes())?;
+    let config = PhantomConfig::load(&bench_cfg)?;
+    let ws = Workspace::new(&config.phantom.workspace);
+    Ok((config, ws))
+}
+
+fn bench_dir(config: &PhantomConfig, name: &str) -> PathBuf {
+    config
+        .source
+        .parent()
+        .unwrap_or(Path::new("."))
+        .join(format!("bench-{name}"))
+}
+
+/// The reference with COLMAP's `exhaustive_matcher` on RAUL's features, then the same mapper.
+/// Returns (registered frames, matching s, mapping s, mapper failed).
+fn exhaustive_reference(
+    colmap: &Colmap,
+    config: &PhantomConfig,
+    ws: &Workspace,
+    dir: &Path,
+) -> raul::Result<(usize, f64, f64, bool)> {
+    let _ = std::fs::remove_dir_all(dir);
+    std::fs::create_dir_all(dir.join("sparse")).map_err(raul::error::io_err(dir))?;
+    let db = dir.join("database.db");
     std::fs::copy(ws.reference_dir().join("features.db"), &db).map_err(raul::error::io_err(&db))?;
     let t = Instant::now();
     colmap.run_quiet(&ColmapCommand::new("exhaustive_matcher").path("database_path", &db))?;
-    let ex_match = secs(t);
+    let matching_s = secs(t);
     let t = Instant::now();
     let mapped = colmap.run_quiet(&reference::mapper_command(
-        &config,
+        config,
         &db,
         &ws.frames_root(),
-        &ex_dir.join("sparse"),
+        &dir.join("sparse"),
     ));
-    let ex_map = secs(t);
-    let ex_registered = largest_model(&ex_dir.join("sparse"));
-    let raul_assoc = s.vocabulary + s.retrieval + s.matching + s.verification;
-    println!(
-        "COLMAP exhaustive: {}/{} registered{}, s/frame: matching+verification {:.3}, mapping {:.3}",
-        ex_registered,
-        r.frames,
-        if mapped.is_err() { " (mapper failed)" } else { "" },
-        ex_match / n,
-        ex_map / n
-    );
-    println!(
-        "ratio: RAUL pairs+matching+verification / COLMAP exhaustive matching = {:.3} ({:.1} s vs {:.1} s)",
-        raul_assoc / ex_match.max(1e-9),
-        raul_assoc,
-        ex_match
-    );
-    let mut report = json!({
-        "preset": preset.to_string(), "seed": seed,
-        "reference": { "raul": r, "raul_total_s": raul_total, "colmap_exhaustive": {
-            "registered": ex_registered, "matching_s": ex_match, "mapping_s": ex_map } },
-        "queries": [],
-    });
-
-    // ---- queries ----
-    for q in config.query.iter().take(max_queries) {
-        let id = &q.id;
-        println!("## query {id} ({})", q.group);
-        let t = Instant::now();
-        let base = baseline::run(&config, &ws, &colmap, id, false, &none);
-        let base_s = secs(t);
-        match &base {
-            Ok(b) => println!(
-                "baseline (SfM alone): {}/{} ({:.1}%) in {:.1} s",
-                b.registered, b.frames, b.registered_pct, base_s
-            ),
-            Err(e) => println!("baseline (SfM alone): failed: {e}"),
-        }
-        let mut variants = Vec::new();
-        let mut strategies = vec![LocalizationStrategy::Register];
-        if with_mapper {
-            strategies.push(LocalizationStrategy::Mapper);
-        }
-        for strategy in strategies {
-            for rotation in [false, true] {
-                let req = LocalizeRequest {
-                    query_id: id.clone(),
-                    rotation_refinement: rotation,
-                    strategy,
-                };
-                let t = Instant::now();
-                let s = localize::run(&config, &ws, &colmap, &req, false, &none)?;
-                let wall = secs(t);
-                let k = s.frames as f64;
-                let sec = &s.seconds;
-                println!(
-                    "{:?}{}: {}/{} ({:.1}%; {} initial, {} rotation-refined, {} indirect), s/frame: extraction {:.3}, retrieval {:.3}, matching {:.3}, verification {:.3}, rotation {:.3}, localization {:.3}; total {:.1} s",
-                    strategy,
-                    if rotation { " + rotation refinement" } else { " reference-assisted" },
-                    s.localized, s.frames, s.coverage_pct, s.initial, s.rotation_refined, s.indirect,
-                    sec.extraction / k, sec.retrieval / k, sec.matching / k, sec.verification / k, sec.rotation_refinement / k, sec.localization / k, wall
-                );
-                if strategy == LocalizationStrategy::Register && !rotation {
-                    let (colmap_s, raul_s) = colmap_matcher_on_same_pairs(
-                        &colmap,
-                        &QueryPaths::new(&ws, &config, &req),
-                        sec.matching + sec.verification,
-                    )?;
-                    println!(
-                        "ratio: COLMAP matcher+verification / RAUL matching+verification on the same {} pairs = {:.2} ({:.1} s vs {:.1} s)",
-                        s.pairs_query_query + s.pairs_query_reference,
-                        colmap_s / raul_s.max(1e-9),
-                        colmap_s,
-                        raul_s
-                    );
-                    variants
-                        .push(json!({ "colmap_matcher_s": colmap_s, "raul_matching_s": raul_s }));
-                }
-                variants.push(json!({ "summary": s, "wall_s": wall }));
-            }
-        }
-        report["queries"].as_array_mut().unwrap().push(json!({
-            "id": id, "group": q.group,
-            "baseline": base.as_ref().ok(), "baseline_s": base_s, "localization": variants }));
-    }
-    let p = out.join("bench.json");
-    raul::workspace::write_json_atomic(&p, &report)?;
-    println!("written {}", p.display());
-    Ok(())
+    let mapping_s = secs(t);
+    Ok((
+        largest_model(&dir.join("sparse")),
+        matching_s,
+        mapping_s,
+        mapped.is_err(),
+    ))
 }
 
 /// Registered images of the largest model under `sparse/`.

@@ -27,6 +27,8 @@ fn main() {
         seed,
         out,
         contact_sheet: args.iter().any(|a| a == "--contact-sheet"),
+        phantoms: None,
+        queries: None,
     };
     let t = Instant::now();
     let last = std::cell::Cell::new(String::new());

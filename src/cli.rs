@@ -180,6 +180,12 @@ pub struct SynthArgs {
     /// Also write a PNG grid of sample frames.
     #[arg(long)]
     pub contact_sheet: bool,
+    /// Only the first N phantoms of the preset (each exactly as without the limit).
+    #[arg(long, value_name = "N")]
+    pub phantoms: Option<usize>,
+    /// Only the first N queries of each phantom (each exactly as without the limit).
+    #[arg(long, value_name = "N")]
+    pub queries: Option<usize>,
 }
 
 #[derive(Debug, Args)]

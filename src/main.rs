@@ -106,6 +106,8 @@ fn run(cli: &Cli, ui: Ui) -> Result<u8> {
                 seed: args.seed,
                 out: args.out.clone(),
                 contact_sheet: args.contact_sheet,
+                phantoms: args.phantoms,
+                queries: args.queries,
             };
             let pb = ui.bar("synth");
             let pb2 = pb.clone();

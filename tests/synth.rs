@@ -23,6 +23,8 @@ fn generate(out: &Path) -> SynthSummary {
         seed: SEED,
         out: out.to_path_buf(),
         contact_sheet: true,
+        phantoms: None,
+        queries: None,
     };
     synth::generate(&opts, &|_, _, _| {}).unwrap_or_else(|e| panic!("{e}"))
 }
@@ -117,6 +119,43 @@ fn same_seed_gives_same_bytes() {
         serde_json::to_string(&c1.centerline).unwrap(),
         serde_json::to_string(&c2.centerline).unwrap()
     );
+}
+
+#[test]
+fn a_query_limit_keeps_the_kept_videos_identical() {
+    let a = fixture();
+    let out = target_dir("synth-tiny-one-query");
+    let _ = std::fs::remove_dir_all(&out);
+    let b = synth::generate(
+        &SynthOptions {
+            preset: Preset::Tiny,
+            seed: SEED,
+            out: out.clone(),
+            contact_sheet: false,
+            phantoms: Some(1),
+            queries: Some(1),
+        },
+        &|_, _, _| {},
+    )
+    .unwrap_or_else(|e| panic!("{e}"));
+    let (va, vb) = (&a.phantoms[0].videos, &b.phantoms[0].videos);
+    assert_eq!(va.len(), 3, "tiny: a reference and two queries");
+    assert_eq!(vb.len(), 2, "the reference and the first query only");
+    for (x, y) in va.iter().zip(vb) {
+        assert_eq!(x.id, y.id);
+        assert_eq!(x.frames_sha256, y.frames_sha256, "raw frames of {}", x.id);
+        for f in [
+            format!("videos/{}.mp4", x.id),
+            format!("truth/{}_poses.csv", x.id),
+        ] {
+            let p = std::fs::read(a.phantoms[0].dir.join(&f)).unwrap();
+            let q = std::fs::read(out.join(&f)).unwrap();
+            assert!(p == q, "{f} differs with a query limit");
+        }
+    }
+    let config = PhantomConfig::load(&out.join("phantom.toml")).unwrap();
+    let ids: Vec<&str> = config.query.iter().map(|q| q.id.as_str()).collect();
+    assert_eq!(ids, [va[1].id.as_str()]);
 }
 
 #[test]

@@ -96,6 +96,10 @@ pub struct SynthOptions {
     /// Output folder (created; existing files in it are overwritten).
     pub out: PathBuf,
     pub contact_sheet: bool,
+    /// Only the first this many phantoms of the preset (the same bytes as without the limit).
+    pub phantoms: Option<usize>,
+    /// Only the first this many queries of each phantom (the same bytes as without the limit).
+    pub queries: Option<usize>,
 }
 
 /// What one preset renders.
@@ -309,7 +313,10 @@ pub fn generate(opts: &SynthOptions, progress: &dyn Fn(&str, u64, u64)) -> Resul
     mkdir(&opts.out)?;
     let mut timings = Timings::default();
     let mut phantoms = Vec::new();
-    for index in 0..spec.phantoms {
+    for index in 0..spec
+        .phantoms
+        .min(opts.phantoms.unwrap_or(usize::MAX).max(1))
+    {
         let (dir, name) = if spec.phantoms == 1 {
             (
                 opts.out.clone(),
@@ -463,10 +470,15 @@ fn generate_phantom(
             rng: ChaCha8Rng::seed_from_u64(rng.gen()),
         });
     }
-    let trajectories: Vec<Trajectory> = plans
+    let mut trajectories: Vec<Trajectory> = plans
         .iter_mut()
         .map(|v| path::explore(&anatomy, &v.skill, &v.plan, &mut v.rng, 0.45))
         .collect();
+    // Every plan is drawn before the limit applies, so the kept videos do not change.
+    if let Some(n) = opts.queries {
+        plans.truncate(n + 1);
+        trajectories.truncate(n + 1);
+    }
     timings.trajectories_s += t.elapsed().as_secs_f64();
 
     let (camera, fov_radius) = preset_camera(opts.preset);

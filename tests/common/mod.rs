@@ -133,6 +133,8 @@ pub fn tiny_phantom() -> PathBuf {
             seed: TINY_SEED,
             out: dir.clone(),
             contact_sheet: true,
+            phantoms: None,
+            queries: None,
         };
         raul::synth::generate(&opts, &|_, _, _| {}).unwrap_or_else(|e| panic!("raul synth: {e}"));
         std::fs::write(dir.join(".complete"), "").unwrap();
