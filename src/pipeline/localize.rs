@@ -827,6 +827,10 @@ fn register_rounds(
                 .path("input_path", &registered)
                 .path("output_path", &triangulated)
                 .opt("clear_points", "0")
+                // One round of its points-only BA instead of 5: measured on the demo's p03
+                // query, 24.6 s → 10.1 s per call, and the next round registered 40 frames
+                // instead of 39.
+                .opt("Mapper.ba_global_max_refinements", "1")
                 .opt("Mapper.num_threads", "1")
                 .opt("Mapper.ba_refine_focal_length", "0")
                 .opt("Mapper.ba_refine_principal_point", "0")
