@@ -3,7 +3,7 @@
 //! Table I — each against a baseline measured in the same run, reported as ratios.
 //!
 //! `cargo run --release --example bench -- [--preset tiny|demo|bench] [--seed N] [--out DIR]
-//!  [--phantoms N] [--queries N] [--mapper] [--exhaustive | --no-exhaustive]`
+//!  [--phantoms N] [--queries N] [--mapper] [--exhaustive | --no-exhaustive] [--resume]`
 //!
 //! Lines:
 //! - per phantom, reference: seconds per frame for extraction, retrieval, matching,
@@ -20,7 +20,9 @@
 //!   configuration.
 //!
 //! `--phantoms` and `--queries` render and run only the first ones (each exactly as in the
-//! whole preset).
+//! whole preset). Every run starts from a fresh workspace, except with `--resume`: then the
+//! stages an interrupted bench finished are kept, and their lines show the seconds recorded
+//! when they ran.
 
 use std::path::{Path, PathBuf};
 use std::time::Instant;
@@ -81,6 +83,7 @@ fn run() -> raul::Result<()> {
         arg(&args, "--out").unwrap_or_else(|| format!("target/bench/{preset}-{seed}{limits}")),
     );
     let with_mapper = args.iter().any(|a| a == "--mapper");
+    let resume = args.iter().any(|a| a == "--resume");
     let exhaustive = if args.iter().any(|a| a == "--exhaustive") {
         Some(true)
     } else if args.iter().any(|a| a == "--no-exhaustive") {
@@ -126,7 +129,7 @@ fn run() -> raul::Result<()> {
             Some(name) if phantom.dir != synth.out => out.join(name),
             _ => out.clone(),
         };
-        let (config, ws) = bench_workspace(&dir.join("phantom.toml"), max_queries)?;
+        let (config, ws) = bench_workspace(&dir.join("phantom.toml"), max_queries, resume)?;
         println!("# phantom {}", config.phantom.name);
         let none = Progress::none();
 
@@ -226,7 +229,8 @@ fn run() -> raul::Result<()> {
                         sec.extraction / k, sec.retrieval / k, sec.matching / k, sec.verification / k, sec.rotation_refinement / k, sec.localization / k, wall
                     );
                     if strategy == LocalizationStrategy::Register && rotation {
-                        full_s += wall;
+                        // Recorded by the localization itself (also right for resumed stages).
+                        full_s += s.seconds_per_frame * k;
                         full_frames += s.frames;
                     }
                     if strategy == LocalizationStrategy::Register && !rotation && qi == 0 {
@@ -306,15 +310,18 @@ fn run() -> raul::Result<()> {
     Ok(())
 }
 
-/// A copy of the phantom's config with its own workspace (fresh every run: everything is
-/// measured, nothing skipped) and only the first `max_queries` queries.
+/// A copy of the phantom's config with its own workspace (fresh unless `resume`: everything
+/// is measured, nothing skipped) and only the first `max_queries` queries.
 fn bench_workspace(
     config_path: &Path,
     max_queries: Option<usize>,
+    resume: bool,
 ) -> raul::Result<(PhantomConfig, Workspace)> {
     let dir = config_path.parent().unwrap_or(Path::new("."));
     let ws_dir = dir.join("bench-workspace");
-    let _ = std::fs::remove_dir_all(&ws_dir);
+    if !resume {
+        let _ = std::fs::remove_dir_all(&ws_dir);
+    }
     let text = std::fs::read_to_string(config_path).map_err(raul::error::io_err(config_path))?;
     let mut doc: toml::Table = text
         .parse()
