@@ -267,6 +267,13 @@ fn run() -> raul::Result<()> {
         bench_configs.push(config.source.clone());
     }
 
+    let p = out.join("bench.json");
+    if full_frames == 0 {
+        // `--queries 0`: the reference lines only.
+        raul::workspace::write_json_atomic(&p, &report)?;
+        println!("written {}; no query, so no Table I", p.display());
+        return Ok(());
+    }
     // ---- Table I (the stages above are done; `raul ablation` evaluates them) ----
     let table_dir = out.join("table1");
     let t = Instant::now();
@@ -288,7 +295,6 @@ fn run() -> raul::Result<()> {
     );
     println!("\nThe paper's Table I (real phantoms, for comparison):\n{PAPER_TABLE_I}");
     report["table1"] = json!(table);
-    let p = out.join("bench.json");
     raul::workspace::write_json_atomic(&p, &report)?;
     println!("written {} and {}", p.display(), table.markdown.display());
     let full = table
