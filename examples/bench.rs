@@ -350,11 +350,7 @@ fn bench_workspace(
 }
 
 fn bench_dir(config: &PhantomConfig, name: &str) -> PathBuf {
-    config
-        .source
-        .parent()
-        .unwrap_or(Path::new("."))
-        .join(format!("bench-{name}"))
+    config.dir().join(format!("bench-{name}"))
 }
 
 /// The reference with COLMAP's `exhaustive_matcher` on RAUL's features, then the same mapper.
