@@ -107,6 +107,7 @@ fn run() -> raul::Result<()> {
                 contact_sheet: true,
                 phantoms: max_phantoms,
                 queries: max_queries,
+                severity: None,
             },
             &|_, _, _| {},
         )?;

@@ -29,6 +29,7 @@ fn main() {
         contact_sheet: args.iter().any(|a| a == "--contact-sheet"),
         phantoms: None,
         queries: None,
+        severity: None,
     };
     let t = Instant::now();
     let last = std::cell::Cell::new(String::new());

@@ -186,6 +186,10 @@ pub struct SynthArgs {
     /// Only the first N queries of each phantom (each exactly as without the limit).
     #[arg(long, value_name = "N")]
     pub queries: Option<usize>,
+    /// Appearance gap between reference and queries, 0 (none) to 1, instead of the preset's
+    /// (tiny 0.15, demo 0.5, bench 0.7); for tuning how hard the queries are.
+    #[arg(long, value_name = "S", value_parser = parse_severity)]
+    pub severity: Option<f32>,
 }
 
 #[derive(Debug, Args)]
@@ -216,4 +220,11 @@ pub struct FramesArgs {
     /// Redo even if the frames are up to date.
     #[arg(long)]
     pub force: bool,
+}
+
+fn parse_severity(s: &str) -> Result<f32, String> {
+    match s.parse::<f32>() {
+        Ok(v) if (0.0..=1.0).contains(&v) => Ok(v),
+        _ => Err(format!("expected a number from 0 to 1, got \"{s}\"")),
+    }
 }

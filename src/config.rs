@@ -297,7 +297,10 @@ pub struct MatchingOptions {
     /// same 553 pairs (62758 vs 62746 inliers) in 64% of the time.
     pub max_num_trials: u32,
     pub min_inlier_ratio: f64,
-    /// Verification runs as this many single-threaded COLMAP processes on fixed parts of the
+    /// Who verifies the raw matches: `raul` (one epipolar model per pair, in Rust) or
+    /// `colmap` (`matches_importer`: essential, fundamental and homography per pair).
+    pub verifier: Verifier,
+    /// `colmap` verifier only: verification runs as this many single-threaded COLMAP processes on fixed parts of the
     /// pair list, side by side. COLMAP's own threads draw RANSAC samples in an order that
     /// depends on timing, so its result (and every model built on it) changes from run to
     /// run; single-threaded parts do not. The result depends on this number, not on the cores.
@@ -314,6 +317,7 @@ impl Default for MatchingOptions {
             max_error_px: 4.0,
             max_num_trials: 2000,
             min_inlier_ratio: 0.1,
+            verifier: Verifier::Colmap,
             verification_jobs: 2,
         }
     }
@@ -348,6 +352,16 @@ impl Default for MappingOptions {
             ba_global_ratio: 1.1,
         }
     }
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Verifier {
+    /// `features::verify`: a seven-point LO-RANSAC fundamental matrix on normalised
+    /// keypoints, parallel over pairs, reproducible for any number of threads.
+    Raul,
+    /// `colmap matches_importer --match_type pairs`.
+    Colmap,
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]

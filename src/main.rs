@@ -108,6 +108,7 @@ fn run(cli: &Cli, ui: Ui) -> Result<u8> {
                 contact_sheet: args.contact_sheet,
                 phantoms: args.phantoms,
                 queries: args.queries,
+                severity: args.severity,
             };
             let pb = ui.bar("synth");
             let pb2 = pb.clone();

@@ -102,3 +102,93 @@ fn a_reference_that_does_not_reconstruct_says_what_to_try_and_keeps_its_features
     );
     assert!(ws.frames_dir("reference").join("000000.png").is_file());
 }
+
+#[test]
+fn rust_verification_agrees_with_colmaps_and_does_not_depend_on_threads() {
+    use raul::colmap::database::{image_ids_from_pair_id, Database};
+    use raul::config::Verifier;
+    use raul::features::verify::agreement;
+    use raul::pipeline::reference::verify;
+    use raul::pipeline::Progress;
+
+    let config = common::tiny_reference();
+    let ws = Workspace::new(&config.phantom.workspace);
+    let source = ws.reference_dir().join("database.db");
+    let dir = common::scratch("verify_agreement");
+    // Every pair with raw matches, by name.
+    let db = Database::open(&source).unwrap();
+    let names: std::collections::HashMap<_, _> = db
+        .images()
+        .unwrap()
+        .into_iter()
+        .map(|i| (i.image_id, i.name))
+        .collect();
+    drop(db);
+    let pair_ids: Vec<i64> = rusqlite::Connection::open(&source)
+        .unwrap()
+        .prepare("SELECT pair_id FROM matches WHERE rows > 0")
+        .unwrap()
+        .query_map([], |r| r.get(0))
+        .unwrap()
+        .map(|r| r.unwrap())
+        .collect();
+    let n = pair_ids.len();
+    let mut list = String::new();
+    for p in pair_ids {
+        let (a, b) = image_ids_from_pair_id(p);
+        list += &format!("{} {}\n", names[&a], names[&b]);
+    }
+    let pairs = dir.join("pairs.txt");
+    std::fs::write(&pairs, list).unwrap();
+    let fresh = |name: &str| {
+        let p = dir.join(name);
+        std::fs::copy(&source, &p).unwrap();
+        rusqlite::Connection::open(&p)
+            .unwrap()
+            .execute("DELETE FROM two_view_geometries", [])
+            .unwrap();
+        p
+    };
+    let colmap = common::colmap();
+    let run = |verifier, name: &str, threads: usize| {
+        let p = fresh(name);
+        let mut c = config.clone();
+        c.matching.verifier = verifier;
+        rayon::ThreadPoolBuilder::new()
+            .num_threads(threads)
+            .build()
+            .unwrap()
+            .install(|| verify(&colmap, &p, &pairs, &c, &Progress::none()))
+            .unwrap();
+        Database::open(&p).unwrap()
+    };
+    let by_colmap = run(Verifier::Colmap, "colmap.db", 2);
+    let by_raul = run(Verifier::Raul, "raul.db", 2);
+    let a = agreement(&by_colmap, &by_raul).unwrap();
+    println!("{n} pairs: {a:?}");
+    assert!(
+        a.verified_a > n / 2,
+        "COLMAP verified {} of {n}",
+        a.verified_a
+    );
+    assert!(
+        a.verified_both as f64 >= 0.95 * a.verified_a as f64,
+        "RAUL verified only {} of COLMAP's {}",
+        a.verified_both,
+        a.verified_a
+    );
+    assert!(
+        a.verified_b as f64 <= 1.05 * a.verified_a as f64,
+        "RAUL verified {} pairs, COLMAP {}",
+        a.verified_b,
+        a.verified_a
+    );
+    assert!(a.inlier_jaccard > 0.9, "{a:?}");
+
+    // The same inliers with one thread as with two.
+    let single = run(Verifier::Raul, "raul1.db", 1);
+    let same = agreement(&by_raul, &single).unwrap();
+    assert_eq!(same.verified_a, same.verified_both);
+    assert_eq!(same.verified_b, same.verified_both);
+    assert_eq!(same.inlier_jaccard, 1.0);
+}

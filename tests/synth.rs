@@ -25,6 +25,7 @@ fn generate(out: &Path) -> SynthSummary {
         contact_sheet: true,
         phantoms: None,
         queries: None,
+        severity: None,
     };
     synth::generate(&opts, &|_, _, _| {}).unwrap_or_else(|e| panic!("{e}"))
 }
@@ -134,6 +135,7 @@ fn a_query_limit_keeps_the_kept_videos_identical() {
             contact_sheet: false,
             phantoms: Some(1),
             queries: Some(1),
+            severity: None,
         },
         &|_, _, _| {},
     )

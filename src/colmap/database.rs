@@ -159,6 +159,22 @@ pub enum TwoViewConfig {
 }
 
 impl TwoViewConfig {
+    pub fn to_i64(self) -> i64 {
+        use TwoViewConfig::*;
+        match self {
+            Undefined => 0,
+            Degenerate => 1,
+            Calibrated => 2,
+            Uncalibrated => 3,
+            Planar => 4,
+            Panoramic => 5,
+            PlanarOrPanoramic => 6,
+            Watermark => 7,
+            Multiple => 8,
+            Other(o) => o,
+        }
+    }
+
     pub fn from_i64(v: i64) -> Self {
         use TwoViewConfig::*;
         match v {
@@ -565,6 +581,60 @@ impl Database {
             })
         })
         .transpose()
+    }
+
+    /// Write the verified geometry of `(image_id1, image_id2)` as COLMAP does: inliers with
+    /// column 0 for the smaller id, `f` and `e` (row-major 3×3, for the pair as asked) turned
+    /// to that order (transposed when the ids are swapped). H and the relative pose are not
+    /// estimated (zeros, identity quaternion). No inliers = verified and rejected (rows 0,
+    /// config 0), which COLMAP's matchers also treat as done.
+    pub fn write_two_view_geometry(
+        &self,
+        image_id1: ImageId,
+        image_id2: ImageId,
+        inliers: &[(u32, u32)],
+        config: TwoViewConfig,
+        f: &[f64; 9],
+        e: &[f64; 9],
+    ) -> Result<()> {
+        let swap = image_id1 > image_id2;
+        let oriented: Matches = if swap {
+            inliers.iter().map(|&(a, b)| (b, a)).collect()
+        } else {
+            inliers.to_vec()
+        };
+        let t = |m: &[f64; 9]| -> [f64; 9] {
+            if swap {
+                [m[0], m[3], m[6], m[1], m[4], m[7], m[2], m[5], m[8]]
+            } else {
+                *m
+            }
+        };
+        let blob = |v: &[f64]| -> Vec<u8> { v.iter().flat_map(|x| x.to_le_bytes()).collect() };
+        let (rows, config) = if oriented.is_empty() {
+            (0i64, 0i64)
+        } else {
+            (oriented.len() as i64, config.to_i64())
+        };
+        self.conn
+            .execute(
+                "INSERT OR REPLACE INTO two_view_geometries \
+                 (pair_id, rows, cols, data, config, F, E, H, qvec, tvec) \
+                 VALUES (?1, ?2, 2, ?3, ?4, ?5, ?6, ?7, ?8, ?9)",
+                params![
+                    pair_id(image_id1, image_id2),
+                    rows,
+                    matches_to_blob(&oriented),
+                    config,
+                    blob(&t(f)),
+                    blob(&t(e)),
+                    blob(&[0.0; 9]),
+                    blob(&[1.0, 0.0, 0.0, 0.0]),
+                    blob(&[0.0; 3]),
+                ],
+            )
+            .map_err(self.err())?;
+        Ok(())
     }
 
     /// Forget the verified geometry of a pair, so COLMAP verifies it again (its raw matches

@@ -5,3 +5,4 @@ pub mod matching;
 pub mod retrieval;
 pub mod rotate;
 pub mod sift;
+pub mod verify;

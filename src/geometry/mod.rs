@@ -1,5 +1,6 @@
 //! Geometry with frames in the types: poses, similarities.
 
+pub mod epipolar;
 pub mod icp;
 pub mod mesh;
 pub mod pose;

@@ -15,11 +15,12 @@ use serde::{Deserialize, Serialize};
 use crate::colmap::database::{Database, Descriptors, ImageId};
 use crate::colmap::model::Reconstruction;
 use crate::colmap::runner::{Colmap, ColmapCommand, ColmapProgress};
-use crate::config::PhantomConfig;
+use crate::config::{PhantomConfig, Verifier};
 use crate::error::{io_err, Error, Result};
 use crate::features::matching::{match_pairs, DescriptorMatrix, MatchOptions};
 use crate::features::retrieval::{Index, Vocabulary, VocabularyOptions};
 use crate::features::sift::{self, CameraSource, ExtractionSummary};
+use crate::features::verify::{verify_pairs, VerifyOptions, VerifySummary};
 use crate::pipeline::{frames, Progress};
 use crate::video::FrameSet;
 use crate::workspace::{
@@ -397,6 +398,70 @@ pub fn load_descriptors(
 /// Geometric verification of the raw matches of `pairs` by COLMAP (no re-matching: the pairs
 /// have matches but no geometry yet).
 pub fn verify(
+    colmap: &Colmap,
+    database: &Path,
+    pairs: &Path,
+    config: &PhantomConfig,
+    progress: &Progress,
+) -> Result<()> {
+    match config.matching.verifier {
+        Verifier::Raul => verify_in_rust(database, pairs, config, progress).map(|_| ()),
+        Verifier::Colmap => verify_by_colmap(colmap, database, pairs, config, progress),
+    }
+}
+
+/// `features::verify` on the pairs (names, one pair per line) of a pair list.
+pub fn verify_in_rust(
+    database: &Path,
+    pairs: &Path,
+    config: &PhantomConfig,
+    progress: &Progress,
+) -> Result<VerifySummary> {
+    let text = std::fs::read_to_string(pairs).map_err(io_err(pairs))?;
+    let mut db = Database::open(database)?;
+    let ids: std::collections::HashMap<String, ImageId> = db
+        .images()?
+        .into_iter()
+        .map(|i| (i.name, i.image_id))
+        .collect();
+    let mut list = Vec::new();
+    for (n, line) in text.lines().enumerate() {
+        let line = line.trim();
+        if line.is_empty() || line.starts_with('#') {
+            continue;
+        }
+        let mut it = line.split_whitespace();
+        let (Some(a), Some(b)) = (it.next(), it.next()) else {
+            return Err(Error::artifact(
+                pairs,
+                format!("line {}: expected two image names", n + 1),
+            ));
+        };
+        let id = |name: &str| {
+            ids.get(name).copied().ok_or_else(|| {
+                Error::artifact(
+                    pairs,
+                    format!("line {}: {name} is not in the database", n + 1),
+                )
+            })
+        };
+        list.push((id(a)?, id(b)?));
+    }
+    let m = &config.matching;
+    let opts = VerifyOptions {
+        max_error_px: m.max_error_px,
+        min_num_inliers: m.min_num_inliers as usize,
+        max_num_trials: m.max_num_trials as usize,
+        min_inlier_ratio: m.min_inlier_ratio,
+        confidence: 0.999,
+    };
+    verify_pairs(&mut db, &list, &opts, &|done, total| {
+        progress.update("verification", done, total)
+    })
+}
+
+/// `colmap matches_importer` on the pair list (see `matching.verification_jobs`).
+pub fn verify_by_colmap(
     colmap: &Colmap,
     database: &Path,
     pairs: &Path,

@@ -100,6 +100,8 @@ pub struct SynthOptions {
     pub phantoms: Option<usize>,
     /// Only the first this many queries of each phantom (the same bytes as without the limit).
     pub queries: Option<usize>,
+    /// The appearance gap instead of the preset's (0..=1).
+    pub severity: Option<f32>,
 }
 
 /// What one preset renders.
@@ -241,6 +243,8 @@ pub struct PhantomSummary {
 pub struct SynthSummary {
     pub preset: Preset,
     pub seed: u64,
+    /// The appearance gap between reference and queries that was rendered (0..=1).
+    pub severity: f32,
     pub out: PathBuf,
     pub summary: PathBuf,
     pub phantoms: Vec<PhantomSummary>,
@@ -309,7 +313,10 @@ fn json<T: Serialize>(path: &Path, value: &T) -> Result<()> {
 /// advances.
 pub fn generate(opts: &SynthOptions, progress: &dyn Fn(&str, u64, u64)) -> Result<SynthSummary> {
     let t0 = Instant::now();
-    let spec = Spec::of(opts.preset);
+    let mut spec = Spec::of(opts.preset);
+    if let Some(s) = opts.severity {
+        spec.severity = s.clamp(0.0, 1.0);
+    }
     mkdir(&opts.out)?;
     let mut timings = Timings::default();
     let mut phantoms = Vec::new();
@@ -336,6 +343,7 @@ pub fn generate(opts: &SynthOptions, progress: &dyn Fn(&str, u64, u64)) -> Resul
     let summary_path = opts.out.join("synth_summary.json");
     let summary = SynthSummary {
         preset: opts.preset,
+        severity: spec.severity,
         seed: opts.seed,
         out: opts.out.clone(),
         summary: summary_path.clone(),

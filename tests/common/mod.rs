@@ -135,6 +135,7 @@ pub fn tiny_phantom() -> PathBuf {
             contact_sheet: true,
             phantoms: None,
             queries: None,
+            severity: None,
         };
         raul::synth::generate(&opts, &|_, _, _| {}).unwrap_or_else(|e| panic!("raul synth: {e}"));
         std::fs::write(dir.join(".complete"), "").unwrap();
