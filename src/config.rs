@@ -317,7 +317,7 @@ impl Default for MatchingOptions {
             max_error_px: 4.0,
             max_num_trials: 2000,
             min_inlier_ratio: 0.1,
-            verifier: Verifier::Colmap,
+            verifier: Verifier::Raul,
             verification_jobs: 2,
         }
     }

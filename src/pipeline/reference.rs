@@ -395,8 +395,9 @@ pub fn load_descriptors(
     Ok((ids, descriptors))
 }
 
-/// Geometric verification of the raw matches of `pairs` by COLMAP (no re-matching: the pairs
-/// have matches but no geometry yet).
+/// Geometric verification of the raw matches of `pairs` (a pair list file: two image names
+/// per line) by RAUL or COLMAP (`matching.verifier`); the pairs have matches but no geometry
+/// yet, and are not matched again.
 pub fn verify(
     colmap: &Colmap,
     database: &Path,
