@@ -247,9 +247,24 @@ fn run() -> raul::Result<()> {
                             colmap_s,
                             raul_s
                         );
-                        variants.push(
-                            json!({ "colmap_matcher_s": colmap_s, "raul_matching_s": raul_s }),
+                        let qp = QueryPaths::new(&ws, &config, &req);
+                        let (cv_s, rv_s, agree) = raul::pipeline::reference::compare_verifiers(
+                            &colmap,
+                            &qp.database(),
+                            &qp.pairs(),
+                            &config,
+                            &qp.dir.join("bench-verify"),
+                        )?;
+                        println!(
+                            "ratio: RAUL / COLMAP verification of the same raw matches = {:.3} ({:.1} s vs {:.1} s); verified pairs RAUL {}, COLMAP {}, both {}; inlier Jaccard {:.3}",
+                            rv_s / cv_s.max(1e-9), rv_s, cv_s,
+                            agree.verified_b, agree.verified_a, agree.verified_both, agree.inlier_jaccard
                         );
+                        variants.push(json!({
+                            "colmap_matcher_s": colmap_s, "raul_matching_s": raul_s,
+                            "colmap_verification_s": cv_s, "raul_verification_s": rv_s,
+                            "verification_agreement": agree,
+                        }));
                     }
                     variants.push(json!({ "summary": s, "wall_s": wall }));
                 }

@@ -10,14 +10,11 @@
 
 use std::collections::HashMap;
 use std::path::PathBuf;
-use std::time::Instant;
 
-use raul::colmap::database::{image_ids_from_pair_id, Database};
+use raul::colmap::database::image_ids_from_pair_id;
 use raul::colmap::runner::Colmap;
-use raul::config::{PhantomConfig, Verifier};
-use raul::features::verify::agreement;
-use raul::pipeline::reference::verify;
-use raul::pipeline::Progress;
+use raul::config::PhantomConfig;
+use raul::pipeline::reference::compare_verifiers;
 
 fn main() {
     let args: Vec<String> = std::env::args().collect();
@@ -25,7 +22,7 @@ fn main() {
         eprintln!("usage: verify_compare CONFIG DATABASE [MAX_PAIRS]");
         std::process::exit(2);
     }
-    let mut config = PhantomConfig::load(&PathBuf::from(&args[1])).unwrap_or_else(|e| {
+    let config = PhantomConfig::load(&PathBuf::from(&args[1])).unwrap_or_else(|e| {
         eprintln!("{e}");
         std::process::exit(2)
     });
@@ -62,36 +59,22 @@ fn main() {
     std::fs::write(&pairs, list).unwrap();
 
     let colmap = Colmap::find().unwrap();
-    let mut seconds = Vec::new();
-    let mut dbs = Vec::new();
-    for verifier in [Verifier::Colmap, Verifier::Raul] {
-        let db_path = dir.path().join(format!("{verifier:?}.db"));
-        std::fs::copy(&source, &db_path).unwrap();
-        rusqlite::Connection::open(&db_path)
-            .unwrap()
-            .execute("DELETE FROM two_view_geometries", [])
-            .unwrap();
-        config.matching.verifier = verifier;
-        let t = Instant::now();
-        verify(&colmap, &db_path, &pairs, &config, &Progress::none()).unwrap();
-        seconds.push(t.elapsed().as_secs_f64());
-        dbs.push(Database::open(&db_path).unwrap());
-    }
-    let a = agreement(&dbs[0], &dbs[1]).unwrap();
+    let (colmap_s, raul_s, a) =
+        compare_verifiers(&colmap, &source, &pairs, &config, dir.path()).unwrap();
     println!(
         "{} pairs: COLMAP {:.1} s, {} verified, {} inliers; RAUL {:.1} s, {} verified, {} inliers",
         pair_ids.len(),
-        seconds[0],
+        colmap_s,
         a.verified_a,
         a.inliers_a,
-        seconds[1],
+        raul_s,
         a.verified_b,
         a.inliers_b
     );
     println!(
         "time RAUL/COLMAP {:.3}; verified by both {}, COLMAP only {}, RAUL only {}; \
          inlier Jaccard on common pairs {:.3}",
-        seconds[1] / seconds[0],
+        raul_s / colmap_s,
         a.verified_both,
         a.verified_a - a.verified_both,
         a.verified_b - a.verified_both,

@@ -108,7 +108,7 @@ fn rust_verification_agrees_with_colmaps_and_does_not_depend_on_threads() {
     use raul::colmap::database::{image_ids_from_pair_id, Database};
     use raul::config::Verifier;
     use raul::features::verify::agreement;
-    use raul::pipeline::reference::verify;
+    use raul::pipeline::reference::{compare_verifiers, verify};
     use raul::pipeline::Progress;
 
     let config = common::tiny_reference();
@@ -140,32 +140,12 @@ fn rust_verification_agrees_with_colmaps_and_does_not_depend_on_threads() {
     }
     let pairs = dir.join("pairs.txt");
     std::fs::write(&pairs, list).unwrap();
-    let fresh = |name: &str| {
-        let p = dir.join(name);
-        std::fs::copy(&source, &p).unwrap();
-        rusqlite::Connection::open(&p)
-            .unwrap()
-            .execute("DELETE FROM two_view_geometries", [])
-            .unwrap();
-        p
-    };
     let colmap = common::colmap();
-    let run = |verifier, name: &str, threads: usize| {
-        let p = fresh(name);
-        let mut c = config.clone();
-        c.matching.verifier = verifier;
-        rayon::ThreadPoolBuilder::new()
-            .num_threads(threads)
-            .build()
-            .unwrap()
-            .install(|| verify(&colmap, &p, &pairs, &c, &Progress::none()))
-            .unwrap();
-        Database::open(&p).unwrap()
-    };
-    let by_colmap = run(Verifier::Colmap, "colmap.db", 2);
-    let by_raul = run(Verifier::Raul, "raul.db", 2);
-    let a = agreement(&by_colmap, &by_raul).unwrap();
-    println!("{n} pairs: {a:?}");
+    let (colmap_s, raul_s, a) = compare_verifiers(&colmap, &source, &pairs, &config, &dir).unwrap();
+    println!(
+        "{n} pairs: {a:?}; RAUL/COLMAP time {:.3}",
+        raul_s / colmap_s
+    );
     assert!(
         a.verified_a > n / 2,
         "COLMAP verified {} of {n}",
@@ -186,8 +166,24 @@ fn rust_verification_agrees_with_colmaps_and_does_not_depend_on_threads() {
     assert!(a.inlier_jaccard > 0.9, "{a:?}");
 
     // The same inliers with one thread as with two.
-    let single = run(Verifier::Raul, "raul1.db", 1);
-    let same = agreement(&by_raul, &single).unwrap();
+    let run = |name: &str, threads: usize| {
+        let p = dir.join(name);
+        std::fs::copy(&source, &p).unwrap();
+        Database::open(&p)
+            .unwrap()
+            .delete_all_two_view_geometries()
+            .unwrap();
+        let mut c = config.clone();
+        c.matching.verifier = Verifier::Raul;
+        rayon::ThreadPoolBuilder::new()
+            .num_threads(threads)
+            .build()
+            .unwrap()
+            .install(|| verify(&colmap, &p, &pairs, &c, &Progress::none()))
+            .unwrap();
+        Database::open(&p).unwrap()
+    };
+    let same = agreement(&run("one.db", 1), &run("two.db", 2)).unwrap();
     assert_eq!(same.verified_a, same.verified_both);
     assert_eq!(same.verified_b, same.verified_both);
     assert_eq!(same.inlier_jaccard, 1.0);

@@ -637,6 +637,14 @@ impl Database {
         Ok(())
     }
 
+    /// Forget every verified geometry (raw matches stay), e.g. to verify them again.
+    pub fn delete_all_two_view_geometries(&self) -> Result<()> {
+        self.conn
+            .execute("DELETE FROM two_view_geometries", [])
+            .map_err(self.err())?;
+        Ok(())
+    }
+
     /// Forget the verified geometry of a pair, so COLMAP verifies it again (its raw matches
     /// stay).
     pub fn delete_two_view_geometry(&self, image_id1: ImageId, image_id2: ImageId) -> Result<()> {

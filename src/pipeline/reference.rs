@@ -699,3 +699,36 @@ fn map(
     }
     Ok((best, others))
 }
+
+/// RAUL's and COLMAP's verification of the same raw matches, one after the other: each gets a
+/// copy of `database` (in `scratch`) with its two-view geometries removed and the pair list
+/// `pairs`. Returns (COLMAP seconds, RAUL seconds, agreement with COLMAP as `a`). For
+/// benchmarks; the copies are removed.
+pub fn compare_verifiers(
+    colmap: &Colmap,
+    database: &Path,
+    pairs: &Path,
+    config: &PhantomConfig,
+    scratch: &Path,
+) -> Result<(f64, f64, crate::features::verify::Agreement)> {
+    std::fs::create_dir_all(scratch).map_err(io_err(scratch))?;
+    let mut seconds = Vec::new();
+    let mut dbs = Vec::new();
+    for verifier in [Verifier::Colmap, Verifier::Raul] {
+        let db_path = scratch.join(format!("verify-{verifier:?}.db"));
+        std::fs::copy(database, &db_path).map_err(io_err(&db_path))?;
+        Database::open(&db_path)?.delete_all_two_view_geometries()?;
+        let mut c = config.clone();
+        c.matching.verifier = verifier;
+        let t = Instant::now();
+        verify(colmap, &db_path, pairs, &c, &Progress::none())?;
+        seconds.push(t.elapsed().as_secs_f64());
+        dbs.push(db_path);
+    }
+    let a =
+        crate::features::verify::agreement(&Database::open(&dbs[0])?, &Database::open(&dbs[1])?)?;
+    for d in &dbs {
+        let _ = std::fs::remove_file(d);
+    }
+    Ok((seconds[0], seconds[1], a))
+}
