@@ -181,7 +181,10 @@ impl Spec {
                     (LowPgy, (60.0, 80.0)),
                 ],
                 query_start_back_mm: 1e3,
-                severity: 1.0,
+                // Plain SfM keeps 40–70% of a bench query (issue #3; the paper's real videos
+                // 50.5 ± 14.9%). Measured, phantom 1, baseline largest model p01 / p02:
+                // 1.0 → 28.1 / 38.5%, 0.85 → 25.4 / 85.9% (mean 55.7), 0.7 → 94.4% / –.
+                severity: 0.85,
                 anatomy: AnatomyParams::full(),
                 grid_h_mm: 0.25,
                 mesh_h_mm: 0.4,
