@@ -4,7 +4,7 @@
 //!
 //! COLMAP's `matches_importer` estimates an essential matrix, a fundamental matrix and a
 //! homography per pair, each with up to `max_num_trials` RANSAC trials, and keeps one inlier
-//! set. The mapper and `image_registrator` read only that inlier set (DESIGN.md §3), so RAUL
+//! set. The mapper and `image_registrator` read only that inlier set (`reference/colmap-3.8.md` §2), so RAUL
 //! estimates one model, in parallel over pairs, with a sample seeded by the pair id: the same
 //! database gives the same inliers whatever the number of threads.
 

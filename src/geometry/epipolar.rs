@@ -4,7 +4,7 @@
 //! With the intrinsics known, a fundamental matrix on normalised coordinates is an essential
 //! matrix without its two equal singular values enforced. RAUL uses it only to sort raw matches
 //! into inliers and outliers (the mapper re-estimates the geometry of its initial pair from the
-//! inliers, DESIGN.md §3), so the seven-point sample (closed-form cubic) is enough and much
+//! inliers, `reference/colmap-3.8.md` §2), so the seven-point sample (closed-form cubic) is enough and much
 //! cheaper than a five-point solver. Estimation is LO-RANSAC: minimal seven-point samples, a
 //! least-squares eight-point refit on the inliers of every new best model, an adaptive trial
 //! count, and a final refit. Errors are Sampson distances.
