@@ -11,7 +11,7 @@
 use std::collections::HashMap;
 use std::path::PathBuf;
 
-use raul::colmap::database::image_ids_from_pair_id;
+use raul::colmap::database::Database;
 use raul::colmap::runner::Colmap;
 use raul::config::PhantomConfig;
 use raul::pipeline::reference::compare_verifiers;
@@ -33,28 +33,24 @@ fn main() {
         .unwrap_or(usize::MAX);
     let dir = tempfile::tempdir().unwrap();
 
-    let conn = rusqlite::Connection::open(&source).unwrap();
-    let names: HashMap<u32, String> = conn
-        .prepare("SELECT image_id, name FROM images")
+    let db = Database::open(&source).unwrap();
+    let names: HashMap<_, _> = db
+        .images()
         .unwrap()
-        .query_map([], |r| Ok((r.get(0)?, r.get(1)?)))
-        .unwrap()
-        .map(|r| r.unwrap())
+        .into_iter()
+        .map(|i| (i.image_id, i.name))
         .collect();
-    let pair_ids: Vec<i64> = conn
-        .prepare("SELECT pair_id FROM matches WHERE rows >= ?1 ORDER BY pair_id")
+    let pair_ids: Vec<_> = db
+        .pairs_with_matches(config.matching.min_num_matches as usize)
         .unwrap()
-        .query_map([config.matching.min_num_matches as i64], |r| r.get(0))
-        .unwrap()
-        .map(|r| r.unwrap())
+        .into_iter()
         .take(max_pairs)
         .collect();
-    drop(conn);
-    let mut list = String::new();
-    for &p in &pair_ids {
-        let (a, b) = image_ids_from_pair_id(p);
-        list += &format!("{} {}\n", names[&a], names[&b]);
-    }
+    drop(db);
+    let list: String = pair_ids
+        .iter()
+        .map(|(a, b)| format!("{} {}\n", names[a], names[b]))
+        .collect();
     let pairs = dir.path().join("pairs.txt");
     std::fs::write(&pairs, list).unwrap();
 

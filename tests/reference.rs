@@ -105,7 +105,7 @@ fn a_reference_that_does_not_reconstruct_says_what_to_try_and_keeps_its_features
 
 #[test]
 fn rust_verification_agrees_with_colmaps_and_does_not_depend_on_threads() {
-    use raul::colmap::database::{image_ids_from_pair_id, Database};
+    use raul::colmap::database::Database;
     use raul::config::Verifier;
     use raul::features::verify::agreement;
     use raul::pipeline::reference::{compare_verifiers, verify};
@@ -123,21 +123,13 @@ fn rust_verification_agrees_with_colmaps_and_does_not_depend_on_threads() {
         .into_iter()
         .map(|i| (i.image_id, i.name))
         .collect();
+    let all = db.pairs_with_matches(1).unwrap();
     drop(db);
-    let pair_ids: Vec<i64> = rusqlite::Connection::open(&source)
-        .unwrap()
-        .prepare("SELECT pair_id FROM matches WHERE rows > 0")
-        .unwrap()
-        .query_map([], |r| r.get(0))
-        .unwrap()
-        .map(|r| r.unwrap())
+    let n = all.len();
+    let list: String = all
+        .iter()
+        .map(|(a, b)| format!("{} {}\n", names[a], names[b]))
         .collect();
-    let n = pair_ids.len();
-    let mut list = String::new();
-    for p in pair_ids {
-        let (a, b) = image_ids_from_pair_id(p);
-        list += &format!("{} {}\n", names[&a], names[&b]);
-    }
     let pairs = dir.join("pairs.txt");
     std::fs::write(&pairs, list).unwrap();
     let colmap = common::colmap();

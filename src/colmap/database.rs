@@ -637,6 +637,20 @@ impl Database {
         Ok(())
     }
 
+    /// The pairs with at least `min_rows` raw matches, smaller id first, in pair-id order.
+    pub fn pairs_with_matches(&self, min_rows: usize) -> Result<Vec<(ImageId, ImageId)>> {
+        let mut st = self
+            .conn
+            .prepare("SELECT pair_id FROM matches WHERE rows >= ?1 AND rows > 0 ORDER BY pair_id")
+            .map_err(self.err())?;
+        let rows = st
+            .query_map([min_rows as i64], |r| r.get::<_, i64>(0))
+            .map_err(self.err())?;
+        rows.map(|r| r.map(image_ids_from_pair_id))
+            .collect::<rusqlite::Result<Vec<_>>>()
+            .map_err(self.err())
+    }
+
     /// Forget every verified geometry (raw matches stay), e.g. to verify them again.
     pub fn delete_all_two_view_geometries(&self) -> Result<()> {
         self.conn

@@ -217,17 +217,10 @@ pub fn verify_pairs(
 }
 
 fn row_major(m: &nalgebra::Matrix3<f64>) -> [f64; 9] {
-    [
-        m[(0, 0)],
-        m[(0, 1)],
-        m[(0, 2)],
-        m[(1, 0)],
-        m[(1, 1)],
-        m[(1, 2)],
-        m[(2, 0)],
-        m[(2, 1)],
-        m[(2, 2)],
-    ]
+    // nalgebra stores columns; the transpose's storage is the row-major order.
+    let mut out = [0.0; 9];
+    out.copy_from_slice(m.transpose().as_slice());
+    out
 }
 
 /// How two verifications of the same raw matches agree (e.g. RAUL's and COLMAP's).
@@ -275,4 +268,16 @@ pub fn agreement(a: &Database, b: &Database) -> Result<Agreement> {
             inter as f64 / union as f64
         },
     })
+}
+
+#[cfg(test)]
+mod tests {
+    #[test]
+    fn row_major_reads_rows() {
+        let m = nalgebra::Matrix3::new(1.0, 2.0, 3.0, 4.0, 5.0, 6.0, 7.0, 8.0, 9.0);
+        assert_eq!(
+            super::row_major(&m),
+            [1.0, 2.0, 3.0, 4.0, 5.0, 6.0, 7.0, 8.0, 9.0]
+        );
+    }
 }
