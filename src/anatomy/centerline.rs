@@ -13,11 +13,16 @@
 //! 4. Parent of a ring: the ring one level down reached by following the shortest-path tree
 //!    down from the ring, so the nodes form a tree rooted at the origin (loops in the anatomy
 //!    are cut where the wavefronts meet).
-//! 5. Ends: an open end ends at its boundary's centroid. A closed end (a calyx cup, the capped
-//!    ureter) ends, like VMTK's centerlines, at the centre of the end's inscribed sphere — where
-//!    a ring's distance to the tip reaches its radius; rings closer to the tip than their radius
-//!    lie on the end cap and are dropped. A branch that lies wholly on such a cap is a bump of
-//!    the wall, not a branch, and goes.
+//! 5. Ends: an open end ends at its boundary's centroid. A closed end (a calyx cup, a capped
+//!    tube) ends, like VMTK's centerlines, at the centre of the largest sphere inscribed in its
+//!    end: along the twig the ring centres' distance to the wall (a closest-point query) grows
+//!    or stays, then falls on the end cap; the end is where it falls below 95% of its maximum —
+//!    one radius before the cap of a tube, the middle of a cup wider than its neck. (Not the
+//!    geodesically farthest vertex: a cup hollowed by a papilla folds back towards its neck, so
+//!    that vertex lies near the neck.) A twig whose ring centres never get a quarter as far
+//!    from the wall as the node it branches from (a bump, a dimple, the cut locus where
+//!    wavefronts meet on the wall), or that stays inside that node's inscribed sphere (a split
+//!    of the wavefront on an end cap), is not a lumen and goes.
 //!
 //! The total length is the sum of node-to-parent distances (Skeletor's convention).
 
@@ -29,7 +34,7 @@ use nalgebra::{Point3, Vector3};
 use serde::{Deserialize, Serialize};
 
 use crate::error::{Error, Result};
-use crate::geometry::mesh::{write_polyline_ply, TriMesh};
+use crate::geometry::mesh::{write_polyline_ply, MeshSurface, TriMesh};
 use crate::workspace::write_json_atomic;
 
 /// Options of the skeletonization (config `[centerline]`).
@@ -280,6 +285,38 @@ fn trim_chain(
     let (fk, fi) = (f(&chain[k]), f(&chain[k - 1]));
     let s = if fk - fi > 0.0 { fk / (fk - fi) } else { 0.0 };
     Some((k, pk + (pi - pk) * s, rk + (ri - rk) * s))
+}
+
+/// A twig whose ring centres all stay closer to the wall than this fraction of the wall
+/// distance at the node it branches from never leaves the wall: it is not a lumen.
+const BUMP_DEPTH: f64 = 0.25;
+
+/// A closed end ends where the inscribed sphere stops growing: at the ring nearest the tip
+/// whose centre is still `1 - END_DEPTH_TOLERANCE` of the deepest ring's wall distance deep.
+const END_DEPTH_TOLERANCE: f64 = 0.05;
+
+/// The end of a closed twig (`chain[0]` the leaf, the last the ring after the branch), with
+/// `depth` the wall distance of each ring centre: the centre of the largest sphere inscribed
+/// in the twig's end — as VMTK's centerlines end, at one lumen radius from the cap of a tube,
+/// and at the centre of a cup wider than its neck (whose far wall, hollowed by a papilla,
+/// folds back towards the neck, so neither the geodesically farthest point nor a ring's
+/// distance to it says where the cup is). Returns the first ring kept (rings before it lie
+/// beyond the end), the end point and its inscribed radius.
+fn inscribed_end(chain: &[usize], depth: &[f64], nodes: &[Node]) -> (usize, Point3<f64>, f64) {
+    let deepest = depth.iter().copied().fold(0.0, f64::max);
+    let level = (1.0 - END_DEPTH_TOLERANCE) * deepest;
+    let k = depth.iter().position(|&d| d >= level).unwrap_or(0);
+    let (pk, dk) = (nodes[chain[k]].pos, depth[k]);
+    if k == 0 {
+        return (0, pk, dk);
+    }
+    let (pi, di) = (nodes[chain[k - 1]].pos, depth[k - 1]);
+    let s = if dk - di > 0.0 {
+        ((dk - level) / (dk - di)).clamp(0.0, 1.0)
+    } else {
+        0.0
+    };
+    (k, pk + (pi - pk) * s, level)
 }
 
 struct Node {
@@ -640,6 +677,7 @@ pub fn extract_centerline(
             owned[owner[v as usize]].push(v);
         }
     }
+    let surface = MeshSurface::new(mesh.clone());
     // Ends, leaf by leaf; a twig removed as a bump hands its vertices to the node it hung
     // from, which is handled as a leaf in the next round if it has become one.
     let mut done = vec![false; nodes.len()];
@@ -709,46 +747,52 @@ pub fn extract_centerline(
                 cur = p;
             }
             let stop = nodes[cur].parent.unwrap_or(0);
-            let pts: Vec<(Point3<f64>, f64)> = chain
+            // Distance of each ring centre to the wall: the radius of the sphere inscribed there.
+            let depth: Vec<f64> = chain
                 .iter()
-                .map(|&i| (nodes[i].pos, nodes[i].radius))
+                .map(|&i| surface.distance(&nodes[i].pos))
                 .collect();
-            match trim_chain(&pts, &tip_pos) {
-                Some(_) if !options.trim_closed_ends => {
-                    let n = Node {
-                        pos: tip_pos,
-                        radius: 0.0,
-                        parent: Some(leaf),
-                        geodesic: dist[tip as usize],
-                        alive: true,
-                    };
-                    push_end(&mut nodes, &mut done, &mut owned, n);
+            let deepest = depth.iter().copied().fold(0.0, f64::max);
+            let lone_twig = stop == 0 && kids[0].len() <= 1;
+            let stop_depth = surface.distance(&nodes[stop].pos);
+            let inside_stop = chain
+                .iter()
+                .all(|&i| (nodes[i].pos - nodes[stop].pos).norm() < stop_depth);
+            if !lone_twig && (deepest < BUMP_DEPTH * stop_depth || inside_stop) {
+                // Rings that never leave the wall (a bump or a dimple of the wall, the cut
+                // locus where wavefronts meet on it), or that stay inside the sphere inscribed
+                // where they branch off (a split of the wavefront on an end cap): not a lumen.
+                for &i in &chain {
+                    nodes[i].alive = false;
+                    let moved = std::mem::take(&mut owned[i]);
+                    owned[stop].extend(moved);
                 }
-                Some((k, point, radius)) => {
-                    for &i in &chain[..k] {
-                        nodes[i].alive = false;
-                    }
-                    let keep = chain[k];
-                    let n = Node {
-                        pos: point,
-                        radius,
-                        parent: Some(keep),
-                        geodesic: nodes[keep].geodesic,
-                        alive: true,
-                    };
-                    push_end(&mut nodes, &mut done, &mut owned, n);
-                }
-                None if stop != 0 || kids[0].len() > 1 => {
-                    // A bump on the wall, or a split of the wavefront on an end cap: the whole
-                    // twig lies on the cap.
-                    for &i in &chain {
-                        nodes[i].alive = false;
-                        let moved = std::mem::take(&mut owned[i]);
-                        owned[stop].extend(moved);
-                    }
-                }
-                None => {}
+                continue;
             }
+            if !options.trim_closed_ends {
+                let n = Node {
+                    pos: tip_pos,
+                    radius: 0.0,
+                    parent: Some(leaf),
+                    geodesic: dist[tip as usize],
+                    alive: true,
+                };
+                push_end(&mut nodes, &mut done, &mut owned, n);
+                continue;
+            }
+            let (k, point, radius) = inscribed_end(&chain, &depth, &nodes);
+            for &i in &chain[..k] {
+                nodes[i].alive = false;
+            }
+            let keep = chain[k];
+            let n = Node {
+                pos: point,
+                radius,
+                parent: Some(keep),
+                geodesic: nodes[keep].geodesic,
+                alive: true,
+            };
+            push_end(&mut nodes, &mut done, &mut owned, n);
         }
     }
 
@@ -1086,13 +1130,8 @@ mod synthetic_phantom {
     use crate::synth::anatomy::{Anatomy, AnatomyParams};
     use crate::synth::mesh::Mesh;
 
-    /// Known gap (run with `--ignored`): on the synthetic kidney the wavefronts that meet
-    /// behind the infundibula openings in the wide pelvis leave spurs, and the papilla-hollowed
-    /// cups end the twigs 2–3 mm off the cup centres; the length comes out ~30% long.
-    #[test]
-    #[ignore]
-    fn synthetic_phantom_centerline_within_5_percent() {
-        let anatomy = Anatomy::generate(&AnatomyParams::small(), 1).unwrap();
+    fn phantom_centerline(seed: u64) -> (Anatomy, Centerline) {
+        let anatomy = Anatomy::generate(&AnatomyParams::small(), seed).unwrap();
         let m = Mesh::from_anatomy(&anatomy, 0.4);
         let verts = m
             .vertices
@@ -1101,6 +1140,55 @@ mod synthetic_phantom {
             .collect();
         let mesh = TriMesh::new(verts, m.triangles.clone()).unwrap();
         let c = extract_centerline(&mesh, None, &CenterlineOptions::default()).unwrap();
+        (anatomy, c)
+    }
+
+    /// Every calyx of the synthetic kidney gets exactly one end, inside its cup: no spur from
+    /// the wide pelvis, no calyx lost to its papilla-hollowed cup.
+    #[test]
+    fn synthetic_phantom_centerline_has_one_end_per_calyx_in_its_cup() {
+        for seed in [1, 2] {
+            let (anatomy, c) = phantom_centerline(seed);
+            let truth = &anatomy.centerline;
+            let tips = &truth.calyx_tips;
+            assert_eq!(c.end_points.len(), tips.len(), "seed {seed}");
+            let mut claimed = vec![false; tips.len()];
+            for &e in &c.end_points {
+                let p = Point3::from(c.nodes[e].position_mm);
+                let (k, d) = tips
+                    .iter()
+                    .map(|&t| (Point3::from(truth.nodes[t].position_mm) - p).norm())
+                    .enumerate()
+                    .min_by(|a, b| a.1.total_cmp(&b.1))
+                    .unwrap();
+                let cup = truth.nodes[tips[k]].radius_mm;
+                println!(
+                    "seed {seed}: end {e} is {d:.2} mm from calyx {k}'s centre (cup {cup:.2})"
+                );
+                assert!(
+                    d < cup,
+                    "seed {seed}: end {e} {d:.2} mm off, cup radius {cup:.2}"
+                );
+                assert!(!claimed[k], "seed {seed}: two ends in calyx {k}");
+                claimed[k] = true;
+            }
+            let e = 100.0 * (c.total_length_mm - truth.total_length_mm) / truth.total_length_mm;
+            println!(
+                "seed {seed}: length {:.2} vs true {:.2} ({e:+.1}%)",
+                c.total_length_mm, truth.total_length_mm
+            );
+        }
+    }
+
+    /// Known gap (run with `--ignored`): the topology is right (test above), but the length
+    /// comes out 8–12% long on the small (tiny-preset) kidney, 4–7% on the full one. The true
+    /// tree runs ureter → pelvis centre → infundibula; the wavefront rings entering the wide
+    /// pelvis slide along its lower wall and the skeleton reaches the upper infundibulum by that
+    /// detour, then overshoots each infundibulum's end dome before the calyces split off.
+    #[test]
+    #[ignore]
+    fn synthetic_phantom_centerline_within_5_percent() {
+        let (anatomy, c) = phantom_centerline(1);
         let truth = anatomy.centerline.total_length_mm;
         let e = 100.0 * (c.total_length_mm - truth).abs() / truth;
         println!(
