@@ -3,13 +3,18 @@
 //! Table I — each against a baseline measured in the same run, reported as ratios.
 //!
 //! `cargo run --release --example bench -- [--preset tiny|demo|bench] [--seed N] [--out DIR]
-//!  [--phantoms N] [--queries N] [--mapper] [--exhaustive | --no-exhaustive] [--resume]`
+//!  [--phantoms N] [--queries N] [--mapper] [--exhaustive | --no-exhaustive]
+//!  [--exhaustive-sample N] [--resume]`
 //!
 //! Lines:
 //! - per phantom, reference: seconds per frame for extraction, retrieval, matching,
 //!   verification, mapping; the same reference with COLMAP's `exhaustive_matcher` instead of
-//!   RAUL's pairs and matching (the ratio to beat; by default only for references of at most
-//!   400 frames, as it grows with the square of the frames); the CT registration's accuracy;
+//!   RAUL's pairs and matching (the ratio to beat). Its time grows with the square of the
+//!   frames, so by default it runs whole only for references of at most 200 frames; above
+//!   (or with `--exhaustive-sample N`), COLMAP's matcher + verification runs on N (default
+//!   1000) of the n(n−1)/2 pairs drawn at random, and its time is scaled to all of them (an
+//!   estimate, printed as one, with no mapping). `--exhaustive` runs it whole at any size;
+//!   the CT registration's accuracy;
 //! - per query: coverage of the plain-SfM baseline, reference-assisted (no rotation
 //!   refinement) and + rotation refinement (and the `mapper` strategy with `--mapper`);
 //!   seconds per frame by stage; for each phantom's first query, RAUL's matching +
@@ -91,6 +96,8 @@ fn run() -> raul::Result<()> {
     } else {
         None
     };
+    let exhaustive_sample: Option<usize> =
+        arg(&args, "--exhaustive-sample").and_then(|s| s.parse().ok());
     let colmap = Colmap::find()?;
     let bench_t = Instant::now();
 
@@ -151,10 +158,11 @@ fn run() -> raul::Result<()> {
         });
 
         // ---- reference: COLMAP exhaustive matcher on the same features ----
-        if exhaustive.unwrap_or(r.frames <= 400) {
+        let raul_assoc = s.vocabulary + s.retrieval + s.matching + s.verification;
+        let whole = exhaustive.unwrap_or(exhaustive_sample.is_none() && r.frames <= 200);
+        if whole {
             let (registered, matching_s, mapping_s, failed) =
                 exhaustive_reference(&colmap, &config, &ws, &bench_dir(&config, "exhaustive"))?;
-            let raul_assoc = s.vocabulary + s.retrieval + s.matching + s.verification;
             println!(
                 "COLMAP exhaustive: {}/{} registered{}, s/frame: matching+verification {:.3}, mapping {:.3}",
                 registered,
@@ -171,6 +179,30 @@ fn run() -> raul::Result<()> {
             );
             phantom_report["reference"]["colmap_exhaustive"] = json!({
                 "registered": registered, "matching_s": matching_s, "mapping_s": mapping_s });
+        } else if exhaustive.is_none() {
+            let e = exhaustive_estimate(
+                &colmap,
+                &ws,
+                &bench_dir(&config, "exhaustive-sample"),
+                exhaustive_sample.unwrap_or(1000),
+                seed,
+            )?;
+            println!(
+                "COLMAP exhaustive (estimated: {} of {} pairs matched + verified in {:.1} s, {:.4} s/pair): matching+verification {:.0} s, s/frame {:.3}; not mapped",
+                e.sampled_pairs,
+                e.all_pairs,
+                e.sample_s,
+                e.sample_s / e.sampled_pairs as f64,
+                e.estimated_s,
+                e.estimated_s / n
+            );
+            println!(
+                "ratio: RAUL pairs+matching+verification / COLMAP exhaustive matching (estimated) = {:.4} ({:.1} s vs ~{:.0} s)",
+                raul_assoc / e.estimated_s.max(1e-9),
+                raul_assoc,
+                e.estimated_s
+            );
+            phantom_report["reference"]["colmap_exhaustive_estimate"] = json!(e);
         } else {
             println!(
                 "COLMAP exhaustive: skipped ({} frames; --exhaustive runs it)",
@@ -398,6 +430,75 @@ fn exhaustive_reference(
         mapping_s,
         mapped.is_err(),
     ))
+}
+
+#[derive(Debug, serde::Serialize)]
+struct ExhaustiveEstimate {
+    sampled_pairs: usize,
+    all_pairs: usize,
+    sample_s: f64,
+    /// `sample_s` scaled by all pairs / sampled pairs (the process start and database load,
+    /// about a second, are in `sample_s`: the estimate errs towards COLMAP being slower by
+    /// that second times the scale factor over the sample's count).
+    estimated_s: f64,
+    convention: &'static str,
+}
+
+/// COLMAP's matcher + verification (`matches_importer`, the same per-pair work as
+/// `exhaustive_matcher`) on `sample` of the reference's n(n−1)/2 frame pairs drawn uniformly
+/// (seeded), timed and scaled to all pairs.
+fn exhaustive_estimate(
+    colmap: &Colmap,
+    ws: &Workspace,
+    dir: &Path,
+    sample: usize,
+    seed: u64,
+) -> raul::Result<ExhaustiveEstimate> {
+    use rand::seq::index::sample as draw;
+    use rand::SeedableRng;
+    let _ = std::fs::remove_dir_all(dir);
+    std::fs::create_dir_all(dir).map_err(raul::error::io_err(dir))?;
+    let db = dir.join("database.db");
+    std::fs::copy(ws.reference_dir().join("features.db"), &db).map_err(raul::error::io_err(&db))?;
+    let names: Vec<String> = raul::colmap::database::Database::open(&db)?
+        .images()?
+        .into_iter()
+        .map(|i| i.name)
+        .collect();
+    let n = names.len();
+    let all_pairs = n * n.saturating_sub(1) / 2;
+    let k = sample.min(all_pairs);
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed ^ 0xE4A5);
+    let mut lines = String::new();
+    for p in draw(&mut rng, all_pairs, k).into_iter() {
+        // The p-th pair (i < j) in row-major order of the upper triangle.
+        let (mut i, mut rest) = (0, p);
+        while rest >= n - 1 - i {
+            rest -= n - 1 - i;
+            i += 1;
+        }
+        let j = i + 1 + rest;
+        lines += &format!("{} {}\n", names[i], names[j]);
+    }
+    let pairs = dir.join("pairs.txt");
+    raul::workspace::write_atomic(&pairs, lines.as_bytes())?;
+    let t = Instant::now();
+    colmap.run_quiet(
+        &ColmapCommand::new("matches_importer")
+            .path("database_path", &db)
+            .path("match_list_path", &pairs)
+            .opt("match_type", "pairs"),
+    )?;
+    let sample_s = secs(t);
+    let _ = std::fs::remove_file(&db);
+    Ok(ExhaustiveEstimate {
+        sampled_pairs: k,
+        all_pairs,
+        sample_s,
+        estimated_s: sample_s * all_pairs as f64 / k.max(1) as f64,
+        convention: "matches_importer --match_type pairs on uniformly drawn frame pairs of the \
+                     reference's features, wall time scaled by all pairs / drawn pairs",
+    })
 }
 
 /// Registered images of the largest model under `sparse/`.
