@@ -182,9 +182,10 @@ impl Spec {
                 ],
                 query_start_back_mm: 1e3,
                 // Plain SfM keeps 40–70% of a bench query (issue #3; the paper's real videos
-                // 50.5 ± 14.9%). Measured, phantom 1, baseline largest model p01 / p02:
-                // 1.0 → 28.1 / 38.5%, 0.85 → 25.4 / 85.9% (mean 55.7), 0.7 → 94.4% / –.
-                severity: 0.85,
+                // 50.5 ± 14.9%). Without turbid bursts the coverage falls off a cliff with
+                // severity (phantom 1, p01: 0.8 → 93.7%, 0.85 → 36.8%), so the bench sits
+                // below it and the bursts (~2 a minute at 0.8) break the videos apart.
+                severity: 0.8,
                 anatomy: AnatomyParams::full(),
                 grid_h_mm: 0.25,
                 mesh_h_mm: 0.4,
@@ -224,6 +225,9 @@ pub struct VideoSummary {
     pub blurred_frames: usize,
     /// Frames more than 90° into a sudden-roll event.
     pub rolled_frames: usize,
+    /// Frames in a turbid-irrigation burst at more than half its strength.
+    #[serde(default)]
+    pub burst_frames: usize,
 }
 
 #[derive(Debug, Clone, Serialize, Deserialize)]
@@ -477,7 +481,14 @@ fn generate_phantom(
                 duration_s,
                 start_back_mm: spec.query_start_back_mm,
             },
-            appearance: Appearance::draw(&mut rng, spec.severity, false),
+            appearance: Appearance {
+                bursts: Appearance::draw_bursts(
+                    pseed ^ 0xB0B5_0000 ^ ((q as u64 + 1) << 40),
+                    duration_s,
+                    spec.severity,
+                ),
+                ..Appearance::draw(&mut rng, spec.severity, false)
+            },
             rng: ChaCha8Rng::seed_from_u64(rng.gen()),
         });
     }
@@ -527,6 +538,7 @@ fn generate_phantom(
         let sheet_every = if vi == 0 { n_frames / 6 } else { n_frames / 3 }.max(1);
         let mut blurred = 0;
         let mut rolled = 0;
+        let mut in_burst = 0;
         let stage = format!("render {name}/{}", vp.id);
         for f in 0..n_frames {
             let time = f as f64 / spec.render_fps;
@@ -536,6 +548,9 @@ fn generate_phantom(
             }
             if traj.event_roll_at(time).abs() > 90.0 {
                 rolled += 1;
+            }
+            if vp.appearance.burst_at(time) > 0.5 {
+                in_burst += 1;
             }
             hasher.update(&rgb);
             enc.push(&rgb)?;
@@ -581,6 +596,7 @@ fn generate_phantom(
             frames_sha256: format!("{:x}", hasher.finalize()),
             blurred_frames: blurred,
             rolled_frames: rolled,
+            burst_frames: in_burst,
         });
     }
 

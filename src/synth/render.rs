@@ -10,7 +10,7 @@
 //! pixels, and the frame's reductions run sequentially, so output bytes are deterministic.
 
 use nalgebra::{Point2, UnitQuaternion, Vector3};
-use rand::Rng;
+use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rayon::prelude::*;
 
@@ -46,7 +46,28 @@ pub struct Appearance {
     pub crf: u32,
     /// Largest number of sub-frames averaged for motion blur.
     pub max_blur_samples: usize,
+    /// Stretches of turbid irrigation (queries only; none for the reference).
+    pub bursts: Vec<Burst>,
 }
+
+/// A stretch of a query video in which the irrigation turns turbid (a cloud of debris,
+/// blood-tinged fluid, a burst of bubbles): the wall fades into a bright veil for a few
+/// seconds. On real trainee videos this is where plain SfM breaks a video into several models
+/// (a reference-assisted localization picks each piece up again).
+#[derive(Debug, Clone, PartialEq, serde::Serialize)]
+pub struct Burst {
+    pub start_s: f64,
+    pub end_s: f64,
+    /// 0..1 of the full extra turbidity and veil at the burst's middle.
+    pub strength: f32,
+}
+
+/// Extra extinction (1/mm) and veil of a burst at full strength.
+const BURST_TURBIDITY_PER_MM: f32 = 0.3;
+const BURST_BACKSCATTER: f32 = 0.12;
+/// Bursts per minute of query video at severity 1 (none at or below severity 0.3).
+const BURSTS_PER_MIN: f64 = 3.0;
+const BURST_RAMP_S: f64 = 0.6;
 
 impl Appearance {
     /// The reference look (severity 0), and a query drawn at `severity` in [0, 1].
@@ -67,6 +88,7 @@ impl Appearance {
                 noise_dn: 1.2,
                 crf: 18,
                 max_blur_samples: 2,
+                bursts: Vec::new(),
             };
         }
         Appearance {
@@ -86,7 +108,55 @@ impl Appearance {
             noise_dn: 1.2 + s * rng.gen_range(1.0..3.0),
             crf: 18 + (s * rng.gen_range(6.0..14.0)) as u32,
             max_blur_samples: 2 + (s * 1.5).floor() as usize,
+            bursts: Vec::new(),
         }
+    }
+
+    /// Turbid stretches of a query of `duration_s` at `severity`, from their own seed (so the
+    /// rest of the video's draws do not move): on average `BURSTS_PER_MIN · (s − 0.3) / 0.7`
+    /// a minute, 2.5–5 s each, apart from each other and from the video's first and last 2 s.
+    pub fn draw_bursts(seed: u64, duration_s: f64, severity: f32) -> Vec<Burst> {
+        let s = f64::from(severity.clamp(0.0, 1.0));
+        let expected = BURSTS_PER_MIN * ((s - 0.3) / 0.7).max(0.0) * duration_s / 60.0;
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        let count = (expected + rng.gen_range(0.0..1.0)).floor() as usize;
+        let mut bursts: Vec<Burst> = Vec::new();
+        for _ in 0..count {
+            for _try in 0..50 {
+                let len = rng.gen_range(2.5..5.0);
+                if duration_s - 4.0 - len <= 2.0 {
+                    break;
+                }
+                let start = rng.gen_range(2.0..duration_s - 2.0 - len);
+                let b = Burst {
+                    start_s: start,
+                    end_s: start + len,
+                    strength: rng.gen_range(0.7..1.0),
+                };
+                if bursts
+                    .iter()
+                    .all(|o| b.start_s > o.end_s + 3.0 || b.end_s < o.start_s - 3.0)
+                {
+                    bursts.push(b);
+                    break;
+                }
+            }
+        }
+        bursts.sort_by(|a, b| a.start_s.total_cmp(&b.start_s));
+        bursts
+    }
+
+    /// How turbid the fluid is at video time `t`: 0 (clear) to 1 (a full burst), with
+    /// smooth ramps at a burst's ends.
+    pub fn burst_at(&self, t: f64) -> f32 {
+        self.bursts
+            .iter()
+            .map(|b| {
+                let up = smoothstep(0.0, 1.0, ((t - b.start_s) / BURST_RAMP_S) as f32);
+                let down = smoothstep(0.0, 1.0, ((b.end_s - t) / BURST_RAMP_S) as f32);
+                b.strength * up.min(down)
+            })
+            .fold(0.0, f32::max)
     }
 }
 
@@ -170,6 +240,13 @@ impl WallTexture {
         }
         (c, low)
     }
+}
+
+/// The fluid between the scope and the wall for one frame.
+#[derive(Debug, Clone, Copy)]
+struct Fluid {
+    turbidity_per_mm: f32,
+    backscatter: f32,
 }
 
 /// A floating particle in the fluid (CT frame).
@@ -317,7 +394,7 @@ impl<'a> VideoRenderer<'a> {
         }
     }
 
-    fn trace(&self, origin: [f32; 3], dir: V3f, pixel_angle: f32) -> Sample {
+    fn trace(&self, origin: [f32; 3], dir: V3f, pixel_angle: f32, fluid: Fluid) -> Sample {
         let g = self.grid;
         let o = V3f::from(origin);
         let max_t = 60.0f32;
@@ -370,11 +447,11 @@ impl<'a> VideoRenderer<'a> {
         let wet = (0.6 + 0.8 * low).clamp(0.0, 1.0);
         let spec = app.specular * wet * cos.powi(40) * fall * 3.0;
         let ambient = 0.012;
-        let trans = (-app.turbidity_per_mm * t).exp();
+        let trans = (-fluid.turbidity_per_mm * t).exp();
         let mut rgb = [0f32; 3];
         for k in 0..3 {
             let surf = albedo[k] * (cos * fall + ambient) + spec;
-            rgb[k] = surf * trans + app.backscatter * app.fluid_color[k] * (1.0 - trans) * 0.6;
+            rgb[k] = surf * trans + fluid.backscatter * app.fluid_color[k] * (1.0 - trans) * 0.6;
         }
         Sample { rgb, depth: t }
     }
@@ -384,6 +461,7 @@ impl<'a> VideoRenderer<'a> {
         &self,
         position: &V3,
         rotation: &UnitQuaternion<f64>,
+        fluid: Fluid,
     ) -> (Vec<[f32; 3]>, Vec<f32>) {
         let r = rotation.to_rotation_matrix();
         let m = r.matrix().map(|v| v as f32);
@@ -399,7 +477,7 @@ impl<'a> VideoRenderer<'a> {
                     rgb: [0.0; 3],
                     depth: 0.0,
                 },
-                Some(d) => self.trace(origin, m * d, pixel_angle),
+                Some(d) => self.trace(origin, m * d, pixel_angle, fluid),
             })
             .collect();
         let rgb = samples.iter().map(|s| s.rgb).collect();
@@ -433,6 +511,11 @@ impl<'a> VideoRenderer<'a> {
         let w = self.camera.width as usize;
         let h = self.camera.height as usize;
         let n_sub = self.blur_samples(traj, t, shutter_s);
+        let burst = self.appearance.burst_at(t);
+        let fluid = Fluid {
+            turbidity_per_mm: self.appearance.turbidity_per_mm + burst * BURST_TURBIDITY_PER_MM,
+            backscatter: self.appearance.backscatter + burst * BURST_BACKSCATTER,
+        };
         let mut acc = vec![[0f32; 3]; w * h];
         let mut depth = Vec::new();
         for k in 0..n_sub {
@@ -442,7 +525,7 @@ impl<'a> VideoRenderer<'a> {
                 t - shutter_s / 2.0 + shutter_s * (k as f64 + 0.5) / n_sub as f64
             };
             let (p, q) = traj.at(ts);
-            let (rgb, d) = self.render_pose(&p, &q);
+            let (rgb, d) = self.render_pose(&p, &q, fluid);
             for (a, c) in acc.iter_mut().zip(&rgb) {
                 for j in 0..3 {
                     a[j] += c[j] / n_sub as f32;
@@ -598,4 +681,49 @@ fn gaussian_blur(img: &[[f32; 3]], w: usize, h: usize, sigma: f32) -> Vec<[f32; 
     };
     let tmp = pass(img, true);
     pass(&tmp, false)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn bursts_are_seeded_scale_with_severity_and_ramp() {
+        // None at low severity (tests' tiny preset), about 2 a minute at the bench's 0.8.
+        let none: usize = (0..200)
+            .map(|s| Appearance::draw_bursts(s, 70.0, 0.3).len())
+            .sum();
+        assert_eq!(none, 0);
+        let n: usize = (0..200)
+            .map(|s| Appearance::draw_bursts(s, 60.0, 0.8).len())
+            .sum();
+        let per_min = n as f64 / 200.0;
+        println!("severity 0.8: {per_min:.2} bursts a minute");
+        assert!((per_min - 3.0 * 0.5 / 0.7).abs() < 0.25, "{per_min}");
+        assert_eq!(
+            Appearance::draw_bursts(7, 70.0, 0.8),
+            Appearance::draw_bursts(7, 70.0, 0.8)
+        );
+        for s in 0..50 {
+            let b = Appearance::draw_bursts(s, 70.0, 1.0);
+            for w in b.windows(2) {
+                assert!(w[1].start_s > w[0].end_s + 3.0);
+            }
+            for x in &b {
+                assert!(x.start_s >= 2.0 && x.end_s <= 68.0);
+                assert!((2.5..5.0).contains(&(x.end_s - x.start_s)));
+            }
+        }
+        let mut a = Appearance::draw(&mut ChaCha8Rng::seed_from_u64(1), 0.8, false);
+        a.bursts = vec![Burst {
+            start_s: 10.0,
+            end_s: 14.0,
+            strength: 0.8,
+        }];
+        assert_eq!(a.burst_at(9.9), 0.0);
+        assert_eq!(a.burst_at(14.1), 0.0);
+        assert!((a.burst_at(12.0) - 0.8).abs() < 1e-6);
+        let ramp = a.burst_at(10.3);
+        assert!(ramp > 0.0 && ramp < 0.8, "{ramp}");
+    }
 }
