@@ -181,11 +181,14 @@ impl Spec {
                     (LowPgy, (60.0, 80.0)),
                 ],
                 query_start_back_mm: 1e3,
-                // Plain SfM keeps 40–70% of a bench query (issue #3; the paper's real videos
-                // 50.5 ± 14.9%). Without turbid bursts the coverage falls off a cliff with
-                // severity (phantom 1, p01: 0.8 → 93.7%, 0.85 → 36.8%), so the bench sits
-                // below it and the bursts (~2 a minute at 0.8) break the videos apart.
-                severity: 0.8,
+                // Plain SfM should keep 40–70% of a bench query (issue #3; the paper's real
+                // videos 50.5 ± 14.9%); not reached yet. Measured on phantom 1 (largest model,
+                // p01 / p02 / p03): 0.85 before the turbid bursts → 36.8 / 42.4 / 21.2%;
+                // 0.8 with bursts → p01 85.1% (the bursts cost their own frames but did not
+                // split the model); 0.8 before bursts → p01 93.7%. The response is a cliff
+                // between 0.8 and 0.85; the harder side is kept, so that the bench tells a
+                // reference-assisted localization from plain SfM.
+                severity: 0.85,
                 anatomy: AnatomyParams::full(),
                 grid_h_mm: 0.25,
                 mesh_h_mm: 0.4,
