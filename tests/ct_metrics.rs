@@ -175,10 +175,14 @@ fn register_centerline_localize_metrics_on_the_tiny_phantom() {
         truth_cl["calyx_tips"].as_array().map_or(0, |a| a.len())
     );
     assert!(ws.centerline_json().is_file() && c.ply.is_file());
-    // Known gap (see the ignored `synthetic_phantom_centerline_within_5_percent`): spurs in
-    // the wide pelvis make the wavefront centerline of the synthetic kidney tens of percent
-    // off; within 5% is the target once that is fixed.
-    assert!(cl_err < 60.0, "{cl_err}%");
+    // The tiny preset's kidney comes out 6–10% long (its generator skeleton detours through
+    // the pelvis centre; see `synthetic_phantom_centerline_within_5_percent`, which holds
+    // the demo and bench kidneys to 5%), with one end per calyx.
+    assert!(cl_err < 12.0, "{cl_err}%");
+    assert_eq!(
+        Some(c.end_points_mm.len()),
+        truth_cl["calyx_tips"].as_array().map(|a| a.len())
+    );
 
     // Metrics: every field finite.
     let m = metrics::run(&config, &ws, None, false).unwrap();

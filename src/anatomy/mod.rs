@@ -2,6 +2,7 @@
 //! normalises path length and duration (L_norm, T_adj).
 
 pub mod centerline;
+pub mod inscribed;
 
 pub use centerline::{
     centerline_from_file, extract_centerline, Centerline, CenterlineNode, CenterlineOptions,
