@@ -101,9 +101,19 @@ pub struct CenterlineArgs {
     /// next to the mesh.
     #[arg(long, requires = "mesh")]
     pub out: Option<PathBuf>,
+    /// How the branches are drawn for --mesh (a config says it in centerline.paths):
+    /// wavefront ring centroids (the paper's) or inscribed-sphere paths (VMTK-like).
+    #[arg(long, requires = "mesh", value_enum, default_value = "wavefront")]
+    pub paths: PathsArg,
     /// Redo even what is up to date.
     #[arg(long)]
     pub force: bool,
+}
+
+#[derive(Debug, Clone, Copy, clap::ValueEnum)]
+pub enum PathsArg {
+    Wavefront,
+    Inscribed,
 }
 
 #[derive(Debug, Args)]

@@ -529,12 +529,14 @@ fn centerline(args: &cli::CenterlineArgs, ui: Ui) -> Result<u8> {
                 None => None,
             };
             let out = args.out.clone().unwrap_or_else(|| cl::default_output(mesh));
-            cl::extract_to(
-                mesh,
-                origin,
-                &raul::anatomy::CenterlineOptions::default(),
-                &out,
-            )?
+            let options = raul::anatomy::CenterlineOptions {
+                paths: match args.paths {
+                    cli::PathsArg::Wavefront => raul::anatomy::CenterlinePaths::Wavefront,
+                    cli::PathsArg::Inscribed => raul::anatomy::CenterlinePaths::Inscribed,
+                },
+                ..Default::default()
+            };
+            cl::extract_to(mesh, origin, &options, &out)?
         }
         (None, None) => return Err(Error::Internal("clap requires CONFIG or --mesh".into())),
     };
@@ -542,8 +544,10 @@ fn centerline(args: &cli::CenterlineArgs, ui: Ui) -> Result<u8> {
     emit(ui, value, || {
         let p = |v: &[f64; 3]| format!("({:.2}, {:.2}, {:.2})", v[0], v[1], v[2]);
         let mut out = format!(
-            "centerline of {}: total length {:.2} mm, {} nodes, {} end points{}\n  root {}\n",
+            "centerline of {} ({} paths): total length {:.2} mm, {} nodes, {} end points{}\n  \
+             root {}\n",
             s.mesh.display(),
+            s.paths,
             s.total_length_mm,
             s.nodes,
             s.end_points_mm.len(),

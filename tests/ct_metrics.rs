@@ -225,6 +225,29 @@ fn register_centerline_localize_metrics_on_the_tiny_phantom() {
     assert_eq!(rc, 0, "{err}");
     assert!(out.contains("total length"), "{out}");
     assert!(out_json.is_file() && out_json.with_extension("ply").is_file());
+    // Inscribed paths through the binary: the convention is in the JSON, one end per calyx.
+    let out_insc = scratch.join("surface.inscribed.json");
+    let (rc, out, err) = common::raul_run(&[
+        "centerline",
+        "--mesh",
+        phantom.join("ct/surface.stl").to_str().unwrap(),
+        "--paths",
+        "inscribed",
+        "--out",
+        out_insc.to_str().unwrap(),
+    ]);
+    assert_eq!(rc, 0, "{err}");
+    assert!(out.contains("(inscribed paths)"), "{out}");
+    let v: serde_json::Value = serde_json::from_slice(&std::fs::read(&out_insc).unwrap()).unwrap();
+    assert_eq!(v["paths"], "inscribed");
+    assert_eq!(
+        v["end_points"].as_array().map(|a| a.len()),
+        truth_cl["calyx_tips"].as_array().map(|a| a.len())
+    );
+    println!(
+        "inscribed centerline: {:.2} mm (wavefront {:.2})",
+        v["total_length_mm"], v["wavefront_length_mm"]
+    );
     let (rc, _, err) = common::raul_run(&[
         "centerline",
         "--mesh",

@@ -6,4 +6,5 @@ pub mod inscribed;
 
 pub use centerline::{
     centerline_from_file, extract_centerline, Centerline, CenterlineNode, CenterlineOptions,
+    CenterlinePaths,
 };

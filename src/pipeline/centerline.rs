@@ -21,6 +21,8 @@ pub struct CenterlineSummary {
     pub json: PathBuf,
     pub ply: PathBuf,
     pub total_length_mm: f64,
+    /// How the branches were drawn: `wavefront` or `inscribed`.
+    pub paths: String,
     pub nodes: usize,
     pub origin_mm: [f64; 3],
     /// The branch ends other than the root (calyx tips), mm.
@@ -36,6 +38,10 @@ impl CenterlineSummary {
             ply: json.with_extension("ply"),
             json,
             total_length_mm: c.total_length_mm,
+            paths: match c.paths {
+                crate::anatomy::centerline::CenterlinePaths::Wavefront => "wavefront".into(),
+                crate::anatomy::centerline::CenterlinePaths::Inscribed => "inscribed".into(),
+            },
             nodes: c.nodes.len(),
             origin_mm: c
                 .nodes
