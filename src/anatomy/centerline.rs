@@ -191,8 +191,9 @@ pub fn centerline_from_file(
         .map_err(|e| Error::input(mesh_path, format!("centerline: {e}")))
 }
 
+/// A Dijkstra queue entry (distance, index), smallest distance first.
 #[derive(Clone, Copy, PartialEq)]
-struct Queued(f64, u32);
+pub(super) struct Queued(pub(super) f64, pub(super) u32);
 
 impl Eq for Queued {}
 

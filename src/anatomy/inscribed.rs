@@ -32,12 +32,12 @@
 //! lower infundibula (the wavefront: −3…+3% on the demo/bench kidney, +6…+9.5% on the tiny
 //! one). About 6 s for the full-size kidney in a release build (the wavefront alone: 1 s).
 
-use std::cmp::Ordering;
 use std::collections::BinaryHeap;
 
 use nalgebra::{Point3, Vector3};
 use rayon::prelude::*;
 
+use super::centerline::Queued;
 use crate::geometry::mesh::{closest_point_on_triangle, MeshSurface};
 
 /// The cost exponent: an edge costs length / R^p. VMTK uses p = 1 on the Voronoi diagram,
@@ -108,6 +108,19 @@ impl Grid {
         let c = self.coords(k);
         self.origin + Vector3::new(c[0] as f64, c[1] as f64, c[2] as f64) * self.h
     }
+    /// The voxel at offset `d` from voxel `k`, if inside the grid.
+    fn offset(&self, k: usize, d: &[i64; 3]) -> Option<usize> {
+        let c = self.coords(k);
+        let mut cc = [0usize; 3];
+        for a in 0..3 {
+            let v = c[a] as i64 + d[a];
+            if v < 0 || v >= self.n[a] as i64 {
+                return None;
+            }
+            cc[a] = v as usize;
+        }
+        Some(self.index(cc))
+    }
     /// Voxel index range covering `[lo, hi]` (clamped to the grid).
     fn range(&self, lo: f64, hi: f64, axis: usize) -> std::ops::RangeInclusive<usize> {
         let o = self.origin[axis];
@@ -120,20 +133,6 @@ impl Grid {
 const WALL: u8 = 1;
 const OUTSIDE: u8 = 2;
 const LUMEN: u8 = 0;
-
-#[derive(PartialEq)]
-struct Queued(f64, u32);
-impl Eq for Queued {}
-impl PartialOrd for Queued {
-    fn partial_cmp(&self, o: &Self) -> Option<Ordering> {
-        Some(self.cmp(o))
-    }
-}
-impl Ord for Queued {
-    fn cmp(&self, o: &Self) -> Ordering {
-        o.0.total_cmp(&self.0).then(o.1.cmp(&self.1))
-    }
-}
 
 /// The inscribed-path tree of the lumen bounded by `surface` (closed, or open along the
 /// boundary edges `open_edges`, which are closed by fans to their loop's centroid `caps`),
@@ -211,16 +210,19 @@ pub fn inscribed_paths(
     // Outside: 6-connected to the corner voxel (the box has a margin of two voxels).
     let mut stack = vec![0usize];
     state[0] = OUTSIDE;
+    let faces = [
+        [-1, 0, 0],
+        [1, 0, 0],
+        [0, -1, 0],
+        [0, 1, 0],
+        [0, 0, -1],
+        [0, 0, 1],
+    ];
     while let Some(k) = stack.pop() {
-        let c = grid.coords(k);
-        for (a, d) in [(0, -1i64), (0, 1), (1, -1), (1, 1), (2, -1), (2, 1)] {
-            let v = c[a] as i64 + d;
-            if v < 0 || v >= grid.n[a] as i64 {
+        for d in &faces {
+            let Some(j) = grid.offset(k, d) else {
                 continue;
-            }
-            let mut cc = c;
-            cc[a] = v as usize;
-            let j = grid.index(cc);
+            };
             if state[j] == LUMEN {
                 state[j] = OUTSIDE;
                 stack.push(j);
@@ -294,23 +296,11 @@ pub fn inscribed_paths(
         if d > dist[k] {
             continue;
         }
-        let c = grid.coords(k);
         let ck = cost_of(k);
         for (s, len) in &steps {
-            let mut cc = [0usize; 3];
-            let mut ok = true;
-            for a in 0..3 {
-                let v = c[a] as i64 + s[a];
-                if v < 0 || v >= grid.n[a] as i64 {
-                    ok = false;
-                    break;
-                }
-                cc[a] = v as usize;
-            }
-            if !ok {
+            let Some(j) = grid.offset(k, s) else {
                 continue;
-            }
-            let j = grid.index(cc);
+            };
             if state[j] != LUMEN {
                 continue;
             }
@@ -351,20 +341,11 @@ pub fn inscribed_paths(
         let within = mine(k);
         let mut best = k;
         loop {
-            let c = grid.coords(best);
             let mut next = best;
             for (st, _) in &steps {
-                let mut cc = [0usize; 3];
-                let mut ok = true;
-                for a in 0..3 {
-                    let v = c[a] as i64 + st[a];
-                    if v < 0 || v >= grid.n[a] as i64 {
-                        ok = false;
-                        break;
-                    }
-                    cc[a] = v as usize;
-                }
-                let j = if ok { grid.index(cc) } else { continue };
+                let Some(j) = grid.offset(best, st) else {
+                    continue;
+                };
                 if state[j] == LUMEN
                     && dist[j].is_finite()
                     && (!within || mine(j))
