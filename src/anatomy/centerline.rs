@@ -865,7 +865,15 @@ pub fn extract_centerline(
                 nodes[i].alive = false;
             }
             let keep = chain[k];
-            let wall: Vec<u32> = chain.iter().flat_map(|&i| owned[i].clone()).collect();
+            // The twig's wall, for the inscribed paths' end search.
+            let wall: Vec<u32> = if options.paths == CenterlinePaths::Inscribed {
+                chain
+                    .iter()
+                    .flat_map(|&i| owned[i].iter().copied())
+                    .collect()
+            } else {
+                Vec::new()
+            };
             let n = Node {
                 pos: point,
                 radius,
@@ -954,6 +962,7 @@ pub fn extract_centerline(
     let mut queue = std::collections::VecDeque::from([0usize]);
     while let Some(i) = queue.pop_front() {
         new_index[i] = out.len();
+        out_twig.push(nodes[i].twig.take());
         let n = &nodes[i];
         out.push(CenterlineNode {
             position_mm: [n.pos.x, n.pos.y, n.pos.z],
@@ -961,7 +970,6 @@ pub fn extract_centerline(
             parent: n.parent.map(|p| new_index[p]),
             geodesic_mm: n.geodesic,
         });
-        out_twig.push(n.twig.clone());
         queue.extend(kids[i].iter().copied().filter(|&c| nodes[c].alive));
     }
     let length = |out: &[CenterlineNode]| -> f64 {
@@ -1132,6 +1140,17 @@ mod tests {
         TriMesh::new(v, t).unwrap()
     }
 
+    /// A closed marching-cubes capsule along z, axis 0–20 mm, radius 1.5.
+    fn capsule_mesh() -> TriMesh {
+        let (a, b) = (Point3::new(0.0, 0.0, 0.0), Point3::new(0.0, 0.0, 20.0));
+        marching_tetrahedra(
+            |p| capsule(p, &a, &b, 1.5),
+            Point3::new(-2.5, -2.5, -2.5),
+            Point3::new(2.5, 2.5, 22.5),
+            0.25,
+        )
+    }
+
     fn err_pct(got: f64, want: f64) -> f64 {
         100.0 * (got - want).abs() / want
     }
@@ -1160,13 +1179,7 @@ mod tests {
             }
         }
         // A closed marching-cubes capsule from its lowest vertex: ends at the cap centres.
-        let (a, b) = (Point3::new(0.0, 0.0, 0.0), Point3::new(0.0, 0.0, 20.0));
-        let mesh = marching_tetrahedra(
-            |p| capsule(p, &a, &b, 1.5),
-            Point3::new(-2.5, -2.5, -2.5),
-            Point3::new(2.5, 2.5, 22.5),
-            0.25,
-        );
+        let mesh = capsule_mesh();
         let c = extract_centerline(&mesh, None, &CenterlineOptions::default()).unwrap();
         let e = err_pct(c.total_length_mm, 20.0);
         println!(
@@ -1232,13 +1245,7 @@ mod tests {
         let mid = &c.nodes[c.nodes.len() / 2];
         assert!((mid.radius_mm - 1.5).abs() < h, "{}", mid.radius_mm);
 
-        let (a, b) = (Point3::new(0.0, 0.0, 0.0), Point3::new(0.0, 0.0, 20.0));
-        let mesh = marching_tetrahedra(
-            |p| capsule(p, &a, &b, 1.5),
-            Point3::new(-2.5, -2.5, -2.5),
-            Point3::new(2.5, 2.5, 22.5),
-            0.25,
-        );
+        let mesh = capsule_mesh();
         let c = extract_centerline(&mesh, None, &inscribed()).unwrap();
         println!("inscribed capsule: length {:.4}", c.total_length_mm);
         assert!(

@@ -81,7 +81,6 @@ pub struct PathTree {
     pub nodes: Vec<PathNode>,
     pub end_nodes: Vec<usize>,
     pub pitch_mm: f64,
-    pub lumen_voxels: usize,
     /// Largest distance from a given end point (or the root) to the voxel its path starts at.
     pub max_snap_mm: f64,
 }
@@ -442,7 +441,6 @@ pub fn inscribed_paths(
         nodes,
         end_nodes,
         pitch_mm: h,
-        lumen_voxels: lumen.len(),
         max_snap_mm: max_snap,
     })
 }
