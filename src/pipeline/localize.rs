@@ -588,6 +588,11 @@ fn refine_rotated(
         .iter()
         .filter_map(|&d| Rotation::from_degrees(d))
         .collect();
+    let ref_names: HashMap<ImageId, String> = db
+        .images()?
+        .into_iter()
+        .map(|i| (i.image_id, i.name))
+        .collect();
     for rot in angles {
         let root = work.join(format!("rotated_{}", rot.degrees()));
         let img_dir = root.join(&set.video_id);
@@ -596,7 +601,8 @@ fn refine_rotated(
             .iter()
             .map(|&i| set.colmap_name(&set.frames[i]))
             .collect();
-        for &i in weak {
+        use rayon::prelude::*;
+        weak.par_iter().try_for_each(|&i| -> Result<()> {
             let src = ws.frames_dir(&set.video_id).join(&set.frames[i].name);
             let img = image::open(&src)
                 .map_err(|e| Error::input(&src, format!("unreadable frame: {e}")))?
@@ -604,8 +610,8 @@ fn refine_rotated(
             let dst = img_dir.join(&set.frames[i].name);
             rot.apply(&img)
                 .save(&dst)
-                .map_err(|e| Error::Internal(format!("{}: {e}", dst.display())))?;
-        }
+                .map_err(|e| Error::Internal(format!("{}: {e}", dst.display())))
+        })?;
         let mask = match set.fov {
             Some(_) => {
                 let m = image::open(ws.fov_mask(&set.video_id))
@@ -688,7 +694,6 @@ fn refine_rotated(
             .collect();
         let total = jobs.len() as u64;
         let done = std::sync::atomic::AtomicU64::new(0);
-        use rayon::prelude::*;
         let found: Vec<Vec<(u32, u32)>> = jobs
             .par_iter()
             .map(|&(k, j)| {
@@ -714,11 +719,10 @@ fn refine_rotated(
                 db.write_matches(qid, rid, &merged)?;
                 db.delete_two_view_geometry(qid, rid)?;
                 db.record_provenance(qid, rid, "rotation_refined", rot.degrees(), shifted.len())?;
-                pair_lines += &format!(
-                    "{} {}\n",
-                    set.colmap_name(&set.frames[weak[k]]),
-                    db_name(db, rid)?
-                );
+                let ref_name = ref_names
+                    .get(&rid)
+                    .ok_or_else(|| Error::artifact(db.path(), format!("image {rid} missing")))?;
+                pair_lines += &format!("{} {}\n", set.colmap_name(&set.frames[weak[k]]), ref_name);
             }
             Ok(())
         })?;
@@ -729,14 +733,6 @@ fn refine_rotated(
     write_atomic(&pairs_file, pair_lines.as_bytes())?;
     verify(colmap, db.path(), &pairs_file, config, progress)?;
     Ok(())
-}
-
-fn db_name(db: &Database, id: ImageId) -> Result<String> {
-    db.images()?
-        .into_iter()
-        .find(|i| i.image_id == id)
-        .map(|i| i.name)
-        .ok_or_else(|| Error::artifact(db.path(), format!("image {id} missing")))
 }
 
 fn localization_mapper_args(cmd: ColmapCommand, config: &PhantomConfig) -> ColmapCommand {
@@ -829,8 +825,11 @@ fn register_rounds(
                 .opt("clear_points", "0")
                 // One round of its points-only BA instead of 5: measured on the demo's p03
                 // query, 24.6 s → 10.1 s per call, and the next round registered 40 frames
-                // instead of 39.
+                // instead of 39. And one solver iteration in it: the poses are fixed, so each
+                // point is its own small problem that one Gauss-Newton step all but solves;
+                // on a bench query (777 frames in the model) 11.2 s → 7.1 s per call.
                 .opt("Mapper.ba_global_max_refinements", "1")
+                .opt("Mapper.ba_global_max_num_iterations", "1")
                 .opt("Mapper.num_threads", "1")
                 .opt("Mapper.ba_refine_focal_length", "0")
                 .opt("Mapper.ba_refine_principal_point", "0")

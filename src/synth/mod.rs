@@ -115,6 +115,8 @@ struct Spec {
     /// Reference speed and turn rate relative to the reference skill profile.
     reference_speed_scale: f64,
     reference_turn_scale: f64,
+    /// How each skill group moves in this preset's queries.
+    query_skill: fn(SkillGroup) -> Skill,
     /// Group and duration range of each query.
     queries: Vec<(SkillGroup, (f64, f64))>,
     /// Queries start this far below the pelvis in the ureter.
@@ -137,6 +139,7 @@ impl Spec {
                 extract_fps: 10.0,
                 reference_speed_scale: 1.6,
                 reference_turn_scale: 2.5,
+                query_skill: Skill::for_group,
                 queries: vec![(Expert, (4.5, 4.5)), (LowPgy, (4.5, 4.5))],
                 query_start_back_mm: 4.0,
                 severity: 0.15,
@@ -151,6 +154,7 @@ impl Spec {
                 extract_fps: 10.0,
                 reference_speed_scale: 1.2,
                 reference_turn_scale: 1.5,
+                query_skill: Skill::for_group,
                 queries: vec![
                     (Expert, (20.0, 30.0)),
                     (HighPgy, (20.0, 30.0)),
@@ -172,6 +176,7 @@ impl Spec {
                 extract_fps: 10.0,
                 reference_speed_scale: 1.0,
                 reference_turn_scale: 1.0,
+                query_skill: Skill::for_bench,
                 queries: vec![
                     (Expert, (60.0, 80.0)),
                     (HighPgy, (60.0, 80.0)),
@@ -480,7 +485,7 @@ fn generate_phantom(
         plans.push(VideoPlan {
             id: format!("p{:02}", q + 1),
             participant: format!("P{:02}", q + 1),
-            skill: Skill::for_group(*group),
+            skill: (spec.query_skill)(*group),
             plan: Plan::Query {
                 duration_s,
                 start_back_mm: spec.query_start_back_mm,

@@ -143,6 +143,34 @@ impl Skill {
     }
 }
 
+impl Skill {
+    /// The `bench` preset's queries: the expert at a clinically realistic pace (the paper's
+    /// EM-tracked expert queries, whose plain SfM kept 50.5 ± 14.9%; as fast as high_pgy, with
+    /// more rolls, darts and blur than the careful expert of the small presets), and the low_pgy
+    /// trainee's blur and darts a notch below the worst case, so that plain SfM loses a more
+    /// even share of each group's video (issue #3). The groups keep their order in every
+    /// motion parameter.
+    pub fn for_bench(group: SkillGroup) -> Skill {
+        let base = Skill::for_group(group);
+        match group {
+            SkillGroup::Expert => Skill {
+                speed_mm_s: 8.0,
+                rolls_per_min: 1.5,
+                darts_per_min: 1.5,
+                shutter_s: 0.015,
+                ..base
+            },
+            SkillGroup::LowPgy => Skill {
+                speed_mm_s: 9.0,
+                darts_per_min: 3.0,
+                shutter_s: 0.019,
+                ..base
+            },
+            _ => base,
+        }
+    }
+}
+
 /// One step of a walk over the centerline tree.
 #[derive(Debug, Clone, Copy)]
 enum Move {
@@ -677,5 +705,44 @@ pub fn explore(
         rotations,
         event_roll_deg,
         duration_s,
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// In every preset's skills, a less experienced group moves at least as fast, as blurred and
+    /// as abruptly as a more experienced one (the metrics' group differences rest on it).
+    #[test]
+    fn skill_groups_keep_their_order() {
+        let groups = [SkillGroup::Expert, SkillGroup::HighPgy, SkillGroup::LowPgy];
+        for skills in [Skill::for_group, Skill::for_bench] {
+            let s: Vec<Skill> = groups.iter().map(|&g| skills(g)).collect();
+            for w in s.windows(2) {
+                let (a, b) = (&w[0], &w[1]);
+                let pairs = [
+                    ("speed", a.speed_mm_s, b.speed_mm_s),
+                    ("turn", a.turn_deg_s, b.turn_deg_s),
+                    ("wobble", a.wobble_frac, b.wobble_frac),
+                    ("gaze jitter", a.gaze_jitter_deg, b.gaze_jitter_deg),
+                    ("roll jitter", a.roll_jitter_deg, b.roll_jitter_deg),
+                    ("speed variation", a.speed_var, b.speed_var),
+                    ("revisits", a.revisit_prob, b.revisit_prob),
+                    ("rolls", a.rolls_per_min, b.rolls_per_min),
+                    ("darts", a.darts_per_min, b.darts_per_min),
+                    ("shutter", a.shutter_s, b.shutter_s),
+                ];
+                for (what, x, y) in pairs {
+                    assert!(
+                        x <= y,
+                        "{what}: {} {x} > {} {y}",
+                        a.group.name(),
+                        b.group.name()
+                    );
+                }
+                assert!(a.dwell_s >= b.dwell_s, "dwell");
+            }
+        }
     }
 }
