@@ -115,9 +115,13 @@ pub fn match_descriptors(
     while start < a.len() {
         let n = BLOCK.min(a.len() - start);
         let block = a.rows.rows(start, n) * &bt;
-        for i in 0..n {
-            let best = &mut row_best[start + i];
-            for (j, &s) in block.row(i).iter().enumerate() {
+        // Column by column: the product is column-major, so this reads it in memory order.
+        // Each row still sees its columns in increasing order and each column its rows, so
+        // ties resolve exactly as a row-by-row scan would.
+        for (j, column) in block.column_iter().enumerate() {
+            let cb = &mut col_best[j];
+            for (i, &s) in column.iter().enumerate() {
+                let best = &mut row_best[start + i];
                 if s > best.sim {
                     best.second_sim = best.sim;
                     best.sim = s;
@@ -125,7 +129,6 @@ pub fn match_descriptors(
                 } else if s > best.second_sim {
                     best.second_sim = s;
                 }
-                let cb = &mut col_best[j];
                 if s > cb.sim {
                     cb.second_sim = cb.sim;
                     cb.sim = s;
@@ -312,5 +315,75 @@ mod tests {
         );
         let (p, r) = precision_recall(&m, &truth);
         assert!(p > 0.99 && r > 0.95, "precision {p}, recall {r}");
+    }
+
+    /// Against a plain reference: the whole similarity matrix, first argmax per row and column
+    /// (ties included: descriptors of a few small integers make many), the best of the rest as
+    /// the second, then the ratio, distance and mutual tests.
+    #[test]
+    fn equals_a_plain_all_pairs_reference() {
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(7);
+        let mut desc = |n: usize| {
+            let data: Vec<u8> = (0..n * 8).map(|_| rng.gen_range(0..3u8)).collect();
+            DescriptorMatrix::from_descriptors(&Descriptors { dim: 8, data })
+        };
+        let a = desc(BLOCK + 40);
+        let b = desc(300);
+        for mutual in [true, false] {
+            let opts = MatchOptions {
+                max_ratio: 0.95,
+                mutual,
+                max_distance: 2.0,
+            };
+            // The same product the matcher takes (bit for bit: one k-chunk per entry), so the
+            // test is of the scan, not of summation order.
+            let full = &a.rows * b.rows.transpose();
+            let s: Vec<Vec<f32>> = (0..a.len())
+                .map(|i| (0..b.len()).map(|j| full[(i, j)]).collect())
+                .collect();
+            let best_of = |vals: &mut dyn Iterator<Item = f32>| -> (usize, f32, f32) {
+                let v: Vec<f32> = vals.collect();
+                let mut k = 0;
+                for (x, &y) in v.iter().enumerate() {
+                    if y > v[k] {
+                        k = x;
+                    }
+                }
+                let second = v
+                    .iter()
+                    .enumerate()
+                    .filter(|&(x, _)| x != k)
+                    .map(|(_, &y)| y)
+                    .fold(f32::NEG_INFINITY, f32::max);
+                (k, v[k], second)
+            };
+            let dist = |x: f32| (2.0 - 2.0 * x).max(0.0).sqrt();
+            let cols: Vec<usize> = (0..b.len())
+                .map(|j| best_of(&mut (0..a.len()).map(|i| s[i][j])).0)
+                .collect();
+            let mut want: Vec<(u32, u32, f32)> = Vec::new();
+            for (i, row) in s.iter().enumerate() {
+                let (j, s1, s2) = best_of(&mut row.iter().copied());
+                if !(dist(s1) <= opts.max_distance && dist(s1) < opts.max_ratio * dist(s2)) {
+                    continue;
+                }
+                if mutual && cols[j] != i {
+                    continue;
+                }
+                want.push((i as u32, j as u32, s1));
+            }
+            if !mutual {
+                want.sort_by(|x, y| x.1.cmp(&y.1).then(y.2.total_cmp(&x.2)));
+                want.dedup_by_key(|m| m.1);
+                want.sort_by_key(|m| m.0);
+            }
+            let want: Vec<(u32, u32)> = want.into_iter().map(|(i, j, _)| (i, j)).collect();
+            assert!(
+                want.len() > 20,
+                "too few matches to compare: {}",
+                want.len()
+            );
+            assert_eq!(match_descriptors(&a, &b, &opts), want, "mutual = {mutual}");
+        }
     }
 }
