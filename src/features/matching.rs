@@ -329,9 +329,10 @@ mod tests {
         };
         let a = desc(BLOCK + 40);
         let b = desc(300);
-        for mutual in [true, false] {
+        // A ratio above 1 lets rows whose best is tied through, so row tie-breaking counts too.
+        for (mutual, max_ratio) in [(true, 0.95), (false, 0.95), (true, 1.5), (false, 1.5)] {
             let opts = MatchOptions {
-                max_ratio: 0.95,
+                max_ratio,
                 mutual,
                 max_distance: 2.0,
             };
@@ -383,7 +384,11 @@ mod tests {
                 "too few matches to compare: {}",
                 want.len()
             );
-            assert_eq!(match_descriptors(&a, &b, &opts), want, "mutual = {mutual}");
+            assert_eq!(
+                match_descriptors(&a, &b, &opts),
+                want,
+                "mutual = {mutual}, max_ratio = {max_ratio}"
+            );
         }
     }
 }

@@ -147,7 +147,7 @@ impl Skill {
     /// The `bench` preset's queries: the expert at a clinically realistic pace (the paper's
     /// EM-tracked expert queries, whose plain SfM kept 50.5 ± 14.9%; as fast as high_pgy, with
     /// more rolls, darts and blur than the careful expert of the small presets), and the low_pgy
-    /// trainee's blur and darts a notch below the worst case, so that plain SfM loses a more
+    /// trainee's speed, blur and darts a notch below the worst case, so that plain SfM loses a more
     /// even share of each group's video (issue #3). The groups keep their order in every
     /// motion parameter.
     pub fn for_bench(group: SkillGroup) -> Skill {
