@@ -11,6 +11,7 @@ use std::collections::{BTreeMap, HashMap};
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
+use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
 use crate::colmap::database::{Database, Descriptors, ImageId, Keypoints};
@@ -601,7 +602,6 @@ fn refine_rotated(
             .iter()
             .map(|&i| set.colmap_name(&set.frames[i]))
             .collect();
-        use rayon::prelude::*;
         weak.par_iter().try_for_each(|&i| -> Result<()> {
             let src = ws.frames_dir(&set.video_id).join(&set.frames[i].name);
             let img = image::open(&src)
