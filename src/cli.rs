@@ -197,7 +197,7 @@ pub struct SynthArgs {
     #[arg(long, value_name = "N")]
     pub queries: Option<usize>,
     /// Appearance gap between reference and queries, 0 (none) to 1, instead of the preset's
-    /// (tiny 0.15, demo 0.5, bench 0.85); for tuning how hard the queries are.
+    /// (tiny 0.15, demo 0.5, bench 0.825); for tuning how hard the queries are.
     #[arg(long, value_name = "S", value_parser = parse_severity)]
     pub severity: Option<f32>,
 }

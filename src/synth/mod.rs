@@ -189,11 +189,12 @@ impl Spec {
                 // Plain SfM should keep 40–70% of a bench query (issue #3; the paper's real
                 // expert videos 50.5 ± 14.9%). Measured on phantom 1 (`raul baseline`, largest
                 // model, p01 expert / p02 high_pgy / p03 low_pgy): with `Skill::for_bench`
-                // 64.1 / 36.7 / 34.9% (mean 45.2%); with the small presets' skills 84.9 / 36.7 /
-                // 21.1% at 0.825 with the turbid bursts, 36.8 / 42.4 / 21.2% at 0.85 before the
-                // bursts, p01 85.1% at 0.8 with bursts and 93.7% before. The appearance sets
-                // the mean, the skills the spread: the careful expert kept most of its video
-                // up to 0.825 and broke up from 0.85, the fastest trainee lost ~80% at either.
+                // 64.0 / 69.5 / 45.4% (mean 59.6%); with its earlier, faster trainees 64.1 /
+                // 36.7 / 34.9%; with the small presets' skills 84.9 / 36.7 / 21.1% at 0.825
+                // with the turbid bursts, 36.8 / 42.4 / 21.2% at 0.85 before the bursts, p01
+                // 85.1% at 0.8 with bursts and 93.7% before. The appearance sets the mean, the
+                // skills the spread: the careful expert kept most of its video up to 0.825 and
+                // broke up from 0.85, the fastest trainee lost ~80% at either.
                 severity: 0.825,
                 anatomy: AnatomyParams::full(),
                 grid_h_mm: 0.25,

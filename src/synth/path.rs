@@ -146,10 +146,10 @@ impl Skill {
 impl Skill {
     /// The `bench` preset's queries: the expert at a clinically realistic pace (the paper's
     /// EM-tracked expert queries, whose plain SfM kept 50.5 ± 14.9%; as fast as high_pgy, with
-    /// more rolls, darts and blur than the careful expert of the small presets), and the low_pgy
-    /// trainee's speed, blur and darts a notch below the worst case, so that plain SfM loses a more
-    /// even share of each group's video (issue #3). The groups keep their order in every
-    /// motion parameter.
+    /// more rolls, darts and blur than the careful expert of the small presets), and both
+    /// trainees' turning, gaze jitter, darts and blur a notch below the small presets' (whose
+    /// trainees lost 60–80% of a 60 s query to plain SfM), so that plain SfM keeps 40–70% of
+    /// every group's video (issue #3). The groups keep their order in every motion parameter.
     pub fn for_bench(group: SkillGroup) -> Skill {
         let base = Skill::for_group(group);
         match group {
@@ -160,10 +160,19 @@ impl Skill {
                 shutter_s: 0.015,
                 ..base
             },
+            SkillGroup::HighPgy => Skill {
+                turn_deg_s: 65.0,
+                gaze_jitter_deg: 3.5,
+                darts_per_min: 1.5,
+                shutter_s: 0.015,
+                ..base
+            },
             SkillGroup::LowPgy => Skill {
-                speed_mm_s: 9.0,
-                darts_per_min: 3.0,
-                shutter_s: 0.019,
+                speed_mm_s: 8.5,
+                turn_deg_s: 80.0,
+                gaze_jitter_deg: 5.0,
+                darts_per_min: 2.5,
+                shutter_s: 0.017,
                 ..base
             },
             _ => base,
