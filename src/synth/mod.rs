@@ -194,7 +194,9 @@ impl Spec {
                 // with the turbid bursts, 36.8 / 42.4 / 21.2% at 0.85 before the bursts, p01
                 // 85.1% at 0.8 with bursts and 93.7% before. The appearance sets the mean, the
                 // skills the spread: the careful expert kept most of its video up to 0.825 and
-                // broke up from 0.85, the fastest trainee lost ~80% at either.
+                // broke up from 0.85, the fastest trainee lost ~80% at either. At this
+                // balance the query's appearance limits RAUL more than its motion limits SfM
+                // (RAUL 71.1 / 50.7 / 56.1%); p02 at 0.7: SfM 78.6%, RAUL 83.7%.
                 severity: 0.825,
                 anatomy: AnatomyParams::full(),
                 grid_h_mm: 0.25,
