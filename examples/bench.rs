@@ -16,7 +16,8 @@
 //!   estimate, printed as one, with no mapping). `--exhaustive` runs it whole at any size;
 //!   the CT registration's accuracy;
 //! - per query: coverage of the plain-SfM baseline, reference-assisted (no rotation
-//!   refinement) and + rotation refinement (and the `mapper` strategy with `--mapper`);
+//!   refinement) and + rotation refinement with the configured strategy (`extend`), and
+//!   + rotation refinement with `register` (and `mapper` with `--mapper`);
 //!   seconds per frame by stage; for each phantom's first query, RAUL's matching +
 //!   verification against COLMAP's matcher + verification on the same pairs;
 //! - Table I over all queries (`raul ablation` on the same workspaces: `table1.md/csv/json`),
@@ -87,7 +88,12 @@ fn run() -> raul::Result<()> {
     let out = PathBuf::from(
         arg(&args, "--out").unwrap_or_else(|| format!("target/bench/{preset}-{seed}{limits}")),
     );
-    let with_mapper = args.iter().any(|a| a == "--mapper");
+    // Strategies measured besides the configured one (`extend`): `register` always (the
+    // earlier default), `mapper` with --mapper.
+    let mut also = vec![LocalizationStrategy::Register];
+    if args.iter().any(|a| a == "--mapper") {
+        also.push(LocalizationStrategy::Mapper);
+    }
     let resume = args.iter().any(|a| a == "--resume");
     let exhaustive = if args.iter().any(|a| a == "--exhaustive") {
         Some(true)
@@ -238,12 +244,17 @@ fn run() -> raul::Result<()> {
                 Err(e) => println!("baseline (SfM alone): failed: {e}"),
             }
             let mut variants = Vec::new();
-            let mut strategies = vec![LocalizationStrategy::Register];
-            if with_mapper {
-                strategies.push(LocalizationStrategy::Mapper);
-            }
+            let configured = config.localization.strategy;
+            let mut strategies = vec![configured];
+            strategies.extend(also.iter().copied().filter(|s| *s != configured));
             for strategy in strategies {
-                for rotation in [false, true] {
+                // The paper's no-rotation row for the configured strategy only.
+                let rotations: &[bool] = if strategy == configured {
+                    &[false, true]
+                } else {
+                    &[true]
+                };
+                for &rotation in rotations {
                     let req = LocalizeRequest {
                         query_id: id.clone(),
                         rotation_refinement: rotation,
@@ -255,18 +266,18 @@ fn run() -> raul::Result<()> {
                     let k = s.frames as f64;
                     let sec = &s.seconds;
                     println!(
-                        "{:?}{}: {}/{} ({:.1}%; {} initial, {} rotation-refined, {} indirect), s/frame: extraction {:.3}, retrieval {:.3}, matching {:.3}, verification {:.3}, rotation {:.3}, localization {:.3}; total {:.1} s",
-                        strategy,
+                        "{}{}: {}/{} ({:.1}%; {} initial, {} rotation-refined, {} indirect, {} mapped, {} untrusted), s/frame: extraction {:.3}, retrieval {:.3}, matching {:.3}, verification {:.3}, rotation {:.3}, localization {:.3}; total {:.1} s",
+                        strategy.as_str(),
                         if rotation { " + rotation refinement" } else { " reference-assisted" },
-                        s.localized, s.frames, s.coverage_pct, s.initial, s.rotation_refined, s.indirect,
+                        s.localized, s.frames, s.coverage_pct, s.initial, s.rotation_refined, s.indirect, s.mapped, s.untrusted,
                         sec.extraction / k, sec.retrieval / k, sec.matching / k, sec.verification / k, sec.rotation_refinement / k, sec.localization / k, wall
                     );
-                    if strategy == LocalizationStrategy::Register && rotation {
+                    if strategy == configured && rotation {
                         // Recorded by the localization itself (also right for resumed stages).
                         full_s += s.seconds_per_frame * k;
                         full_frames += s.frames;
                     }
-                    if strategy == LocalizationStrategy::Register && !rotation && qi == 0 {
+                    if strategy == configured && !rotation && qi == 0 {
                         let (colmap_s, raul_s) = colmap_matcher_on_same_pairs(
                             &colmap,
                             &QueryPaths::new(&ws, &config, &req),
@@ -329,6 +340,7 @@ fn run() -> raul::Result<()> {
         &bench_configs,
         &table_dir,
         &colmap,
+        &also,
         false,
         &Progress::none(),
     )?;

@@ -70,6 +70,10 @@ pub struct AblationArgs {
     /// Output folder for table1.md, table1.csv and table1.json.
     #[arg(long)]
     pub out: PathBuf,
+    /// Also a row for each of these localization strategies (with rotation refinement),
+    /// besides the configured one, e.g. `--strategies register,mapper`.
+    #[arg(long, value_enum, value_delimiter = ',')]
+    pub strategies: Vec<StrategyArg>,
     /// Redo even what is up to date.
     #[arg(long)]
     pub force: bool,
@@ -151,8 +155,19 @@ pub struct LocalizeArgs {
 
 #[derive(Debug, Clone, Copy, clap::ValueEnum)]
 pub enum StrategyArg {
+    Extend,
     Register,
     Mapper,
+}
+
+impl From<StrategyArg> for raul::config::LocalizationStrategy {
+    fn from(s: StrategyArg) -> Self {
+        match s {
+            StrategyArg::Extend => Self::Extend,
+            StrategyArg::Register => Self::Register,
+            StrategyArg::Mapper => Self::Mapper,
+        }
+    }
 }
 
 #[derive(Debug, Args)]

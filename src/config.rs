@@ -367,10 +367,32 @@ pub enum Verifier {
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
 pub enum LocalizationStrategy {
+    /// `register`, then the mapper continues from its result with every registered frame
+    /// fixed (reference and query), so it crosses stretches the reference does not see by
+    /// triangulating after every frame, as plain SfM does (DESIGN.md §4).
+    Extend,
     /// Rounds of `image_registrator` + `point_triangulator` (reference untouched).
     Register,
-    /// `mapper --Mapper.fix_existing_images 1`, then re-aligned to the reference.
+    /// `mapper --Mapper.fix_existing_images 1` from the reference model, then re-aligned to
+    /// the reference.
     Mapper,
+}
+
+impl LocalizationStrategy {
+    pub const ALL: [LocalizationStrategy; 3] = [
+        LocalizationStrategy::Extend,
+        LocalizationStrategy::Register,
+        LocalizationStrategy::Mapper,
+    ];
+
+    /// The name used in the config and in variant folders.
+    pub fn as_str(self) -> &'static str {
+        match self {
+            LocalizationStrategy::Extend => "extend",
+            LocalizationStrategy::Register => "register",
+            LocalizationStrategy::Mapper => "mapper",
+        }
+    }
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -384,19 +406,26 @@ pub struct LocalizationOptions {
     pub rotation_min_reference_matches: u32,
     /// Clockwise rotations of those copies (90, 180 or 270).
     pub rotation_angles_deg: Vec<u32>,
-    /// COLMAP `Mapper.abs_pose_min_num_inliers`.
-    pub min_num_inliers: u32,
+    /// 2D–3D inliers a frame needs to be localized (COLMAP `Mapper.abs_pose_min_num_inliers`);
+    /// unset: `mapping.abs_pose_min_num_inliers`, so that the localization and the plain-SfM
+    /// baseline are judged by one rule (see [`PhantomConfig::localization_min_inliers`]).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub min_num_inliers: Option<u32>,
+    /// A localized frame whose mean reprojection error (pixels, over its inliers) is larger
+    /// is left unlocalized: its pose is not trusted.
+    pub max_reprojection_error_px: f64,
 }
 
 impl Default for LocalizationOptions {
     fn default() -> Self {
         LocalizationOptions {
-            strategy: LocalizationStrategy::Register,
+            strategy: LocalizationStrategy::Extend,
             max_rounds: 5,
             rotation_refinement: true,
             rotation_min_reference_matches: 30,
             rotation_angles_deg: vec![180],
-            min_num_inliers: 30,
+            min_num_inliers: None,
+            max_reprojection_error_px: 4.0,
         }
     }
 }
@@ -778,6 +807,21 @@ impl PhantomConfig {
         if self.localization.max_rounds == 0 {
             return Err(self.err("localization.max_rounds", "expected at least 1 round"));
         }
+        if let Some(n) = self.localization.min_num_inliers {
+            if n < 4 {
+                return Err(self.err(
+                    "localization.min_num_inliers",
+                    format!("expected at least 4 inliers (an absolute pose needs 3 and a check), found {n}"),
+                ));
+            }
+        }
+        let e = self.localization.max_reprojection_error_px;
+        if !(e.is_finite() && e > 0.0) {
+            return Err(self.err(
+                "localization.max_reprojection_error_px",
+                format!("expected a positive number of pixels, found {e}"),
+            ));
+        }
         let mt = &self.metrics;
         for (key, value) in [
             ("metrics.resample_hz", mt.resample_hz),
@@ -999,6 +1043,14 @@ impl PhantomConfig {
                 ),
             )
         })
+    }
+
+    /// The inlier rule of a localized frame, for the localization and for the baseline rows
+    /// of Table I alike: `localization.min_num_inliers`, or `mapping.abs_pose_min_num_inliers`.
+    pub fn localization_min_inliers(&self) -> u32 {
+        self.localization
+            .min_num_inliers
+            .unwrap_or(self.mapping.abs_pose_min_num_inliers)
     }
 
     pub fn video_source(&self, id: &str) -> Result<VideoSource> {

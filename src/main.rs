@@ -292,16 +292,24 @@ fn run(cli: &Cli, ui: Ui) -> Result<u8> {
         Command::Ablation(args) => {
             let colmap = raul::colmap::runner::Colmap::find()?;
             let (progress, pb) = ui.progress("ablation");
-            let s =
-                pipeline::ablation::run(&args.configs, &args.out, &colmap, args.force, &progress);
+            let also: Vec<raul::config::LocalizationStrategy> =
+                args.strategies.iter().map(|&s| s.into()).collect();
+            let s = pipeline::ablation::run(
+                &args.configs,
+                &args.out,
+                &colmap,
+                &also,
+                args.force,
+                &progress,
+            );
             pb.finish_and_clear();
             let s = s?;
             emit(ui, json!({ "ok": true, "ablation": s }), || {
                 format!(
                     "{}\n{} explorations x {} configurations; {}, {}, {}\n",
                     pipeline::ablation::markdown_table(&s.table),
-                    s.rows.len() / pipeline::ablation::CONFIGURATIONS.len(),
-                    pipeline::ablation::CONFIGURATIONS.len(),
+                    s.rows.len() / s.table.len().max(1),
+                    s.table.len(),
                     s.markdown.display(),
                     s.csv.display(),
                     s.json.display()
@@ -336,7 +344,6 @@ fn run(cli: &Cli, ui: Ui) -> Result<u8> {
 }
 
 fn localize(cli_args: &cli::LocalizeArgs, ui: Ui) -> Result<u8> {
-    use raul::config::LocalizationStrategy;
     use raul::pipeline::localize::{self, LocalizeRequest};
     let c = PhantomConfig::load(&cli_args.config)?;
     let ws = Workspace::new(&c.phantom.workspace);
@@ -355,10 +362,7 @@ fn localize(cli_args: &cli::LocalizeArgs, ui: Ui) -> Result<u8> {
             req.rotation_refinement = false;
         }
         if let Some(s) = cli_args.strategy {
-            req.strategy = match s {
-                cli::StrategyArg::Register => LocalizationStrategy::Register,
-                cli::StrategyArg::Mapper => LocalizationStrategy::Mapper,
-            };
+            req.strategy = s.into();
         }
         let (progress, pb) = ui.progress(&format!("localize {id}"));
         let r = localize::run(&c, &ws, &colmap, &req, cli_args.force, &progress);

@@ -741,6 +741,7 @@ mod tests {
                             Localized {
                                 stage: LocalizationStage::Initial,
                                 inliers: 100,
+                                quality: Default::default(),
                                 // The model frame is the CT frame at 1/10 scale.
                                 world_to_camera: CameraToWorld::from_center_rotation(
                                     Point3::from(p.coords / 10.0),

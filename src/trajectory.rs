@@ -32,6 +32,9 @@ pub enum LocalizationStage {
     /// A query frame registered in a later round, through points triangulated from other
     /// query frames.
     Indirect,
+    /// A query frame the mapper placed when it continued from the registered frames (the
+    /// `extend` strategy): through the query's own links, triangulating as it goes.
+    Mapped,
     /// A frame of the reference reconstruction itself.
     Reference,
     /// Plain SfM on the query video alone (the paper's baseline), in that model's own frame.
@@ -39,10 +42,11 @@ pub enum LocalizationStage {
 }
 
 impl LocalizationStage {
-    pub const ALL: [LocalizationStage; 5] = [
+    pub const ALL: [LocalizationStage; 6] = [
         LocalizationStage::Initial,
         LocalizationStage::RotationRefined,
         LocalizationStage::Indirect,
+        LocalizationStage::Mapped,
         LocalizationStage::Reference,
         LocalizationStage::Baseline,
     ];
@@ -53,6 +57,7 @@ impl LocalizationStage {
             LocalizationStage::Initial => "initial",
             LocalizationStage::RotationRefined => "rotation_refined",
             LocalizationStage::Indirect => "indirect",
+            LocalizationStage::Mapped => "mapped",
             LocalizationStage::Reference => "reference",
             LocalizationStage::Baseline => "baseline",
         }
@@ -61,6 +66,25 @@ impl LocalizationStage {
     pub fn parse(s: &str) -> Option<LocalizationStage> {
         Self::ALL.into_iter().find(|st| st.as_str() == s)
     }
+
+    /// Placed from its own matches to reference frames (directly or through a rotated copy),
+    /// as opposed to through other query frames.
+    pub fn is_reference_anchored(self) -> bool {
+        matches!(
+            self,
+            LocalizationStage::Initial | LocalizationStage::RotationRefined
+        )
+    }
+}
+
+/// How sure a localized frame's pose is, beyond its inlier count.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize)]
+pub struct Quality {
+    /// Mean reprojection error of the frame's inliers in the final model (pixels).
+    pub reprojection_error_px: Option<f64>,
+    /// Time to the nearest frame of the same video placed directly against the reference
+    /// (0 for such a frame): how far the query's own links had to carry the pose.
+    pub anchor_gap_s: Option<f64>,
 }
 
 /// A localized frame's pose and where it came from.
@@ -69,6 +93,8 @@ pub struct Localized {
     pub stage: LocalizationStage,
     /// 2-D points of the frame with a 3-D point in the final model.
     pub inliers: usize,
+    #[serde(default)]
+    pub quality: Quality,
     /// Pose in the frame of the model that localized the frame, as COLMAP has it.
     pub world_to_camera: WorldToCamera,
     /// Camera-to-CT pose (translation = camera centre in mm), once the model is registered.
@@ -129,7 +155,7 @@ pub struct Trajectory {
 /// model frame, `cx..cz` the camera centre and `rqw..rqz` the camera-to-world rotation in the
 /// model frame (both derived from it, for people and plots), `ct_*` the camera-to-CT pose
 /// (centre in mm and rotation), empty until the model is registered.
-pub const CSV_COLUMNS: [&str; 26] = [
+pub const CSV_COLUMNS: [&str; 28] = [
     "frame",
     "t_s",
     "localized",
@@ -156,7 +182,12 @@ pub const CSV_COLUMNS: [&str; 26] = [
     "ct_qx",
     "ct_qy",
     "ct_qz",
+    "reprojection_error_px",
+    "anchor_gap_s",
 ];
+
+/// The columns before the quality columns: `trajectory.csv` as written before them, still read.
+const LEGACY_COLUMNS: usize = 26;
 
 /// Index of the first pose column in [`CSV_COLUMNS`].
 const POSE_COLUMN: usize = 5;
@@ -169,6 +200,7 @@ struct CsvRow {
     stage: Option<String>,
     inliers: Option<u64>,
     pose: [Option<f64>; 21],
+    quality: Quality,
 }
 
 /// The pose columns of a localized frame, in [`CSV_COLUMNS`] order.
@@ -210,13 +242,9 @@ where
     }
 }
 
-fn parse_row(record: &csv::StringRecord) -> std::result::Result<CsvRow, String> {
-    if record.len() != CSV_COLUMNS.len() {
-        return Err(format!(
-            "{} columns, expected {}",
-            record.len(),
-            CSV_COLUMNS.len()
-        ));
+fn parse_row(record: &csv::StringRecord, columns: usize) -> std::result::Result<CsvRow, String> {
+    if record.len() != columns {
+        return Err(format!("{} columns, expected {columns}", record.len()));
     }
     let frame = record[0].to_string();
     if frame.is_empty() {
@@ -243,6 +271,10 @@ fn parse_row(record: &csv::StringRecord) -> std::result::Result<CsvRow, String> 
         stage: cell::<String>(record, 3)?,
         inliers: cell::<u64>(record, 4)?,
         pose,
+        quality: Quality {
+            reprojection_error_px: cell::<f64>(record, LEGACY_COLUMNS)?,
+            anchor_gap_s: cell::<f64>(record, LEGACY_COLUMNS + 1)?,
+        },
     })
 }
 
@@ -379,8 +411,10 @@ impl Trajectory {
                         record.push(l.stage.as_str().to_string());
                         record.push(l.inliers.to_string());
                         record.extend(pose_columns(l).into_iter().map(num));
+                        record.push(num(l.quality.reprojection_error_px));
+                        record.push(num(l.quality.anchor_gap_s));
                     }
-                    None => record.extend(std::iter::repeat(String::new()).take(23)),
+                    None => record.extend(std::iter::repeat(String::new()).take(25)),
                 }
                 w.write_record(&record).map_err(csv_err)?;
             }
@@ -401,7 +435,12 @@ impl Trajectory {
             .headers()
             .map_err(|e| Error::input(path, format!("not a trajectory CSV: {e}")))?
             .clone();
-        if headers.iter().ne(CSV_COLUMNS) {
+        let columns = headers.len();
+        if headers.iter().ne(CSV_COLUMNS)
+            && headers
+                .iter()
+                .ne(CSV_COLUMNS[..LEGACY_COLUMNS].iter().copied())
+        {
             return Err(Error::input(
                 path,
                 format!(
@@ -419,7 +458,7 @@ impl Trajectory {
                 bad(line, e.to_string())
             })?;
             let line = record.position().map_or(line, |p| p.line());
-            let row = parse_row(&record).map_err(|m| bad(line, m))?;
+            let row = parse_row(&record, columns).map_err(|m| bad(line, m))?;
             if !row.t_s.is_finite() {
                 return Err(bad(line, format!("t_s must be finite, found {}", row.t_s)));
             }
@@ -437,6 +476,7 @@ impl Trajectory {
                 if row.stage.is_some()
                     || row.inliers.is_some()
                     || row.pose.iter().any(Option::is_some)
+                    || row.quality != Quality::default()
                 {
                     return Err(bad(
                         line,
@@ -536,6 +576,7 @@ fn parse_localized(row: &CsvRow) -> std::result::Result<Localized, String> {
     Ok(Localized {
         stage,
         inliers,
+        quality: row.quality,
         world_to_camera,
         camera_to_ct,
     })
@@ -731,6 +772,7 @@ mod tests {
                 Localized {
                     stage: LocalizationStage::ALL[i % 5],
                     inliers: 100 + i,
+                    quality: Default::default(),
                     world_to_camera: c2m.inverse(),
                     camera_to_ct: (i < 9).then(|| to_ct.apply_pose(&c2m)),
                 }

@@ -322,6 +322,7 @@ fn register_and_metrics_on_the_reference_trajectory() {
                             .iter()
                             .filter(|p| p.point3d_id.is_some())
                             .count(),
+                        quality: Default::default(),
                         world_to_camera: im.world_to_camera(),
                         camera_to_ct: None,
                     }),

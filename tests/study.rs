@@ -45,6 +45,7 @@ fn truth_trajectory(phantom_dir: &Path, video: &str, gap: std::ops::Range<usize>
                     Localized {
                         stage: LocalizationStage::Initial,
                         inliers: 100,
+                        quality: Default::default(),
                         world_to_camera: c2w.inverse(),
                         camera_to_ct: Some(c2w),
                     }

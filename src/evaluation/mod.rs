@@ -473,6 +473,7 @@ mod tests {
                         localization: (k % 10 != 9).then_some(Localized {
                             stage: LocalizationStage::Initial,
                             inliers: 100,
+                            quality: Default::default(),
                             world_to_camera: pose.inverse(),
                             camera_to_ct: Some(pose),
                         }),

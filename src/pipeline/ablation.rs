@@ -11,23 +11,75 @@
 //! reconstruction's, from the CT registration (the baseline's own model is not registered to
 //! the CT, so it has none).
 
+use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
 use serde::Serialize;
 
 use crate::colmap::runner::Colmap;
-use crate::config::PhantomConfig;
+use crate::config::{LocalizationStrategy, PhantomConfig};
 use crate::error::{Error, Result};
 use crate::evaluation::em::read_em_export;
 use crate::evaluation::evaluate_trajectory;
 use crate::geometry::sim3::Sim3;
-use crate::pipeline::evaluate::{self, EvaluationOutputs};
+use crate::pipeline::evaluate::{self, EvaluationOutputs, RouteErrors};
 use crate::pipeline::localize::{self, LocalizeRequest, QueryPaths};
 use crate::pipeline::{baseline, Progress};
 use crate::trajectory::Trajectory;
 use crate::workspace::{write_atomic, write_json_atomic, Workspace};
 
+/// The paper's three rows; the reference-assisted ones use the configured strategy.
 pub const CONFIGURATIONS: [&str; 3] = ["sfm", "reference", "reference+rotation"];
+
+/// One row of Table I: what runs on each query.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Configuration {
+    /// Plain SfM on the query alone.
+    Sfm,
+    /// Localized against the reference.
+    Localize {
+        strategy: LocalizationStrategy,
+        rotation: bool,
+    },
+}
+
+/// The rows for a phantom: the paper's three with the configured strategy, then
+/// `<strategy>+rotation` for every other strategy asked for, in order.
+pub fn configurations(
+    configured: LocalizationStrategy,
+    also: &[LocalizationStrategy],
+) -> Vec<(String, Configuration)> {
+    let mut v = vec![
+        (CONFIGURATIONS[0].to_string(), Configuration::Sfm),
+        (
+            CONFIGURATIONS[1].to_string(),
+            Configuration::Localize {
+                strategy: configured,
+                rotation: false,
+            },
+        ),
+        (
+            CONFIGURATIONS[2].to_string(),
+            Configuration::Localize {
+                strategy: configured,
+                rotation: true,
+            },
+        ),
+    ];
+    for &s in also {
+        let name = format!("{}+rotation", s.as_str());
+        if s != configured && !v.iter().any(|(n, _)| *n == name) {
+            v.push((
+                name,
+                Configuration::Localize {
+                    strategy: s,
+                    rotation: true,
+                },
+            ));
+        }
+    }
+    v
+}
 
 /// One exploration under one configuration.
 #[derive(Debug, Clone, Serialize)]
@@ -45,6 +97,14 @@ pub struct AblationRow {
     pub translation_max_mm: f64,
     pub translation_rmse_sim3_mm: f64,
     pub rotation_rmse_deg: f64,
+    /// Share of the frames paired with EM whose translation error is above 5 mm (%).
+    pub over_5mm_pct: f64,
+    /// Localization (or plain SfM) seconds per query frame, as the run recorded them.
+    pub seconds_per_frame: Option<f64>,
+    /// The strategy of a reference-assisted row.
+    pub strategy: Option<String>,
+    /// Frames and errors per route (`stage` of the trajectory).
+    pub by_route: BTreeMap<String, RouteErrors>,
     pub mean_point_error_mm: Option<f64>,
     pub hd95_mm: Option<f64>,
     pub trajectory: PathBuf,
@@ -89,6 +149,12 @@ pub struct TableRow {
     pub translation_rmse_mm: Option<MeanSd>,
     pub rotation_rmse_deg: Option<MeanSd>,
     pub coverage_pct: Option<MeanSd>,
+    pub over_5mm_pct: Option<MeanSd>,
+    pub seconds_per_frame: Option<MeanSd>,
+    /// Pooled over the explorations: frames, and the RMSE of all their EM-paired errors.
+    pub by_route: BTreeMap<String, RouteErrors>,
+    /// Explorations on which this row kept fewer frames than `sfm` (same inlier rule).
+    pub below_sfm: Vec<String>,
     pub mean_point_error_mm: Option<MeanSd>,
     pub hd95_mm: Option<MeanSd>,
 }
@@ -110,7 +176,9 @@ fn conventions() -> Vec<String> {
         "sfm: plain SfM on the query alone (largest model); its errors from the Sim3 alignment to EM (its scale is arbitrary)".into(),
         "reference, reference+rotation: localized against the fixed reference, trajectory in CT mm; errors from the rigid SE3 alignment to EM".into(),
         "translation RMSE: camera centres vs EM positions at matching times (mm); rotation RMSE: viewing direction, roll excluded (degrees)".into(),
-        "coverage: localized frames / all frames of the clip".into(),
+        "coverage: localized frames / all frames of the clip; one inlier rule for every row: a frame counts if it has at least localization.min_num_inliers inliers (default mapping.abs_pose_min_num_inliers, the baseline mapper's own threshold)".into(),
+        "frames > 5 mm: share of the EM-paired frames whose translation error is above 5 mm".into(),
+        "by route: the trajectory's stage column (initial, rotation_refined: placed against the reference; indirect, mapped: through the query's own links; baseline: plain SfM)".into(),
         "mean point error, HD95: the reference reconstruction vs the CT surface after registration (HD95 symmetric: max of the two directed 95th percentiles)".into(),
         "mean ± SD (n − 1) across explorations".into(),
     ]
@@ -121,6 +189,7 @@ pub fn run(
     configs: &[PathBuf],
     out: &Path,
     colmap: &Colmap,
+    also: &[LocalizationStrategy],
     force: bool,
     progress: &Progress,
 ) -> Result<AblationSummary> {
@@ -132,7 +201,10 @@ pub fn run(
     let mut without_em = Vec::new();
     let total: usize = loaded
         .iter()
-        .map(|c| c.query.iter().filter(|q| q.em.is_some()).count() * 3)
+        .map(|c| {
+            c.query.iter().filter(|q| q.em.is_some()).count()
+                * configurations(c.localization.strategy, also).len()
+        })
         .sum();
     if total == 0 {
         return Err(Error::input(
@@ -159,20 +231,27 @@ pub fn run(
                 without_em.push(format!("{}/{}", config.phantom.name, q.id));
                 continue;
             };
-            for (k, name) in CONFIGURATIONS.iter().enumerate() {
+            let rule = config.localization_min_inliers() as usize;
+            for (name, configuration) in configurations(config.localization.strategy, also) {
                 let p = progress.prefixed(format!(
                     "[{}/{total}] {} {} {name}",
                     done + 1,
                     config.phantom.name,
                     q.id
                 ));
-                let row = match k {
-                    0 => {
-                        baseline::run(config, &ws, colmap, &q.id, force, &p)?;
+                let row = match configuration {
+                    Configuration::Sfm => {
+                        let sfm = baseline::run(config, &ws, colmap, &q.id, force, &p)?;
                         let path = baseline::trajectory_csv(&ws, &q.id);
-                        // Its own frame and scale: evaluated as if it were CT, by Sim3.
-                        let traj =
+                        // Its own frame and scale: evaluated as if it were CT, by Sim3. The
+                        // same inlier rule as the localization.
+                        let mut traj =
                             Trajectory::read_csv(&path)?.with_model_to_ct(Some(&Sim3::identity()));
+                        for f in &mut traj.frames {
+                            if f.localization.is_some_and(|l| l.inliers < rule) {
+                                f.localization = None;
+                            }
+                        }
                         let export = read_em_export(em)?;
                         let opts = &config.evaluation;
                         let track = export.tool(opts.em_tool.as_deref())?.track(
@@ -187,6 +266,20 @@ pub fn run(
                             opts.max_time_diff_s,
                         )
                         .map_err(|e| Error::input(&path, e.to_string()))?;
+                        // Its errors are the Sim3 ones: put them where the route split reads.
+                        let sim3_errors: Vec<_> = e
+                            .per_frame
+                            .iter()
+                            .map(|f| crate::evaluation::FrameError {
+                                translation_error_mm: f.translation_error_sim3_mm,
+                                ..f.clone()
+                            })
+                            .collect();
+                        let over: Vec<f64> = sim3_errors
+                            .iter()
+                            .filter_map(|f| f.translation_error_mm)
+                            .collect();
+                        let s = &sfm.seconds;
                         AblationRow {
                             phantom: config.phantom.name.clone(),
                             query: q.id.clone(),
@@ -200,15 +293,31 @@ pub fn run(
                             translation_max_mm: e.sim3.translation_error_mm.max,
                             translation_rmse_sim3_mm: e.sim3.translation_error_mm.rmse,
                             rotation_rmse_deg: e.viewing_direction_error_deg.rmse,
+                            over_5mm_pct: 100.0 * over.iter().filter(|&&x| x > 5.0).count() as f64
+                                / over.len().max(1) as f64,
+                            seconds_per_frame: Some(
+                                (s.extraction
+                                    + s.vocabulary
+                                    + s.retrieval
+                                    + s.matching
+                                    + s.verification
+                                    + s.mapping)
+                                    / sfm.frames.max(1) as f64,
+                            ),
+                            strategy: None,
+                            by_route: evaluate::errors_by_route(&traj, &sim3_errors),
                             mean_point_error_mm: None,
                             hd95_mm: None,
                             trajectory: path,
                         }
                     }
-                    _ => {
-                        let mut req = LocalizeRequest::from_config(config, &q.id);
-                        req.rotation_refinement = k == 2;
-                        localize::run(config, &ws, colmap, &req, force, &p)?;
+                    Configuration::Localize { strategy, rotation } => {
+                        let req = LocalizeRequest {
+                            query_id: q.id.clone(),
+                            rotation_refinement: rotation,
+                            strategy,
+                        };
+                        let loc = localize::run(config, &ws, colmap, &req, force, &p)?;
                         let dir = QueryPaths::new(&ws, config, &req);
                         let path = dir.trajectory_csv();
                         let outputs = EvaluationOutputs {
@@ -230,6 +339,10 @@ pub fn run(
                             translation_max_mm: e.translation_max_mm,
                             translation_rmse_sim3_mm: e.sim3.translation_error_mm.rmse,
                             rotation_rmse_deg: e.rotation_rmse_deg,
+                            over_5mm_pct: e.over_5mm_pct,
+                            seconds_per_frame: Some(loc.seconds_per_frame),
+                            strategy: Some(strategy.as_str().to_string()),
+                            by_route: e.by_route.clone(),
                             mean_point_error_mm: accuracy.as_ref().map(|a| a.mean_point_error_mm),
                             hd95_mm: accuracy.as_ref().map(|a| a.hd95_mm),
                             trajectory: path,
@@ -270,10 +383,52 @@ pub fn run(
 
 /// Table I rows (one per configuration, in order) from the per-exploration rows.
 pub fn table(rows: &[AblationRow]) -> Vec<TableRow> {
-    CONFIGURATIONS
+    let mut names: Vec<&str> = Vec::new();
+    for r in rows {
+        if !names.contains(&r.configuration.as_str()) {
+            names.push(&r.configuration);
+        }
+    }
+    names
         .iter()
         .map(|c| {
             let r: Vec<&AblationRow> = rows.iter().filter(|r| r.configuration == *c).collect();
+            let mut by_route: BTreeMap<String, (RouteErrors, f64)> = BTreeMap::new();
+            for x in &r {
+                for (route, e) in &x.by_route {
+                    let (acc, sq) = by_route.entry(route.clone()).or_default();
+                    acc.frames += e.frames;
+                    acc.matched_to_em += e.matched_to_em;
+                    acc.over_5mm += e.over_5mm;
+                    *sq += e.translation_rmse_mm.unwrap_or(0.0).powi(2) * e.matched_to_em as f64;
+                    acc.translation_max_mm = match (acc.translation_max_mm, e.translation_max_mm) {
+                        (Some(a), Some(b)) => Some(a.max(b)),
+                        (a, b) => a.or(b),
+                    };
+                }
+            }
+            let by_route = by_route
+                .into_iter()
+                .map(|(k, (mut e, sq))| {
+                    if e.matched_to_em > 0 {
+                        e.translation_rmse_mm = Some((sq / e.matched_to_em as f64).sqrt());
+                    }
+                    (k, e)
+                })
+                .collect();
+            let below_sfm = r
+                .iter()
+                .filter(|x| {
+                    x.configuration != CONFIGURATIONS[0]
+                        && rows.iter().any(|b| {
+                            b.configuration == CONFIGURATIONS[0]
+                                && b.phantom == x.phantom
+                                && b.query == x.query
+                                && b.localized > x.localized
+                        })
+                })
+                .map(|x| format!("{}/{}", x.phantom, x.query))
+                .collect();
             let col = |f: &dyn Fn(&AblationRow) -> Option<f64>| {
                 MeanSd::of(&r.iter().filter_map(|x| f(x)).collect::<Vec<_>>())
             };
@@ -283,6 +438,10 @@ pub fn table(rows: &[AblationRow]) -> Vec<TableRow> {
                 translation_rmse_mm: col(&|x| Some(x.translation_rmse_mm)),
                 rotation_rmse_deg: col(&|x| Some(x.rotation_rmse_deg)),
                 coverage_pct: col(&|x| Some(x.coverage_pct)),
+                over_5mm_pct: col(&|x| Some(x.over_5mm_pct)),
+                seconds_per_frame: col(&|x| x.seconds_per_frame),
+                by_route,
+                below_sfm,
                 mean_point_error_mm: col(&|x| x.mean_point_error_mm),
                 hd95_mm: col(&|x| x.hd95_mm),
             }
@@ -292,30 +451,52 @@ pub fn table(rows: &[AblationRow]) -> Vec<TableRow> {
 
 pub fn markdown_table(table: &[TableRow]) -> String {
     let mut s = String::from(
-        "| configuration | explorations | translation RMSE (mm) | rotation RMSE (°) | coverage (%) | mean point error (mm) | HD95 (mm) |\n|---|---:|---:|---:|---:|---:|---:|\n",
+        "| configuration | explorations | translation RMSE (mm) | rotation RMSE (°) | coverage (%) | frames > 5 mm (%) | s per frame | below sfm | mean point error (mm) | HD95 (mm) |\n|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|\n",
     );
     for r in table {
         s += &format!(
-            "| {} | {} | {} | {} | {} | {} | {} |\n",
+            "| {} | {} | {} | {} | {} | {} | {} | {} | {} | {} |\n",
             r.configuration,
             r.explorations,
             MeanSd::show(r.translation_rmse_mm, 3),
             MeanSd::show(r.rotation_rmse_deg, 2),
             MeanSd::show(r.coverage_pct, 1),
+            MeanSd::show(r.over_5mm_pct, 2),
+            MeanSd::show(r.seconds_per_frame, 3),
+            if r.configuration == CONFIGURATIONS[0] {
+                "–".to_string()
+            } else {
+                r.below_sfm.len().to_string()
+            },
             MeanSd::show(r.mean_point_error_mm, 3),
             MeanSd::show(r.hd95_mm, 3),
         );
     }
-    s += "\nMean ± SD across explorations. sfm: Sim3 alignment (its scale is arbitrary); the others: SE3 in CT mm. Rotation: viewing direction, roll excluded.\n";
+    s += "\nMean ± SD across explorations. sfm: Sim3 alignment (its scale is arbitrary); the others: SE3 in CT mm. Rotation: viewing direction, roll excluded. One inlier rule for every row. below sfm: explorations on which the row kept fewer frames than plain SfM.\n";
+    s += "\nBy route (all explorations pooled; frames, share of the row's localized frames, translation RMSE and frames > 5 mm of those paired with EM):\n\n| configuration | route | frames | share (%) | translation RMSE (mm) | > 5 mm |\n|---|---|---:|---:|---:|---:|\n";
+    for r in table {
+        let all: usize = r.by_route.values().map(|e| e.frames).sum();
+        for (route, e) in &r.by_route {
+            s += &format!(
+                "| {} | {route} | {} | {:.1} | {} | {} |\n",
+                r.configuration,
+                e.frames,
+                100.0 * e.frames as f64 / all.max(1) as f64,
+                e.translation_rmse_mm
+                    .map_or("–".to_string(), |x| format!("{x:.3}")),
+                e.over_5mm
+            );
+        }
+    }
     s
 }
 
 fn csv_rows(rows: &[AblationRow]) -> String {
-    let mut s = String::from("phantom,query,group,configuration,frames,localized,coverage_pct,alignment,translation_rmse_mm,translation_max_mm,translation_rmse_sim3_mm,rotation_rmse_deg,mean_point_error_mm,hd95_mm\n");
+    let mut s = String::from("phantom,query,group,configuration,frames,localized,coverage_pct,alignment,translation_rmse_mm,translation_max_mm,translation_rmse_sim3_mm,rotation_rmse_deg,over_5mm_pct,seconds_per_frame,mean_point_error_mm,hd95_mm\n");
     let opt = |v: Option<f64>| v.map(|x| x.to_string()).unwrap_or_default();
     for r in rows {
         s += &format!(
-            "{},{},{},{},{},{},{},{},{},{},{},{},{},{}\n",
+            "{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{}\n",
             r.phantom,
             r.query,
             r.group,
@@ -328,6 +509,8 @@ fn csv_rows(rows: &[AblationRow]) -> String {
             r.translation_max_mm,
             r.translation_rmse_sim3_mm,
             r.rotation_rmse_deg,
+            r.over_5mm_pct,
+            opt(r.seconds_per_frame),
             opt(r.mean_point_error_mm),
             opt(r.hd95_mm)
         );
@@ -353,6 +536,10 @@ mod tests {
             translation_max_mm: rmse,
             translation_rmse_sim3_mm: rmse,
             rotation_rmse_deg: 1.0,
+            over_5mm_pct: 0.0,
+            seconds_per_frame: Some(0.1),
+            strategy: None,
+            by_route: BTreeMap::new(),
             mean_point_error_mm: (c != "sfm").then_some(0.25),
             hd95_mm: (c != "sfm").then_some(1.0),
             trajectory: PathBuf::new(),

@@ -67,6 +67,7 @@ pub fn trajectory(set: &FrameSet, model: &Reconstruction) -> Trajectory {
                             .iter()
                             .filter(|p| p.point3d_id.is_some())
                             .count(),
+                        quality: Default::default(),
                         world_to_camera: im.world_to_camera(),
                         camera_to_ct: None,
                     }),

@@ -117,8 +117,59 @@ pub struct Evaluation {
     pub errors_csv: PathBuf,
     /// The EM track as TUM, for `evo_ape` (if written).
     pub em_tum: Option<PathBuf>,
+    /// The SE3 translation error split by how each frame was placed (the trajectory's
+    /// `stage` column): can the frames only the query's own links placed be trusted?
+    #[serde(default)]
+    pub by_route: BTreeMap<String, RouteErrors>,
+    /// Share of the frames matched to EM whose SE3 translation error is above 5 mm (%).
+    #[serde(default)]
+    pub over_5mm_pct: f64,
     pub conventions: BTreeMap<String, String>,
     pub warnings: Vec<String>,
+}
+
+/// Errors of the frames placed by one route.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct RouteErrors {
+    /// Localized frames of this route.
+    pub frames: usize,
+    /// Of them, paired with an EM pose.
+    pub matched_to_em: usize,
+    pub translation_rmse_mm: Option<f64>,
+    pub translation_max_mm: Option<f64>,
+    /// Frames with an SE3 translation error above 5 mm.
+    pub over_5mm: usize,
+}
+
+/// Per route (stage name): frames, and the SE3 translation errors of those paired with EM.
+pub fn errors_by_route(
+    traj: &Trajectory,
+    per_frame: &[crate::evaluation::FrameError],
+) -> BTreeMap<String, RouteErrors> {
+    let error_of: std::collections::HashMap<&str, f64> = per_frame
+        .iter()
+        .filter_map(|f| f.translation_error_mm.map(|e| (f.frame.as_str(), e)))
+        .collect();
+    let mut out: BTreeMap<String, (RouteErrors, f64)> = BTreeMap::new();
+    for f in &traj.frames {
+        let Some(l) = &f.localization else { continue };
+        let (r, sq) = out.entry(l.stage.as_str().to_string()).or_default();
+        r.frames += 1;
+        if let Some(&e) = error_of.get(f.frame.as_str()) {
+            r.matched_to_em += 1;
+            *sq += e * e;
+            r.translation_max_mm = Some(r.translation_max_mm.map_or(e, |m| m.max(e)));
+            r.over_5mm += usize::from(e > 5.0);
+        }
+    }
+    out.into_iter()
+        .map(|(k, (mut r, sq))| {
+            if r.matched_to_em > 0 {
+                r.translation_rmse_mm = Some((sq / r.matched_to_em as f64).sqrt());
+            }
+            (k, r)
+        })
+        .collect()
 }
 
 fn conventions(max_time_diff_s: f64) -> BTreeMap<String, String> {
@@ -257,6 +308,14 @@ pub fn evaluate_file(
         ));
     }
     write_errors_csv(csv, &errors.per_frame)?;
+    let by_route = errors_by_route(&traj, &errors.per_frame);
+    let matched: Vec<f64> = errors
+        .per_frame
+        .iter()
+        .filter_map(|f| f.translation_error_mm)
+        .collect();
+    let over_5mm_pct =
+        100.0 * matched.iter().filter(|&&e| e > 5.0).count() as f64 / matched.len().max(1) as f64;
     if let Some(p) = &out.em_tum {
         write_em_tum(p, &track)?;
     }
@@ -286,6 +345,8 @@ pub fn evaluate_file(
             duplicate_frames: track.duplicate_frames,
         },
         reconstruction,
+        by_route,
+        over_5mm_pct,
         errors_csv: csv.to_path_buf(),
         em_tum: out.em_tum.clone(),
         conventions: conventions(opts.max_time_diff_s),

@@ -27,7 +27,7 @@ use crate::pipeline::reference::{
     frame_pairs, load_descriptors, mapper_intrinsics_args, verify, SfmPaths,
 };
 use crate::pipeline::{frames, Progress};
-use crate::trajectory::{LocalizationStage, Localized, Trajectory, TrajectoryFrame};
+use crate::trajectory::{LocalizationStage, Localized, Quality, Trajectory, TrajectoryFrame};
 use crate::video::FrameSet;
 use crate::workspace::{read_json, replace_dir, write_atomic, write_json_atomic, Workspace};
 
@@ -54,10 +54,7 @@ impl LocalizeRequest {
         if *self == Self::from_config(config, &self.query_id) {
             return None;
         }
-        let strategy = match self.strategy {
-            LocalizationStrategy::Register => "register",
-            LocalizationStrategy::Mapper => "mapper",
-        };
+        let strategy = self.strategy.as_str();
         Some(format!(
             "{strategy}_{}",
             if self.rotation_refinement {
@@ -117,6 +114,8 @@ pub enum How {
     RotationRefined,
     /// Registered in a later round, through points triangulated from other query frames.
     Indirect,
+    /// Placed by the mapper continuing from the registered frames (`extend`).
+    Mapped,
 }
 
 impl How {
@@ -125,6 +124,7 @@ impl How {
             How::Initial => "initial",
             How::RotationRefined => "rotation_refined",
             How::Indirect => "indirect",
+            How::Mapped => "mapped",
         }
     }
 }
@@ -135,6 +135,7 @@ impl From<How> for LocalizationStage {
             How::Initial => LocalizationStage::Initial,
             How::RotationRefined => LocalizationStage::RotationRefined,
             How::Indirect => LocalizationStage::Indirect,
+            How::Mapped => LocalizationStage::Mapped,
         }
     }
 }
@@ -161,6 +162,16 @@ pub struct LocalizeSummary {
     pub initial: usize,
     pub rotation_refined: usize,
     pub indirect: usize,
+    /// Frames the mapper placed after the registration rounds (`extend`).
+    #[serde(default)]
+    pub mapped: usize,
+    /// Frames COLMAP placed but RAUL left unlocalized: fewer inliers than the rule, or a mean
+    /// reprojection error above `localization.max_reprojection_error_px`.
+    #[serde(default)]
+    pub untrusted: usize,
+    /// The inlier rule applied (`PhantomConfig::localization_min_inliers`).
+    #[serde(default)]
+    pub min_num_inliers: u32,
     /// Query frames registered after each round (`register`), or once (`mapper`).
     pub registered_per_round: Vec<usize>,
     /// Frames that were given rotated copies.
@@ -395,73 +406,124 @@ pub fn run(
     let t = Instant::now();
     let query_id_set: std::collections::HashSet<ImageId> = q_ids.iter().copied().collect();
     let (model, round_of) = match req.strategy {
-        LocalizationStrategy::Register => register_rounds(
-            config,
-            colmap,
-            ws,
-            &work,
-            &db_path,
-            &reference.model(),
-            &query_id_set,
-            progress,
-        )?,
-        LocalizationStrategy::Mapper => mapper_fixed(
-            config,
-            colmap,
-            ws,
-            &work,
-            &db_path,
-            &reference.model(),
-            &ref_model,
-            &query_id_set,
-            progress,
-        )?,
+        LocalizationStrategy::Register => {
+            let (model, _, round_of) = register_rounds(
+                config,
+                colmap,
+                ws,
+                &work,
+                &db_path,
+                &reference.model(),
+                &query_id_set,
+                progress,
+            )?;
+            (model, round_of)
+        }
+        LocalizationStrategy::Extend => {
+            let (registered, dir, mut round_of) = register_rounds(
+                config,
+                colmap,
+                ws,
+                &work,
+                &db_path,
+                &reference.model(),
+                &query_id_set,
+                progress,
+            )?;
+            if round_of.len() == query_id_set.len() {
+                (registered, round_of)
+            } else {
+                let model = mapper_fixed(
+                    config,
+                    colmap,
+                    ws,
+                    &work,
+                    &db_path,
+                    &dir,
+                    &ref_model,
+                    query_id_set.len() - round_of.len(),
+                    progress,
+                )?;
+                // Round 0: placed by the mapper. A registered frame the mapper dropped is gone.
+                round_of.retain(|id, _| model.images.contains_key(id));
+                for id in model.images.keys() {
+                    if query_id_set.contains(id) {
+                        round_of.entry(*id).or_insert(0);
+                    }
+                }
+                (model, round_of)
+            }
+        }
+        LocalizationStrategy::Mapper => {
+            let model = mapper_fixed(
+                config,
+                colmap,
+                ws,
+                &work,
+                &db_path,
+                &reference.model(),
+                &ref_model,
+                query_id_set.len(),
+                progress,
+            )?;
+            let round_of = model
+                .images
+                .keys()
+                .filter(|id| query_id_set.contains(id))
+                .map(|id| (*id, 1))
+                .collect();
+            (model, round_of)
+        }
     };
     seconds.localization = t.elapsed().as_secs_f64();
     let reference_max_center_change = check_reference_unchanged(&ref_model, &model, req.strategy)?;
 
     // --- per-frame results ---
+    let min_inliers = config.localization_min_inliers() as usize;
+    let max_error = config.localization.max_reprojection_error_px;
+    let mut untrusted = 0;
     let mut results = Vec::with_capacity(nq);
     for (i, f) in set.frames.iter().enumerate() {
         let id = q_ids[i];
-        let (how, inliers, pose) = match model.images.get(&id) {
-            None => (None, 0, None),
-            Some(im) => {
-                let inliers = im
-                    .points2d
-                    .iter()
-                    .filter(|p| p.point3d_id.is_some())
-                    .count();
-                let rotated = rotated_from
-                    .get(&id)
-                    .map(|&start| {
-                        im.points2d
-                            .iter()
-                            .skip(start as usize)
-                            .any(|p| p.point3d_id.is_some())
-                    })
-                    .unwrap_or(false);
-                let how = if rotated {
-                    How::RotationRefined
-                } else if round_of.get(&id).copied().unwrap_or(1) > 1 {
-                    How::Indirect
-                } else {
-                    How::Initial
-                };
-                (Some(how), inliers, Some(im.world_to_camera()))
+        let placed = model.images.get(&id).and_then(|im| {
+            let (inliers, error) = frame_fit(&model, im)?;
+            if inliers < min_inliers || error > max_error {
+                untrusted += 1;
+                return None;
             }
-        };
+            let rotated = rotated_from
+                .get(&id)
+                .map(|&start| {
+                    im.points2d
+                        .iter()
+                        .skip(start as usize)
+                        .any(|p| p.point3d_id.is_some())
+                })
+                .unwrap_or(false);
+            let how = match round_of.get(&id).copied().unwrap_or(1) {
+                0 => How::Mapped,
+                _ if rotated => How::RotationRefined,
+                1 => How::Initial,
+                _ => How::Indirect,
+            };
+            Some((how, inliers, error, im.world_to_camera()))
+        });
         results.push(TrajectoryFrame {
             frame: f.name.clone(),
             t_s: f.t_s,
-            localization: how.zip(pose).map(|(how, world_to_camera)| Localized {
+            localization: placed.map(|(how, inliers, error, world_to_camera)| Localized {
                 stage: how.into(),
                 inliers,
+                quality: Quality {
+                    reprojection_error_px: Some(error),
+                    anchor_gap_s: None,
+                },
                 world_to_camera,
                 camera_to_ct: None,
             }),
         });
     }
+    set_anchor_gaps(&mut results);
     let count = |h: How| {
         results
             .iter()
@@ -495,6 +557,9 @@ pub fn run(
         initial: count(How::Initial),
         rotation_refined: count(How::RotationRefined),
         indirect: count(How::Indirect),
+        mapped: count(How::Mapped),
+        untrusted,
+        min_num_inliers: min_inliers as u32,
         registered_per_round: registered_per_round.collect(),
         frames_with_rotated_copies: rotated_from.len(),
         pairs_query_query: qq.len(),
@@ -535,6 +600,61 @@ pub fn run(
         &out.summary(),
     ])?;
     Ok(summary)
+}
+
+/// A placed frame's inliers (2-D points with a 3-D point) and their mean reprojection error in
+/// pixels; `None` when its camera is missing from the model.
+fn frame_fit(model: &Reconstruction, im: &crate::colmap::model::Image) -> Option<(usize, f64)> {
+    let camera = model.cameras.get(&im.camera_id)?;
+    let w2c = im.world_to_camera().0;
+    let (mut n, mut sum) = (0usize, 0.0f64);
+    for p in &im.points2d {
+        let Some(x) = p.point3d_id.and_then(|id| model.points3d.get(&id)) else {
+            continue;
+        };
+        let pc = w2c * nalgebra::Point3::from(x.xyz);
+        let err = match camera.project(&pc.coords) {
+            Some(uv) => ((uv.x - p.xy[0]).powi(2) + (uv.y - p.xy[1]).powi(2)).sqrt(),
+            // Behind the camera: as bad as it gets.
+            None => f64::INFINITY,
+        };
+        n += 1;
+        sum += err;
+    }
+    Some((
+        n,
+        if n == 0 {
+            f64::INFINITY
+        } else {
+            sum / n as f64
+        },
+    ))
+}
+
+/// Each localized frame's time to the nearest frame placed directly against the reference
+/// (`None` when the video has none).
+fn set_anchor_gaps(frames: &mut [TrajectoryFrame]) {
+    let anchors: Vec<f64> = frames
+        .iter()
+        .filter(|f| {
+            f.localization
+                .is_some_and(|l| l.stage.is_reference_anchored())
+        })
+        .map(|f| f.t_s)
+        .collect();
+    for f in frames.iter_mut() {
+        let t = f.t_s;
+        if let Some(l) = f.localization.as_mut() {
+            // `anchors` is in time order: the nearest is next to the insertion point.
+            let k = anchors.partition_point(|&a| a < t);
+            l.quality.anchor_gap_s = [k.checked_sub(1), Some(k)]
+                .into_iter()
+                .flatten()
+                .filter_map(|j| anchors.get(j))
+                .map(|a| (a - t).abs())
+                .min_by(f64::total_cmp);
+        }
+    }
 }
 
 fn match_options(config: &PhantomConfig) -> MatchOptions {
@@ -739,7 +859,7 @@ fn localization_mapper_args(cmd: ColmapCommand, config: &PhantomConfig) -> Colma
     mapper_intrinsics_args(cmd, true)
         .opt(
             "Mapper.abs_pose_min_num_inliers",
-            config.localization.min_num_inliers.to_string(),
+            config.localization_min_inliers().to_string(),
         )
         .opt(
             "Mapper.min_num_matches",
@@ -751,7 +871,8 @@ fn localization_mapper_args(cmd: ColmapCommand, config: &PhantomConfig) -> Colma
 }
 
 /// `register`: rounds of `image_registrator` + `point_triangulator` until a round adds no
-/// frame. Returns the final model and, per registered query frame, its round (1-based).
+/// frame. Returns the final model, its folder and, per registered query frame, its round
+/// (1-based).
 #[allow(clippy::too_many_arguments)]
 fn register_rounds(
     config: &PhantomConfig,
@@ -762,7 +883,7 @@ fn register_rounds(
     reference_model: &Path,
     queries: &std::collections::HashSet<ImageId>,
     progress: &Progress,
-) -> Result<(Reconstruction, HashMap<ImageId, usize>)> {
+) -> Result<(Reconstruction, PathBuf, HashMap<ImageId, usize>)> {
     let mut current = reference_model.to_path_buf();
     let mut round_of: HashMap<ImageId, usize> = HashMap::new();
     let mut model = Reconstruction::read(reference_model)?;
@@ -811,6 +932,7 @@ fn register_rounds(
         if added == 0 || round == config.localization.max_rounds as usize {
             // No next round to triangulate for (the poses are final).
             model = next;
+            current = registered;
             break;
         }
         // Points from the new frames, so that frames seeing only other query frames can
@@ -839,11 +961,13 @@ fn register_rounds(
         model = Reconstruction::read(&triangulated)?;
         current = triangulated;
     }
-    Ok((model, round_of))
+    Ok((model, current, round_of))
 }
 
-/// `mapper`: the mapper with the reference images fixed, then the model moved back onto the
-/// reference camera centres (COLMAP 3.8 normalises the whole model at the end).
+/// The mapper continuing from `input_model` (the reference, or the reference with registered
+/// query frames) with its images fixed, then the model moved back onto the reference camera
+/// centres (COLMAP 3.8 normalises the whole model at every global bundle adjustment).
+/// `to_place`: the query frames not yet in `input_model` (for progress).
 #[allow(clippy::too_many_arguments)]
 fn mapper_fixed(
     config: &PhantomConfig,
@@ -851,20 +975,21 @@ fn mapper_fixed(
     ws: &Workspace,
     work: &Path,
     db_path: &Path,
-    reference_model: &Path,
+    input_model: &Path,
     ref_model: &Reconstruction,
-    queries: &std::collections::HashSet<ImageId>,
+    to_place: usize,
     progress: &Progress,
-) -> Result<(Reconstruction, HashMap<ImageId, usize>)> {
+) -> Result<Reconstruction> {
     let out = work.join("mapper");
     std::fs::create_dir_all(&out).map_err(io_err(&out))?;
-    let total = queries.len() as u64;
+    let total = to_place as u64;
+    let before = Reconstruction::read(input_model)?.images.len() as u64;
     colmap.run(
         &localization_mapper_args(
             ColmapCommand::new("mapper")
                 .path("database_path", db_path)
                 .path("image_path", &ws.frames_root())
-                .path("input_path", reference_model)
+                .path("input_path", input_model)
                 .path("output_path", &out)
                 .opt("Mapper.fix_existing_images", "1")
                 .opt("Mapper.multiple_models", "0"),
@@ -874,9 +999,7 @@ fn mapper_fixed(
             if let ColmapProgress::RegisteringImage { num_registered, .. } = p {
                 progress.update(
                     "mapper",
-                    num_registered
-                        .saturating_sub(ref_model.images.len() as u64)
-                        .min(total),
+                    num_registered.saturating_sub(before).min(total),
                     total,
                 )
             }
@@ -916,14 +1039,7 @@ fn mapper_fixed(
                 format!("{}", (1e-3 * extent).max(1e-9)),
             ),
     )?;
-    let model = Reconstruction::read(&aligned)?;
-    let round_of = model
-        .images
-        .keys()
-        .filter(|id| queries.contains(id))
-        .map(|id| (*id, 1))
-        .collect();
-    Ok((model, round_of))
+    Reconstruction::read(&aligned)
 }
 
 fn centre_extent(model: &Reconstruction) -> f64 {
