@@ -121,6 +121,7 @@ fn run() -> raul::Result<()> {
                 phantoms: max_phantoms,
                 queries: max_queries,
                 severity: None,
+                reference_skip: Vec::new(),
             },
             &|_, _, _| {},
         )?;

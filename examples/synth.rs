@@ -30,6 +30,7 @@ fn main() {
         phantoms: None,
         queries: None,
         severity: None,
+        reference_skip: Vec::new(),
     };
     let t = Instant::now();
     let last = std::cell::Cell::new(String::new());

@@ -215,6 +215,11 @@ pub struct SynthArgs {
     /// (tiny 0.15, demo 0.5, bench 0.825); for tuning how hard the queries are.
     #[arg(long, value_name = "S", value_parser = parse_severity)]
     pub severity: Option<f32>,
+    /// The reference video leaves out this part of the tree: a segment id of
+    /// `truth/centerline.json` (a calyx, or an infundibulum with its calyces); repeat or
+    /// comma-separate for several. The queries still go there.
+    #[arg(long, value_name = "SEGMENT", value_delimiter = ',')]
+    pub reference_skip: Vec<usize>,
 }
 
 #[derive(Debug, Args)]

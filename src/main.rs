@@ -109,6 +109,7 @@ fn run(cli: &Cli, ui: Ui) -> Result<u8> {
                 phantoms: args.phantoms,
                 queries: args.queries,
                 severity: args.severity,
+                reference_skip: args.reference_skip.clone(),
             };
             let pb = ui.bar("synth");
             let pb2 = pb.clone();

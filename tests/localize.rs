@@ -54,18 +54,28 @@ fn localized_query_is_accurate_and_the_reference_is_untouched() {
     let config = common::tiny_workspace("localize_p01", |t| t);
     let ws = Workspace::new(&config.phantom.workspace);
     let before = dir_digest(&ws.reference_dir());
-    let s = localize(&config, "p01", true, LocalizationStrategy::Register);
+    // The configured (default) strategy.
+    let s = localize(&config, "p01", true, config.localization.strategy);
     println!(
-        "p01: {}/{} frames ({:.1}%), rounds {:?}, {:.2} s/frame",
-        s.localized, s.frames, s.coverage_pct, s.registered_per_round, s.seconds_per_frame
+        "p01 ({:?}): {}/{} frames ({:.1}%), rounds {:?}, {} mapped, {:.2} s/frame",
+        s.strategy,
+        s.localized,
+        s.frames,
+        s.coverage_pct,
+        s.registered_per_round,
+        s.mapped,
+        s.seconds_per_frame
     );
     assert_eq!(
         dir_digest(&ws.reference_dir()),
         before,
         "the reference workspace is bit-for-bit unchanged"
     );
+    // Registration leaves reference poses bit-identical; the mapper (when `extend` needs it)
+    // re-normalises the model and is moved back within its documented 1e-6 of the extent.
+    let allowed = if s.mapped == 0 { 1e-12 } else { 1e-6 };
     assert!(
-        s.reference_max_center_change < 1e-12,
+        s.reference_max_center_change < allowed,
         "{}",
         s.reference_max_center_change
     );

@@ -26,6 +26,7 @@ fn generate(out: &Path) -> SynthSummary {
         phantoms: None,
         queries: None,
         severity: None,
+        reference_skip: Vec::new(),
     };
     synth::generate(&opts, &|_, _, _| {}).unwrap_or_else(|e| panic!("{e}"))
 }
@@ -136,6 +137,7 @@ fn a_query_limit_keeps_the_kept_videos_identical() {
             phantoms: Some(1),
             queries: Some(1),
             severity: None,
+            reference_skip: Vec::new(),
         },
         &|_, _, _| {},
     )

@@ -102,6 +102,10 @@ pub struct SynthOptions {
     pub queries: Option<usize>,
     /// The appearance gap instead of the preset's (0..=1).
     pub severity: Option<f32>,
+    /// Segments of the truth centerline (`truth/centerline.json` ids: a calyx, or an
+    /// infundibulum with all its calyces) the reference video leaves out; the queries still
+    /// go there. Empty: the reference explores every calyx.
+    pub reference_skip: Vec<usize>,
 }
 
 /// What one preset renders.
@@ -264,6 +268,9 @@ pub struct SynthSummary {
     pub seed: u64,
     /// The appearance gap between reference and queries that was rendered (0..=1).
     pub severity: f32,
+    /// Centerline segments the reference left out (`SynthOptions::reference_skip`).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub reference_skip: Vec<usize>,
     pub out: PathBuf,
     pub summary: PathBuf,
     pub phantoms: Vec<PhantomSummary>,
@@ -363,6 +370,7 @@ pub fn generate(opts: &SynthOptions, progress: &dyn Fn(&str, u64, u64)) -> Resul
     let summary = SynthSummary {
         preset: opts.preset,
         severity: spec.severity,
+        reference_skip: opts.reference_skip.clone(),
         seed: opts.seed,
         out: opts.out.clone(),
         summary: summary_path.clone(),
@@ -450,6 +458,29 @@ fn generate_phantom(
     progress("anatomy", 0, 1);
     let t = Instant::now();
     let anatomy = Anatomy::generate(&spec.anatomy, pseed)?;
+    for &seg in &opts.reference_skip {
+        let kind = anatomy.centerline.segments.get(seg).map(|s| s.kind);
+        if !matches!(
+            kind,
+            Some(anatomy::SegmentKind::Calyx | anatomy::SegmentKind::Infundibulum)
+        ) {
+            return Err(Error::input(
+                &opts.out,
+                format!(
+                    "--reference-skip {seg}: expected the id of a calyx or infundibulum segment of {name}'s centerline (truth/centerline.json: {}), found {}",
+                    anatomy
+                        .centerline
+                        .segments
+                        .iter()
+                        .filter(|s| s.kind != anatomy::SegmentKind::Ureter)
+                        .map(|s| format!("{} {:?}", s.id, s.kind).to_lowercase())
+                        .collect::<Vec<_>>()
+                        .join(", "),
+                    kind.map_or("no such segment".to_string(), |k| format!("{k:?}").to_lowercase())
+                ),
+            ));
+        }
+    }
     let grid = SdfGrid::build(&anatomy, spec.grid_h_mm);
     let texture = WallTexture::new(rng.gen());
     timings.anatomy_s += t.elapsed().as_secs_f64();
@@ -474,6 +505,7 @@ fn generate_phantom(
         plan: Plan::Reference {
             speed_scale: spec.reference_speed_scale,
             turn_scale: spec.reference_turn_scale,
+            skip: opts.reference_skip.clone(),
         },
         appearance: Appearance::draw(&mut rng, 0.0, true),
         rng: ChaCha8Rng::seed_from_u64(rng.gen()),

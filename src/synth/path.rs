@@ -286,11 +286,18 @@ fn visit(cl: &Centerline, seg: usize, depth: f64, dwell: f64, moves: &mut Vec<Mo
     });
 }
 
-/// The reference: up the ureter, then every calyx depth-first, pausing at each cup.
-fn reference_walk(cl: &Centerline, skill: &Skill) -> Vec<Move> {
+/// The reference: up the ureter, then every calyx depth-first, pausing at each cup — except
+/// the calyces at or below a segment of `skip` (the expert left that part of the tree out).
+fn reference_walk(cl: &Centerline, skill: &Skill, skip: &[usize]) -> Vec<Move> {
     let mut moves = Vec::new();
     let mut at = 0usize;
     for seg in calyx_segments_dfs(cl) {
+        if root_path(cl, cl.segments[seg].to)
+            .iter()
+            .any(|s| skip.contains(s))
+        {
+            continue;
+        }
         let branch = cl.segments[seg].from;
         route(cl, at, branch, &mut moves);
         visit(cl, seg, 0.8, skill.dwell_s, &mut moves);
@@ -540,8 +547,13 @@ impl Trajectory {
 
 /// What to generate.
 pub enum Plan {
-    /// Every calyx, at the reference skill's speed and turn rate times these scales.
-    Reference { speed_scale: f64, turn_scale: f64 },
+    /// Every calyx but those at or below the `skip` segments (ids of the centerline's
+    /// segments), at the reference skill's speed and turn rate times these scales.
+    Reference {
+        speed_scale: f64,
+        turn_scale: f64,
+        skip: Vec<usize>,
+    },
     /// A query of `duration_s`, starting `start_back_mm` below the pelvis in the ureter.
     Query { duration_s: f64, start_back_mm: f64 },
 }
@@ -560,11 +572,12 @@ pub fn explore(
         Plan::Reference {
             speed_scale,
             turn_scale,
+            skip,
         } => {
             skill.speed_mm_s *= speed_scale;
             skill.turn_deg_s *= turn_scale;
             skill.dwell_s /= speed_scale;
-            (reference_walk(cl, &skill), f64::NAN)
+            (reference_walk(cl, &skill, skip), f64::NAN)
         }
         Plan::Query {
             duration_s,

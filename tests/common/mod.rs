@@ -136,6 +136,7 @@ pub fn tiny_phantom() -> PathBuf {
             phantoms: None,
             queries: None,
             severity: None,
+            reference_skip: Vec::new(),
         };
         raul::synth::generate(&opts, &|_, _, _| {}).unwrap_or_else(|e| panic!("raul synth: {e}"));
         std::fs::write(dir.join(".complete"), "").unwrap();
@@ -257,10 +258,15 @@ pub fn only_p01(text: String) -> String {
 
 /// The similarity that puts the reference model into CT, from the reference's truth poses.
 pub fn model_to_ct_truth(config: &PhantomConfig) -> raul::geometry::sim3::Sim3 {
+    model_to_ct_truth_of(config, &tiny_phantom())
+}
+
+/// [`model_to_ct_truth`] for the phantom in `phantom`.
+pub fn model_to_ct_truth_of(config: &PhantomConfig, phantom: &Path) -> raul::geometry::sim3::Sim3 {
     let ws = raul::workspace::Workspace::new(&config.phantom.workspace);
     let model = raul::colmap::model::Reconstruction::read(&ws.reference_model()).unwrap();
     let set = raul::video::FrameSet::load(&ws.frames_dir("reference")).unwrap();
-    let truth = truth_poses(&tiny_phantom(), "reference");
+    let truth = truth_poses(phantom, "reference");
     let (mut est, mut gt) = (Vec::new(), Vec::new());
     for f in &set.frames {
         if let Some(im) = model.image_by_name(&set.colmap_name(f)) {
@@ -269,4 +275,90 @@ pub fn model_to_ct_truth(config: &PhantomConfig) -> raul::geometry::sim3::Sim3 {
         }
     }
     raul::geometry::sim3::umeyama(&est, &gt, true).unwrap()
+}
+
+// ---- a tiny phantom whose reference skips a calyx the queries visit ----
+
+/// Per truth pose of `video`: the calyx segment of `truth/centerline.json` it is inside (its
+/// nearest centerline point lies on a calyx segment, past 30% of its length), or `None`.
+pub fn calyx_of_frames(phantom: &Path, video: &str) -> Vec<(f64, Option<usize>)> {
+    let text = std::fs::read_to_string(phantom.join("truth/centerline.json")).unwrap();
+    let cl: serde_json::Value = serde_json::from_str(&text).unwrap();
+    let segments: Vec<(usize, bool, Vec<nalgebra::Point3<f64>>)> = cl["segments"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|s| {
+            let pts = s["points_mm"]
+                .as_array()
+                .unwrap()
+                .iter()
+                .map(|p| {
+                    let v: Vec<f64> = p
+                        .as_array()
+                        .unwrap()
+                        .iter()
+                        .map(|x| x.as_f64().unwrap())
+                        .collect();
+                    nalgebra::Point3::new(v[0], v[1], v[2])
+                })
+                .collect();
+            (
+                s["id"].as_u64().unwrap() as usize,
+                s["kind"] == "calyx",
+                pts,
+            )
+        })
+        .collect();
+    truth_poses(phantom, video)
+        .into_iter()
+        .map(|(t, c, _)| {
+            let mut best = (f64::MAX, 0usize, 0.0f64, false);
+            for (id, calyx, pts) in &segments {
+                for (i, p) in pts.iter().enumerate() {
+                    let d = (p - c).norm();
+                    if d < best.0 {
+                        best = (d, *id, i as f64 / (pts.len() - 1).max(1) as f64, *calyx);
+                    }
+                }
+            }
+            (t, (best.3 && best.2 > 0.3).then_some(best.1))
+        })
+        .collect()
+}
+
+/// The tiny phantom again, with the reference leaving out the calyx in which query p01 spends
+/// the most frames (the queries are byte-identical to the shared tiny phantom's). Returns the
+/// folder and the skipped segment. Cached like [`tiny_phantom`].
+pub fn tiny_skip_phantom() -> (PathBuf, usize) {
+    let mut counts = std::collections::BTreeMap::new();
+    for (_, seg) in calyx_of_frames(&tiny_phantom(), "p01") {
+        if let Some(s) = seg {
+            *counts.entry(s).or_insert(0usize) += 1;
+        }
+    }
+    let (&skip, _) = counts
+        .iter()
+        .max_by_key(|(s, n)| (**n, std::cmp::Reverse(**s)))
+        .expect("p01 of the tiny phantom enters a calyx");
+    let dir = fixtures_root().join(format!("tiny-{TINY_SEED}-skip{skip}-{}", synth_key()));
+    with_mutex(&dir.with_extension("lock"), || {
+        if dir.join(".complete").is_file() {
+            return;
+        }
+        let _ = std::fs::remove_dir_all(&dir);
+        let opts = raul::synth::SynthOptions {
+            preset: raul::synth::Preset::Tiny,
+            seed: TINY_SEED,
+            out: dir.clone(),
+            contact_sheet: false,
+            phantoms: None,
+            queries: None,
+            severity: None,
+            reference_skip: vec![skip],
+        };
+        raul::synth::generate(&opts, &|_, _, _| {}).unwrap_or_else(|e| panic!("raul synth: {e}"));
+        std::fs::write(dir.join(".complete"), "").unwrap();
+    });
+    (dir, skip)
 }
