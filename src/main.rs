@@ -372,7 +372,7 @@ fn localize(cli_args: &cli::LocalizeArgs, ui: Ui) -> Result<u8> {
             Ok(s) => {
                 let dir = localize::QueryPaths::new(&ws, &c, &req).dir;
                 text += &format!(
-                    "{id}{}: {} of {} frames localized ({:.1}%): {} initial, {} rotation-refined, {} indirect; {:.2} s per frame\n  trajectory {}\n",
+                    "{id}{}: {} of {} frames localized ({:.1}%): {} initial, {} rotation-refined, {} indirect, {} mapped{}; {:.2} s per frame\n  trajectory {}\n",
                     s.variant.as_ref().map(|v| format!(" [{v}]")).unwrap_or_default(),
                     s.localized,
                     s.frames,
@@ -380,6 +380,15 @@ fn localize(cli_args: &cli::LocalizeArgs, ui: Ui) -> Result<u8> {
                     s.initial,
                     s.rotation_refined,
                     s.indirect,
+                    s.mapped,
+                    if s.untrusted > 0 {
+                        format!(
+                            "; {} placed but left out (fewer than {} inliers or mean reprojection error above {} px)",
+                            s.untrusted, s.min_num_inliers, c.localization.max_reprojection_error_px
+                        )
+                    } else {
+                        String::new()
+                    },
                     s.seconds_per_frame,
                     dir.join("trajectory.csv").display()
                 );

@@ -70,7 +70,10 @@ impl LocalizeRequest {
 /// `queries/<id>/variants/<variant>/` for an ablation variant.
 #[derive(Debug, Clone)]
 pub struct QueryPaths {
+    /// The run's own artifacts (model, trajectory, summary).
     pub dir: PathBuf,
+    /// `queries/<id>/`: the stages the variants share.
+    pub query_dir: PathBuf,
 }
 
 impl QueryPaths {
@@ -78,13 +81,24 @@ impl QueryPaths {
         let base = ws.query_dir(&req.query_id);
         QueryPaths {
             dir: match req.variant(config) {
-                None => base,
+                None => base.clone(),
                 Some(v) => base.join("variants").join(v),
             },
+            query_dir: base,
         }
     }
+    /// Stage 1.2's artifact folder, shared by every variant of the query.
+    pub fn matched_dir(&self) -> PathBuf {
+        self.query_dir.join("matched")
+    }
+    /// Stage 2's artifact folder, shared by the variants with rotation refinement.
+    pub fn refined_dir(&self) -> PathBuf {
+        self.query_dir.join("refined")
+    }
+    /// The database of Stage 1.2: the reference's, with the query's frames, matches and
+    /// verified pairs.
     pub fn database(&self) -> PathBuf {
-        self.dir.join("database.db")
+        self.matched_dir().join("database.db")
     }
     pub fn model(&self) -> PathBuf {
         self.dir.join("model")
@@ -100,7 +114,7 @@ impl QueryPaths {
     }
     /// The pairs matched in Stage 1.2 (COLMAP's `name1 name2` format).
     pub fn pairs(&self) -> PathBuf {
-        self.dir.join("pairs.txt")
+        self.matched_dir().join("pairs.txt")
     }
 }
 
@@ -185,7 +199,83 @@ pub struct LocalizeSummary {
     pub seconds_per_frame: f64,
 }
 
-/// `raul localize` for one query.
+/// What every localization stage of one query shares (hloc's `conf, paths`): the config, the
+/// workspace, the tools, the reference and the two frame sets.
+struct Ctx<'a> {
+    config: &'a PhantomConfig,
+    ws: &'a Workspace,
+    colmap: &'a Colmap,
+    progress: &'a Progress,
+    query_id: &'a str,
+    reference: SfmPaths,
+    ref_set: FrameSet,
+    set: FrameSet,
+}
+
+impl Ctx<'_> {
+    /// `p` relative to the workspace root, for stage names.
+    fn rel(&self, p: &Path) -> String {
+        p.strip_prefix(self.ws.root())
+            .unwrap_or(p)
+            .display()
+            .to_string()
+    }
+
+    /// A fresh scratch folder for `stage` of the artifact folder `dir`.
+    fn work(&self, stage: &str, dir: &Path) -> Result<PathBuf> {
+        let work = self
+            .ws
+            .tmp_dir()
+            .join(format!("{stage}-{}", self.rel(dir).replace('/', "_")));
+        if work.exists() {
+            std::fs::remove_dir_all(&work).map_err(io_err(&work))?;
+        }
+        std::fs::create_dir_all(&work).map_err(io_err(&work))?;
+        Ok(work)
+    }
+}
+
+/// Stage 1.2's record (`queries/<id>/matched/matched.json`): which images the query's
+/// database holds and which pairs were matched.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+struct Matched {
+    /// Image ids of the query frames, in frame order.
+    q_ids: Vec<ImageId>,
+    /// Image ids and names of the reference frames in the reference model.
+    ref_ids: Vec<ImageId>,
+    ref_names: Vec<String>,
+    /// Query↔reference pairs matched: (query index, reference index).
+    qr: Vec<(usize, usize)>,
+    pairs_query_query: usize,
+    seconds: LocalizeSeconds,
+}
+
+/// Stage 2's record (`queries/<id>/refined/refined.json`).
+#[derive(Debug, Clone, Default, Serialize, Deserialize)]
+struct Refined {
+    /// Per query frame given rotated copies: the keypoint index where they start.
+    rotated_from: BTreeMap<ImageId, u32>,
+    seconds: f64,
+}
+
+/// The placement's record (`<run>/placement.json`).
+#[derive(Debug, Clone, Serialize, Deserialize)]
+struct Placement {
+    /// Per placed query frame: its registration round (1-based), or 0 when the mapper placed
+    /// it (`extend`).
+    round_of: BTreeMap<ImageId, usize>,
+    reference_max_center_change: f64,
+    seconds: f64,
+}
+
+/// `raul localize` for one query, as separate stages that each skip what they have done, so
+/// an interrupted localization resumes at the stage it stopped in:
+/// 1. Stage 1.2 — query features into a copy of the reference database, pairs, matching,
+///    verification (`queries/<id>/matched/`; shared by every variant of the query);
+/// 2. Stage 2 — rotated copies of the frames the reference barely sees
+///    (`queries/<id>/refined/`; shared by the variants with rotation refinement);
+/// 3. placement against the fixed reference by the strategy (`<run>/model/`);
+/// 4. the trajectory with each frame's route and quality (`<run>/trajectory.csv`).
 pub fn run(
     config: &PhantomConfig,
     ws: &Workspace,
@@ -228,47 +318,75 @@ pub fn run(
             ),
         ));
     }
-
+    let ctx = Ctx {
+        config,
+        ws,
+        colmap,
+        progress,
+        query_id: &req.query_id,
+        reference,
+        ref_set,
+        set,
+    };
     let out = QueryPaths::new(ws, config, req);
-    let rel = out
-        .dir
-        .strip_prefix(ws.root())
-        .unwrap_or(&out.dir)
-        .display()
-        .to_string();
-    let frames_dir = ws.frames_dir(&req.query_id);
+
+    let (matched, matched_ran) = match_query(&ctx, &out, force)?;
+    let (refined, refined_ran) = if req.rotation_refinement {
+        refine_query(&ctx, &out, &matched, force || matched_ran)?
+    } else {
+        (Refined::default(), false)
+    };
+    let db_dir = if req.rotation_refinement {
+        out.refined_dir()
+    } else {
+        out.matched_dir()
+    };
+    let (placement, placed_ran) = place_query(
+        &ctx,
+        &out,
+        req,
+        &matched,
+        &db_dir,
+        force || matched_ran || refined_ran,
+    )?;
+    write_trajectory(
+        &ctx,
+        &out,
+        req,
+        &matched,
+        &refined,
+        &placement,
+        &db_dir,
+        force || placed_ran,
+    )
+}
+
+/// Stage 1.2: the query's SIFT into a copy of the reference database (reference camera),
+/// pairs query↔query (temporal window + retrieval) and query↔reference (retrieval), Rust
+/// matching, verification. Returns its record and whether it ran.
+fn match_query(ctx: &Ctx, out: &QueryPaths, force: bool) -> Result<(Matched, bool)> {
+    let (config, ws, colmap, progress) = (ctx.config, ctx.ws, ctx.colmap, ctx.progress);
+    let dir = out.matched_dir();
+    let reference = &ctx.reference;
+    let frames_dir = ws.frames_dir(ctx.query_id);
     let stage = ws.stage(
-        &format!("{rel}/localize"),
+        &format!("{}/match", ctx.rel(&dir)),
         &[&reference.database(), &reference.model(), &frames_dir],
-        &(
-            req,
-            &config.sift,
-            &config.retrieval,
-            &config.matching,
-            &config.localization,
-        ),
+        &(&config.sift, &config.retrieval, &config.matching),
     )?;
     if !force && stage.is_done() {
-        if let Ok(s) = read_json::<LocalizeSummary>(&out.summary()) {
-            return Ok(s);
+        if let Ok(m) = read_json::<Matched>(&dir.join("matched.json")) {
+            return Ok((m, false));
         }
     }
     stage.invalidate()?;
-
-    let work = ws
-        .tmp_dir()
-        .join(format!("localize-{}", rel.replace('/', "_")));
-    if work.exists() {
-        std::fs::remove_dir_all(&work).map_err(io_err(&work))?;
-    }
-    std::fs::create_dir_all(&work).map_err(io_err(&work))?;
+    let work = ctx.work("match", &dir)?;
     let db_path = work.join("database.db");
     std::fs::copy(reference.database(), &db_path).map_err(io_err(&db_path))?;
-
     let mut seconds = LocalizeSeconds::default();
     let ref_model = Reconstruction::read(&reference.model())?;
+    let (ref_set, set) = (&ctx.ref_set, &ctx.set);
 
-    // --- Stage 1.2: query features, pairs, matching, verification ---
     let ref_camera = {
         let db = Database::open(&db_path)?;
         let first = ref_set
@@ -289,7 +407,7 @@ pub fn run(
         colmap,
         &db_path,
         &ws.frames_root(),
-        &set,
+        set,
         &config.sift,
         CameraSource::Existing(ref_camera),
         &mut |d, t| progress.update("SIFT", d, t),
@@ -358,6 +476,7 @@ pub fn run(
         }
         Ok(())
     })?;
+    drop(db);
     let pairs_file = work.join("pairs.txt");
     write_atomic(&pairs_file, pair_lines.as_bytes())?;
     seconds.matching = t.elapsed().as_secs_f64();
@@ -365,84 +484,160 @@ pub fn run(
     verify(colmap, &db_path, &pairs_file, config, progress)?;
     seconds.verification = t.elapsed().as_secs_f64();
 
-    // --- Stage 2: rotated copies of frames the reference barely sees ---
-    let t = Instant::now();
-    let support = reference_support(
-        &db,
-        &q_ids,
-        &qr.iter().map(|&(i, j)| (i, ref_ids[j])).collect::<Vec<_>>(),
+    let matched = Matched {
+        q_ids,
+        ref_ids,
+        ref_names,
+        qr,
+        pairs_query_query: qq.len(),
+        seconds,
+    };
+    write_json_atomic(&work.join("matched.json"), &matched)?;
+    std::fs::create_dir_all(&out.query_dir).map_err(io_err(&out.query_dir))?;
+    replace_dir(&work, &dir)?;
+    stage.finish(&[&dir])?;
+    Ok((matched, true))
+}
+
+/// Stage 2: rotated copies of the query frames with too few verified matches to the
+/// reference, into a copy of Stage 1.2's database. Returns its record and whether it ran.
+fn refine_query(
+    ctx: &Ctx,
+    out: &QueryPaths,
+    matched: &Matched,
+    force: bool,
+) -> Result<(Refined, bool)> {
+    let (config, ws) = (ctx.config, ctx.ws);
+    let dir = out.refined_dir();
+    let l = &config.localization;
+    let stage = ws.stage(
+        &format!("{}/refine", ctx.rel(&dir)),
+        &[&out.matched_dir()],
+        &(
+            l.rotation_min_reference_matches,
+            &l.rotation_angles_deg,
+            &config.sift,
+            &config.retrieval,
+            &config.matching,
+        ),
     )?;
-    // Per query frame: keypoint index where rotated keypoints start.
-    let mut rotated_from: HashMap<ImageId, u32> = HashMap::new();
-    if req.rotation_refinement {
-        let weak: Vec<usize> = (0..nq)
-            .filter(|&i| support[i] < config.localization.rotation_min_reference_matches as usize)
-            .collect();
-        if !weak.is_empty() {
-            tracing::info!(query = %req.query_id, frames = weak.len(), "rotation refinement");
-            refine_rotated(
-                config,
-                colmap,
-                ws,
-                &work,
-                &mut db,
-                &set,
-                &weak,
-                &q_ids,
-                &ref_ids,
-                &ref_desc,
-                &vocabulary,
-                &ref_index,
-                &mut rotated_from,
-                progress,
-            )?;
+    if !force && stage.is_done() {
+        if let Ok(r) = read_json::<Refined>(&dir.join("refined.json")) {
+            return Ok((r, false));
         }
     }
-    seconds.rotation_refinement = t.elapsed().as_secs_f64();
-    let verified_pairs = db.two_view_geometries()?.len();
-    drop(db);
-
-    // --- localization against the fixed reference ---
+    stage.invalidate()?;
     let t = Instant::now();
-    let query_id_set: std::collections::HashSet<ImageId> = q_ids.iter().copied().collect();
+    let work = ctx.work("refine", &dir)?;
+    let db_path = work.join("database.db");
+    let src = out.matched_dir().join("database.db");
+    std::fs::copy(&src, &db_path).map_err(io_err(&db_path))?;
+    let mut db = Database::open(&db_path)?;
+    let support = reference_support(
+        &db,
+        &matched.q_ids,
+        &matched
+            .qr
+            .iter()
+            .map(|&(i, j)| (i, matched.ref_ids[j]))
+            .collect::<Vec<_>>(),
+    )?;
+    let weak: Vec<usize> = (0..matched.q_ids.len())
+        .filter(|&i| support[i] < l.rotation_min_reference_matches as usize)
+        .collect();
+    let mut rotated_from: HashMap<ImageId, u32> = HashMap::new();
+    if !weak.is_empty() {
+        tracing::info!(query = %ctx.query_id, frames = weak.len(), "rotation refinement");
+        let (_, ref_desc) = load_descriptors(&db, &matched.ref_names)?;
+        let vocabulary = Vocabulary::load(&ctx.reference.vocabulary())?;
+        let ref_words: Vec<Vec<u32>> = ref_desc.iter().map(|d| vocabulary.words(d)).collect();
+        let ref_index = Index::build(vocabulary.num_words(), &ref_words);
+        refine_rotated(
+            ctx,
+            &work,
+            &mut db,
+            &weak,
+            &matched.q_ids,
+            &matched.ref_ids,
+            &ref_desc,
+            &vocabulary,
+            &ref_index,
+            &mut rotated_from,
+        )?;
+    }
+    drop(db);
+    let refined = Refined {
+        rotated_from: rotated_from.into_iter().collect(),
+        seconds: t.elapsed().as_secs_f64(),
+    };
+    write_json_atomic(&work.join("refined.json"), &refined)?;
+    // Only the database and the record are the artifact (the rotated frames were scratch).
+    for e in std::fs::read_dir(&work).map_err(io_err(&work))? {
+        let p = e.map_err(io_err(&work))?.path();
+        if p.is_dir() {
+            std::fs::remove_dir_all(&p).map_err(io_err(&p))?;
+        }
+    }
+    replace_dir(&work, &dir)?;
+    stage.finish(&[&dir])?;
+    Ok((refined, true))
+}
+
+/// Placement against the fixed reference by the request's strategy, from the database in
+/// `db_dir`. Returns its record and whether it ran.
+fn place_query(
+    ctx: &Ctx,
+    out: &QueryPaths,
+    req: &LocalizeRequest,
+    matched: &Matched,
+    db_dir: &Path,
+    force: bool,
+) -> Result<(Placement, bool)> {
+    let (config, ws) = (ctx.config, ctx.ws);
+    let reference = &ctx.reference;
+    let l = &config.localization;
+    let stage = ws.stage(
+        &format!("{}/place", ctx.rel(&out.dir)),
+        &[db_dir, &reference.model()],
+        &(
+            req.strategy,
+            l.max_rounds,
+            config.localization_min_inliers(),
+            config.matching.min_num_inliers,
+        ),
+    )?;
+    if !force && stage.is_done() {
+        if let Ok(p) = read_json::<Placement>(&out.dir.join("placement.json")) {
+            if out.model().join("images.bin").is_file() {
+                return Ok((p, false));
+            }
+        }
+    }
+    stage.invalidate()?;
+    let t = Instant::now();
+    let work = ctx.work("place", &out.dir)?;
+    let db_path = db_dir.join("database.db");
+    let ref_model = Reconstruction::read(&reference.model())?;
+    let query_id_set: std::collections::HashSet<ImageId> = matched.q_ids.iter().copied().collect();
     let (model, round_of) = match req.strategy {
         LocalizationStrategy::Register => {
-            let (model, _, round_of) = register_rounds(
-                config,
-                colmap,
-                ws,
-                &work,
-                &db_path,
-                &reference.model(),
-                &query_id_set,
-                progress,
-            )?;
+            let (model, _, round_of) =
+                register_rounds(ctx, &work, &db_path, &reference.model(), &query_id_set)?;
             (model, round_of)
         }
         LocalizationStrategy::Extend => {
-            let (registered, dir, mut round_of) = register_rounds(
-                config,
-                colmap,
-                ws,
-                &work,
-                &db_path,
-                &reference.model(),
-                &query_id_set,
-                progress,
-            )?;
+            let (registered, dir, mut round_of) =
+                register_rounds(ctx, &work, &db_path, &reference.model(), &query_id_set)?;
             if round_of.len() == query_id_set.len() {
                 (registered, round_of)
             } else {
                 let model = mapper_fixed(
-                    config,
-                    colmap,
-                    ws,
+                    ctx,
                     &work,
                     &db_path,
                     &dir,
                     &ref_model,
                     query_id_set.len() - round_of.len(),
-                    progress,
                 )?;
                 // Round 0: placed by the mapper. A registered frame the mapper dropped is gone.
                 round_of.retain(|id, _| model.images.contains_key(id));
@@ -456,15 +651,12 @@ pub fn run(
         }
         LocalizationStrategy::Mapper => {
             let model = mapper_fixed(
-                config,
-                colmap,
-                ws,
+                ctx,
                 &work,
                 &db_path,
                 &reference.model(),
                 &ref_model,
                 query_id_set.len(),
-                progress,
             )?;
             let round_of = model
                 .images
@@ -475,23 +667,68 @@ pub fn run(
             (model, round_of)
         }
     };
-    seconds.localization = t.elapsed().as_secs_f64();
     let reference_max_center_change = check_reference_unchanged(&ref_model, &model, req.strategy)?;
+    let model_tmp = work.join("model_out");
+    model.write_bin(&model_tmp)?;
+    let placement = Placement {
+        round_of: round_of.into_iter().collect(),
+        reference_max_center_change,
+        seconds: t.elapsed().as_secs_f64(),
+    };
+    std::fs::create_dir_all(&out.dir).map_err(io_err(&out.dir))?;
+    replace_dir(&model_tmp, &out.model())?;
+    write_json_atomic(&out.dir.join("placement.json"), &placement)?;
+    let _ = std::fs::remove_dir_all(&work);
+    stage.finish(&[&out.model(), &out.dir.join("placement.json")])?;
+    Ok((placement, true))
+}
 
-    // --- per-frame results ---
+/// The trajectory of the placed model: per frame its route and quality, untrusted poses
+/// left out; `trajectory.csv`, `.tum` and `localization.json` of the run.
+#[allow(clippy::too_many_arguments)]
+fn write_trajectory(
+    ctx: &Ctx,
+    out: &QueryPaths,
+    req: &LocalizeRequest,
+    matched: &Matched,
+    refined: &Refined,
+    placement: &Placement,
+    db_dir: &Path,
+    force: bool,
+) -> Result<LocalizeSummary> {
+    let (config, ws) = (ctx.config, ctx.ws);
+    let stage = ws.stage(
+        &format!("{}/localize", ctx.rel(&out.dir)),
+        &[&out.model(), &out.dir.join("placement.json")],
+        &(
+            req,
+            config.localization_min_inliers(),
+            config.localization.max_reprojection_error_px,
+        ),
+    )?;
+    if !force && stage.is_done() {
+        if let Ok(s) = read_json::<LocalizeSummary>(&out.summary()) {
+            return Ok(s);
+        }
+    }
+    stage.invalidate()?;
+    let model = Reconstruction::read(&out.model())?;
+    let set = &ctx.set;
+    let nq = matched.q_ids.len();
     let min_inliers = config.localization_min_inliers() as usize;
     let max_error = config.localization.max_reprojection_error_px;
     let mut untrusted = 0;
     let mut results = Vec::with_capacity(nq);
     for (i, f) in set.frames.iter().enumerate() {
-        let id = q_ids[i];
+        let id = matched.q_ids[i];
         let placed = model.images.get(&id).and_then(|im| {
             let (inliers, error) = frame_fit(&model, im)?;
             if inliers < min_inliers || error > max_error {
                 untrusted += 1;
                 return None;
             }
-            let rotated = rotated_from
+            let rotated = refined
+                .rotated_from
                 .get(&id)
                 .map(|&start| {
                     im.points2d
@@ -500,7 +737,7 @@ pub fn run(
                         .any(|p| p.point3d_id.is_some())
                 })
                 .unwrap_or(false);
-            let how = match round_of.get(&id).copied().unwrap_or(1) {
+            let how = match placement.round_of.get(&id).copied().unwrap_or(1) {
                 0 => How::Mapped,
                 _ if rotated => How::RotationRefined,
                 1 => How::Initial,
@@ -532,20 +769,32 @@ pub fn run(
     };
     let localized = results.iter().filter(|r| r.localized()).count();
     let mut per_round: BTreeMap<usize, usize> = BTreeMap::new();
-    for r in round_of.values() {
+    for r in placement.round_of.values() {
         *per_round.entry(*r).or_default() += 1;
     }
+    // Rounds in order, the mapper's frames (round 0) last.
+    let mapped_last = per_round.remove(&0);
     let mut acc = 0;
-    let registered_per_round = per_round.values().map(|n| {
-        acc += n;
-        acc
-    });
+    let registered_per_round: Vec<usize> = per_round
+        .values()
+        .chain(mapped_last.as_ref())
+        .map(|n| {
+            acc += n;
+            acc
+        })
+        .collect();
+    let mut seconds = matched.seconds.clone();
+    seconds.rotation_refinement = refined.seconds;
+    seconds.localization = placement.seconds;
     let total_s = seconds.extraction
         + seconds.retrieval
         + seconds.matching
         + seconds.verification
         + seconds.rotation_refinement
         + seconds.localization;
+    let verified_pairs = Database::open(&db_dir.join("database.db"))?
+        .two_view_geometries()?
+        .len();
     let summary = LocalizeSummary {
         query_id: req.query_id.clone(),
         variant: req.variant(config),
@@ -560,45 +809,24 @@ pub fn run(
         mapped: count(How::Mapped),
         untrusted,
         min_num_inliers: min_inliers as u32,
-        registered_per_round: registered_per_round.collect(),
-        frames_with_rotated_copies: rotated_from.len(),
-        pairs_query_query: qq.len(),
-        pairs_query_reference: qr.len(),
+        registered_per_round,
+        frames_with_rotated_copies: refined.rotated_from.len(),
+        pairs_query_query: matched.pairs_query_query,
+        pairs_query_reference: matched.qr.len(),
         verified_pairs,
-        reference_max_center_change,
+        reference_max_center_change: placement.reference_max_center_change,
         seconds_per_frame: total_s / nq.max(1) as f64,
         seconds,
     };
-
-    // --- write the artifacts, each moved into place whole ---
-    let model_tmp = work.join("model_out");
-    model.write_bin(&model_tmp)?;
     // Model-frame poses, and CT poses when the reference is registered (`raul register`
     // rewrites them in existing trajectories).
     let trajectory = Trajectory::new(results)
         .with_model_to_ct(crate::pipeline::register::load_model_to_ct(ws)?.as_ref());
-    trajectory.write_csv(&work.join("trajectory.csv"))?;
-    trajectory.write_tum(&work.join("trajectory.tum"))?;
-    write_json_atomic(&work.join("localization.json"), &summary)?;
     std::fs::create_dir_all(&out.dir).map_err(io_err(&out.dir))?;
-    replace_dir(&model_tmp, &out.model())?;
-    for (from, to) in [
-        ("database.db", out.database()),
-        ("trajectory.csv", out.trajectory_csv()),
-        ("trajectory.tum", out.trajectory_tum()),
-        ("localization.json", out.summary()),
-        ("pairs.txt", out.pairs()),
-    ] {
-        std::fs::rename(work.join(from), &to).map_err(io_err(&to))?;
-    }
-    let _ = std::fs::remove_dir_all(&work);
-    stage.finish(&[
-        &out.database(),
-        &out.model(),
-        &out.trajectory_csv(),
-        &out.trajectory_tum(),
-        &out.summary(),
-    ])?;
+    trajectory.write_csv(&out.trajectory_csv())?;
+    trajectory.write_tum(&out.trajectory_tum())?;
+    write_json_atomic(&out.summary(), &summary)?;
+    stage.finish(&[&out.trajectory_csv(), &out.trajectory_tum(), &out.summary()])?;
     Ok(summary)
 }
 
@@ -684,12 +912,9 @@ fn reference_support(
 /// back and appended to the frame, matched to retrieved reference frames, verified.
 #[allow(clippy::too_many_arguments)]
 fn refine_rotated(
-    config: &PhantomConfig,
-    colmap: &Colmap,
-    ws: &Workspace,
+    ctx: &Ctx,
     work: &Path,
     db: &mut Database,
-    set: &FrameSet,
     weak: &[usize],
     q_ids: &[ImageId],
     ref_ids: &[ImageId],
@@ -697,8 +922,9 @@ fn refine_rotated(
     vocabulary: &Vocabulary,
     ref_index: &Index,
     rotated_from: &mut HashMap<ImageId, u32>,
-    progress: &Progress,
 ) -> Result<()> {
+    let (config, colmap, ws, progress) = (ctx.config, ctx.colmap, ctx.ws, ctx.progress);
+    let set = &ctx.set;
     let (w, h) = (set.width, set.height);
     let opts = match_options(config);
     let min = config.matching.min_num_matches as usize;
@@ -873,17 +1099,14 @@ fn localization_mapper_args(cmd: ColmapCommand, config: &PhantomConfig) -> Colma
 /// `register`: rounds of `image_registrator` + `point_triangulator` until a round adds no
 /// frame. Returns the final model, its folder and, per registered query frame, its round
 /// (1-based).
-#[allow(clippy::too_many_arguments)]
 fn register_rounds(
-    config: &PhantomConfig,
-    colmap: &Colmap,
-    ws: &Workspace,
+    ctx: &Ctx,
     work: &Path,
     db_path: &Path,
     reference_model: &Path,
     queries: &std::collections::HashSet<ImageId>,
-    progress: &Progress,
 ) -> Result<(Reconstruction, PathBuf, HashMap<ImageId, usize>)> {
+    let (config, colmap, ws, progress) = (ctx.config, ctx.colmap, ctx.ws, ctx.progress);
     let mut current = reference_model.to_path_buf();
     let mut round_of: HashMap<ImageId, usize> = HashMap::new();
     let mut model = Reconstruction::read(reference_model)?;
@@ -968,18 +1191,15 @@ fn register_rounds(
 /// query frames) with its images fixed, then the model moved back onto the reference camera
 /// centres (COLMAP 3.8 normalises the whole model at every global bundle adjustment).
 /// `to_place`: the query frames not yet in `input_model` (for progress).
-#[allow(clippy::too_many_arguments)]
 fn mapper_fixed(
-    config: &PhantomConfig,
-    colmap: &Colmap,
-    ws: &Workspace,
+    ctx: &Ctx,
     work: &Path,
     db_path: &Path,
     input_model: &Path,
     ref_model: &Reconstruction,
     to_place: usize,
-    progress: &Progress,
 ) -> Result<Reconstruction> {
+    let (config, colmap, ws, progress) = (ctx.config, ctx.colmap, ctx.ws, ctx.progress);
     let out = work.join("mapper");
     std::fs::create_dir_all(&out).map_err(io_err(&out))?;
     let total = to_place as u64;
