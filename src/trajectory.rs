@@ -770,9 +770,12 @@ mod tests {
                     UnitQuaternion::from_euler_angles(0.1 * i as f64, -0.7, 2.9),
                 );
                 Localized {
-                    stage: LocalizationStage::ALL[i % 5],
+                    stage: LocalizationStage::ALL[i % LocalizationStage::ALL.len()],
                     inliers: 100 + i,
-                    quality: Default::default(),
+                    quality: Quality {
+                        reprojection_error_px: (i % 3 != 0).then_some(0.1 + i as f64 / 7.0),
+                        anchor_gap_s: (i % 2 == 0).then_some(i as f64 / 10.0),
+                    },
                     world_to_camera: c2m.inverse(),
                     camera_to_ct: (i < 9).then(|| to_ct.apply_pose(&c2m)),
                 }
@@ -797,16 +800,53 @@ mod tests {
         assert!(
             text.contains(&format!(
                 "000002.png,0.2123456789,false{}\n",
-                ",".repeat(23)
+                ",".repeat(25)
             )),
             "{text}"
         );
         let back = Trajectory::read_csv(&p).unwrap();
         assert_eq!(back, traj);
         assert_eq!(back.num_localized(), 9);
+        // Every route round-trips, the query-only ones included.
+        for st in [LocalizationStage::Indirect, LocalizationStage::Mapped] {
+            assert!(back
+                .frames
+                .iter()
+                .any(|f| f.localization.is_some_and(|l| l.stage == st)));
+        }
         // An empty trajectory still has the header.
         Trajectory::default().write_csv(&p).unwrap();
         assert_eq!(Trajectory::read_csv(&p).unwrap().frames.len(), 0);
+    }
+
+    #[test]
+    fn csv_without_quality_columns_still_reads() {
+        let d = tempfile::tempdir().unwrap();
+        let p = d.path().join("trajectory.csv");
+        let traj = sample_trajectory();
+        traj.write_csv(&p).unwrap();
+        // The file as written before the quality columns existed: the last two cut off.
+        let old: String = std::fs::read_to_string(&p)
+            .unwrap()
+            .lines()
+            .map(|l| {
+                let cells: Vec<&str> = l.split(',').collect();
+                cells[..LEGACY_COLUMNS].join(",") + "\n"
+            })
+            .collect();
+        std::fs::write(&p, old).unwrap();
+        let back = Trajectory::read_csv(&p).unwrap();
+        assert_eq!(back.frames.len(), traj.frames.len());
+        for (a, b) in back.frames.iter().zip(&traj.frames) {
+            match (a.localization, b.localization) {
+                (Some(a), Some(b)) => {
+                    assert_eq!((a.stage, a.inliers), (b.stage, b.inliers));
+                    assert_eq!(a.quality, Quality::default());
+                }
+                (None, None) => {}
+                _ => panic!("frame {}: localized differs", a.frame),
+            }
+        }
     }
 
     #[test]
@@ -838,7 +878,9 @@ mod tests {
     fn csv_errors_name_the_line() {
         let d = tempfile::tempdir().unwrap();
         let p = d.path().join("t.csv");
-        let head = format!("{}\n", CSV_COLUMNS.join(","));
+        // The columns before the quality ones (still read); the full header is below.
+        let head = format!("{}\n", CSV_COLUMNS[..LEGACY_COLUMNS].join(","));
+        let full = format!("{}\n", CSV_COLUMNS.join(","));
         // A valid localized row: identity pose at the origin, no CT pose.
         let ok = "true,initial,40,1,0,0,0,0,0,0,0,0,0,1,0,0,0,,,,,,,";
         let empty = ",".repeat(23);
@@ -887,6 +929,13 @@ mod tests {
             ),
             (format!("{head}a,zero,false{empty}\n"), "line 2", "t_s"),
             (format!("{head}a,0,false,,\n"), "line 2", "columns"),
+            (format!("{full}a,0,{ok},0.5\n"), "line 2", "columns"),
+            (
+                format!("{full}a,0,{ok},half,0.1\n"),
+                "line 2",
+                "reprojection_error_px",
+            ),
+            (format!("{full}a,0,false{empty},,1.0\n"), "line 2", "empty"),
             ("frame,time\n".to_string(), "columns", "frame,t_s"),
         ];
         for (text, line, needle) in cases {
@@ -899,9 +948,13 @@ mod tests {
                 "{needle}: {m}\n{text}"
             );
         }
-        // The valid row itself reads.
+        // The valid row itself reads, with and without the quality columns.
         std::fs::write(&p, format!("{head}a,0,{ok}\n")).unwrap();
         assert_eq!(Trajectory::read_csv(&p).unwrap().num_localized(), 1);
+        std::fs::write(&p, format!("{full}a,0,{ok},0.5,\n")).unwrap();
+        let t = Trajectory::read_csv(&p).unwrap();
+        let q = t.frames[0].localization.unwrap().quality;
+        assert_eq!((q.reprojection_error_px, q.anchor_gap_s), (Some(0.5), None));
     }
 
     #[test]

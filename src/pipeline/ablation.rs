@@ -547,6 +547,70 @@ mod tests {
     }
 
     #[test]
+    fn one_row_per_strategy_after_the_papers_three() {
+        use LocalizationStrategy::*;
+        let names: Vec<String> = configurations(Extend, &[Register, Extend, Mapper, Register])
+            .into_iter()
+            .map(|(n, _)| n)
+            .collect();
+        assert_eq!(
+            names,
+            [
+                "sfm",
+                "reference",
+                "reference+rotation",
+                "register+rotation",
+                "mapper+rotation"
+            ]
+        );
+        let c = configurations(Register, &[]);
+        assert_eq!(
+            c[2].1,
+            Configuration::Localize {
+                strategy: Register,
+                rotation: true
+            }
+        );
+    }
+
+    #[test]
+    fn routes_pool_over_explorations_and_losses_to_sfm_are_named() {
+        let route = |frames, matched, rmse: f64, over| RouteErrors {
+            frames,
+            matched_to_em: matched,
+            translation_rmse_mm: Some(rmse),
+            translation_max_mm: Some(rmse * 2.0),
+            over_5mm: over,
+        };
+        let mut a = row("reference+rotation", 0.5, 80.0);
+        a.localized = 8;
+        a.by_route.insert("initial".into(), route(6, 6, 1.0, 0));
+        a.by_route.insert("mapped".into(), route(2, 2, 2.0, 1));
+        let mut b = row("reference+rotation", 0.5, 80.0);
+        b.query = "r".into();
+        b.localized = 3;
+        b.by_route.insert("initial".into(), route(3, 2, 4.0, 0));
+        let mut sa = row("sfm", 1.0, 50.0);
+        sa.localized = 5;
+        let mut sb = row("sfm", 1.0, 50.0);
+        sb.query = "r".into();
+        sb.localized = 4;
+        let t = table(&[sa, sb, a, b]);
+        let full = &t[1];
+        assert_eq!(full.below_sfm, ["A/r"]);
+        let init = &full.by_route["initial"];
+        assert_eq!((init.frames, init.matched_to_em), (9, 8));
+        // sqrt((6·1² + 2·4²) / 8)
+        assert!((init.translation_rmse_mm.unwrap() - (38.0f64 / 8.0).sqrt()).abs() < 1e-12);
+        assert_eq!(full.by_route["mapped"].over_5mm, 1);
+        let md = markdown_table(&t);
+        assert!(
+            md.contains("| reference+rotation | mapped | 2 | 18.2 |"),
+            "{md}"
+        );
+    }
+
+    #[test]
     fn table_has_one_row_per_configuration_with_mean_and_sd() {
         let rows = vec![
             row("sfm", 1.0, 40.0),
@@ -572,7 +636,8 @@ mod tests {
         );
         assert_eq!(t[2].coverage_pct.unwrap().mean, 95.0);
         let md = markdown_table(&t);
-        assert_eq!(md.lines().filter(|l| l.starts_with("| ")).count(), 4);
+        let main = md.split("By route").next().unwrap();
+        assert_eq!(main.lines().filter(|l| l.starts_with("| ")).count(), 4);
         assert!(md.contains("| sfm | 2 | 2.000 ± 1.414 |"), "{md}");
         assert!(md.contains("| reference | 1 | 0.500 |"), "{md}");
     }

@@ -1315,3 +1315,126 @@ fn check_reference_unchanged(
     }
     Ok(worst)
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::geometry::pose::WorldToCamera;
+
+    fn frame(t_s: f64, stage: Option<LocalizationStage>) -> TrajectoryFrame {
+        TrajectoryFrame {
+            frame: format!("{:06}.png", (t_s * 10.0).round() as u32),
+            t_s,
+            localization: stage.map(|stage| Localized {
+                stage,
+                inliers: 50,
+                quality: Quality::default(),
+                world_to_camera: WorldToCamera(nalgebra::Isometry3::identity()),
+                camera_to_ct: None,
+            }),
+        }
+    }
+
+    #[test]
+    fn anchor_gap_is_the_time_to_the_nearest_reference_placed_frame() {
+        use LocalizationStage::*;
+        let mut frames = vec![
+            frame(0.0, Some(Mapped)),
+            frame(0.1, Some(Initial)),
+            frame(0.2, Some(Indirect)),
+            frame(0.3, None),
+            frame(0.4, Some(Mapped)),
+            frame(0.5, Some(Mapped)),
+            frame(0.6, Some(RotationRefined)),
+        ];
+        set_anchor_gaps(&mut frames);
+        let gaps: Vec<Option<f64>> = frames
+            .iter()
+            .map(|f| f.localization.and_then(|l| l.quality.anchor_gap_s))
+            .collect();
+        let want = [
+            Some(0.1),
+            Some(0.0),
+            Some(0.1),
+            None,
+            Some(0.2),
+            Some(0.1),
+            Some(0.0),
+        ];
+        for (g, w) in gaps.iter().zip(want) {
+            match (g, w) {
+                (Some(g), Some(w)) => assert!((g - w).abs() < 1e-12, "{gaps:?}"),
+                (None, None) => {}
+                _ => panic!("{gaps:?}"),
+            }
+        }
+        // A video placed only through query links has no anchor to measure from.
+        let mut frames = vec![frame(0.0, Some(Mapped)), frame(0.1, Some(Indirect))];
+        set_anchor_gaps(&mut frames);
+        assert!(frames
+            .iter()
+            .all(|f| f.localization.unwrap().quality.anchor_gap_s.is_none()));
+    }
+
+    #[test]
+    fn frame_fit_counts_inliers_and_their_reprojection_error() {
+        use crate::colmap::camera::{Camera, CameraModel};
+        use crate::colmap::model::{Image, Point2D, Point3D};
+        let camera = Camera::new(
+            CameraModel::Pinhole,
+            200,
+            200,
+            vec![100.0, 100.0, 100.0, 100.0],
+        );
+        let mut model = Reconstruction::default();
+        model.cameras.insert(1, camera.clone());
+        let mut im = Image {
+            image_id: 1,
+            qvec: [1.0, 0.0, 0.0, 0.0],
+            tvec: [0.0, 0.0, 0.0],
+            camera_id: 1,
+            name: "q/000000.png".into(),
+            points2d: Vec::new(),
+        };
+        // Four points seen exactly, one more 2-D point without a 3-D point.
+        for (k, x) in [
+            [0.1, 0.2, 2.0],
+            [-0.3, 0.1, 3.0],
+            [0.0, 0.0, 1.5],
+            [0.4, -0.2, 2.5],
+        ]
+        .into_iter()
+        .enumerate()
+        {
+            let uv = camera.project(&nalgebra::Vector3::from(x)).unwrap();
+            im.points2d.push(Point2D {
+                xy: [uv.x, uv.y],
+                point3d_id: Some(k as u64),
+            });
+            model.points3d.insert(
+                k as u64,
+                Point3D {
+                    xyz: x,
+                    rgb: [0; 3],
+                    error: 0.0,
+                    track: vec![(1, k as u32)],
+                },
+            );
+        }
+        im.points2d.push(Point2D {
+            xy: [5.0, 5.0],
+            point3d_id: None,
+        });
+        let (n, err) = frame_fit(&model, &im).unwrap();
+        assert_eq!(n, 4);
+        assert!(err < 1e-9, "{err}");
+        // One observation 8 px off: the mean is 2 px.
+        im.points2d[1].xy[0] += 8.0;
+        let (n, err) = frame_fit(&model, &im).unwrap();
+        assert_eq!(n, 4);
+        assert!((err - 2.0).abs() < 1e-9, "{err}");
+        // A point behind the camera makes the pose untrustworthy.
+        model.points3d.get_mut(&0).unwrap().xyz = [0.1, 0.2, -2.0];
+        assert!(frame_fit(&model, &im).unwrap().1.is_infinite());
+    }
+}
