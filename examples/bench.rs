@@ -115,6 +115,7 @@ fn run() -> raul::Result<()> {
                 phantoms: max_phantoms,
                 queries: max_queries,
                 severity: None,
+                trajectories_only: false,
             },
             &|_, _, _| {},
         )?;

@@ -30,6 +30,7 @@ fn main() {
         phantoms: None,
         queries: None,
         severity: None,
+        trajectories_only: false,
     };
     let t = Instant::now();
     let last = std::cell::Cell::new(String::new());

@@ -78,8 +78,12 @@ pub struct AblationArgs {
 #[derive(Debug, Args)]
 pub struct StudyArgs {
     /// Phantom configs (TOML) whose queries have metrics (`raul metrics`).
-    #[arg(required = true)]
+    #[arg(required_unless_present = "truth", conflicts_with = "truth")]
     pub configs: Vec<PathBuf>,
+    /// Instead of configs: `raul synth` output folders; the study is made on their
+    /// ground-truth trajectories (works with `raul synth --trajectories-only`).
+    #[arg(long, value_name = "SYNTH_DIR", num_args = 1..)]
+    pub truth: Vec<PathBuf>,
     /// Output folder (replaced whole; created if missing).
     #[arg(long)]
     pub out: PathBuf,
@@ -178,7 +182,8 @@ pub struct BaselineArgs {
 
 #[derive(Debug, Args)]
 pub struct SynthArgs {
-    /// Size: tiny (tests, seconds), demo (one phantom, six queries), bench (several phantoms).
+    /// Size: tiny (tests, seconds), demo (one phantom, six explorations), bench (several
+    /// phantoms, fixed-length queries), study (four phantoms, 24 explorations per group).
     #[arg(long, value_enum, default_value = "tiny")]
     pub preset: raul::synth::Preset,
     /// Same seed, same phantom.
@@ -200,6 +205,11 @@ pub struct SynthArgs {
     /// (tiny 0.15, demo 0.5, bench 0.825); for tuning how hard the queries are.
     #[arg(long, value_name = "S", value_parser = parse_severity)]
     pub severity: Option<f32>,
+    /// Only the ground truth: trajectories (`truth/<id>_poses.csv`), calyx visits, centerline
+    /// and CT mesh, without rendering videos (the same trajectories as a rendered run);
+    /// `raul study --truth DIR` computes the skill study on them.
+    #[arg(long)]
+    pub trajectories_only: bool,
 }
 
 #[derive(Debug, Args)]

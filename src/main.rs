@@ -109,6 +109,7 @@ fn run(cli: &Cli, ui: Ui) -> Result<u8> {
                 phantoms: args.phantoms,
                 queries: args.queries,
                 severity: args.severity,
+                trajectories_only: args.trajectories_only,
             };
             let pb = ui.bar("synth");
             let pb2 = pb.clone();
@@ -130,13 +131,21 @@ fn run(cli: &Cli, ui: Ui) -> Result<u8> {
                     summary.seconds.total_s
                 );
                 for p in &summary.phantoms {
+                    let config = match &p.config {
+                        Some(c) => format!("config {}", c.display()),
+                        None => format!("truth in {}", p.dir.join("truth").display()),
+                    };
                     s += &format!(
-                        "  {}: {} calyces, centerline {:.1} mm, {} videos; config {}\n",
+                        "  {}: {} calyces, centerline {:.1} mm, {} {}; {config}\n",
                         p.name,
                         p.calyces,
                         p.centerline_length_mm,
                         p.videos.len(),
-                        p.config.display()
+                        if summary.trajectories_only {
+                            "trajectories"
+                        } else {
+                            "videos"
+                        },
                     );
                     if let Some(c) = &p.contact_sheet {
                         s += &format!("  contact sheet {}\n", c.display());
@@ -310,7 +319,11 @@ fn run(cli: &Cli, ui: Ui) -> Result<u8> {
             Ok(0)
         }
         Command::Study(args) => {
-            let s = raul::study::run(&args.configs, &args.out)?;
+            let s = if args.truth.is_empty() {
+                raul::study::run(&args.configs, &args.out)?
+            } else {
+                raul::study::run_truth(&args.truth, &args.out)?
+            };
             let value = json!({ "ok": true, "study": s });
             emit(ui, value, || raul::study::summary_text(&s));
             Ok(0)

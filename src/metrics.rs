@@ -172,6 +172,18 @@ pub struct Metrics {
     pub smoothness: SmoothnessInputs,
     pub conventions: Conventions,
     pub warnings: Vec<String>,
+    /// On a synthetic query: every metric on the ground-truth trajectory of the same frames
+    /// (every frame of the video, localized or not, at its timestamp), with the same options
+    /// and centerline length; see [`with_truth`].
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub truth: Option<Box<Metrics>>,
+}
+
+/// `metrics` with `truth` (the metrics of the truth trajectory of the same frames) attached.
+pub fn with_truth(mut metrics: Metrics, mut truth: Metrics) -> Metrics {
+    truth.truth = None;
+    metrics.truth = Some(Box::new(truth));
+    metrics
 }
 
 fn check_options(o: &MetricsOptions) -> std::result::Result<(), MetricsError> {
@@ -489,6 +501,7 @@ pub fn compute_metrics(
         smoothness: sm,
         conventions: conventions(options),
         warnings,
+        truth: None,
     })
 }
 
@@ -640,7 +653,7 @@ pub struct MetricsRow<'a> {
 }
 
 /// The columns of `metrics.csv`, in order.
-pub const METRICS_CSV_COLUMNS: [&str; 17] = [
+pub const METRICS_CSV_COLUMNS: [&str; 23] = [
     "query",
     "participant",
     "group",
@@ -658,6 +671,13 @@ pub const METRICS_CSV_COLUMNS: [&str; 17] = [
     "rejected_jumps",
     "interpolated_s",
     "split_s",
+    // The same metrics on the ground truth of the same frames (synthetic queries only).
+    "truth_duration_s",
+    "truth_path_length_mm",
+    "truth_path_length_norm",
+    "truth_duration_adj_s_per_mm",
+    "truth_ldlj_t",
+    "truth_ldlj_a",
 ];
 
 /// The cells of `metrics` in `metrics.csv`: the columns after query, participant and group
@@ -679,6 +699,12 @@ pub fn metrics_csv_fields(m: &Metrics) -> Vec<String> {
         m.frames.rejected_jumps.to_string(),
         m.gaps.interpolated_s.to_string(),
         m.gaps.split_s.to_string(),
+        opt(m.truth.as_ref().map(|t| t.duration_s)),
+        opt(m.truth.as_ref().map(|t| t.path_length_mm)),
+        opt(m.truth.as_ref().and_then(|t| t.path_length_norm)),
+        opt(m.truth.as_ref().and_then(|t| t.duration_adj_s_per_mm)),
+        opt(m.truth.as_ref().and_then(|t| t.ldlj_t)),
+        opt(m.truth.as_ref().and_then(|t| t.ldlj_a)),
     ]
 }
 

@@ -45,6 +45,24 @@ fn interrupted_run_resumes_to_the_same_trajectory() {
         assert!(ws.join(f).is_file(), "{f} written");
     }
     let a = trajectory(ws);
+    // A synthetic query: the metrics also hold those of the truth of the same frames.
+    let m: raul::metrics::Metrics =
+        serde_json::from_slice(&std::fs::read(ws.join("queries/p01/metrics.json")).unwrap())
+            .unwrap();
+    let t = m.truth.as_ref().expect("metrics.json has a truth block");
+    for (what, v) in [
+        ("ldlj_t", t.ldlj_t),
+        ("ldlj_a", t.ldlj_a),
+        ("path_length_norm", t.path_length_norm),
+        ("duration_adj_s_per_mm", t.duration_adj_s_per_mm),
+    ] {
+        assert!(v.is_some_and(f64::is_finite), "truth {what}: {v:?}");
+    }
+    assert_eq!(t.frames.total, m.frames.total);
+    println!(
+        "p01 localized vs truth: LDLJ_t {:?} / {:?}, L_norm {:?} / {:?}",
+        m.ldlj_t, t.ldlj_t, m.path_length_norm, t.path_length_norm
+    );
 
     // Killed once the localization of p01 has started, then run again.
     let mut child = common::raul()

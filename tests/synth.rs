@@ -26,6 +26,7 @@ fn generate(out: &Path) -> SynthSummary {
         phantoms: None,
         queries: None,
         severity: None,
+        trajectories_only: false,
     };
     synth::generate(&opts, &|_, _, _| {}).unwrap_or_else(|e| panic!("{e}"))
 }
@@ -136,6 +137,7 @@ fn a_query_limit_keeps_the_kept_videos_identical() {
             phantoms: Some(1),
             queries: Some(1),
             severity: None,
+            trajectories_only: false,
         },
         &|_, _, _| {},
     )
@@ -164,7 +166,7 @@ fn a_query_limit_keeps_the_kept_videos_identical() {
 fn config_runs_as_is_and_matches_the_truth() {
     let s = fixture();
     let p = &s.phantoms[0];
-    let config = PhantomConfig::load(&p.config).unwrap_or_else(|e| panic!("{e}"));
+    let config = PhantomConfig::load(p.config.as_ref().unwrap()).unwrap_or_else(|e| panic!("{e}"));
     let (camera, radius) = synth::preset_camera(Preset::Tiny);
     assert_eq!(config.camera().unwrap().params, camera.params);
     assert_eq!(config.camera.model, "OPENCV");

@@ -62,15 +62,45 @@ pub fn centerline_length(ws: &Workspace) -> Result<Option<f64>> {
     Ok(Some(c.total_length_mm))
 }
 
-/// The metrics of one trajectory file (`Error::Input` naming it if it has no CT poses).
+/// The ground-truth poses of query `id` if the phantom is synthetic: `truth/<id>_poses.csv`
+/// next to the config, as `raul synth` writes it.
+pub fn truth_poses(config: &PhantomConfig, id: &str) -> Option<PathBuf> {
+    let dir = config.source.parent()?;
+    let p = dir.join("truth").join(format!("{id}_poses.csv"));
+    p.is_file().then_some(p)
+}
+
+/// The metrics of one trajectory file (`Error::Input` naming it if it has no CT poses), with
+/// the metrics of the truth of the same frames when `truth` (a `truth/<id>_poses.csv`) is
+/// given.
 pub fn metrics_of_file(
     trajectory: &Path,
     centerline_length_mm: Option<f64>,
     config: &PhantomConfig,
+    truth: Option<&Path>,
 ) -> Result<Metrics> {
     let traj = Trajectory::read_csv(trajectory)?;
-    compute_metrics(&traj, centerline_length_mm, &config.metrics)
-        .map_err(|e| e.for_trajectory(trajectory))
+    let metrics = compute_metrics(&traj, centerline_length_mm, &config.metrics)
+        .map_err(|e| e.for_trajectory(trajectory))?;
+    let Some(truth) = truth else {
+        return Ok(metrics);
+    };
+    let poses = crate::synth::truth::read_poses(truth)?;
+    let truth_traj = crate::synth::truth::trajectory_at_frames(&poses, &traj).ok_or_else(|| {
+        Error::input(
+            truth,
+            format!(
+                "does not cover the frames of {} (t_s {:.3} to {:.3} s): not the truth of this \
+                 video",
+                trajectory.display(),
+                traj.frames.first().map_or(0.0, |f| f.t_s),
+                traj.frames.last().map_or(0.0, |f| f.t_s)
+            ),
+        )
+    })?;
+    let truth_metrics = compute_metrics(&truth_traj, centerline_length_mm, &config.metrics)
+        .map_err(|e| e.for_trajectory(truth))?;
+    Ok(crate::metrics::with_truth(metrics, truth_metrics))
 }
 
 /// `raul metrics CONFIG [--query ID]`.
@@ -117,9 +147,13 @@ pub fn run(
         }
         let json = ws.metrics_json(id);
         let centerline_json = ws.centerline_json();
+        let truth = truth_poses(config, id);
         let mut inputs: Vec<&Path> = vec![&trajectory];
         if centerline.is_some() {
             inputs.push(&centerline_json);
+        }
+        if let Some(t) = &truth {
+            inputs.push(t);
         }
         let stage = ws.stage(
             &format!("queries/{id}/metrics"),
@@ -141,7 +175,7 @@ pub fn run(
             }
         }
         stage.invalidate()?;
-        let metrics = metrics_of_file(&trajectory, centerline, config)?;
+        let metrics = metrics_of_file(&trajectory, centerline, config, truth.as_deref())?;
         write_metrics_json(&json, &metrics)?;
         stage.finish(&[&json])?;
         queries.push(QueryMetrics {
@@ -230,6 +264,21 @@ pub fn table(summary: &MetricsSummary) -> String {
             opt(m.ldlj_a, 2),
             format!("{}/{}", m.frames.localized, m.frames.total),
         );
+        if let Some(t) = &m.truth {
+            s += &format!(
+                "{:<10} {:<10} {:<10} {:>7.2} {:>9.2} {:>7} {:>9} {:>7} {:>7} {:>9}\n",
+                "  truth",
+                "",
+                "",
+                t.duration_s,
+                t.path_length_mm,
+                opt(t.path_length_norm, 3),
+                opt(t.duration_adj_s_per_mm, 4),
+                opt(t.ldlj_t, 2),
+                opt(t.ldlj_a, 2),
+                format!("{}/{}", t.frames.localized, t.frames.total),
+            );
+        }
     }
     s
 }

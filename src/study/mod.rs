@@ -125,6 +125,17 @@ impl StudyMetric {
     }
 }
 
+/// Where a query's trajectory comes from.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum TrajectorySource {
+    /// `queries/<id>/trajectory.csv`: localized by RAUL (metrics by `raul metrics`).
+    #[default]
+    Localized,
+    /// `truth/<id>_poses.csv` of a synthetic phantom: every frame, ground truth.
+    Truth,
+}
+
 /// One query of the study.
 #[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct StudyQuery {
@@ -132,6 +143,8 @@ pub struct StudyQuery {
     pub query: String,
     pub participant: String,
     pub group: String,
+    #[serde(default)]
+    pub source: TrajectorySource,
     /// Localized frames / all frames of the video.
     pub coverage: f64,
     pub metrics_json: PathBuf,
@@ -202,6 +215,44 @@ pub struct StudyFiles {
     pub figures: Vec<String>,
 }
 
+/// The error of one metric's localized values against the truth of the same frames.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct MetricError {
+    pub metric: String,
+    /// Queries with both a localized and a truth value.
+    pub n: usize,
+    /// Mean of localized − truth.
+    pub bias: Option<f64>,
+    /// Mean of |localized − truth|.
+    pub mae: Option<f64>,
+    /// Largest |localized − truth| (signed) and its query, `phantom/query`.
+    pub worst: Option<f64>,
+    pub worst_query: Option<String>,
+}
+
+/// How far the localized trajectories move the study from what the truth gives (synthetic
+/// queries, whose `metrics.json` has a `truth` block).
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct TruthCheck {
+    /// Queries with a truth block.
+    pub queries: usize,
+    pub errors: Vec<MetricError>,
+    /// Table II on the truth of the same queries.
+    pub groups: Vec<GroupStats>,
+    pub comparisons: Vec<Comparison>,
+    /// Per metric: the order of the group means (lowest first) on the localized values and on
+    /// the truth, and whether they agree.
+    pub ordering: Vec<OrderingCheck>,
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct OrderingCheck {
+    pub metric: String,
+    pub localized: Vec<String>,
+    pub truth: Vec<String>,
+    pub same: bool,
+}
+
 /// Everything `raul study` found and computed (`study.json`).
 #[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct Study {
@@ -210,6 +261,9 @@ pub struct Study {
     pub phantoms: Vec<StudyPhantom>,
     pub groups: Vec<GroupStats>,
     pub comparisons: Vec<Comparison>,
+    /// Localized against truth (present when some query is synthetic).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub truth_check: Option<TruthCheck>,
     pub queries: Vec<StudyQuery>,
     pub conventions: StudyConventions,
     pub files: StudyFiles,
@@ -307,6 +361,82 @@ fn comparisons(queries: &[StudyQuery]) -> Vec<Comparison> {
             }
         })
         .collect()
+}
+
+/// Group means of `metric`, lowest first (groups without a value left out).
+fn mean_order(groups: &[GroupStats], metric: StudyMetric) -> Vec<String> {
+    let mut v: Vec<(f64, String)> = groups
+        .iter()
+        .filter_map(|g| {
+            let m = g.metrics.get(metric.key())?.mean?;
+            Some((m, g.group.clone()))
+        })
+        .collect();
+    v.sort_by(|a, b| a.0.total_cmp(&b.0));
+    v.into_iter().map(|x| x.1).collect()
+}
+
+/// The localized values against the truth blocks of the queries' metrics, if any has one.
+fn truth_check(queries: &[StudyQuery], groups: &[GroupStats]) -> Option<TruthCheck> {
+    let with_truth: Vec<StudyQuery> = queries
+        .iter()
+        .filter_map(|q| {
+            let t = q.metrics.truth.as_ref()?;
+            let mut tq = q.clone();
+            tq.metrics = (**t).clone();
+            Some(tq)
+        })
+        .collect();
+    if with_truth.is_empty() {
+        return None;
+    }
+    let errors = StudyMetric::ALL
+        .into_iter()
+        .map(|m| {
+            let d: Vec<(f64, String)> = queries
+                .iter()
+                .filter_map(|q| {
+                    let t = m.value(q.metrics.truth.as_ref()?)?;
+                    Some((
+                        m.value(&q.metrics)? - t,
+                        format!("{}/{}", q.phantom, q.query),
+                    ))
+                })
+                .collect();
+            let n = d.len();
+            let worst = d.iter().max_by(|a, b| a.0.abs().total_cmp(&b.0.abs()));
+            MetricError {
+                metric: m.key().to_string(),
+                n,
+                bias: (n > 0).then(|| d.iter().map(|x| x.0).sum::<f64>() / n as f64),
+                mae: (n > 0).then(|| d.iter().map(|x| x.0.abs()).sum::<f64>() / n as f64),
+                worst: worst.map(|w| w.0),
+                worst_query: worst.map(|w| w.1.clone()),
+            }
+        })
+        .collect();
+    let mut ignored = Vec::new();
+    let truth_groups = group_stats(&with_truth, &mut ignored);
+    let ordering = StudyMetric::ALL
+        .into_iter()
+        .map(|m| {
+            let localized = mean_order(groups, m);
+            let truth = mean_order(&truth_groups, m);
+            OrderingCheck {
+                metric: m.key().to_string(),
+                same: localized == truth,
+                localized,
+                truth,
+            }
+        })
+        .collect();
+    Some(TruthCheck {
+        queries: with_truth.len(),
+        errors,
+        comparisons: comparisons(&with_truth),
+        groups: truth_groups,
+        ordering,
+    })
 }
 
 fn conventions(queries: &[StudyQuery]) -> StudyConventions {
@@ -423,6 +553,7 @@ fn gather(configs: &[PathBuf]) -> Result<(Vec<StudyPhantom>, Vec<StudyQuery>, Ve
                 query: q.id.clone(),
                 participant: q.participant.clone(),
                 group: q.group.clone(),
+                source: TrajectorySource::Localized,
                 coverage,
                 metrics_json: json,
                 trajectory_csv: trajectory,
@@ -490,9 +621,116 @@ pub fn run(configs: &[PathBuf], out: &Path) -> Result<Study> {
         return Err(Error::input(out, "no phantom config given"));
     }
     check_out(out)?;
-    let (phantoms, mut queries, mut warnings) = gather(configs)?;
+    let (phantoms, queries, warnings) = gather(configs)?;
+    write_study(out, phantoms, queries, warnings)
+}
+
+/// `raul study --truth DIR... --out DIR`: the study on the ground-truth trajectories of
+/// synthetic phantoms (`raul synth`, with or without `--trajectories-only`), every metric
+/// computed here from `truth/<id>_poses.csv` and the truth centerline's length, with the
+/// phantom config's `[metrics]` where there is a config, else the defaults.
+pub fn run_truth(synth_dirs: &[PathBuf], out: &Path) -> Result<Study> {
+    if synth_dirs.is_empty() {
+        return Err(Error::input(out, "no synthetic phantom folder given"));
+    }
+    check_out(out)?;
+    let (phantoms, queries, warnings) = gather_truth(synth_dirs)?;
+    write_study(out, phantoms, queries, warnings)
+}
+
+/// The metrics of every query of the synthetic phantoms in `synth_dirs`, on their truth.
+fn gather_truth(
+    synth_dirs: &[PathBuf],
+) -> Result<(Vec<StudyPhantom>, Vec<StudyQuery>, Vec<String>)> {
+    use crate::synth::{anatomy::Centerline, truth, SynthSummary};
+    let mut phantoms: Vec<StudyPhantom> = Vec::new();
+    let mut queries = Vec::new();
+    let mut warnings = Vec::new();
+    for dir in synth_dirs {
+        let summary_path = dir.join("synth_summary.json");
+        if !summary_path.is_file() {
+            return Err(Error::input(
+                dir,
+                "not a `raul synth` output folder (no synth_summary.json)",
+            ));
+        }
+        let summary: SynthSummary = read_json(&summary_path)?;
+        for p in &summary.phantoms {
+            let centerline: Centerline = read_json(&p.centerline)?;
+            let length = centerline.total_length_mm;
+            if !(length.is_finite() && length > 0.0) {
+                return Err(Error::input(
+                    &p.centerline,
+                    format!("total_length_mm: expected a positive length, found {length}"),
+                ));
+            }
+            let options = match &p.config {
+                Some(c) => PhantomConfig::load(c)?.metrics,
+                None => crate::config::MetricsOptions::default(),
+            };
+            let mut name = p.name.clone();
+            if phantoms.iter().any(|x| x.name == name) {
+                let n = phantoms.len() + 1;
+                warnings.push(format!(
+                    "{}: phantom name \"{name}\" is used by an earlier folder; called \"{name}-{n}\" here",
+                    dir.display()
+                ));
+                name = format!("{name}-{n}");
+            }
+            let mut n = 0;
+            for v in &p.videos {
+                if v.id == crate::config::REFERENCE_ID {
+                    continue;
+                }
+                let poses = truth::read_poses(&v.poses)?;
+                let metrics = crate::metrics::compute_metrics(
+                    &truth::trajectory(&poses),
+                    Some(length),
+                    &options,
+                )
+                .map_err(|e| e.for_trajectory(&v.poses))?;
+                queries.push(StudyQuery {
+                    phantom: name.clone(),
+                    query: v.id.clone(),
+                    participant: v.participant.clone(),
+                    group: v.group.clone(),
+                    source: TrajectorySource::Truth,
+                    coverage: 1.0,
+                    metrics_json: v.poses.clone(),
+                    trajectory_csv: v.poses.clone(),
+                    trajectory_figure: None,
+                    warnings: metrics.warnings.clone(),
+                    metrics,
+                });
+                n += 1;
+            }
+            if n == 0 {
+                warnings.push(format!("{name}: no query in {}", p.dir.display()));
+            }
+            phantoms.push(StudyPhantom {
+                name,
+                config: p.config.clone().unwrap_or_else(|| summary_path.clone()),
+                workspace: p.dir.clone(),
+                ct_mesh: p.mesh_stl.is_file().then(|| p.mesh_stl.clone()),
+                queries: n,
+                without_metrics: Vec::new(),
+            });
+        }
+    }
+    Ok((phantoms, queries, warnings))
+}
+
+/// Statistics, figures and report of `queries` into `out` (built in a temporary sibling and
+/// moved into place whole).
+fn write_study(
+    out: &Path,
+    phantoms: Vec<StudyPhantom>,
+    mut queries: Vec<StudyQuery>,
+    mut warnings: Vec<String>,
+) -> Result<Study> {
     let groups = group_stats(&queries, &mut warnings);
     let comparisons = comparisons(&queries);
+    let truth_check = truth_check(&queries, &groups);
     for g in GROUPS {
         if !queries.iter().any(|q| q.group == g) {
             warnings.push(format!("no {} query in the study", group_label(g)));
@@ -541,7 +779,12 @@ pub fn run(configs: &[PathBuf], out: &Path) -> Result<Study> {
                     .as_ref(),
                 None => None,
             };
-            let trajectory = match Trajectory::read_csv(&q.trajectory_csv) {
+            let read = match q.source {
+                TrajectorySource::Localized => Trajectory::read_csv(&q.trajectory_csv),
+                TrajectorySource::Truth => crate::synth::truth::read_poses(&q.trajectory_csv)
+                    .map(|p| crate::synth::truth::trajectory(&p)),
+            };
+            let trajectory = match read {
                 Ok(t) if t.has_ct_poses() => t,
                 Ok(_) => {
                     q.warnings
@@ -581,6 +824,7 @@ pub fn run(configs: &[PathBuf], out: &Path) -> Result<Study> {
             phantoms,
             groups,
             comparisons,
+            truth_check,
             queries,
             conventions,
             files,
@@ -723,6 +967,7 @@ mod tests {
             query: id.into(),
             participant: id.to_uppercase(),
             group: group.into(),
+            source: TrajectorySource::Localized,
             coverage: 1.0,
             metrics_json: PathBuf::new(),
             trajectory_csv: PathBuf::new(),

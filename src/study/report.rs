@@ -92,6 +92,85 @@ pub fn table2_markdown(s: &Study) -> String {
             out += &format!("- {n}\n");
         }
     }
+    if let Some(t) = &s.truth_check {
+        out += &truth_check_markdown(t);
+    }
+    out
+}
+
+/// The localized metrics against the truth of the same frames: the error per metric, and the
+/// group comparison on the truth beside the localized one.
+pub fn truth_check_markdown(t: &super::TruthCheck) -> String {
+    let mut out = format!(
+        "\n## Against the ground truth ({} synthetic queries)\n\nError of the localized value \
+         (localized − truth of the same frames):\n\n| Metric | n | bias | MAE | worst (query) \
+         |\n|---|---|---|---|---|\n",
+        t.queries
+    );
+    for e in &t.errors {
+        let m = StudyMetric::ALL
+            .into_iter()
+            .find(|m| m.key() == e.metric)
+            .map_or(e.metric.clone(), |m| m.label_with_unit_in_parens());
+        out += &format!(
+            "| {m} | {} | {} | {} | {} ({}) |\n",
+            e.n,
+            opt(e.bias, 3),
+            opt(e.mae, 3),
+            opt(e.worst, 3),
+            e.worst_query.as_deref().unwrap_or("–")
+        );
+    }
+    out += &format!(
+        "\nOn the truth ({} vs {}; mean ± SD, U, p, r), and whether the order of the group \
+         means is the localized one:\n\n| Metric |",
+        group_label(COMPARED.0),
+        group_label(COMPARED.1)
+    );
+    for g in &t.groups {
+        out += &format!(" {} (n = {}) |", g.label, g.queries);
+    }
+    out += " U | p | r | same order |\n|---|";
+    for _ in &t.groups {
+        out += "---|";
+    }
+    out += "---|---|---|---|\n";
+    for m in StudyMetric::ALL {
+        out += &format!("| {} |", m.label_with_unit_in_parens());
+        for g in &t.groups {
+            let cell = g
+                .metrics
+                .get(m.key())
+                .map(|x| format_mean_sd(x, m.decimals()))
+                .unwrap_or_else(|| "–".into());
+            out += &format!(" {cell} |");
+        }
+        let c = t.comparisons.iter().find(|c| c.metric == m.key());
+        match c.and_then(|c| c.test.as_ref()) {
+            Some(x) => {
+                out += &format!(
+                    " {} | {} {} | {:+.2} |",
+                    x.u1,
+                    format_p(x.p_value),
+                    stars(x.p_value),
+                    x.rank_biserial
+                )
+            }
+            None => out += " – | no test | – |",
+        }
+        let same = t
+            .ordering
+            .iter()
+            .find(|o| o.metric == m.key())
+            .map_or("–".to_string(), |o| {
+                if o.same {
+                    "yes".into()
+                } else {
+                    format!("no (localized {})", o.localized.join(" < "))
+                }
+            });
+        out += &format!(" {same} |\n");
+    }
     out
 }
 

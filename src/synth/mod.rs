@@ -27,6 +27,7 @@ pub mod mesh;
 pub mod noise;
 pub mod path;
 pub mod render;
+pub mod truth;
 
 use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
@@ -44,7 +45,7 @@ use crate::colmap::camera::{Camera, CameraModel};
 use crate::error::{io_err, Error, Result};
 use anatomy::{Anatomy, AnatomyParams, SdfGrid};
 use em::{EmPose, EmSample, EM_RATE_HZ};
-use path::{Plan, Skill, SkillGroup, Trajectory};
+use path::{ExplorationStyle, Plan, Skill, SkillGroup, Trajectory};
 use render::{Appearance, VideoRenderer, WallTexture};
 
 /// Size presets of `raul synth`.
@@ -57,6 +58,10 @@ pub enum Preset {
     Demo,
     /// Several phantoms, 60 s+ queries at 30 fps across the groups, EM for all.
     Bench,
+    /// The skill study (issue #18): several phantoms, many explorations per group (each
+    /// enters every calyx or gives up; duration is an outcome), demo-sized frames. Meant for
+    /// `--trajectories-only`, with a rendered subset through `--queries`.
+    Study,
 }
 
 impl Preset {
@@ -65,6 +70,7 @@ impl Preset {
             Preset::Tiny => "tiny",
             Preset::Demo => "demo",
             Preset::Bench => "bench",
+            Preset::Study => "study",
         }
     }
 }
@@ -82,8 +88,9 @@ impl FromStr for Preset {
             "tiny" => Ok(Preset::Tiny),
             "demo" => Ok(Preset::Demo),
             "bench" => Ok(Preset::Bench),
+            "study" => Ok(Preset::Study),
             _ => Err(format!(
-                "unknown preset \"{s}\"; expected tiny, demo or bench"
+                "unknown preset \"{s}\"; expected tiny, demo, bench or study"
             )),
         }
     }
@@ -102,6 +109,9 @@ pub struct SynthOptions {
     pub queries: Option<usize>,
     /// The appearance gap instead of the preset's (0..=1).
     pub severity: Option<f32>,
+    /// Only the truth (trajectories, calyx visits, centerline, CT mesh): no videos, no EM,
+    /// no config. The trajectories are the same as those of the rendered phantom.
+    pub trajectories_only: bool,
 }
 
 /// What one preset renders.
@@ -117,8 +127,11 @@ struct Spec {
     reference_turn_scale: f64,
     /// How each skill group moves in this preset's queries.
     query_skill: fn(SkillGroup) -> Skill,
-    /// Group and duration range of each query.
+    /// Group and duration range of each query (the range is not used by explorations).
     queries: Vec<(SkillGroup, (f64, f64))>,
+    /// Queries are explorations of the whole collecting system in each group's style
+    /// (issue #18), their duration an outcome; otherwise walks of a drawn duration.
+    explore: Option<fn(SkillGroup) -> ExplorationStyle>,
     /// Queries start this far below the pelvis in the ureter.
     query_start_back_mm: f64,
     /// Appearance gap between reference and queries, 0..1.
@@ -141,6 +154,7 @@ impl Spec {
                 reference_turn_scale: 2.5,
                 query_skill: Skill::for_group,
                 queries: vec![(Expert, (4.5, 4.5)), (LowPgy, (4.5, 4.5))],
+                explore: None,
                 query_start_back_mm: 4.0,
                 severity: 0.15,
                 anatomy: AnatomyParams::small(),
@@ -154,15 +168,9 @@ impl Spec {
                 extract_fps: 10.0,
                 reference_speed_scale: 1.2,
                 reference_turn_scale: 1.5,
-                query_skill: Skill::for_group,
-                queries: vec![
-                    (Expert, (20.0, 30.0)),
-                    (HighPgy, (20.0, 30.0)),
-                    (LowPgy, (20.0, 30.0)),
-                    (Expert, (20.0, 30.0)),
-                    (HighPgy, (20.0, 30.0)),
-                    (LowPgy, (20.0, 30.0)),
-                ],
+                query_skill: Skill::for_exploration,
+                queries: explorations(2),
+                explore: Some(ExplorationStyle::for_group),
                 query_start_back_mm: 12.0,
                 severity: 0.5,
                 anatomy: AnatomyParams::full(),
@@ -185,6 +193,7 @@ impl Spec {
                     (HighPgy, (60.0, 80.0)),
                     (LowPgy, (60.0, 80.0)),
                 ],
+                explore: None,
                 query_start_back_mm: 1e3,
                 // Plain SfM should keep 40–70% of a bench query (issue #3; the paper's real
                 // expert videos 50.5 ± 14.9%). Measured on phantom 1 (`raul baseline`, largest
@@ -202,8 +211,22 @@ impl Spec {
                 grid_h_mm: 0.25,
                 mesh_h_mm: 0.4,
             },
+            Preset::Study => Spec {
+                phantoms: 4,
+                queries: explorations(6),
+                ..Spec::of(Preset::Demo)
+            },
         }
     }
+}
+
+/// `per_group` explorations of each group, interleaved (expert, high, low, expert, ...).
+fn explorations(per_group: usize) -> Vec<(SkillGroup, (f64, f64))> {
+    use SkillGroup::*;
+    (0..per_group)
+        .flat_map(|_| [Expert, HighPgy, LowPgy])
+        .map(|g| (g, (0.0, 0.0)))
+        .collect()
 }
 
 /// Seconds spent per part (summed over phantoms).
@@ -225,14 +248,19 @@ pub struct VideoSummary {
     pub id: String,
     pub group: String,
     pub participant: String,
-    pub video: PathBuf,
+    /// `None` with `--trajectories-only`.
+    pub video: Option<PathBuf>,
+    /// Truth pose of every frame the video has (or would have).
     pub poses: PathBuf,
+    /// Which calyx was entered when (`truth/<id>_calyces.json`).
+    #[serde(default)]
+    pub calyces: Option<PathBuf>,
     pub em: Option<PathBuf>,
     pub frames: usize,
     pub fps: f64,
     pub duration_s: f64,
-    /// SHA-256 of all raw RGB frames in order (before encoding).
-    pub frames_sha256: String,
+    /// SHA-256 of all raw RGB frames in order (before encoding); `None` when not rendered.
+    pub frames_sha256: Option<String>,
     /// Frames rendered with more than one motion-blur sub-frame.
     pub blurred_frames: usize,
     /// Frames more than 90° into a sudden-roll event.
@@ -246,7 +274,8 @@ pub struct VideoSummary {
 pub struct PhantomSummary {
     pub name: String,
     pub dir: PathBuf,
-    pub config: PathBuf,
+    /// `None` with `--trajectories-only` (no videos to configure).
+    pub config: Option<PathBuf>,
     pub mesh_stl: PathBuf,
     pub mesh_ply: PathBuf,
     pub centerline: PathBuf,
@@ -262,6 +291,9 @@ pub struct PhantomSummary {
 pub struct SynthSummary {
     pub preset: Preset,
     pub seed: u64,
+    /// Only the truth was written (no videos, EM or configs).
+    #[serde(default)]
+    pub trajectories_only: bool,
     /// The appearance gap between reference and queries that was rendered (0..=1).
     pub severity: f32,
     pub out: PathBuf,
@@ -362,6 +394,7 @@ pub fn generate(opts: &SynthOptions, progress: &dyn Fn(&str, u64, u64)) -> Resul
     let summary_path = opts.out.join("synth_summary.json");
     let summary = SynthSummary {
         preset: opts.preset,
+        trajectories_only: opts.trajectories_only,
         severity: spec.severity,
         seed: opts.seed,
         out: opts.out.clone(),
@@ -387,6 +420,8 @@ struct AppearanceRecord<'a> {
     id: &'a str,
     group: &'a str,
     skill: &'a Skill,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    exploration: Option<&'a ExplorationStyle>,
     appearance: &'a Appearance,
 }
 
@@ -441,8 +476,13 @@ fn generate_phantom(
     timings: &mut Timings,
     progress: &dyn Fn(&str, u64, u64),
 ) -> Result<PhantomSummary> {
-    for sub in ["videos", "ct", "truth", "em"] {
-        mkdir(&dir.join(sub))?;
+    let subs: &[&str] = if opts.trajectories_only {
+        &["ct", "truth"]
+    } else {
+        &["videos", "ct", "truth", "em"]
+    };
+    for sub in subs {
+        mkdir(&dir.join(*sub))?;
     }
     let pseed = phantom_seed(opts.seed, index);
     let mut rng = ChaCha8Rng::seed_from_u64(pseed);
@@ -450,8 +490,14 @@ fn generate_phantom(
     progress("anatomy", 0, 1);
     let t = Instant::now();
     let anatomy = Anatomy::generate(&spec.anatomy, pseed)?;
-    let grid = SdfGrid::build(&anatomy, spec.grid_h_mm);
-    let texture = WallTexture::new(rng.gen());
+    // Drawn in either mode, so the plans below (and the trajectories) are the same.
+    let texture_seed = rng.gen();
+    let render_assets = (!opts.trajectories_only).then(|| {
+        (
+            SdfGrid::build(&anatomy, spec.grid_h_mm),
+            WallTexture::new(texture_seed),
+        )
+    });
     timings.anatomy_s += t.elapsed().as_secs_f64();
     let centerline_path = dir.join("truth/centerline.json");
     json(&centerline_path, &anatomy.centerline)?;
@@ -478,27 +524,40 @@ fn generate_phantom(
         appearance: Appearance::draw(&mut rng, 0.0, true),
         rng: ChaCha8Rng::seed_from_u64(rng.gen()),
     }];
+    let burst_seed = |q: usize| pseed ^ 0xB0B5_0000 ^ ((q as u64 + 1) << 40);
     for (q, (group, (d0, d1))) in spec.queries.iter().enumerate() {
-        let duration_s = if d1 > d0 {
-            rng.gen_range(*d0..=*d1)
-        } else {
-            *d0
+        let (plan, bursts) = match spec.explore {
+            // The bursts need the duration: drawn once the trajectory is made.
+            Some(style) => (
+                Plan::Explore {
+                    start_back_mm: spec.query_start_back_mm,
+                    style: style(*group),
+                },
+                Vec::new(),
+            ),
+            None => {
+                let duration_s = if d1 > d0 {
+                    rng.gen_range(*d0..=*d1)
+                } else {
+                    *d0
+                };
+                let duration_s = (duration_s * spec.render_fps).round() / spec.render_fps;
+                (
+                    Plan::Query {
+                        duration_s,
+                        start_back_mm: spec.query_start_back_mm,
+                    },
+                    Appearance::draw_bursts(burst_seed(q), duration_s, spec.severity),
+                )
+            }
         };
-        let duration_s = (duration_s * spec.render_fps).round() / spec.render_fps;
         plans.push(VideoPlan {
             id: format!("p{:02}", q + 1),
             participant: format!("P{:02}", q + 1),
             skill: (spec.query_skill)(*group),
-            plan: Plan::Query {
-                duration_s,
-                start_back_mm: spec.query_start_back_mm,
-            },
+            plan,
             appearance: Appearance {
-                bursts: Appearance::draw_bursts(
-                    pseed ^ 0xB0B5_0000 ^ ((q as u64 + 1) << 40),
-                    duration_s,
-                    spec.severity,
-                ),
+                bursts,
                 ..Appearance::draw(&mut rng, spec.severity, false)
             },
             rng: ChaCha8Rng::seed_from_u64(rng.gen()),
@@ -508,12 +567,37 @@ fn generate_phantom(
         .iter_mut()
         .map(|v| path::explore(&anatomy, &v.skill, &v.plan, &mut v.rng, 0.45))
         .collect();
+    for (q, (vp, traj)) in plans.iter_mut().zip(&trajectories).skip(1).enumerate() {
+        if matches!(vp.plan, Plan::Explore { .. }) {
+            vp.appearance.bursts =
+                Appearance::draw_bursts(burst_seed(q), traj.duration_s, spec.severity);
+        }
+    }
     // Every plan is drawn before the limit applies, so the kept videos do not change.
     if let Some(n) = opts.queries {
         plans.truncate(n + 1);
         trajectories.truncate(n + 1);
     }
     timings.trajectories_s += t.elapsed().as_secs_f64();
+
+    let t = Instant::now();
+    for (vp, traj) in plans.iter().zip(&trajectories) {
+        write_calyces(dir, vp, traj, &anatomy)?;
+    }
+    timings.truth_s += t.elapsed().as_secs_f64();
+    let Some((grid, texture)) = render_assets else {
+        return trajectories_only_phantom(
+            dir,
+            name,
+            spec,
+            &anatomy,
+            &plans,
+            &trajectories,
+            (stl, ply, centerline_path),
+            mesh.triangles.len(),
+            timings,
+        );
+    };
 
     let (camera, fov_radius) = preset_camera(opts.preset);
     let rays = render::camera_rays(&camera, fov_radius);
@@ -569,13 +653,7 @@ fn generate_phantom(
             if opts.contact_sheet && f % sheet_every == sheet_every / 2 {
                 samples_for_sheet.push(rgb);
             }
-            let (p, q) = traj.at(time);
-            let qq = q.quaternion();
-            let _ = writeln!(
-                csv,
-                "{f},{time:.6},{:.6},{:.6},{:.6},{:.9},{:.9},{:.9},{:.9}",
-                p.x, p.y, p.z, qq.w, qq.i, qq.j, qq.k
-            );
+            pose_row(&mut csv, f, time, traj);
             progress(&stage, f as u64 + 1, n_frames as u64);
         }
         timings.render_s += t.elapsed().as_secs_f64();
@@ -599,13 +677,14 @@ fn generate_phantom(
             id: vp.id.clone(),
             group: vp.skill.group.name().to_string(),
             participant: vp.participant.clone(),
-            video: video_path,
+            video: Some(video_path),
             poses: poses_path,
+            calyces: Some(calyces_path(dir, &vp.id)),
             em: em_path,
             frames: n_frames,
             fps: spec.render_fps,
             duration_s: traj.duration_s,
-            frames_sha256: format!("{:x}", hasher.finalize()),
+            frames_sha256: Some(format!("{:x}", hasher.finalize())),
             blurred_frames: blurred,
             rolled_frames: rolled,
             burst_frames: in_burst,
@@ -614,17 +693,7 @@ fn generate_phantom(
 
     let em_truth_path = dir.join("truth/em_truth.json");
     json(&em_truth_path, &em_truths)?;
-    let records: Vec<AppearanceRecord> = plans
-        .iter()
-        .map(|p| AppearanceRecord {
-            id: &p.id,
-            group: p.skill.group.name(),
-            skill: &p.skill,
-            appearance: &p.appearance,
-        })
-        .collect();
-    json(&dir.join("truth/appearance.json"), &records)?;
-    write_atomic(&dir.join("truth/README.md"), TRUTH_README.as_bytes())?;
+    write_truth_records(dir, &plans)?;
 
     let config_path = dir.join("phantom.toml");
     let config = phantom_toml(
@@ -645,7 +714,7 @@ fn generate_phantom(
     Ok(PhantomSummary {
         name: name.to_string(),
         dir: dir.to_path_buf(),
-        config: config_path,
+        config: Some(config_path),
         mesh_stl: stl,
         mesh_ply: ply,
         centerline: centerline_path,
@@ -654,6 +723,121 @@ fn generate_phantom(
         calyces: anatomy.calyx_count(),
         centerline_length_mm: anatomy.centerline.total_length_mm,
         mesh_triangles: mesh.triangles.len(),
+        videos,
+    })
+}
+
+/// One row of `truth/<id>_poses.csv`.
+fn pose_row(csv: &mut String, f: usize, time: f64, traj: &Trajectory) {
+    let (p, q) = traj.at(time);
+    let qq = q.quaternion();
+    let _ = writeln!(
+        csv,
+        "{f},{time:.6},{:.6},{:.6},{:.6},{:.9},{:.9},{:.9},{:.9}",
+        p.x, p.y, p.z, qq.w, qq.i, qq.j, qq.k
+    );
+}
+
+fn calyces_path(dir: &Path, id: &str) -> PathBuf {
+    dir.join(format!("truth/{id}_calyces.json"))
+}
+
+#[derive(Serialize)]
+struct CalyxTruth<'a> {
+    video: &'a str,
+    group: &'a str,
+    duration_s: f64,
+    /// What the exploration meant and did (explorations only).
+    plan: Option<&'a path::WalkLog>,
+    #[serde(flatten)]
+    visits: path::CalyxVisits,
+}
+
+fn write_calyces(dir: &Path, vp: &VideoPlan, traj: &Trajectory, anatomy: &Anatomy) -> Result<()> {
+    let record = CalyxTruth {
+        video: &vp.id,
+        group: vp.skill.group.name(),
+        duration_s: traj.duration_s,
+        plan: traj.walk.as_ref(),
+        visits: path::calyx_visits(&anatomy.centerline, traj),
+    };
+    json(&calyces_path(dir, &vp.id), &record)
+}
+
+fn write_truth_records(dir: &Path, plans: &[VideoPlan]) -> Result<()> {
+    let records: Vec<AppearanceRecord> = plans
+        .iter()
+        .map(|p| AppearanceRecord {
+            id: &p.id,
+            group: p.skill.group.name(),
+            skill: &p.skill,
+            exploration: match &p.plan {
+                Plan::Explore { style, .. } => Some(style),
+                _ => None,
+            },
+            appearance: &p.appearance,
+        })
+        .collect();
+    json(&dir.join("truth/appearance.json"), &records)?;
+    write_atomic(&dir.join("truth/README.md"), TRUTH_README.as_bytes())
+}
+
+/// `--trajectories-only`: the truth of every video, without rendering it.
+#[allow(clippy::too_many_arguments)]
+fn trajectories_only_phantom(
+    dir: &Path,
+    name: &str,
+    spec: &Spec,
+    anatomy: &Anatomy,
+    plans: &[VideoPlan],
+    trajectories: &[Trajectory],
+    (mesh_stl, mesh_ply, centerline): (PathBuf, PathBuf, PathBuf),
+    mesh_triangles: usize,
+    timings: &mut Timings,
+) -> Result<PhantomSummary> {
+    let t = Instant::now();
+    let mut videos = Vec::new();
+    for (vp, traj) in plans.iter().zip(trajectories) {
+        let n_frames = (traj.duration_s * spec.render_fps).floor() as usize + 1;
+        let poses = dir.join(format!("truth/{}_poses.csv", vp.id));
+        let mut csv = String::from("frame,t_s,tx,ty,tz,qw,qx,qy,qz\n");
+        for f in 0..n_frames {
+            pose_row(&mut csv, f, f as f64 / spec.render_fps, traj);
+        }
+        write_atomic(&poses, csv.as_bytes())?;
+        videos.push(VideoSummary {
+            id: vp.id.clone(),
+            group: vp.skill.group.name().to_string(),
+            participant: vp.participant.clone(),
+            video: None,
+            poses,
+            calyces: Some(calyces_path(dir, &vp.id)),
+            em: None,
+            frames: n_frames,
+            fps: spec.render_fps,
+            duration_s: traj.duration_s,
+            frames_sha256: None,
+            blurred_frames: 0,
+            rolled_frames: 0,
+            burst_frames: 0,
+        });
+    }
+    let em_truth = dir.join("truth/em_truth.json");
+    json(&em_truth, &Vec::<EmTruth>::new())?;
+    write_truth_records(dir, plans)?;
+    timings.truth_s += t.elapsed().as_secs_f64();
+    Ok(PhantomSummary {
+        name: name.to_string(),
+        dir: dir.to_path_buf(),
+        config: None,
+        mesh_stl,
+        mesh_ply,
+        centerline,
+        em_truth,
+        contact_sheet: None,
+        calyces: anatomy.calyx_count(),
+        centerline_length_mm: anatomy.centerline.total_length_mm,
+        mesh_triangles,
         videos,
     })
 }
@@ -888,5 +1072,14 @@ All coordinates are millimetres in the CT frame (the frame of `ct/surface.stl`).
   `sensor_axis_in_camera`. Reported rotations are the shortest arc from tracker z to the noisy
   sensor axis (roll is not measured). Noise: 0.2 mm RMS position, 0.5 degrees RMS axis.
   `missing_frames` were written with state `Missing` and values -3.697314E28.
-- `appearance.json`: the skill profile and appearance parameters each video was rendered with.
+- `<video>_calyces.json`: which calyx the camera was inside when: per calyx (index into
+  `centerline.json`'s `calyx_tips`, its segment and tip node) the visits with `enter_s`,
+  `exit_s` (video time) and the deepest point; `missed` lists calyces never entered,
+  `first_entry_order` the order of first entries, `reentries` the entries after a first. The
+  camera is inside a calyx while the nearest centerline point is on that calyx's segment past
+  the neck (`rule`). For explorations, `plan` is what the trainee meant and did on the way:
+  the planned order, overlooked and abandoned calyces, wrong turns, revisits, re-entries,
+  returns to the pelvis, hesitations.
+- `appearance.json`: the skill profile (and, for explorations, the exploration style) and
+  appearance parameters each video was rendered with.
 ";

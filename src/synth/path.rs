@@ -11,7 +11,7 @@ use nalgebra::{Matrix3, Rotation3, Unit, UnitQuaternion, Vector3};
 use rand::seq::SliceRandom;
 use rand::Rng;
 use rand_chacha::ChaCha8Rng;
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 
 use super::anatomy::{Anatomy, Centerline, SegmentKind};
 use super::noise::BandNoise;
@@ -21,7 +21,7 @@ type V3 = Vector3<f64>;
 /// Internal sampling rate of trajectories.
 pub const TRAJECTORY_HZ: f64 = 100.0;
 
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum SkillGroup {
     Reference,
@@ -42,7 +42,7 @@ impl SkillGroup {
 }
 
 /// How an exploration moves.
-#[derive(Debug, Clone, Serialize)]
+#[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct Skill {
     pub group: SkillGroup,
     pub speed_mm_s: f64,
@@ -176,6 +176,46 @@ impl Skill {
                 ..base
             },
             _ => base,
+        }
+    }
+}
+
+impl Skill {
+    /// How each group moves in the exploring presets (`demo`, `study`; issue #18), where the
+    /// duration is an outcome of the [`ExplorationStyle`]. Calibrated with it against the
+    /// paper's Table II on the truth trajectories (README).
+    ///
+    /// Against the small presets' profiles: everyone moves faster between stops (the expert
+    /// finishes a whole kidney in about 0.28 s per mm of centerline, as in the paper), and the
+    /// wobble, gaze and roll noise reach higher frequencies (up to 3.5–4 Hz, below the 5 Hz
+    /// Nyquist limit of 10 fps truth), which is where the jerk of a hand-held scope lies; the
+    /// trainees' wobble is kept near the expert's, or its path length would swamp that of
+    /// their detours. Measured with `examples/calibrate.rs` (README).
+    pub fn for_exploration(group: SkillGroup) -> Skill {
+        let base = Skill::for_group(group);
+        match group {
+            SkillGroup::Expert => Skill {
+                speed_mm_s: 9.0,
+                turn_deg_s: 80.0,
+                jerk_band_hz: (0.4, 3.5),
+                wobble_frac: 0.08,
+                darts_per_min: 2.0,
+                ..base
+            },
+            SkillGroup::HighPgy => Skill {
+                speed_mm_s: 9.5,
+                turn_deg_s: 85.0,
+                jerk_band_hz: (0.5, 4.0),
+                wobble_frac: 0.1,
+                ..base
+            },
+            SkillGroup::LowPgy => Skill {
+                speed_mm_s: 10.0,
+                jerk_band_hz: (0.6, 4.0),
+                wobble_frac: 0.1,
+                ..base
+            },
+            SkillGroup::Reference => base,
         }
     }
 }
@@ -359,6 +399,496 @@ fn query_walk(
     moves
 }
 
+/// How a trainee does the study's task, entering every calyx (DESIGN.md §8, issue #18): the
+/// route and its detours, mistakes and pauses. Together with the [`Skill`]'s pace they make the
+/// duration and path length of an exploration, which are outcomes, not inputs.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct ExplorationStyle {
+    /// Chance that the next infundibulum, and the order of its calyces, follow the planned
+    /// route (pole to pole, calyces around the fan); otherwise one is picked at random among
+    /// those not yet done, and its calyces are shuffled.
+    pub planned: f64,
+    /// Chance of overlooking a calyx of the infundibulum being explored: it is never entered.
+    pub miss_prob: f64,
+    /// Chance, before each calyx, of a wrong turn: partway into a neighbouring branch, and back.
+    pub wrong_turn_prob: f64,
+    /// Chance after each visit of going back to a calyx already visited.
+    pub revisit_prob: f64,
+    /// Chance after each visit of pulling back into the pelvis before the next calyx (a loop
+    /// even when the next calyx is on the same infundibulum).
+    pub pelvis_return_prob: f64,
+    /// Chance of entering the same calyx again right after leaving it.
+    pub reentry_prob: f64,
+    /// Back-and-forth strokes inside a cup (inclusive range) and their length (mm).
+    pub inspect_strokes: (usize, usize),
+    pub stroke_mm: (f64, f64),
+    /// How far short of the cup centre a visit stops, in cup radii.
+    pub stop_short: (f64, f64),
+    /// Pause in a cup, seconds.
+    pub dwell_s: (f64, f64),
+    /// Chance per travel longer than 3 mm of a stop-and-start: a pause, a small pull-back.
+    pub hesitation_prob: f64,
+    pub hesitation_s: (f64, f64),
+    /// Gives up when the walk so far would take longer than this (nominal seconds, travel at
+    /// the skill's speed plus pauses): the calyces not yet entered are missed.
+    pub give_up_s: f64,
+}
+
+impl ExplorationStyle {
+    /// The skill groups of the exploring presets (`demo`, `study`). Calibrated so that the
+    /// metrics of the truth trajectories follow the paper's Table II (README, issue #18).
+    pub fn for_group(group: SkillGroup) -> ExplorationStyle {
+        match group {
+            SkillGroup::Reference | SkillGroup::Expert => ExplorationStyle {
+                planned: 0.95,
+                miss_prob: 0.0,
+                wrong_turn_prob: 0.03,
+                revisit_prob: 0.03,
+                pelvis_return_prob: 0.0,
+                reentry_prob: 0.05,
+                inspect_strokes: (0, 1),
+                stroke_mm: (0.8, 1.5),
+                stop_short: (0.5, 0.9),
+                dwell_s: (0.6, 1.2),
+                hesitation_prob: 0.05,
+                hesitation_s: (0.3, 0.6),
+                give_up_s: 300.0,
+            },
+            SkillGroup::HighPgy => ExplorationStyle {
+                planned: 0.7,
+                miss_prob: 0.03,
+                wrong_turn_prob: 0.1,
+                revisit_prob: 0.06,
+                pelvis_return_prob: 0.08,
+                reentry_prob: 0.1,
+                inspect_strokes: (0, 2),
+                stroke_mm: (1.0, 2.0),
+                stop_short: (0.4, 0.9),
+                dwell_s: (0.8, 1.4),
+                hesitation_prob: 0.25,
+                hesitation_s: (0.4, 0.9),
+                give_up_s: 200.0,
+            },
+            SkillGroup::LowPgy => ExplorationStyle {
+                planned: 0.35,
+                miss_prob: 0.1,
+                wrong_turn_prob: 0.2,
+                revisit_prob: 0.1,
+                pelvis_return_prob: 0.1,
+                reentry_prob: 0.25,
+                inspect_strokes: (1, 2),
+                stroke_mm: (1.0, 2.5),
+                stop_short: (0.3, 0.9),
+                dwell_s: (1.5, 2.8),
+                hesitation_prob: 0.6,
+                hesitation_s: (1.0, 2.5),
+                // Rarely reached (nominal time runs ahead of the clock only in the longest
+                // wanderings): the worst low-PGY explorations stop before every calyx is seen.
+                give_up_s: 90.0,
+            },
+        }
+    }
+}
+
+/// What an exploration planned and did (`truth/<id>_calyces.json`, `plan`). Segment ids are
+/// those of `truth/centerline.json`.
+#[derive(Debug, Clone, Default, Serialize, Deserialize)]
+pub struct WalkLog {
+    /// Calyx segments in the order the trainee meant to visit them.
+    pub planned_order: Vec<usize>,
+    /// Calyx segments overlooked on the way (never headed for).
+    pub overlooked: Vec<usize>,
+    /// Calyx segments not reached because the trainee gave up.
+    pub abandoned: Vec<usize>,
+    pub gave_up: bool,
+    pub wrong_turns: usize,
+    pub revisits: usize,
+    pub reentries: usize,
+    pub pelvis_returns: usize,
+    pub hesitations: usize,
+    pub inspect_strokes: usize,
+}
+
+fn range_f(rng: &mut ChaCha8Rng, r: (f64, f64)) -> f64 {
+    if r.1 > r.0 {
+        rng.gen_range(r.0..r.1)
+    } else {
+        r.0
+    }
+}
+
+/// Nominal seconds of `moves` (travel at `speed`, plus pauses; turns left out).
+fn nominal_s(moves: &[Move], speed_mm_s: f64) -> f64 {
+    moves
+        .iter()
+        .map(|m| match *m {
+            Move::Travel { from, to, .. } => (to - from).abs() / speed_mm_s,
+            Move::Dwell { s } => s,
+        })
+        .sum()
+}
+
+/// Into calyx `seg`, look around the cup (strokes back and forth, pauses), and out again to
+/// its branch.
+fn inspect(
+    cl: &Centerline,
+    seg: usize,
+    style: &ExplorationStyle,
+    rng: &mut ChaCha8Rng,
+    brief: bool,
+    log: &mut WalkLog,
+    moves: &mut Vec<Move>,
+) {
+    let sg = &cl.segments[seg];
+    let rc = *sg.radii_mm.last().unwrap_or(&2.5);
+    let stop = (sg.length_mm - rc * range_f(rng, style.stop_short)).max(sg.length_mm * 0.6);
+    moves.push(Move::Travel {
+        seg,
+        from: 0.0,
+        to: stop,
+    });
+    let dwell = range_f(rng, style.dwell_s);
+    if brief {
+        moves.push(Move::Dwell { s: 0.5 * dwell });
+    } else {
+        moves.push(Move::Dwell { s: dwell });
+        let strokes = rng.gen_range(style.inspect_strokes.0..=style.inspect_strokes.1);
+        for _ in 0..strokes {
+            let back = (stop - range_f(rng, style.stroke_mm)).max(0.5 * stop);
+            moves.push(Move::Travel {
+                seg,
+                from: stop,
+                to: back,
+            });
+            moves.push(Move::Travel {
+                seg,
+                from: back,
+                to: stop,
+            });
+            moves.push(Move::Dwell { s: 0.3 * dwell });
+        }
+        log.inspect_strokes += strokes;
+    }
+    moves.push(Move::Travel {
+        seg,
+        from: stop,
+        to: 0.0,
+    });
+}
+
+/// A wrong turn on the way from node `at` to calyx `target`: partway into a sibling calyx or
+/// a sibling infundibulum of the target's, and back to where it branches off.
+fn wrong_turn(
+    cl: &Centerline,
+    at: usize,
+    target: usize,
+    rng: &mut ChaCha8Rng,
+    moves: &mut Vec<Move>,
+) -> usize {
+    let branch = cl.segments[target].from;
+    let mut candidates: Vec<usize> = cl
+        .child_segments(branch)
+        .filter(|s| s.id != target)
+        .map(|s| s.id)
+        .collect();
+    if let Some(parent) = cl.parent_segment(branch) {
+        candidates.extend(
+            cl.child_segments(parent.from)
+                .filter(|s| s.to != branch)
+                .map(|s| s.id),
+        );
+    }
+    let Some(&wrong) = candidates.choose(rng) else {
+        return at;
+    };
+    let from = cl.segments[wrong].from;
+    route(cl, at, from, moves);
+    let depth = cl.segments[wrong].length_mm * rng.gen_range(0.25..0.5);
+    moves.push(Move::Travel {
+        seg: wrong,
+        from: 0.0,
+        to: depth,
+    });
+    moves.push(Move::Dwell {
+        s: rng.gen_range(0.2..0.6),
+    });
+    moves.push(Move::Travel {
+        seg: wrong,
+        from: depth,
+        to: 0.0,
+    });
+    from
+}
+
+/// Stop-and-start: a travel longer than 3 mm is, by chance, interrupted by a pause and a
+/// small pull-back.
+fn add_hesitations(
+    moves: Vec<Move>,
+    style: &ExplorationStyle,
+    rng: &mut ChaCha8Rng,
+    log: &mut WalkLog,
+) -> Vec<Move> {
+    let mut out = Vec::with_capacity(moves.len());
+    for m in moves {
+        match m {
+            Move::Travel { seg, from, to }
+                if (to - from).abs() > 3.0 && rng.gen_bool(style.hesitation_prob) =>
+            {
+                let mid = from + (to - from) * rng.gen_range(0.3..0.7);
+                let back = mid - (to - from).signum() * rng.gen_range(0.5..1.5);
+                let back = back.clamp(from.min(to), from.max(to));
+                out.push(Move::Travel { seg, from, to: mid });
+                out.push(Move::Dwell {
+                    s: range_f(rng, style.hesitation_s),
+                });
+                out.push(Move::Travel {
+                    seg,
+                    from: mid,
+                    to: back,
+                });
+                out.push(Move::Travel {
+                    seg,
+                    from: back,
+                    to,
+                });
+                log.hesitations += 1;
+            }
+            other => out.push(other),
+        }
+    }
+    out
+}
+
+/// An exploration: up the ureter into the pelvis, then infundibulum by infundibulum into
+/// every calyx, in the manner of `style`, and back to the pelvis.
+fn exploration_walk(
+    cl: &Centerline,
+    skill: &Skill,
+    style: &ExplorationStyle,
+    rng: &mut ChaCha8Rng,
+    start_back_mm: f64,
+) -> (Vec<Move>, WalkLog) {
+    let mut log = WalkLog::default();
+    let mut moves = Vec::new();
+    let ureter = 0usize;
+    let lu = cl.segments[ureter].length_mm;
+    moves.push(Move::Travel {
+        seg: ureter,
+        from: (lu - start_back_mm).max(0.0),
+        to: lu,
+    });
+    let pelvis = cl.segments[ureter].to;
+    // The plan: calyces grouped by the node they branch from, pole to pole.
+    let mut groups: Vec<Vec<usize>> = Vec::new();
+    for seg in calyx_segments_dfs(cl) {
+        match groups.last_mut() {
+            Some(g) if cl.segments[g[0]].from == cl.segments[seg].from => g.push(seg),
+            _ => groups.push(vec![seg]),
+        }
+    }
+    if rng.gen_bool(0.5) {
+        groups.reverse();
+    }
+    log.planned_order = groups.iter().flatten().copied().collect();
+    let mut at = pelvis;
+    let mut visited: Vec<usize> = Vec::new();
+    while !groups.is_empty() {
+        let g = if rng.gen_bool(style.planned) {
+            0
+        } else {
+            rng.gen_range(0..groups.len())
+        };
+        let mut calyces = groups.remove(g);
+        if !rng.gen_bool(style.planned) {
+            calyces.shuffle(rng);
+        }
+        for (k, &seg) in calyces.iter().enumerate() {
+            if nominal_s(&moves, skill.speed_mm_s) > style.give_up_s {
+                log.gave_up = true;
+                log.abandoned.extend(&calyces[k..]);
+                log.abandoned.extend(groups.iter().flatten());
+                groups.clear();
+                break;
+            }
+            if rng.gen_bool(style.miss_prob) {
+                log.overlooked.push(seg);
+                continue;
+            }
+            if rng.gen_bool(style.wrong_turn_prob) {
+                at = wrong_turn(cl, at, seg, rng, &mut moves);
+                log.wrong_turns += 1;
+            }
+            let branch = cl.segments[seg].from;
+            route(cl, at, branch, &mut moves);
+            inspect(cl, seg, style, rng, false, &mut log, &mut moves);
+            at = branch;
+            visited.push(seg);
+            if rng.gen_bool(style.reentry_prob) {
+                inspect(cl, seg, style, rng, true, &mut log, &mut moves);
+                log.reentries += 1;
+            }
+            if visited.len() > 1 && rng.gen_bool(style.revisit_prob) {
+                let earlier = visited[rng.gen_range(0..visited.len() - 1)];
+                let b = cl.segments[earlier].from;
+                route(cl, at, b, &mut moves);
+                inspect(cl, earlier, style, rng, true, &mut log, &mut moves);
+                at = b;
+                log.revisits += 1;
+            }
+            if at != pelvis && rng.gen_bool(style.pelvis_return_prob) {
+                route(cl, at, pelvis, &mut moves);
+                at = pelvis;
+                log.pelvis_returns += 1;
+            }
+        }
+    }
+    route(cl, at, pelvis, &mut moves);
+    let moves = add_hesitations(moves, style, rng, &mut log);
+    (moves, log)
+}
+
+/// One stay of the camera inside a calyx.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct CalyxVisit {
+    pub enter_s: f64,
+    pub exit_s: f64,
+    /// Deepest point of the stay along the calyx segment (mm from its branch).
+    pub max_depth_mm: f64,
+}
+
+/// The visits of one calyx.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct CalyxRecord {
+    /// Index in `centerline.json`'s `calyx_tips`.
+    pub calyx: usize,
+    pub segment: usize,
+    pub tip_node: usize,
+    pub visits: Vec<CalyxVisit>,
+}
+
+/// Which calyx was entered when, from the camera positions of a trajectory
+/// (`truth/<id>_calyces.json`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct CalyxVisits {
+    pub rule: String,
+    pub calyces: Vec<CalyxRecord>,
+    /// Calyces (indices into `calyces`) in the order they were first entered.
+    pub first_entry_order: Vec<usize>,
+    /// Calyces never entered.
+    pub missed: Vec<usize>,
+    /// Entries of a calyx after its first.
+    pub reentries: usize,
+}
+
+/// A camera is inside a calyx when the centerline point nearest to it lies on that calyx's
+/// segment at least this fraction of the segment's length from its branch (past the neck).
+pub const CALYX_ENTRY_FRACTION: f64 = 0.45;
+/// Stays closer together than this are one visit (s).
+pub const CALYX_VISIT_MERGE_S: f64 = 0.3;
+
+/// Nearest point of the centerline to `p`: (segment, arc length along it, distance).
+fn nearest_on_centerline(cl: &Centerline, p: &V3) -> (usize, f64, f64) {
+    let mut best = (0usize, 0.0f64, f64::MAX);
+    for sg in &cl.segments {
+        let mut acc = 0.0;
+        for w in sg.points_mm.windows(2) {
+            let (a, b) = (V3::from(w[0]), V3::from(w[1]));
+            let ab = b - a;
+            let l = ab.norm();
+            let f = if l > 1e-12 {
+                ((p - a).dot(&ab) / (l * l)).clamp(0.0, 1.0)
+            } else {
+                0.0
+            };
+            let d = (a + ab * f - p).norm();
+            if d < best.2 {
+                best = (sg.id, acc + f * l, d);
+            }
+            acc += l;
+        }
+    }
+    best
+}
+
+/// The calyx visits of `traj` (every sample at [`TRAJECTORY_HZ`]).
+pub fn calyx_visits(cl: &Centerline, traj: &Trajectory) -> CalyxVisits {
+    let dt = 1.0 / TRAJECTORY_HZ;
+    let mut calyces: Vec<CalyxRecord> = cl
+        .calyx_tips
+        .iter()
+        .enumerate()
+        .map(|(k, &tip)| CalyxRecord {
+            calyx: k,
+            segment: cl.parent_segment(tip).map_or(usize::MAX, |s| s.id),
+            tip_node: tip,
+            visits: Vec::new(),
+        })
+        .collect();
+    let mut open: Option<(usize, CalyxVisit)> = None;
+    let close = |open: &mut Option<(usize, CalyxVisit)>, calyces: &mut Vec<CalyxRecord>| {
+        if let Some((k, v)) = open.take() {
+            let visits = &mut calyces[k].visits;
+            match visits.last_mut() {
+                Some(last) if v.enter_s - last.exit_s < CALYX_VISIT_MERGE_S => {
+                    last.exit_s = v.exit_s;
+                    last.max_depth_mm = last.max_depth_mm.max(v.max_depth_mm);
+                }
+                _ => visits.push(v),
+            }
+        }
+    };
+    for (i, p) in traj.positions.iter().enumerate() {
+        let t = i as f64 * dt;
+        let (seg, s, _) = nearest_on_centerline(cl, p);
+        let inside = calyces.iter().position(|c| {
+            c.segment == seg && s >= CALYX_ENTRY_FRACTION * cl.segments[seg].length_mm
+        });
+        match (inside, &mut open) {
+            (Some(k), Some((ko, v))) if *ko == k => {
+                v.exit_s = t;
+                v.max_depth_mm = v.max_depth_mm.max(s);
+            }
+            (Some(k), _) => {
+                close(&mut open, &mut calyces);
+                open = Some((
+                    k,
+                    CalyxVisit {
+                        enter_s: t,
+                        exit_s: t,
+                        max_depth_mm: s,
+                    },
+                ));
+            }
+            (None, _) => close(&mut open, &mut calyces),
+        }
+    }
+    close(&mut open, &mut calyces);
+    let mut first: Vec<(f64, usize)> = calyces
+        .iter()
+        .filter_map(|c| c.visits.first().map(|v| (v.enter_s, c.calyx)))
+        .collect();
+    first.sort_by(|a, b| a.0.total_cmp(&b.0));
+    CalyxVisits {
+        rule: format!(
+            "the camera is inside a calyx while the nearest point of the centerline lies on \
+             that calyx's segment at least {CALYX_ENTRY_FRACTION} of its length from the \
+             branch (past the neck); stays less than {CALYX_VISIT_MERGE_S} s apart are one \
+             visit; times in seconds of video time, sampled at {TRAJECTORY_HZ} Hz"
+        ),
+        missed: calyces
+            .iter()
+            .filter(|c| c.visits.is_empty())
+            .map(|c| c.calyx)
+            .collect(),
+        reentries: calyces
+            .iter()
+            .map(|c| c.visits.len().saturating_sub(1))
+            .sum(),
+        first_entry_order: first.into_iter().map(|f| f.1).collect(),
+        calyces,
+    }
+}
+
 /// Key pose: position, distal look direction, local radius, nominal time.
 #[derive(Debug, Clone, Copy)]
 struct Key {
@@ -516,6 +1046,9 @@ pub struct Trajectory {
     /// Roll of the sudden-roll events at each sample (degrees; 0 outside events).
     pub event_roll_deg: Vec<f64>,
     pub duration_s: f64,
+    /// What an exploration planned and did on the way (not for the reference and fixed-length
+    /// queries).
+    pub walk: Option<WalkLog>,
 }
 
 impl Trajectory {
@@ -544,6 +1077,12 @@ pub enum Plan {
     Reference { speed_scale: f64, turn_scale: f64 },
     /// A query of `duration_s`, starting `start_back_mm` below the pelvis in the ureter.
     Query { duration_s: f64, start_back_mm: f64 },
+    /// A trainee doing the study's task: enter every calyx, starting `start_back_mm` below
+    /// the pelvis, in the manner of `style`; the duration is an outcome.
+    Explore {
+        start_back_mm: f64,
+        style: ExplorationStyle,
+    },
 }
 
 /// Build a trajectory. `clearance_mm`: the camera is pushed at least this far inside the wall.
@@ -556,6 +1095,7 @@ pub fn explore(
 ) -> Trajectory {
     let cl = &anatomy.centerline;
     let mut skill = skill.clone();
+    let mut walk_log = None;
     let (moves, duration) = match plan {
         Plan::Reference {
             speed_scale,
@@ -576,9 +1116,24 @@ pub fn explore(
                 *duration_s,
             )
         }
+        Plan::Explore {
+            start_back_mm,
+            style,
+        } => {
+            let (moves, log) = exploration_walk(cl, &skill, style, rng, *start_back_mm);
+            walk_log = Some(log);
+            (moves, f64::NAN)
+        }
     };
     let keys = keys_from_moves(cl, &moves, &skill);
     let tau_end = keys.last().map(|k| k.tau).unwrap_or(0.0);
+    // Darts and rolls are spread over the query's length: the fixed duration of a query, the
+    // nominal length of an exploration (its real length is known only after the time warp);
+    // the reference has none.
+    let events_s = match plan {
+        Plan::Explore { .. } => tau_end,
+        _ => duration,
+    };
 
     // Real time -> nominal time through the speed factor.
     let dt = 1.0 / TRAJECTORY_HZ;
@@ -588,11 +1143,11 @@ pub fn explore(
         skill.jerk_band_hz.1 * 0.5,
         5,
     );
-    let n_darts_hint = (skill.darts_per_min * duration.max(0.0) / 60.0).round() as usize;
+    let n_darts_hint = (skill.darts_per_min * events_s.max(0.0) / 60.0).round() as usize;
     let darts: Vec<(f64, f64)> = (0..n_darts_hint)
         .map(|_| {
             (
-                rng.gen_range(0.05..0.95) * duration,
+                rng.gen_range(0.05..0.95) * events_s,
                 rng.gen_range(0.3..0.6),
             )
         })
@@ -636,10 +1191,10 @@ pub fn explore(
     let gaze: Vec<BandNoise> = (0..2).map(|_| BandNoise::new(rng, f_lo, f_hi, 4)).collect();
     let roll_noise = BandNoise::new(rng, f_lo * 0.5, f_hi * 0.5, 4);
     let mut events: Vec<(f64, f64, f64, f64)> = Vec::new(); // start, ramp, hold, angle
-    if !duration.is_nan() {
+    if !events_s.is_nan() {
         let n_rolls =
-            ((skill.rolls_per_min * duration / 60.0).round() as usize).max(skill.min_rolls);
-        let slot = duration / n_rolls.max(1) as f64;
+            ((skill.rolls_per_min * events_s / 60.0).round() as usize).max(skill.min_rolls);
+        let slot = events_s / n_rolls.max(1) as f64;
         for k in 0..n_rolls {
             // Short videos (tiny) keep most frames unrolled.
             let hold = rng
@@ -714,19 +1269,21 @@ pub fn explore(
         rotations,
         event_roll_deg,
         duration_s,
+        walk: walk_log,
     }
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
+    use rand::SeedableRng;
 
     /// In every preset's skills, a less experienced group moves at least as fast, as blurred and
     /// as abruptly as a more experienced one (the metrics' group differences rest on it).
     #[test]
     fn skill_groups_keep_their_order() {
         let groups = [SkillGroup::Expert, SkillGroup::HighPgy, SkillGroup::LowPgy];
-        for skills in [Skill::for_group, Skill::for_bench] {
+        for skills in [Skill::for_group, Skill::for_bench, Skill::for_exploration] {
             let s: Vec<Skill> = groups.iter().map(|&g| skills(g)).collect();
             for w in s.windows(2) {
                 let (a, b) = (&w[0], &w[1]);
@@ -753,5 +1310,117 @@ mod tests {
                 assert!(a.dwell_s >= b.dwell_s, "dwell");
             }
         }
+    }
+
+    /// A less experienced group plans less and errs, loops and hesitates at least as often.
+    #[test]
+    fn exploration_styles_keep_their_order() {
+        let groups = [SkillGroup::Expert, SkillGroup::HighPgy, SkillGroup::LowPgy];
+        let s: Vec<ExplorationStyle> = groups
+            .iter()
+            .map(|&g| ExplorationStyle::for_group(g))
+            .collect();
+        for w in s.windows(2) {
+            let (a, b) = (&w[0], &w[1]);
+            assert!(a.planned >= b.planned);
+            for (what, x, y) in [
+                ("miss", a.miss_prob, b.miss_prob),
+                ("wrong turn", a.wrong_turn_prob, b.wrong_turn_prob),
+                ("revisit", a.revisit_prob, b.revisit_prob),
+                ("pelvis return", a.pelvis_return_prob, b.pelvis_return_prob),
+                ("re-entry", a.reentry_prob, b.reentry_prob),
+                ("hesitation", a.hesitation_prob, b.hesitation_prob),
+                ("hesitation length", a.hesitation_s.1, b.hesitation_s.1),
+                ("dwell", a.dwell_s.1, b.dwell_s.1),
+            ] {
+                assert!(x <= y, "{what}: {x} > {y}");
+            }
+            assert!(a.give_up_s >= b.give_up_s);
+        }
+    }
+
+    fn explored(
+        preset: crate::synth::Preset,
+        phantom_seed: u64,
+        group: SkillGroup,
+        seed: u64,
+    ) -> (Anatomy, Trajectory, CalyxVisits) {
+        let anatomy = crate::synth::phantom_anatomy(preset, phantom_seed, 0).unwrap();
+        let plan = Plan::Explore {
+            start_back_mm: 4.0,
+            style: ExplorationStyle::for_group(group),
+        };
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        let t = explore(
+            &anatomy,
+            &Skill::for_exploration(group),
+            &plan,
+            &mut rng,
+            0.45,
+        );
+        let v = calyx_visits(&anatomy.centerline, &t);
+        (anatomy, t, v)
+    }
+
+    /// The tiny phantom (the tests' seed 7): an expert exploration enters every calyx, with
+    /// entry times in order; a seeded low-PGY one misses or re-enters at least one.
+    #[test]
+    fn an_expert_enters_every_calyx_and_a_low_pgy_trainee_misses_or_revisits() {
+        use crate::synth::Preset;
+        for seed in 1..=4 {
+            let (anatomy, t, v) = explored(Preset::Tiny, 7, SkillGroup::Expert, seed);
+            assert_eq!(v.calyces.len(), anatomy.calyx_count());
+            assert!(v.missed.is_empty(), "seed {seed}: missed {:?}", v.missed);
+            for c in &v.calyces {
+                let first = c.visits[0];
+                assert!(first.enter_s > 0.0 && first.exit_s > first.enter_s);
+                assert!(first.exit_s <= t.duration_s + 1e-9);
+                assert!(
+                    first.max_depth_mm
+                        >= CALYX_ENTRY_FRACTION * anatomy.centerline.segments[c.segment].length_mm
+                );
+            }
+            assert_eq!(v.first_entry_order.len(), anatomy.calyx_count());
+            let log = t.walk.as_ref().unwrap();
+            assert!(log.overlooked.is_empty() && !log.gave_up);
+        }
+        let (_, t, v) = explored(Preset::Tiny, 7, SkillGroup::LowPgy, 3);
+        println!(
+            "low PGY seed 3: missed {:?}, re-entries {}",
+            v.missed, v.reentries
+        );
+        assert!(!v.missed.is_empty() || v.reentries > 0);
+        assert!(t.walk.unwrap().hesitations > 0);
+    }
+
+    /// A walked-out plan: the calyces planned are those of the tree, and an overlooked calyx
+    /// is really never entered.
+    #[test]
+    fn overlooked_calyces_are_missed_in_the_truth() {
+        use crate::synth::Preset;
+        let mut seen_overlooked = 0;
+        for seed in 0..12 {
+            let (anatomy, t, v) = explored(Preset::Study, 11, SkillGroup::LowPgy, seed);
+            let log = t.walk.unwrap();
+            assert_eq!(log.planned_order.len(), anatomy.calyx_count());
+            for seg in log.overlooked.iter().chain(&log.abandoned) {
+                let c = v.calyces.iter().find(|c| c.segment == *seg).unwrap();
+                // Passing by on the way to a sibling may dip into it; a deliberate visit would
+                // not be missed. Overlooked calyces are missed unless a wrong turn or revisit
+                // took the scope there.
+                if log.wrong_turns == 0 && log.revisits == 0 {
+                    assert!(
+                        c.visits.is_empty(),
+                        "seed {seed}: calyx {} entered",
+                        c.calyx
+                    );
+                }
+                seen_overlooked += 1;
+            }
+        }
+        assert!(
+            seen_overlooked > 0,
+            "no overlooked calyx in 12 low-PGY explorations"
+        );
     }
 }

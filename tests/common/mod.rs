@@ -136,6 +136,7 @@ pub fn tiny_phantom() -> PathBuf {
             phantoms: None,
             queries: None,
             severity: None,
+            trajectories_only: false,
         };
         raul::synth::generate(&opts, &|_, _, _| {}).unwrap_or_else(|e| panic!("raul synth: {e}"));
         std::fs::write(dir.join(".complete"), "").unwrap();
