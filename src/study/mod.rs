@@ -1013,6 +1013,63 @@ mod tests {
         assert!((t.p_value - 0.2).abs() < 1e-12, "{}", t.p_value);
     }
 
+    /// A localized study of synthetic queries: the error of every metric against the truth
+    /// block, and Table II on the truth beside the localized one.
+    #[test]
+    fn localized_metrics_are_checked_against_the_truth() {
+        let with_truth = |group: &str, id: &str, loc: f64, truth: f64| {
+            let mut q = query(group, id, [Some(loc); 4]);
+            q.metrics.truth = Some(Box::new(metrics([Some(truth); 4])));
+            q
+        };
+        let qs = vec![
+            with_truth("expert", "a", 1.0, 1.5),
+            with_truth("high_pgy", "b", 2.5, 2.0),
+            with_truth("high_pgy", "c", 2.0, 2.1),
+            with_truth("low_pgy", "d", 1.8, 3.0),
+            with_truth("low_pgy", "e", 1.9, 3.2),
+            // Without truth: not part of the check.
+            query("low_pgy", "f", [Some(9.0); 4]),
+        ];
+        assert!(truth_check(&qs[5..], &[]).is_none());
+        let mut w = Vec::new();
+        let g = group_stats(&qs, &mut w);
+        let t = truth_check(&qs, &g).unwrap();
+        assert_eq!(t.queries, 5);
+        let e = &t.errors[0];
+        assert_eq!(e.n, 5);
+        // Differences −0.5, +0.5, −0.1, −1.2, −1.3.
+        assert!((e.bias.unwrap() - (-2.6 / 5.0)).abs() < 1e-12);
+        assert!((e.mae.unwrap() - 3.6 / 5.0).abs() < 1e-12);
+        assert!((e.worst.unwrap() + 1.3).abs() < 1e-12);
+        assert_eq!(e.worst_query.as_deref(), Some("ph/e"));
+        // Truth: expert < high < low. Localized over all queries, f lifts low PGY's mean to
+        // the same order; without f the localized order is expert < low < high.
+        let o = &t.ordering[0];
+        assert_eq!(o.truth, vec!["expert", "high_pgy", "low_pgy"]);
+        assert_eq!(o.localized, vec!["expert", "high_pgy", "low_pgy"]);
+        assert!(o.same);
+        let g2 = group_stats(&qs[..5], &mut w);
+        let t2 = truth_check(&qs[..5], &g2).unwrap();
+        assert_eq!(
+            t2.ordering[0].localized,
+            vec!["expert", "low_pgy", "high_pgy"]
+        );
+        assert!(!t2.ordering[0].same);
+        // The U test on the truth: both low values above both high ones.
+        let c = t2.comparisons[0].test.as_ref().unwrap();
+        assert_eq!((c.u1, c.rank_biserial), (4.0, 1.0));
+        let md = report::truth_check_markdown(&t2);
+        assert!(
+            md.contains("| LDLJ_t | 5 | -0.520 | 0.720 | -1.300 (ph/e) |"),
+            "{md}"
+        );
+        assert!(
+            md.contains("no (localized expert < low_pgy < high_pgy)"),
+            "{md}"
+        );
+    }
+
     #[test]
     fn an_empty_group_gives_a_message_not_nan() {
         let qs = vec![
