@@ -3,15 +3,18 @@
 //! optionally overridden by a JSON file, and the metrics of their truth trajectories per group
 //! against the paper's Table II. No rendering.
 //!
-//! `cargo run --example calibrate -- [--seeds N] [--fps F] [overrides.json]`, where the JSON is
-//! `{"expert": {"skill": {...}, "style": {...}}, "high_pgy": ..., "low_pgy": ...}` with any
-//! fields of `Skill` / `ExplorationStyle`.
+//! `cargo run --example calibrate -- [--seeds N] [--fps F] [--spread S] [overrides.json]`,
+//! where the JSON is `{"expert": {"skill": {...}, "style": {...}}, "high_pgy": ...,
+//! "low_pgy": ...}` with any fields of `Skill` / `ExplorationStyle` (the groups' anchor
+//! profiles); `--spread` draws each exploration's proficiency level that far around its
+//! group's, as the presets do (default: the presets' 0.5).
 
+use rand::Rng;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use raul::config::MetricsOptions;
 use raul::metrics::compute_metrics;
-use raul::synth::path::{explore, ExplorationStyle, Plan, Skill, SkillGroup};
+use raul::synth::path::{explore, group_level, ExplorationStyle, Plan, Skill, SkillGroup};
 use raul::synth::truth::{trajectory, TruthPose};
 use raul::synth::{phantom_anatomy, Preset};
 use serde_json::Value;
@@ -31,6 +34,7 @@ fn main() {
     let args: Vec<String> = std::env::args().skip(1).collect();
     let mut seeds = 8u64;
     let mut fps = 10.0;
+    let mut spread = 0.5;
     let mut file = None;
     let mut i = 0;
     while i < args.len() {
@@ -41,6 +45,10 @@ fn main() {
             }
             "--fps" => {
                 fps = args[i + 1].parse().unwrap();
+                i += 1;
+            }
+            "--spread" => {
+                spread = args[i + 1].parse().unwrap();
                 i += 1;
             }
             f => file = Some(f.to_string()),
@@ -57,22 +65,34 @@ fn main() {
         [37.2, 30.1, 0.57, 0.68],
     ];
     let options = MetricsOptions::default();
+    let skills: Vec<Skill> = groups
+        .iter()
+        .map(|g| {
+            let o = over.get(g.name()).and_then(|o| o.get("skill"));
+            merged(&Skill::for_exploration(*g), o)
+        })
+        .collect();
+    let styles: Vec<ExplorationStyle> = groups
+        .iter()
+        .map(|g| {
+            let o = over.get(g.name()).and_then(|o| o.get("style"));
+            merged(&ExplorationStyle::for_group(*g), o)
+        })
+        .collect();
+    let mut all: Vec<Vec<[f64; 7]>> = Vec::new();
     for (gi, g) in groups.iter().enumerate() {
-        let o = over.get(g.name());
-        let skill = merged(&Skill::for_exploration(*g), o.and_then(|o| o.get("skill")));
-        let style = merged(
-            &ExplorationStyle::for_group(*g),
-            o.and_then(|o| o.get("style")),
-        );
         let mut rows: Vec<[f64; 7]> = Vec::new();
         for seed in 0..seeds {
             let anatomy =
                 phantom_anatomy(Preset::Study, 1000 + seed / 4, (seed % 4) as usize).unwrap();
             let lc = anatomy.centerline.total_length_mm;
             let mut rng = ChaCha8Rng::seed_from_u64(seed * 31 + gi as u64);
+            let level = group_level(*g) + spread * rng.gen_range(-1.0..=1.0);
+            let skill = Skill::interpolate([&skills[0], &skills[1], &skills[2]], *g, level);
+            let style = ExplorationStyle::interpolate([&styles[0], &styles[1], &styles[2]], level);
             let plan = Plan::Explore {
                 start_back_mm: 12.0,
-                style: style.clone(),
+                style,
             };
             let t = explore(&anatomy, &skill, &plan, &mut rng, 0.45);
             let n = (t.duration_s * fps).floor() as usize + 1;
@@ -113,5 +133,15 @@ fn main() {
             mean(3), sd(3), paper[gi][3],
             mean(4), mean(5), mean(5) / mean(4), mean(6)
         );
+        all.push(rows);
     }
+    let col = |g: usize, k: usize| all[g].iter().map(|r| r[k]).collect::<Vec<f64>>();
+    for (k, name) in ["LDLJ_t", "LDLJ_a", "L_norm", "T_adj"].iter().enumerate() {
+        let t = raul::stats::mann_whitney_u(&col(2, k), &col(1, k)).unwrap();
+        print!(
+            "{name}: low vs high p {:.1e} r {:+.2}   ",
+            t.p_value, t.rank_biserial
+        );
+    }
+    println!();
 }

@@ -47,6 +47,7 @@ fn explorations_order_the_groups_on_their_truth() {
     ]);
     assert!(s.trajectories_only);
     assert_eq!(s.phantoms.len(), 2);
+    let mut missed_by = std::collections::BTreeMap::<String, usize>::new();
     for p in &s.phantoms {
         assert!(p.config.is_none() && !p.dir.join("videos").exists());
         assert_eq!(p.videos.len(), 19, "a reference and 18 explorations");
@@ -55,19 +56,43 @@ fn explorations_order_the_groups_on_their_truth() {
             let calyces: serde_json::Value =
                 serde_json::from_slice(&std::fs::read(v.calyces.as_ref().unwrap()).unwrap())
                     .unwrap();
-            assert_eq!(calyces["calyces"].as_array().unwrap().len(), p.calyces);
-            let missed = calyces["missed"].as_array().unwrap().len();
-            if v.group == "expert" || v.group == "reference" {
-                assert_eq!(missed, 0, "{} {} misses a calyx", p.name, v.id);
+            let records = calyces["calyces"].as_array().unwrap();
+            assert_eq!(records.len(), p.calyces);
+            let missed = calyces["missed"].as_array().unwrap();
+            *missed_by.entry(v.group.clone()).or_default() += missed.len();
+            if v.group == "reference" {
+                assert!(
+                    missed.is_empty(),
+                    "{}: the reference misses a calyx",
+                    p.name
+                );
+                continue;
             }
-            if v.group != "reference" {
-                // The duration is an outcome: it is the exploration's, not a drawn one.
-                let plan = &calyces["plan"];
-                assert!(plan["planned_order"].as_array().unwrap().len() == p.calyces);
-                assert!((calyces["duration_s"].as_f64().unwrap() - v.duration_s).abs() < 1e-9);
+            // The duration is an outcome: it is the exploration's, not a drawn one.
+            assert!((calyces["duration_s"].as_f64().unwrap() - v.duration_s).abs() < 1e-9);
+            // A calyx the truth says was missed is one the walk overlooked or abandoned:
+            // every visit it meant to make is seen entering the calyx.
+            let plan = &calyces["plan"];
+            assert_eq!(plan["planned_order"].as_array().unwrap().len(), p.calyces);
+            let skipped: Vec<&serde_json::Value> = plan["overlooked"]
+                .as_array()
+                .unwrap()
+                .iter()
+                .chain(plan["abandoned"].as_array().unwrap())
+                .collect();
+            for m in missed {
+                let segment = &records[m.as_u64().unwrap() as usize]["segment"];
+                assert!(
+                    skipped.contains(&segment),
+                    "{} {}: calyx {m} missed though visited by plan",
+                    p.name,
+                    v.id
+                );
             }
         }
     }
+    println!("calyces missed per group: {missed_by:?}");
+    assert!(missed_by["expert"] < missed_by["low_pgy"]);
     let out = scratch.join("study");
     let (rc, text, err) = common::raul_run(&[
         "--json",

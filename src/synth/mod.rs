@@ -125,13 +125,16 @@ struct Spec {
     /// Reference speed and turn rate relative to the reference skill profile.
     reference_speed_scale: f64,
     reference_turn_scale: f64,
-    /// How each skill group moves in this preset's queries.
+    /// How each skill group moves in this preset's fixed-length queries (explorations take
+    /// theirs from their level, see `explore`).
     query_skill: fn(SkillGroup) -> Skill,
     /// Group and duration range of each query (the range is not used by explorations).
     queries: Vec<(SkillGroup, (f64, f64))>,
-    /// Queries are explorations of the whole collecting system in each group's style
-    /// (issue #18), their duration an outcome; otherwise walks of a drawn duration.
-    explore: Option<fn(SkillGroup) -> ExplorationStyle>,
+    /// Queries are explorations of the whole collecting system (issue #18), their duration
+    /// an outcome, each at a proficiency level drawn this far (uniformly) around its group's
+    /// (`path::group_level`; pace and style from `Skill::for_exploration_level` and
+    /// `ExplorationStyle::at_level`); otherwise walks of a drawn duration.
+    explore: Option<f64>,
     /// Queries start this far below the pelvis in the ureter.
     query_start_back_mm: f64,
     /// Appearance gap between reference and queries, 0..1.
@@ -170,7 +173,7 @@ impl Spec {
                 reference_turn_scale: 1.5,
                 query_skill: Skill::for_exploration,
                 queries: explorations(2),
-                explore: Some(ExplorationStyle::for_group),
+                explore: Some(EXPLORATION_LEVEL_SPREAD),
                 query_start_back_mm: 12.0,
                 severity: 0.5,
                 anatomy: AnatomyParams::full(),
@@ -219,6 +222,10 @@ impl Spec {
         }
     }
 }
+
+/// How far the proficiency of an exploration is drawn around its group's (1 = the distance
+/// between two groups): participants of a group differ, and the groups overlap at their edges.
+const EXPLORATION_LEVEL_SPREAD: f64 = 0.5;
 
 /// `per_group` explorations of each group, interleaved (expert, high, low, expert, ...).
 fn explorations(per_group: usize) -> Vec<(SkillGroup, (f64, f64))> {
@@ -526,15 +533,19 @@ fn generate_phantom(
     }];
     let burst_seed = |q: usize| pseed ^ 0xB0B5_0000 ^ ((q as u64 + 1) << 40);
     for (q, (group, (d0, d1))) in spec.queries.iter().enumerate() {
-        let (plan, bursts) = match spec.explore {
+        let (plan, bursts, skill) = match spec.explore {
             // The bursts need the duration: drawn once the trajectory is made.
-            Some(style) => (
-                Plan::Explore {
-                    start_back_mm: spec.query_start_back_mm,
-                    style: style(*group),
-                },
-                Vec::new(),
-            ),
+            Some(spread) => {
+                let level = path::group_level(*group) + spread * rng.gen_range(-1.0..=1.0);
+                (
+                    Plan::Explore {
+                        start_back_mm: spec.query_start_back_mm,
+                        style: ExplorationStyle::at_level(level),
+                    },
+                    Vec::new(),
+                    Skill::for_exploration_level(*group, level),
+                )
+            }
             None => {
                 let duration_s = if d1 > d0 {
                     rng.gen_range(*d0..=*d1)
@@ -548,13 +559,14 @@ fn generate_phantom(
                         start_back_mm: spec.query_start_back_mm,
                     },
                     Appearance::draw_bursts(burst_seed(q), duration_s, spec.severity),
+                    (spec.query_skill)(*group),
                 )
             }
         };
         plans.push(VideoPlan {
             id: format!("p{:02}", q + 1),
             participant: format!("P{:02}", q + 1),
-            skill: (spec.query_skill)(*group),
+            skill,
             plan,
             appearance: Appearance {
                 bursts,

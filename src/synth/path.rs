@@ -404,6 +404,8 @@ fn query_walk(
 /// duration and path length of an exploration, which are outcomes, not inputs.
 #[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct ExplorationStyle {
+    /// Proficiency of this style ([`group_level`]: 0 expert, 1 high PGY, 2 low PGY).
+    pub level: f64,
     /// Chance that the next infundibulum, and the order of its calyces, follow the planned
     /// route (pole to pole, calyces around the fan); otherwise one is picked at random among
     /// those not yet done, and its calyces are shuffled.
@@ -440,6 +442,7 @@ impl ExplorationStyle {
     pub fn for_group(group: SkillGroup) -> ExplorationStyle {
         match group {
             SkillGroup::Reference | SkillGroup::Expert => ExplorationStyle {
+                level: 0.0,
                 planned: 0.95,
                 miss_prob: 0.0,
                 wrong_turn_prob: 0.03,
@@ -455,6 +458,7 @@ impl ExplorationStyle {
                 give_up_s: 300.0,
             },
             SkillGroup::HighPgy => ExplorationStyle {
+                level: 1.0,
                 planned: 0.7,
                 miss_prob: 0.03,
                 wrong_turn_prob: 0.1,
@@ -470,6 +474,7 @@ impl ExplorationStyle {
                 give_up_s: 200.0,
             },
             SkillGroup::LowPgy => ExplorationStyle {
+                level: 2.0,
                 planned: 0.35,
                 miss_prob: 0.1,
                 wrong_turn_prob: 0.2,
@@ -489,6 +494,126 @@ impl ExplorationStyle {
         }
     }
 }
+
+/// A trainee's proficiency on the scale of the exploring groups' profiles: 0 the expert, 1
+/// high PGY, 2 low PGY. Participants of one group differ (the paper's SDs are a third to a
+/// half of its means), so each exploration of the exploring presets is drawn at a level
+/// around its group's, and its profiles are interpolated (or extrapolated, past the ends)
+/// between the groups' ([`Skill::interpolate`], [`ExplorationStyle::interpolate`]).
+pub fn group_level(group: SkillGroup) -> f64 {
+    match group {
+        SkillGroup::Reference | SkillGroup::Expert => 0.0,
+        SkillGroup::HighPgy => 1.0,
+        SkillGroup::LowPgy => 2.0,
+    }
+}
+
+/// The two profiles around `level` and the fraction from the first to the second (below 0 or
+/// above 1 past the ends).
+fn bracket<T>(anchors: [&T; 3], level: f64) -> (&T, &T, f64) {
+    if level < 1.0 {
+        (anchors[0], anchors[1], level)
+    } else {
+        (anchors[1], anchors[2], level - 1.0)
+    }
+}
+
+fn mix(a: f64, b: f64, f: f64) -> f64 {
+    if f == 0.0 {
+        a
+    } else if f == 1.0 {
+        b
+    } else {
+        a + (b - a) * f
+    }
+}
+
+fn mix_min(a: f64, b: f64, f: f64, min: f64) -> f64 {
+    mix(a, b, f).max(min)
+}
+
+fn mix_prob(a: f64, b: f64, f: f64) -> f64 {
+    mix(a, b, f).clamp(0.0, 1.0)
+}
+
+fn mix_range(a: (f64, f64), b: (f64, f64), f: f64, min: f64) -> (f64, f64) {
+    let lo = mix_min(a.0, b.0, f, min);
+    (lo, mix(a.1, b.1, f).max(lo))
+}
+
+fn mix_count(a: usize, b: usize, f: f64) -> usize {
+    mix(a as f64, b as f64, f).round().max(0.0) as usize
+}
+
+impl Skill {
+    /// The pace of a trainee at proficiency `level` ([`group_level`]), labelled `group`:
+    /// linear between the profiles `anchors` (expert, high PGY, low PGY), beyond them past
+    /// the ends, clamped to valid values.
+    pub fn interpolate(anchors: [&Skill; 3], group: SkillGroup, level: f64) -> Skill {
+        let (a, b, f) = bracket(anchors, level);
+        Skill {
+            group,
+            speed_mm_s: mix_min(a.speed_mm_s, b.speed_mm_s, f, 1.0),
+            turn_deg_s: mix_min(a.turn_deg_s, b.turn_deg_s, f, 10.0),
+            dwell_s: mix_min(a.dwell_s, b.dwell_s, f, 0.0),
+            wobble_frac: mix_min(a.wobble_frac, b.wobble_frac, f, 0.0),
+            gaze_jitter_deg: mix_min(a.gaze_jitter_deg, b.gaze_jitter_deg, f, 0.0),
+            roll_jitter_deg: mix_min(a.roll_jitter_deg, b.roll_jitter_deg, f, 0.0),
+            speed_var: mix(a.speed_var, b.speed_var, f).clamp(0.0, 0.9),
+            jerk_band_hz: mix_range(a.jerk_band_hz, b.jerk_band_hz, f, 0.05),
+            revisit_prob: mix_prob(a.revisit_prob, b.revisit_prob, f),
+            rolls_per_min: mix_min(a.rolls_per_min, b.rolls_per_min, f, 0.0),
+            min_rolls: mix_count(a.min_rolls, b.min_rolls, f),
+            roll_hold_s: mix_range(a.roll_hold_s, b.roll_hold_s, f, 0.0),
+            darts_per_min: mix_min(a.darts_per_min, b.darts_per_min, f, 0.0),
+            shutter_s: mix_min(a.shutter_s, b.shutter_s, f, 0.001),
+        }
+    }
+
+    /// [`Skill::for_exploration`] at proficiency `level`.
+    pub fn for_exploration_level(group: SkillGroup, level: f64) -> Skill {
+        let [e, h, l] = EXPLORING.map(Skill::for_exploration);
+        Skill::interpolate([&e, &h, &l], group, level)
+    }
+}
+
+impl ExplorationStyle {
+    /// The style of a trainee at proficiency `level` ([`group_level`]): linear between the
+    /// styles `anchors` (expert, high PGY, low PGY), beyond them past the ends, clamped.
+    pub fn interpolate(anchors: [&ExplorationStyle; 3], level: f64) -> ExplorationStyle {
+        let (a, b, f) = bracket(anchors, level);
+        let strokes_lo = mix_count(a.inspect_strokes.0, b.inspect_strokes.0, f);
+        ExplorationStyle {
+            level,
+            planned: mix_prob(a.planned, b.planned, f),
+            miss_prob: mix_prob(a.miss_prob, b.miss_prob, f),
+            wrong_turn_prob: mix_prob(a.wrong_turn_prob, b.wrong_turn_prob, f),
+            revisit_prob: mix_prob(a.revisit_prob, b.revisit_prob, f),
+            pelvis_return_prob: mix_prob(a.pelvis_return_prob, b.pelvis_return_prob, f),
+            reentry_prob: mix_prob(a.reentry_prob, b.reentry_prob, f),
+            inspect_strokes: (
+                strokes_lo,
+                mix_count(a.inspect_strokes.1, b.inspect_strokes.1, f).max(strokes_lo),
+            ),
+            stroke_mm: mix_range(a.stroke_mm, b.stroke_mm, f, 0.1),
+            stop_short: mix_range(a.stop_short, b.stop_short, f, 0.0),
+            dwell_s: mix_range(a.dwell_s, b.dwell_s, f, 0.0),
+            hesitation_prob: mix_prob(a.hesitation_prob, b.hesitation_prob, f),
+            hesitation_s: mix_range(a.hesitation_s, b.hesitation_s, f, 0.0),
+            give_up_s: mix_min(a.give_up_s, b.give_up_s, f, 30.0),
+        }
+    }
+
+    /// [`ExplorationStyle::for_group`] at proficiency `level`.
+    pub fn at_level(level: f64) -> ExplorationStyle {
+        let [e, h, l] = EXPLORING.map(ExplorationStyle::for_group);
+        ExplorationStyle::interpolate([&e, &h, &l], level)
+    }
+}
+
+/// The groups whose profiles anchor the proficiency scale, in its order.
+pub const EXPLORING: [SkillGroup; 3] =
+    [SkillGroup::Expert, SkillGroup::HighPgy, SkillGroup::LowPgy];
 
 /// What an exploration planned and did (`truth/<id>_calyces.json`, `plan`). Segment ids are
 /// those of `truth/centerline.json`.
@@ -1310,6 +1435,33 @@ mod tests {
                 assert!(a.dwell_s >= b.dwell_s, "dwell");
             }
         }
+    }
+
+    /// The proficiency scale passes through the groups' profiles and runs between them.
+    #[test]
+    fn levels_interpolate_the_group_profiles() {
+        for g in EXPLORING {
+            let l = group_level(g);
+            let a = serde_json::to_value(ExplorationStyle::at_level(l)).unwrap();
+            let b = serde_json::to_value(ExplorationStyle::for_group(g)).unwrap();
+            assert_eq!(a, b, "{}", g.name());
+            let a = serde_json::to_value(Skill::for_exploration_level(g, l)).unwrap();
+            let b = serde_json::to_value(Skill::for_exploration(g)).unwrap();
+            assert_eq!(a, b, "{}", g.name());
+        }
+        let (e, h) = (
+            ExplorationStyle::for_group(SkillGroup::Expert),
+            ExplorationStyle::for_group(SkillGroup::HighPgy),
+        );
+        let m = ExplorationStyle::at_level(0.5);
+        assert!((m.revisit_prob - 0.5 * (e.revisit_prob + h.revisit_prob)).abs() < 1e-12);
+        // Past the expert: better still, never a negative chance.
+        let s = ExplorationStyle::at_level(-0.5);
+        assert!(s.planned >= e.planned && s.pelvis_return_prob == 0.0);
+        assert!(s.hesitation_prob <= e.hesitation_prob && s.hesitation_prob >= 0.0);
+        let k = Skill::for_exploration_level(SkillGroup::LowPgy, 2.6);
+        assert_eq!(k.group, SkillGroup::LowPgy);
+        assert!(k.jerk_band_hz.0 <= k.jerk_band_hz.1 && k.speed_var <= 0.9);
     }
 
     /// A less experienced group plans less and errs, loops and hesitates at least as often.
