@@ -186,6 +186,26 @@ fn study_of_two_tiny_phantoms_writes_every_file() {
     let p = cmp["test"]["p_value"].as_f64().unwrap();
     assert!(p > 0.5 && p <= 1.0, "{p}");
 
+    // The queries are synthetic: their metrics carry the truth of the same frames, and the
+    // study reports the error of every metric against it (the gaps above are short enough to
+    // be bridged, so the localized path is the truth's with chords across them: shorter).
+    let check = &study["truth_check"];
+    assert_eq!(check["queries"], 4);
+    let errors = check["errors"].as_array().unwrap();
+    assert_eq!(errors.len(), 4);
+    for e in errors {
+        assert_eq!(e["n"], 4, "{e}");
+        let (bias, mae) = (e["bias"].as_f64().unwrap(), e["mae"].as_f64().unwrap());
+        assert!(mae >= bias.abs() && mae.is_finite(), "{e}");
+    }
+    let l = errors
+        .iter()
+        .find(|e| e["metric"] == "path_length_norm")
+        .unwrap();
+    assert!(l["bias"].as_f64().unwrap() < 0.0, "{l}");
+    assert!(table.contains("Against the ground truth (4 synthetic queries)"));
+    assert!(html.contains("Against the ground truth"));
+
     // A leftover of a killed run (its pid is gone) is cleaned up by the next run.
     let stale = scratch.join(".study-out.tmp-999999999");
     std::fs::create_dir_all(stale.join("figures")).unwrap();

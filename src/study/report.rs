@@ -189,6 +189,80 @@ fn method_name(t: &crate::stats::MannWhitney) -> &'static str {
     }
 }
 
+/// [`truth_check_markdown`] as HTML tables.
+fn truth_check_html(t: &super::TruthCheck) -> String {
+    let label = |key: &str| {
+        StudyMetric::ALL
+            .into_iter()
+            .find(|m| m.key() == key)
+            .map_or(key.to_string(), |m| m.label_with_unit_in_parens())
+    };
+    let mut h = format!(
+        "<h2>Against the ground truth ({} synthetic queries)</h2>\n<p>Error of the localized \
+         value (localized − truth of the same frames).</p>\n<table><tr><th>Metric</th><th>n</th>\
+         <th>bias</th><th>MAE</th><th>worst (query)</th></tr>\n",
+        t.queries
+    );
+    for e in &t.errors {
+        h += &format!(
+            "<tr><td>{}</td><td>{}</td><td>{}</td><td>{}</td><td>{} ({})</td></tr>\n",
+            esc(&label(&e.metric)),
+            e.n,
+            opt(e.bias, 3),
+            opt(e.mae, 3),
+            opt(e.worst, 3),
+            esc(e.worst_query.as_deref().unwrap_or("–"))
+        );
+    }
+    h += "</table>\n<p>Table II on the truth, and whether the order of the group means is the \
+          localized one.</p>\n<table><tr><th>Metric</th>";
+    for g in &t.groups {
+        h += &format!("<th>{} (n = {})</th>", esc(&g.label), g.queries);
+    }
+    h += "<th>U</th><th>p</th><th>r</th><th>same order</th></tr>\n";
+    for m in StudyMetric::ALL {
+        h += &format!("<tr><td>{}</td>", esc(&m.label_with_unit_in_parens()));
+        for g in &t.groups {
+            let cell = g
+                .metrics
+                .get(m.key())
+                .map(|x| format_mean_sd(x, m.decimals()))
+                .unwrap_or_else(|| "–".into());
+            h += &format!("<td>{}</td>", esc(&cell));
+        }
+        match t
+            .comparisons
+            .iter()
+            .find(|c| c.metric == m.key())
+            .and_then(|c| c.test.as_ref())
+        {
+            Some(x) => {
+                h += &format!(
+                    "<td>{}</td><td>{} {}</td><td>{:+.2}</td>",
+                    x.u1,
+                    format_p(x.p_value),
+                    stars(x.p_value),
+                    x.rank_biserial
+                )
+            }
+            None => h += "<td>–</td><td>no test</td><td>–</td>",
+        }
+        let same = t
+            .ordering
+            .iter()
+            .find(|o| o.metric == m.key())
+            .map_or("–".to_string(), |o| {
+                if o.same {
+                    "yes".into()
+                } else {
+                    "no".into()
+                }
+            });
+        h += &format!("<td>{same}</td></tr>\n");
+    }
+    h + "</table>\n"
+}
+
 fn esc(s: &str) -> String {
     s.replace('&', "&amp;")
         .replace('<', "&lt;")
@@ -304,6 +378,17 @@ pub fn html(s: &Study, dir: &Path) -> Result<String> {
             h += &format!("<li>{}</li>", esc(&n));
         }
         h += "</ul>\n";
+    }
+
+    if s.queries
+        .iter()
+        .any(|q| q.source == super::TrajectorySource::Truth)
+    {
+        h += "<p>Every metric here is computed on the <b>ground-truth</b> trajectories of \
+              synthetic phantoms (<code>raul study --truth</code>), not on localized ones.</p>\n";
+    }
+    if let Some(t) = &s.truth_check {
+        h += &truth_check_html(t);
     }
 
     // Box plots.
