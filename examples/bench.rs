@@ -122,6 +122,7 @@ fn run() -> raul::Result<()> {
                 queries: max_queries,
                 severity: None,
                 reference_skip: Vec::new(),
+                trajectories_only: false,
             },
             &|_, _, _| {},
         )?;

@@ -31,6 +31,7 @@ fn main() {
         queries: None,
         severity: None,
         reference_skip: Vec::new(),
+        trajectories_only: false,
     };
     let t = Instant::now();
     let last = std::cell::Cell::new(String::new());

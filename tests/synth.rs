@@ -27,6 +27,7 @@ fn generate(out: &Path) -> SynthSummary {
         queries: None,
         severity: None,
         reference_skip: Vec::new(),
+        trajectories_only: false,
     };
     synth::generate(&opts, &|_, _, _| {}).unwrap_or_else(|e| panic!("{e}"))
 }
@@ -138,6 +139,7 @@ fn a_query_limit_keeps_the_kept_videos_identical() {
             queries: Some(1),
             severity: None,
             reference_skip: Vec::new(),
+            trajectories_only: false,
         },
         &|_, _, _| {},
     )
@@ -166,7 +168,7 @@ fn a_query_limit_keeps_the_kept_videos_identical() {
 fn config_runs_as_is_and_matches_the_truth() {
     let s = fixture();
     let p = &s.phantoms[0];
-    let config = PhantomConfig::load(&p.config).unwrap_or_else(|e| panic!("{e}"));
+    let config = PhantomConfig::load(p.config.as_ref().unwrap()).unwrap_or_else(|e| panic!("{e}"));
     let (camera, radius) = synth::preset_camera(Preset::Tiny);
     assert_eq!(config.camera().unwrap().params, camera.params);
     assert_eq!(config.camera.model, "OPENCV");

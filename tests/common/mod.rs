@@ -137,6 +137,7 @@ pub fn tiny_phantom() -> PathBuf {
             queries: None,
             severity: None,
             reference_skip: Vec::new(),
+            trajectories_only: false,
         };
         raul::synth::generate(&opts, &|_, _, _| {}).unwrap_or_else(|e| panic!("raul synth: {e}"));
         std::fs::write(dir.join(".complete"), "").unwrap();
@@ -356,6 +357,7 @@ pub fn tiny_skip_phantom() -> (PathBuf, usize) {
             queries: None,
             severity: None,
             reference_skip: vec![skip],
+            trajectories_only: false,
         };
         raul::synth::generate(&opts, &|_, _, _| {}).unwrap_or_else(|e| panic!("raul synth: {e}"));
         std::fs::write(dir.join(".complete"), "").unwrap();
