@@ -636,6 +636,26 @@ fn evaluate(args: &cli::MetricsArgs, ui: Ui) -> Result<u8> {
                     q.query_id, r.mean_point_error_mm, r.hd95_mm
                 );
             }
+            let routes: Vec<String> = e
+                .by_route
+                .iter()
+                .map(|(route, r)| {
+                    format!(
+                        "{route} {} frames, {}",
+                        r.frames,
+                        r.translation_rmse_mm
+                            .map_or("no EM".to_string(), |x| format!("RMSE {x:.3} mm"))
+                    )
+                })
+                .collect();
+            if !routes.is_empty() {
+                out += &format!(
+                    "{}: by route: {}; {:.2}% of the frames off by more than 5 mm\n",
+                    q.query_id,
+                    routes.join("; "),
+                    e.over_5mm_pct
+                );
+            }
             for w in &e.warnings {
                 out += &format!("warning: {}: {w}\n", q.query_id);
             }

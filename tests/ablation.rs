@@ -18,8 +18,10 @@ fn ablation_writes_table_one_and_the_full_configuration_is_accurate() {
         assert!(dir.join(f).is_file(), "{f} written");
     }
     let md = std::fs::read_to_string(dir.join("table1.md")).unwrap();
+    let (main, routes) = md.split_once("By route").expect("a table by route");
     for c in ["| sfm |", "| reference |", "| reference+rotation |"] {
-        assert_eq!(md.matches(c).count(), 1, "one row {c} in\n{md}");
+        assert_eq!(main.matches(c).count(), 1, "one row {c} in\n{md}");
+        assert!(routes.contains(c), "{c} by route in\n{md}");
     }
     let json: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(dir.join("table1.json")).unwrap()).unwrap();

@@ -197,7 +197,9 @@ fn register_centerline_localize_metrics_on_the_tiny_phantom() {
         &mut bad,
     );
     // An unfiltered run has no filter convention: the only null allowed.
-    bad.retain(|p| p != "metrics.conventions.lowpass (null)");
+    bad.retain(|p| {
+        p != "metrics.conventions.lowpass (null)" && p != "metrics.truth.conventions.lowpass (null)"
+    });
     assert!(bad.is_empty(), "not finite: {bad:?}");
     assert!(q.metrics.path_length_mm > 0.0 && q.metrics.duration_s > 0.0);
     assert!(q.json.is_file());
@@ -361,6 +363,8 @@ fn register_and_metrics_on_the_reference_trajectory() {
         "metrics",
         &mut bad,
     );
-    bad.retain(|p| p != "metrics.conventions.lowpass (null)");
+    bad.retain(|p| {
+        p != "metrics.conventions.lowpass (null)" && p != "metrics.truth.conventions.lowpass (null)"
+    });
     assert!(bad.is_empty(), "not finite: {bad:?}");
 }

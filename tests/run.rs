@@ -75,7 +75,7 @@ fn interrupted_run_resumes_to_the_same_trajectory() {
     let work = cut
         .phantom
         .workspace
-        .join("tmp/match-queries_p01/database.db");
+        .join("tmp/match-queries_p01_matched/database.db");
     let t = Instant::now();
     while !work.exists() && t.elapsed() < Duration::from_secs(600) {
         if let Some(status) = child.try_wait().unwrap() {

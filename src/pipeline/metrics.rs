@@ -86,18 +86,18 @@ pub fn metrics_of_file(
         return Ok(metrics);
     };
     let poses = crate::synth::truth::read_poses(truth)?;
-    let truth_traj = crate::synth::truth::trajectory_at_frames(&poses, &traj).ok_or_else(|| {
-        Error::input(
-            truth,
-            format!(
-                "does not cover the frames of {} (t_s {:.3} to {:.3} s): not the truth of this \
-                 video",
-                trajectory.display(),
-                traj.frames.first().map_or(0.0, |f| f.t_s),
-                traj.frames.last().map_or(0.0, |f| f.t_s)
-            ),
-        )
-    })?;
+    // Truth that does not cover the frames is another video's (a trajectory copied in by
+    // hand): the trajectory's own metrics stand, without a truth block.
+    let Some(truth_traj) = crate::synth::truth::trajectory_at_frames(&poses, &traj) else {
+        tracing::warn!(
+            "{} does not cover the frames of {} (t_s {:.3} to {:.3} s): not the truth of this video; no truth block",
+            truth.display(),
+            trajectory.display(),
+            traj.frames.first().map_or(0.0, |f| f.t_s),
+            traj.frames.last().map_or(0.0, |f| f.t_s)
+        );
+        return Ok(metrics);
+    };
     let truth_metrics = compute_metrics(&truth_traj, centerline_length_mm, &config.metrics)
         .map_err(|e| e.for_trajectory(truth))?;
     Ok(crate::metrics::with_truth(metrics, truth_metrics))
