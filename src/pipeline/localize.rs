@@ -199,6 +199,10 @@ pub struct LocalizeSummary {
     pub seconds_per_frame: f64,
 }
 
+/// The bundle-adjustment schedule of the mapper that continues from fixed frames (see
+/// `mapper_fixed`); part of the placement's stage record, so a change redoes placements.
+const MAPPER_SCHEDULE: &str = "global-ba-once-at-the-end/1x10";
+
 /// What every localization stage of one query shares (hloc's `conf, paths`): the config, the
 /// workspace, the tools, the reference and the two frame sets.
 struct Ctx<'a> {
@@ -604,6 +608,7 @@ fn place_query(
             l.max_rounds,
             config.localization_min_inliers(),
             config.matching.min_num_inliers,
+            MAPPER_SCHEDULE,
         ),
     )?;
     if !force && stage.is_done() {
@@ -1212,7 +1217,17 @@ fn mapper_fixed(
                 .path("input_path", input_model)
                 .path("output_path", &out)
                 .opt("Mapper.fix_existing_images", "1")
-                .opt("Mapper.multiple_models", "0"),
+                .opt("Mapper.multiple_models", "0")
+                // MAPPER_SCHEDULE: no global bundle adjustment while it grows, one short one
+                // at the end: the fixed frames hold the gauge and local adjustment places each
+                // new frame. On bench phantom 1's p01 (seed 1; 1002 frames fixed) COLMAP's
+                // schedule took 350 s and added 23 frames (mapped RMSE 1.30 mm), this one 62 s
+                // and added 51 (1.91-2.06 mm; 2 refinements of 50 iterations at the end: 551 s,
+                // the same frames, 1.91 mm).
+                .opt("Mapper.ba_global_images_ratio", "1000")
+                .opt("Mapper.ba_global_points_ratio", "1000")
+                .opt("Mapper.ba_global_max_refinements", "1")
+                .opt("Mapper.ba_global_max_num_iterations", "10"),
             config,
         ),
         &mut |p| {
