@@ -16,8 +16,8 @@
 //!   estimate, printed as one, with no mapping). `--exhaustive` runs it whole at any size;
 //!   the CT registration's accuracy;
 //! - per query: coverage of the plain-SfM baseline, reference-assisted (no rotation
-//!   refinement) and + rotation refinement with the configured strategy (`extend`), and
-//!   + rotation refinement with `register` (and `mapper` with `--mapper`);
+//!   refinement) and with rotation refinement by the configured strategy (`extend`), and
+//!   with rotation refinement by `register` (and by `mapper` with `--mapper`);
 //!   seconds per frame by stage; for each phantom's first query, RAUL's matching +
 //!   verification against COLMAP's matcher + verification on the same pairs;
 //! - Table I over all queries (`raul ablation` on the same workspaces: `table1.md/csv/json`),
