@@ -3,8 +3,6 @@
 
 mod common;
 
-use std::path::Path;
-
 use raul::colmap::model::Reconstruction;
 use raul::config::{LocalizationStrategy, PhantomConfig};
 use raul::pipeline::localize::{self, LocalizeRequest, LocalizeSummary, QueryPaths};
@@ -35,25 +33,11 @@ fn localize(
     .unwrap_or_else(|e| panic!("localize {query}: {e}"))
 }
 
-fn dir_digest(dir: &Path) -> Vec<(String, Vec<u8>)> {
-    let mut out = Vec::new();
-    for e in std::fs::read_dir(dir).unwrap() {
-        let p = e.unwrap().path();
-        if p.is_dir() {
-            out.extend(dir_digest(&p));
-        } else {
-            out.push((p.display().to_string(), std::fs::read(&p).unwrap()));
-        }
-    }
-    out.sort();
-    out
-}
-
 #[test]
 fn localized_query_is_accurate_and_the_reference_is_untouched() {
     let config = common::tiny_workspace("localize_p01", |t| t);
     let ws = Workspace::new(&config.phantom.workspace);
-    let before = dir_digest(&ws.reference_dir());
+    let before = common::dir_digest(&ws.reference_dir());
     // The configured (default) strategy.
     let s = localize(&config, "p01", true, config.localization.strategy);
     println!(
@@ -67,7 +51,7 @@ fn localized_query_is_accurate_and_the_reference_is_untouched() {
         s.seconds_per_frame
     );
     assert_eq!(
-        dir_digest(&ws.reference_dir()),
+        common::dir_digest(&ws.reference_dir()),
         before,
         "the reference workspace is bit-for-bit unchanged"
     );

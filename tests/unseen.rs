@@ -6,8 +6,6 @@
 
 mod common;
 
-use std::path::Path;
-
 use raul::colmap::model::Reconstruction;
 use raul::config::PhantomConfig;
 use raul::pipeline::localize::{self, LocalizeRequest, QueryPaths};
@@ -15,20 +13,6 @@ use raul::pipeline::{baseline, reference, Progress};
 use raul::trajectory::Trajectory;
 use raul::video::FrameSet;
 use raul::workspace::Workspace;
-
-fn dir_digest(dir: &Path) -> Vec<(String, Vec<u8>)> {
-    let mut out = Vec::new();
-    for e in std::fs::read_dir(dir).unwrap() {
-        let p = e.unwrap().path();
-        if p.is_dir() {
-            out.extend(dir_digest(&p));
-        } else {
-            out.push((p.display().to_string(), std::fs::read(&p).unwrap()));
-        }
-    }
-    out.sort();
-    out
-}
 
 #[test]
 fn frames_where_the_reference_never_looked_are_placed_through_the_query() {
@@ -46,7 +30,7 @@ fn frames_where_the_reference_never_looked_are_placed_through_the_query() {
         .count();
     assert_eq!(in_ref, 0, "reference frames inside calyx {skip}");
 
-    let before = dir_digest(&ws.reference_dir());
+    let before = common::dir_digest(&ws.reference_dir());
     let rule = config.localization_min_inliers() as usize;
     let sim = common::model_to_ct_truth_of(&config, &dir);
     for q in ["p01", "p02"] {
@@ -127,7 +111,7 @@ fn frames_where_the_reference_never_looked_are_placed_through_the_query() {
         );
     }
     assert_eq!(
-        dir_digest(&ws.reference_dir()),
+        common::dir_digest(&ws.reference_dir()),
         before,
         "localization left the reference bit-for-bit unchanged"
     );

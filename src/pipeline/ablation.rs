@@ -17,7 +17,7 @@ use std::path::{Path, PathBuf};
 use serde::Serialize;
 
 use crate::colmap::runner::Colmap;
-use crate::config::{LocalizationStrategy, PhantomConfig};
+use crate::config::{LocalizationStrategy, PhantomConfig, QueryVideo};
 use crate::error::{Error, Result};
 use crate::evaluation::em::read_em_export;
 use crate::evaluation::evaluate_trajectory;
@@ -239,114 +239,19 @@ pub fn run(
                     config.phantom.name,
                     q.id
                 ));
+                let job = Job {
+                    config,
+                    ws: &ws,
+                    colmap,
+                    q,
+                    name: &name,
+                    force,
+                    p: &p,
+                };
                 let row = match configuration {
-                    Configuration::Sfm => {
-                        let sfm = baseline::run(config, &ws, colmap, &q.id, force, &p)?;
-                        let path = baseline::trajectory_csv(&ws, &q.id);
-                        // Its own frame and scale: evaluated as if it were CT, by Sim3. The
-                        // same inlier rule as the localization.
-                        let mut traj =
-                            Trajectory::read_csv(&path)?.with_model_to_ct(Some(&Sim3::identity()));
-                        for f in &mut traj.frames {
-                            if f.localization.is_some_and(|l| l.inliers < rule) {
-                                f.localization = None;
-                            }
-                        }
-                        let export = read_em_export(em)?;
-                        let opts = &config.evaluation;
-                        let track = export.tool(opts.em_tool.as_deref())?.track(
-                            em,
-                            opts.em_time,
-                            opts.em_rate_hz,
-                        )?;
-                        let e = evaluate_trajectory(
-                            &traj,
-                            &track,
-                            q.em_time_offset_s,
-                            opts.max_time_diff_s,
-                        )
-                        .map_err(|e| Error::input(&path, e.to_string()))?;
-                        // Its errors are the Sim3 ones: put them where the route split reads.
-                        let sim3_errors: Vec<_> = e
-                            .per_frame
-                            .iter()
-                            .map(|f| crate::evaluation::FrameError {
-                                translation_error_mm: f.translation_error_sim3_mm,
-                                ..f.clone()
-                            })
-                            .collect();
-                        let over: Vec<f64> = sim3_errors
-                            .iter()
-                            .filter_map(|f| f.translation_error_mm)
-                            .collect();
-                        let s = &sfm.seconds;
-                        AblationRow {
-                            phantom: config.phantom.name.clone(),
-                            query: q.id.clone(),
-                            group: q.group.clone(),
-                            configuration: name.to_string(),
-                            frames: traj.frames.len(),
-                            localized: traj.num_localized(),
-                            coverage_pct: 100.0 * traj.coverage(),
-                            alignment: "sim3".into(),
-                            translation_rmse_mm: e.sim3.translation_error_mm.rmse,
-                            translation_max_mm: e.sim3.translation_error_mm.max,
-                            translation_rmse_sim3_mm: e.sim3.translation_error_mm.rmse,
-                            rotation_rmse_deg: e.viewing_direction_error_deg.rmse,
-                            over_5mm_pct: 100.0 * over.iter().filter(|&&x| x > 5.0).count() as f64
-                                / over.len().max(1) as f64,
-                            seconds_per_frame: Some(
-                                (s.extraction
-                                    + s.vocabulary
-                                    + s.retrieval
-                                    + s.matching
-                                    + s.verification
-                                    + s.mapping)
-                                    / sfm.frames.max(1) as f64,
-                            ),
-                            strategy: None,
-                            by_route: evaluate::errors_by_route(&traj, &sim3_errors),
-                            mean_point_error_mm: None,
-                            hd95_mm: None,
-                            trajectory: path,
-                        }
-                    }
+                    Configuration::Sfm => sfm_row(&job, em, rule)?,
                     Configuration::Localize { strategy, rotation } => {
-                        let req = LocalizeRequest {
-                            query_id: q.id.clone(),
-                            rotation_refinement: rotation,
-                            strategy,
-                        };
-                        let loc = localize::run(config, &ws, colmap, &req, force, &p)?;
-                        let dir = QueryPaths::new(&ws, config, &req);
-                        let path = dir.trajectory_csv();
-                        let outputs = EvaluationOutputs {
-                            json: dir.dir.join("ablation_evaluation.json"),
-                            csv: dir.dir.join("ablation_evaluation_frames.csv"),
-                            em_tum: None,
-                        };
-                        let e = evaluate::evaluate_file(config, &ws, q, &path, &outputs)?;
-                        AblationRow {
-                            phantom: config.phantom.name.clone(),
-                            query: q.id.clone(),
-                            group: q.group.clone(),
-                            configuration: name.to_string(),
-                            frames: e.frames.total,
-                            localized: e.frames.localized,
-                            coverage_pct: 100.0 * e.coverage,
-                            alignment: "se3".into(),
-                            translation_rmse_mm: e.translation_rmse_mm,
-                            translation_max_mm: e.translation_max_mm,
-                            translation_rmse_sim3_mm: e.sim3.translation_error_mm.rmse,
-                            rotation_rmse_deg: e.rotation_rmse_deg,
-                            over_5mm_pct: e.over_5mm_pct,
-                            seconds_per_frame: Some(loc.seconds_per_frame),
-                            strategy: Some(strategy.as_str().to_string()),
-                            by_route: e.by_route.clone(),
-                            mean_point_error_mm: accuracy.as_ref().map(|a| a.mean_point_error_mm),
-                            hd95_mm: accuracy.as_ref().map(|a| a.hd95_mm),
-                            trajectory: path,
-                        }
+                        localized_row(&job, strategy, rotation, accuracy.as_ref())?
                     }
                 };
                 tracing::info!(
@@ -379,6 +284,139 @@ pub fn run(
     };
     write_json_atomic(&json, &summary)?;
     Ok(summary)
+}
+
+/// One query under one configuration of Table I.
+struct Job<'a> {
+    config: &'a PhantomConfig,
+    ws: &'a Workspace,
+    colmap: &'a Colmap,
+    q: &'a QueryVideo,
+    name: &'a str,
+    force: bool,
+    p: &'a Progress,
+}
+
+/// The `sfm` row: plain SfM on the query, its frames counted by the inlier `rule`.
+fn sfm_row(job: &Job, em: &Path, rule: usize) -> Result<AblationRow> {
+    let Job {
+        config,
+        ws,
+        colmap,
+        q,
+        name,
+        force,
+        p,
+    } = *job;
+    let sfm = baseline::run(config, ws, colmap, &q.id, force, p)?;
+    let path = baseline::trajectory_csv(ws, &q.id);
+    // Its own frame and scale: evaluated as if it were CT, by Sim3. The
+    // same inlier rule as the localization.
+    let mut traj = Trajectory::read_csv(&path)?.with_model_to_ct(Some(&Sim3::identity()));
+    for f in &mut traj.frames {
+        if f.localization.is_some_and(|l| l.inliers < rule) {
+            f.localization = None;
+        }
+    }
+    let export = read_em_export(em)?;
+    let opts = &config.evaluation;
+    let track = export
+        .tool(opts.em_tool.as_deref())?
+        .track(em, opts.em_time, opts.em_rate_hz)?;
+    let e = evaluate_trajectory(&traj, &track, q.em_time_offset_s, opts.max_time_diff_s)
+        .map_err(|e| Error::input(&path, e.to_string()))?;
+    // Its errors are the Sim3 ones: put them where the route split reads.
+    let sim3_errors: Vec<_> = e
+        .per_frame
+        .iter()
+        .map(|f| crate::evaluation::FrameError {
+            translation_error_mm: f.translation_error_sim3_mm,
+            ..f.clone()
+        })
+        .collect();
+    let over: Vec<f64> = sim3_errors
+        .iter()
+        .filter_map(|f| f.translation_error_mm)
+        .collect();
+    let s = &sfm.seconds;
+    Ok(AblationRow {
+        phantom: config.phantom.name.clone(),
+        query: q.id.clone(),
+        group: q.group.clone(),
+        configuration: name.to_string(),
+        frames: traj.frames.len(),
+        localized: traj.num_localized(),
+        coverage_pct: 100.0 * traj.coverage(),
+        alignment: "sim3".into(),
+        translation_rmse_mm: e.sim3.translation_error_mm.rmse,
+        translation_max_mm: e.sim3.translation_error_mm.max,
+        translation_rmse_sim3_mm: e.sim3.translation_error_mm.rmse,
+        rotation_rmse_deg: e.viewing_direction_error_deg.rmse,
+        over_5mm_pct: 100.0 * over.iter().filter(|&&x| x > 5.0).count() as f64
+            / over.len().max(1) as f64,
+        seconds_per_frame: Some(
+            (s.extraction + s.vocabulary + s.retrieval + s.matching + s.verification + s.mapping)
+                / sfm.frames.max(1) as f64,
+        ),
+        strategy: None,
+        by_route: evaluate::errors_by_route(&traj, &sim3_errors),
+        mean_point_error_mm: None,
+        hd95_mm: None,
+        trajectory: path,
+    })
+}
+
+/// A reference-assisted row: the query localized by `strategy`, evaluated in CT mm.
+fn localized_row(
+    job: &Job,
+    strategy: LocalizationStrategy,
+    rotation: bool,
+    accuracy: Option<&evaluate::ReconstructionAccuracy>,
+) -> Result<AblationRow> {
+    let Job {
+        config,
+        ws,
+        colmap,
+        q,
+        name,
+        force,
+        p,
+    } = *job;
+    let req = LocalizeRequest {
+        query_id: q.id.clone(),
+        rotation_refinement: rotation,
+        strategy,
+    };
+    let loc = localize::run(config, ws, colmap, &req, force, p)?;
+    let dir = QueryPaths::new(ws, config, &req);
+    let path = dir.trajectory_csv();
+    let outputs = EvaluationOutputs {
+        json: dir.dir.join("ablation_evaluation.json"),
+        csv: dir.dir.join("ablation_evaluation_frames.csv"),
+        em_tum: None,
+    };
+    let e = evaluate::evaluate_file(config, ws, q, &path, &outputs)?;
+    Ok(AblationRow {
+        phantom: config.phantom.name.clone(),
+        query: q.id.clone(),
+        group: q.group.clone(),
+        configuration: name.to_string(),
+        frames: e.frames.total,
+        localized: e.frames.localized,
+        coverage_pct: 100.0 * e.coverage,
+        alignment: "se3".into(),
+        translation_rmse_mm: e.translation_rmse_mm,
+        translation_max_mm: e.translation_max_mm,
+        translation_rmse_sim3_mm: e.sim3.translation_error_mm.rmse,
+        rotation_rmse_deg: e.rotation_rmse_deg,
+        over_5mm_pct: e.over_5mm_pct,
+        seconds_per_frame: Some(loc.seconds_per_frame),
+        strategy: Some(strategy.as_str().to_string()),
+        by_route: e.by_route.clone(),
+        mean_point_error_mm: accuracy.map(|a| a.mean_point_error_mm),
+        hd95_mm: accuracy.map(|a| a.hd95_mm),
+        trajectory: path,
+    })
 }
 
 /// Table I rows (one per configuration, in order) from the per-exploration rows.

@@ -123,26 +123,32 @@ fn synth_key() -> String {
 /// The shared `tiny` phantom folder (generated once, cached under `target/`).
 pub fn tiny_phantom() -> PathBuf {
     let dir = fixtures_root().join(format!("tiny-{TINY_SEED}-{}", synth_key()));
+    generate_tiny_once(&dir, true, Vec::new());
+    dir
+}
+
+/// Generate the tiny phantom (seed [`TINY_SEED`]) into `dir` unless a complete one is there,
+/// one process at a time.
+fn generate_tiny_once(dir: &Path, contact_sheet: bool, reference_skip: Vec<usize>) {
     with_mutex(&dir.with_extension("lock"), || {
         if dir.join(".complete").is_file() {
             return;
         }
-        let _ = std::fs::remove_dir_all(&dir);
+        let _ = std::fs::remove_dir_all(dir);
         let opts = raul::synth::SynthOptions {
             preset: raul::synth::Preset::Tiny,
             seed: TINY_SEED,
-            out: dir.clone(),
-            contact_sheet: true,
+            out: dir.to_path_buf(),
+            contact_sheet,
             phantoms: None,
             queries: None,
             severity: None,
-            reference_skip: Vec::new(),
+            reference_skip,
             trajectories_only: false,
         };
         raul::synth::generate(&opts, &|_, _, _| {}).unwrap_or_else(|e| panic!("raul synth: {e}"));
         std::fs::write(dir.join(".complete"), "").unwrap();
     });
-    dir
 }
 
 /// The shared tiny phantom with its reference reconstructed (cached like the phantom).
@@ -343,24 +349,21 @@ pub fn tiny_skip_phantom() -> (PathBuf, usize) {
         .max_by_key(|(s, n)| (**n, std::cmp::Reverse(**s)))
         .expect("p01 of the tiny phantom enters a calyx");
     let dir = fixtures_root().join(format!("tiny-{TINY_SEED}-skip{skip}-{}", synth_key()));
-    with_mutex(&dir.with_extension("lock"), || {
-        if dir.join(".complete").is_file() {
-            return;
-        }
-        let _ = std::fs::remove_dir_all(&dir);
-        let opts = raul::synth::SynthOptions {
-            preset: raul::synth::Preset::Tiny,
-            seed: TINY_SEED,
-            out: dir.clone(),
-            contact_sheet: false,
-            phantoms: None,
-            queries: None,
-            severity: None,
-            reference_skip: vec![skip],
-            trajectories_only: false,
-        };
-        raul::synth::generate(&opts, &|_, _, _| {}).unwrap_or_else(|e| panic!("raul synth: {e}"));
-        std::fs::write(dir.join(".complete"), "").unwrap();
-    });
+    generate_tiny_once(&dir, false, vec![skip]);
     (dir, skip)
+}
+
+/// Every file under `dir` with its bytes, sorted: two calls compare a folder bit for bit.
+pub fn dir_digest(dir: &Path) -> Vec<(String, Vec<u8>)> {
+    let mut out = Vec::new();
+    for e in std::fs::read_dir(dir).unwrap() {
+        let p = e.unwrap().path();
+        if p.is_dir() {
+            out.extend(dir_digest(&p));
+        } else {
+            out.push((p.display().to_string(), std::fs::read(&p).unwrap()));
+        }
+    }
+    out.sort();
+    out
 }
