@@ -123,6 +123,7 @@ fn run() -> raul::Result<()> {
                 severity: None,
                 reference_skip: Vec::new(),
                 trajectories_only: false,
+                episode_scale: None,
             },
             &|_, _, _| {},
         )?;

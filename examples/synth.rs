@@ -32,6 +32,7 @@ fn main() {
         severity: None,
         reference_skip: Vec::new(),
         trajectories_only: false,
+        episode_scale: None,
     };
     let t = Instant::now();
     let last = std::cell::Cell::new(String::new());

@@ -198,7 +198,8 @@ pub struct BaselineArgs {
 #[derive(Debug, Args)]
 pub struct SynthArgs {
     /// Size: tiny (tests, seconds), demo (one phantom, six explorations), bench (several
-    /// phantoms, fixed-length queries), study (four phantoms, 24 explorations per group).
+    /// phantoms, fixed-length queries), bench2 (explorations with the reference's equipment,
+    /// hard by episodes), study (four phantoms, 24 explorations per group).
     #[arg(long, value_enum, default_value = "tiny")]
     pub preset: raul::synth::Preset,
     /// Same seed, same phantom.
@@ -230,6 +231,10 @@ pub struct SynthArgs {
     /// `raul study --truth DIR` computes the skill study on them.
     #[arg(long)]
     pub trajectories_only: bool,
+    /// bench2 only: its episode rates (turbid bursts, bubbles, wall contacts, glare) times
+    /// K, for calibrating; the result is not the frozen preset (`synth_summary.json` says so).
+    #[arg(long = "episodes", value_name = "K")]
+    pub episode_scale: Option<f64>,
 }
 
 #[derive(Debug, Args)]

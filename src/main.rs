@@ -111,6 +111,7 @@ fn run(cli: &Cli, ui: Ui) -> Result<u8> {
                 severity: args.severity,
                 reference_skip: args.reference_skip.clone(),
                 trajectories_only: args.trajectories_only,
+                episode_scale: args.episode_scale,
             };
             let pb = ui.bar("synth");
             let pb2 = pb.clone();

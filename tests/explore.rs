@@ -157,6 +157,7 @@ fn trajectories_only_writes_the_truth_of_the_rendered_phantom() {
             queries: None,
             severity: None,
             trajectories_only: true,
+            episode_scale: None,
             reference_skip: Vec::new(),
         },
         &|_, _, _| {},

@@ -28,6 +28,7 @@ fn generate(out: &Path) -> SynthSummary {
         severity: None,
         reference_skip: Vec::new(),
         trajectories_only: false,
+        episode_scale: None,
     };
     synth::generate(&opts, &|_, _, _| {}).unwrap_or_else(|e| panic!("{e}"))
 }
@@ -140,6 +141,7 @@ fn a_query_limit_keeps_the_kept_videos_identical() {
             severity: None,
             reference_skip: Vec::new(),
             trajectories_only: false,
+            episode_scale: None,
         },
         &|_, _, _| {},
     )

@@ -16,7 +16,8 @@
 //! DIR/synth_summary.json           what was written, frame counts, seconds per part
 //! ```
 //!
-//! The `bench` preset writes several phantoms, each in `DIR/phantom-NN/` with that layout.
+//! The `bench`, `bench2` and `study` presets write several phantoms, each in
+//! `DIR/phantom-NN/` with that layout.
 //! Everything is a function of the seed: same seed, same bytes (ffmpeg runs single-threaded
 //! with bit-exact flags).
 
@@ -46,7 +47,7 @@ use crate::error::{io_err, Error, Result};
 use anatomy::{Anatomy, AnatomyParams, SdfGrid};
 use em::{EmPose, EmSample, EM_RATE_HZ};
 use path::{ExplorationStyle, Plan, Skill, SkillGroup, Trajectory};
-use render::{Appearance, VideoRenderer, WallTexture};
+use render::{Appearance, EpisodeRates, VideoRenderer, WallTexture};
 
 /// Size presets of `raul synth`.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
@@ -62,6 +63,11 @@ pub enum Preset {
     /// enters every calyx or gives up; duration is an outcome), demo-sized frames. Meant for
     /// `--trajectories-only`, with a rendered subset through `--queries`.
     Study,
+    /// The second bench (issue #27): explorations filmed with the reference's equipment (only
+    /// what differs between two sessions differs), made hard by episodes (turbid bursts,
+    /// bubbles, the tip on the wall, glare, darts, rolls, defocus when too close). Frozen and
+    /// versioned ([`BENCH2_VERSION`]).
+    Bench2,
 }
 
 impl Preset {
@@ -71,6 +77,7 @@ impl Preset {
             Preset::Demo => "demo",
             Preset::Bench => "bench",
             Preset::Study => "study",
+            Preset::Bench2 => "bench2",
         }
     }
 }
@@ -89,8 +96,9 @@ impl FromStr for Preset {
             "demo" => Ok(Preset::Demo),
             "bench" => Ok(Preset::Bench),
             "study" => Ok(Preset::Study),
+            "bench2" => Ok(Preset::Bench2),
             _ => Err(format!(
-                "unknown preset \"{s}\"; expected tiny, demo, bench or study"
+                "unknown preset \"{s}\"; expected tiny, demo, bench, bench2 or study"
             )),
         }
     }
@@ -116,6 +124,9 @@ pub struct SynthOptions {
     /// Only the truth (trajectories, calyx visits, centerline, CT mesh): no videos, no EM,
     /// no config. The trajectories are the same as those of the rendered phantom.
     pub trajectories_only: bool,
+    /// bench2 only: the episode rates times this instead of the preset's (for calibrating;
+    /// the result is then not the frozen preset, and `synth_summary.json` says so).
+    pub episode_scale: Option<f64>,
 }
 
 /// What one preset renders.
@@ -146,7 +157,17 @@ struct Spec {
     anatomy: AnatomyParams,
     grid_h_mm: f64,
     mesh_h_mm: f64,
+    /// Queries filmed with the reference's equipment (bench2): their look from
+    /// [`Appearance::same_equipment`] instead of `severity`, their difficulty from episodes
+    /// at these rates (by proficiency level) times `episode_scale`.
+    same_equipment: Option<fn(f64) -> EpisodeRates>,
+    episode_scale: f64,
+    /// Version of a frozen preset (written to `synth_summary.json`).
+    version: Option<&'static str>,
 }
+
+/// The frozen bench2 preset. Changing anything it renders means a new name.
+pub const BENCH2_VERSION: &str = "bench2-1";
 
 impl Spec {
     fn of(preset: Preset) -> Spec {
@@ -167,6 +188,9 @@ impl Spec {
                 anatomy: AnatomyParams::small(),
                 grid_h_mm: 0.25,
                 mesh_h_mm: 0.5,
+                same_equipment: None,
+                episode_scale: 1.0,
+                version: None,
             },
             Preset::Demo => Spec {
                 phantoms: 1,
@@ -183,6 +207,9 @@ impl Spec {
                 anatomy: AnatomyParams::full(),
                 grid_h_mm: 0.25,
                 mesh_h_mm: 0.4,
+                same_equipment: None,
+                episode_scale: 1.0,
+                version: None,
             },
             Preset::Bench => Spec {
                 phantoms: 3,
@@ -217,13 +244,51 @@ impl Spec {
                 anatomy: AnatomyParams::full(),
                 grid_h_mm: 0.25,
                 mesh_h_mm: 0.4,
+                same_equipment: None,
+                episode_scale: 1.0,
+                version: None,
             },
             Preset::Study => Spec {
                 phantoms: 4,
                 queries: explorations(6),
                 ..Spec::of(Preset::Demo)
             },
+            // Calibrated on plain SfM only, over seeds 1–5 (phantom 1, queries p01–p03: one
+            // per group); the table is in the README.
+            Preset::Bench2 => Spec {
+                phantoms: 3,
+                size_px: 288,
+                render_fps: 10.0,
+                extract_fps: 10.0,
+                reference_speed_scale: 1.0,
+                reference_turn_scale: 1.0,
+                query_skill: Skill::for_exploration,
+                queries: explorations(2),
+                explore: Some(EXPLORATION_LEVEL_SPREAD),
+                query_start_back_mm: 12.0,
+                severity: 0.0,
+                anatomy: AnatomyParams::full(),
+                grid_h_mm: 0.25,
+                mesh_h_mm: 0.4,
+                same_equipment: Some(bench2_rates),
+                episode_scale: 1.0,
+                version: Some(BENCH2_VERSION),
+            },
         }
+    }
+}
+
+/// bench2's episode rates at proficiency `level` (expert 0, high PGY 1, low PGY 2; clamped to
+/// −0.5..2.5), per minute of video. Trainees stir up more debris and touch the wall more
+/// often; glare depends on the light, not the hand. Darts, rolls and motion blur come from
+/// the exploring trainees' own skill profile (`Skill::for_exploration_level`, issue #18).
+pub fn bench2_rates(level: f64) -> EpisodeRates {
+    let l = level.clamp(-0.5, 2.5);
+    EpisodeRates {
+        turbid_per_min: 3.2 + 0.64 * l,
+        bubbles_per_min: 1.6 + 0.48 * l,
+        wall_contact_per_min: 3.2 + 1.2 * l,
+        glare_per_min: 1.1,
     }
 }
 
@@ -301,6 +366,13 @@ pub struct PhantomSummary {
 #[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct SynthSummary {
     pub preset: Preset,
+    /// Version of a frozen preset (bench2: [`BENCH2_VERSION`]; with a suffix when an option
+    /// changed what it renders).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub preset_version: Option<String>,
+    /// bench2: the factor on its episode rates that was rendered.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub episode_scale: Option<f64>,
     pub seed: u64,
     /// Only the truth was written (no videos, EM or configs).
     #[serde(default)]
@@ -382,6 +454,22 @@ pub fn generate(opts: &SynthOptions, progress: &dyn Fn(&str, u64, u64)) -> Resul
     if let Some(s) = opts.severity {
         spec.severity = s.clamp(0.0, 1.0);
     }
+    let mut version = spec.version.map(str::to_string);
+    if let Some(k) = opts.episode_scale {
+        if spec.same_equipment.is_none() || !(k.is_finite() && k >= 0.0) {
+            return Err(Error::input(
+                &opts.out,
+                format!(
+                    "--episodes {k}: expected a factor ≥ 0 for a preset with episodes (bench2), got preset {}",
+                    opts.preset
+                ),
+            ));
+        }
+        if k != spec.episode_scale {
+            version = version.map(|v| format!("{v}+episodes-x{k}"));
+        }
+        spec.episode_scale = k;
+    }
     mkdir(&opts.out)?;
     let mut timings = Timings::default();
     let mut phantoms = Vec::new();
@@ -408,6 +496,8 @@ pub fn generate(opts: &SynthOptions, progress: &dyn Fn(&str, u64, u64)) -> Resul
     let summary_path = opts.out.join("synth_summary.json");
     let summary = SynthSummary {
         preset: opts.preset,
+        preset_version: version,
+        episode_scale: spec.same_equipment.map(|_| spec.episode_scale),
         trajectories_only: opts.trajectories_only,
         severity: spec.severity,
         reference_skip: opts.reference_skip.clone(),
@@ -560,9 +650,14 @@ fn generate_phantom(
             turn_scale: spec.reference_turn_scale,
             skip: opts.reference_skip.clone(),
         },
-        appearance: Appearance::draw(&mut rng, 0.0, true),
+        appearance: if spec.same_equipment.is_some() {
+            Appearance::same_equipment_reference()
+        } else {
+            Appearance::draw(&mut rng, 0.0, true)
+        },
         rng: ChaCha8Rng::seed_from_u64(rng.gen()),
     }];
+    let reference_look = plans[0].appearance.clone();
     let burst_seed = |q: usize| pseed ^ 0xB0B5_0000 ^ ((q as u64 + 1) << 40);
     for (q, (group, (d0, d1))) in spec.queries.iter().enumerate() {
         let (plan, bursts, skill) = match spec.explore {
@@ -602,7 +697,11 @@ fn generate_phantom(
             plan,
             appearance: Appearance {
                 bursts,
-                ..Appearance::draw(&mut rng, spec.severity, false)
+                ..if spec.same_equipment.is_some() {
+                    Appearance::same_equipment(&mut rng, &reference_look)
+                } else {
+                    Appearance::draw(&mut rng, spec.severity, false)
+                }
             },
             rng: ChaCha8Rng::seed_from_u64(rng.gen()),
         });
@@ -612,9 +711,20 @@ fn generate_phantom(
         .map(|v| path::explore(&anatomy, &v.skill, &v.plan, &mut v.rng, 0.45))
         .collect();
     for (q, (vp, traj)) in plans.iter_mut().zip(&trajectories).skip(1).enumerate() {
-        if matches!(vp.plan, Plan::Explore { .. }) {
-            vp.appearance.bursts =
-                Appearance::draw_bursts(burst_seed(q), traj.duration_s, spec.severity);
+        if let Plan::Explore { style, .. } = &vp.plan {
+            match spec.same_equipment {
+                Some(rates) => {
+                    let rates = rates(style.level).scaled(spec.episode_scale);
+                    let (bursts, episodes) =
+                        Appearance::draw_episodes(burst_seed(q), traj.duration_s, &rates);
+                    vp.appearance.bursts = bursts;
+                    vp.appearance.episodes = episodes;
+                }
+                None => {
+                    vp.appearance.bursts =
+                        Appearance::draw_bursts(burst_seed(q), traj.duration_s, spec.severity)
+                }
+            }
         }
     }
     // Every plan is drawn before the limit applies, so the kept videos do not change.

@@ -48,7 +48,83 @@ pub struct Appearance {
     pub max_blur_samples: usize,
     /// Stretches of turbid irrigation (queries only; none for the reference).
     pub bursts: Vec<Burst>,
+    /// Other episodes that spoil the view for a moment (bench2 queries; issue #27).
+    #[serde(skip_serializing_if = "Vec::is_empty")]
+    pub episodes: Vec<Episode>,
+    /// The scope's depth of field: the image blurs when the wall in the middle of the view is
+    /// nearer than [`NEAR_FOCUS_MM`] (bench2).
+    #[serde(skip_serializing_if = "std::ops::Not::not")]
+    pub near_defocus: bool,
 }
+
+/// A moment of a query video in which something other than the fluid or the motion spoils the
+/// view (bench2, issue #27); turbid bursts are [`Burst`]s.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum EpisodeKind {
+    /// A cloud of bubbles released in front of the tip (irrigation, a stone fragment): bright
+    /// discs that move on their own and cover the wall.
+    Bubbles,
+    /// The tip pressed against the wall: a pink, featureless, defocused frame.
+    WallContact,
+    /// The specular highlights saturate (the light too strong for a wet wall at this angle,
+    /// the gain overshooting).
+    Glare,
+}
+
+/// One episode: its kind, video time span and strength at its middle (0..1); it ramps in and
+/// out over [`EPISODE_RAMP_S`].
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize)]
+pub struct Episode {
+    pub kind: EpisodeKind,
+    pub start_s: f64,
+    pub end_s: f64,
+    pub strength: f32,
+}
+
+/// How often each episode happens (per minute of query video) and how long it lasts (s).
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize)]
+pub struct EpisodeRates {
+    pub turbid_per_min: f64,
+    pub bubbles_per_min: f64,
+    pub wall_contact_per_min: f64,
+    pub glare_per_min: f64,
+}
+
+impl EpisodeRates {
+    /// Every rate times `k`.
+    pub fn scaled(self, k: f64) -> EpisodeRates {
+        EpisodeRates {
+            turbid_per_min: self.turbid_per_min * k,
+            bubbles_per_min: self.bubbles_per_min * k,
+            wall_contact_per_min: self.wall_contact_per_min * k,
+            glare_per_min: self.glare_per_min * k,
+        }
+    }
+}
+
+/// Wall nearer than this (mm, median over the middle of the view) is out of focus.
+pub const NEAR_FOCUS_MM: f32 = 2.5;
+/// Gaussian sigma (px) of the near blur per unit of `NEAR_FOCUS_MM / depth - 1`, and its cap.
+const NEAR_BLUR_PX: f32 = 1.5;
+const NEAR_BLUR_MAX_PX: f32 = 4.0;
+/// A wall contact at full strength: this much extra blur (px).
+const CONTACT_BLUR_PX: f32 = 6.0;
+/// Glare at full strength multiplies the specular highlights and the gain target by these.
+const GLARE_SPECULAR: f32 = 7.0;
+const GLARE_EXPOSURE: f32 = 1.8;
+/// Bubbles released by one cloud at full strength.
+const CLOUD_BUBBLES: f64 = 150.0;
+const EPISODE_RAMP_S: f64 = 0.25;
+/// Length ranges (s) of each episode kind. bench2's turbid bursts last until the irrigation
+/// clears them (4–12 s, bench's 2.5–5 s), from a haze through which some of the wall
+/// shows to 1.6 times as dense as bench's (`TURBID_STRENGTH`, a factor on bench's burst at
+/// full strength).
+const BUBBLES_S: (f64, f64) = (1.5, 3.0);
+const WALL_CONTACT_S: (f64, f64) = (0.8, 2.0);
+const GLARE_S: (f64, f64) = (0.5, 1.5);
+const TURBID_S: (f64, f64) = (4.0, 12.0);
+const TURBID_STRENGTH: (f32, f32) = (0.6, 1.6);
 
 /// A stretch of a query video in which the irrigation turns turbid (a cloud of debris,
 /// blood-tinged fluid, a burst of bubbles): the wall fades into a bright veil for a few
@@ -89,6 +165,8 @@ impl Appearance {
                 crf: 18,
                 max_blur_samples: 2,
                 bursts: Vec::new(),
+                episodes: Vec::new(),
+                near_defocus: false,
             };
         }
         Appearance {
@@ -109,7 +187,137 @@ impl Appearance {
             crf: 18 + (s * rng.gen_range(6.0..14.0)) as u32,
             max_blur_samples: 2 + (s * 1.5).floor() as usize,
             bursts: Vec::new(),
+            episodes: Vec::new(),
+            near_defocus: false,
         }
+    }
+
+    /// The reference of a lab that films every recording with the same equipment (bench2):
+    /// the small presets' reference look, with the scope's depth of field and a finer
+    /// motion-blur simulation (up to 4 sub-frames) that its queries share.
+    pub fn same_equipment_reference() -> Appearance {
+        Appearance {
+            max_blur_samples: SAME_EQUIPMENT_BLUR_SAMPLES,
+            near_defocus: true,
+            ..Appearance::draw(&mut ChaCha8Rng::seed_from_u64(0), 0.0, true)
+        }
+    }
+
+    /// A second recording with the same scope, light source, irrigation and recorder as
+    /// `reference` (bench2, issue #27): only what changes between two sessions with the same
+    /// equipment changes, within [`SAME_EQUIPMENT`]. Sensor noise and encoder settings are the
+    /// reference's (same recorder).
+    pub fn same_equipment(rng: &mut ChaCha8Rng, reference: &Appearance) -> Appearance {
+        let r = &SAME_EQUIPMENT;
+        let mut u = |range: (f32, f32)| rng.gen_range(range.0..=range.1);
+        let exposure = reference.exposure * u(r.exposure);
+        let wb = reference.white_balance;
+        let white_balance = [
+            wb[0] * u(r.white_balance),
+            wb[1] * u(r.white_balance),
+            wb[2] * u(r.white_balance),
+        ];
+        let turbidity_per_mm = reference.turbidity_per_mm * u(r.turbidity);
+        let backscatter = reference.backscatter * u(r.backscatter);
+        let fluid_color = [
+            reference.fluid_color[0],
+            reference.fluid_color[1] * u(r.fluid_color),
+            reference.fluid_color[2] * u(r.fluid_color),
+        ];
+        let particles = (reference.particles as f32 * u(r.particles)).round() as usize;
+        let contrast_loss = reference.contrast_loss * u(r.contrast_loss);
+        let specular = reference.specular * u(r.specular);
+        Appearance {
+            exposure,
+            white_balance,
+            turbidity_per_mm,
+            backscatter,
+            fluid_color,
+            particles,
+            contrast_loss,
+            specular,
+            ..reference.clone()
+        }
+    }
+
+    /// The episodes of a query of `duration_s` at `rates` (bench2), from their own seed:
+    /// turbid bursts (returned first) and the others, each kind Poisson-like (the expected
+    /// count plus a uniform draw, floored), none overlapping another (1 s apart) or in the
+    /// video's first and last 2 s.
+    pub fn draw_episodes(
+        seed: u64,
+        duration_s: f64,
+        rates: &EpisodeRates,
+    ) -> (Vec<Burst>, Vec<Episode>) {
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        let minutes = duration_s / 60.0;
+        let kinds = [
+            (None, rates.turbid_per_min, TURBID_S, TURBID_STRENGTH),
+            (
+                Some(EpisodeKind::Bubbles),
+                rates.bubbles_per_min,
+                BUBBLES_S,
+                (0.6, 1.0),
+            ),
+            (
+                Some(EpisodeKind::WallContact),
+                rates.wall_contact_per_min,
+                WALL_CONTACT_S,
+                (0.85, 1.0),
+            ),
+            (
+                Some(EpisodeKind::Glare),
+                rates.glare_per_min,
+                GLARE_S,
+                (0.6, 1.0),
+            ),
+        ];
+        let mut spans: Vec<(f64, f64)> = Vec::new();
+        let mut bursts = Vec::new();
+        let mut episodes = Vec::new();
+        for (kind, per_min, (l0, l1), (s0, s1)) in kinds {
+            let count = (per_min * minutes + rng.gen_range(0.0..1.0)).floor() as usize;
+            for _ in 0..count {
+                for _try in 0..50 {
+                    let len = rng.gen_range(l0..l1);
+                    if duration_s - 4.0 - len <= 0.0 {
+                        break;
+                    }
+                    let start = rng.gen_range(2.0..duration_s - 2.0 - len);
+                    let end = start + len;
+                    let strength = rng.gen_range(s0..s1);
+                    if spans.iter().all(|&(a, b)| start > b + 1.0 || end < a - 1.0) {
+                        spans.push((start, end));
+                        match kind {
+                            None => bursts.push(Burst {
+                                start_s: start,
+                                end_s: end,
+                                strength,
+                            }),
+                            Some(kind) => episodes.push(Episode {
+                                kind,
+                                start_s: start,
+                                end_s: end,
+                                strength,
+                            }),
+                        }
+                        break;
+                    }
+                }
+            }
+        }
+        bursts.sort_by(|a, b| a.start_s.total_cmp(&b.start_s));
+        episodes.sort_by(|a, b| a.start_s.total_cmp(&b.start_s));
+        (bursts, episodes)
+    }
+
+    /// Strength (0..1) of the strongest episode of `kind` at video time `t`.
+    pub fn episode_at(&self, kind: EpisodeKind, t: f64) -> f32 {
+        self.episodes
+            .iter()
+            .filter(|e| e.kind == kind)
+            .map(|e| e.strength * ramp(t, e.start_s, e.end_s, EPISODE_RAMP_S))
+            .fold(0.0, f32::max)
     }
 
     /// Turbid stretches of a query of `duration_s` at `severity`, from their own seed (so the
@@ -159,6 +367,57 @@ impl Appearance {
             .fold(0.0, f32::max)
     }
 }
+
+/// 1 inside `[start, end]`, smooth ramps of `ramp_s` at both ends, 0 outside.
+fn ramp(t: f64, start: f64, end: f64, ramp_s: f64) -> f32 {
+    let up = smoothstep(0.0, 1.0, ((t - start) / ramp_s) as f32);
+    let down = smoothstep(0.0, 1.0, ((end - t) / ramp_s) as f32);
+    up.min(down)
+}
+
+/// Motion-blur sub-frames of every bench2 video.
+const SAME_EQUIPMENT_BLUR_SAMPLES: usize = 4;
+
+/// Ranges of what differs between two recordings made with the same equipment on the same
+/// phantom (bench2, issue #27), each a factor on the reference's value drawn uniformly:
+///
+/// | parameter            | range        | why                                               |
+/// |----------------------|--------------|---------------------------------------------------|
+/// | exposure (AGC target)| 0.80–1.20    | a different gain setting or light level (±20%)    |
+/// | white balance, each  | 0.95–1.05    | re-done white balance (±5%)                       |
+/// | turbidity            | 0.5–2        | fresh irrigation: the same order as the reference |
+/// | backscatter          | 0.5–2        | follows the turbidity                             |
+/// | particles            | 0.5–2        | debris of the same order                          |
+/// | fluid colour (g, b)  | 0.97–1.03    | the same saline                                   |
+/// | contrast loss        | 0.8–1.25     | the same phantom wall, wetted differently         |
+/// | specular             | 0.9–1.1      | the same light guide, slightly aged               |
+/// | noise, CRF, defocus  | equal        | the same sensor, recorder and optics              |
+///
+/// A global light-source factor (ageing, a different lamp power) is removed by the scope's
+/// automatic gain except through the exposure target, so it lives in the exposure range.
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize)]
+pub struct SameEquipment {
+    pub exposure: (f32, f32),
+    pub white_balance: (f32, f32),
+    pub turbidity: (f32, f32),
+    pub backscatter: (f32, f32),
+    pub particles: (f32, f32),
+    pub fluid_color: (f32, f32),
+    pub contrast_loss: (f32, f32),
+    pub specular: (f32, f32),
+}
+
+/// The table above.
+pub const SAME_EQUIPMENT: SameEquipment = SameEquipment {
+    exposure: (0.8, 1.2),
+    white_balance: (0.95, 1.05),
+    turbidity: (0.5, 2.0),
+    backscatter: (0.5, 2.0),
+    particles: (0.5, 2.0),
+    fluid_color: (0.97, 1.03),
+    contrast_loss: (0.8, 1.25),
+    specular: (0.9, 1.1),
+};
 
 /// The wall's solid texture (fixed per phantom) and a per-video contrast field.
 pub struct WallTexture {
@@ -247,6 +506,8 @@ impl WallTexture {
 struct Fluid {
     turbidity_per_mm: f32,
     backscatter: f32,
+    /// Multiplies the appearance's specular strength (glare episodes).
+    specular_gain: f32,
 }
 
 /// A floating particle in the fluid (CT frame).
@@ -256,6 +517,9 @@ struct Particle {
     velocity: V3,
     radius_mm: f64,
     bubble: bool,
+    /// Video time span in which the particle exists and its strength (bubble clouds);
+    /// `None`: the whole video.
+    life: Option<(f64, f64, f32)>,
 }
 
 /// Per-video render state.
@@ -364,7 +628,21 @@ impl<'a> VideoRenderer<'a> {
                     rng.gen_range(0.03..0.12)
                 },
                 bubble,
+                life: None,
             });
+        }
+        let contrast_field = NoiseTile::new(rng.gen());
+        let noise_seed = rng.gen();
+        for (i, e) in appearance.episodes.iter().enumerate() {
+            if e.kind == EpisodeKind::Bubbles {
+                bubble_cloud(
+                    anatomy,
+                    trajectory,
+                    e,
+                    hash3(noise_seed, 0xB0BB, i as u64),
+                    &mut particles,
+                );
+            }
         }
         let (_, _, cx, cy) = camera.pinhole();
         let w = camera.width as usize;
@@ -387,9 +665,9 @@ impl<'a> VideoRenderer<'a> {
             appearance,
             rays,
             fov_radius,
-            contrast_field: NoiseTile::new(rng.gen()),
+            contrast_field,
             particles,
-            noise_seed: rng.gen(),
+            noise_seed,
             gain: None,
         }
     }
@@ -445,7 +723,7 @@ impl<'a> VideoRenderer<'a> {
         let fall = 1.0 / (t * t + 0.4);
         // Wet surface: specular strength varies over the wall.
         let wet = (0.6 + 0.8 * low).clamp(0.0, 1.0);
-        let spec = app.specular * wet * cos.powi(40) * fall * 3.0;
+        let spec = app.specular * fluid.specular_gain * wet * cos.powi(40) * fall * 3.0;
         let ambient = 0.012;
         let trans = (-fluid.turbidity_per_mm * t).exp();
         let mut rgb = [0f32; 3];
@@ -512,9 +790,12 @@ impl<'a> VideoRenderer<'a> {
         let h = self.camera.height as usize;
         let n_sub = self.blur_samples(traj, t, shutter_s);
         let burst = self.appearance.burst_at(t);
+        let glare = self.appearance.episode_at(EpisodeKind::Glare, t);
+        let contact = self.appearance.episode_at(EpisodeKind::WallContact, t);
         let fluid = Fluid {
             turbidity_per_mm: self.appearance.turbidity_per_mm + burst * BURST_TURBIDITY_PER_MM,
             backscatter: self.appearance.backscatter + burst * BURST_BACKSCATTER,
+            specular_gain: 1.0 + glare * (GLARE_SPECULAR - 1.0),
         };
         let mut acc = vec![[0f32; 3]; w * h];
         let mut depth = Vec::new();
@@ -537,6 +818,17 @@ impl<'a> VideoRenderer<'a> {
         }
         let (pos, rot) = traj.at(t);
         self.splat_particles(&mut acc, &depth, &pos, &rot, t);
+        if contact > 0.0 {
+            // The tip on the wall: the view fills with the wall's colour, lit evenly at the
+            // frame's brightness.
+            let pink = [0.78f32, 0.42, 0.36];
+            let scale = self.mean_luma(&acc) / (0.3 * pink[0] + 0.59 * pink[1] + 0.11 * pink[2]);
+            for a in acc.iter_mut() {
+                for k in 0..3 {
+                    a[k] = a[k] * (1.0 - contact) + pink[k] * scale * contact;
+                }
+            }
+        }
 
         // Auto gain (as a scope's AGC) on the vignetted image, smoothed over frames. The sum
         // runs in pixel order so the result does not depend on thread scheduling.
@@ -550,7 +842,7 @@ impl<'a> VideoRenderer<'a> {
             }
         }
         let mean = (sum / count.max(1) as f64) as f32;
-        let target = 0.42 * self.appearance.exposure;
+        let target = 0.42 * self.appearance.exposure * (1.0 + glare * (GLARE_EXPOSURE - 1.0));
         let raw_gain = target / mean.max(1e-6);
         let gain = match self.gain {
             None => raw_gain,
@@ -565,8 +857,17 @@ impl<'a> VideoRenderer<'a> {
             .with_min_len(512)
             .map(|(a, v)| std::array::from_fn(|k| tone_map(tone, a[k] * gain * wb[k] * v)))
             .collect();
-        if self.appearance.defocus_px > 0.25 {
-            img = gaussian_blur(&img, w, h, self.appearance.defocus_px);
+        let near = if self.appearance.near_defocus {
+            near_blur_px(&depth, w, h)
+        } else {
+            0.0
+        };
+        let sigma = (self.appearance.defocus_px.powi(2)
+            + near.powi(2)
+            + (CONTACT_BLUR_PX * contact).powi(2))
+        .sqrt();
+        if sigma > 0.25 {
+            img = gaussian_blur(&img, w, h, sigma);
         }
         let sigma = self.appearance.noise_dn;
         let seed = self.noise_seed;
@@ -589,6 +890,19 @@ impl<'a> VideoRenderer<'a> {
             .collect()
     }
 
+    /// Mean luminance of the vignetted image (pixel order: deterministic).
+    fn mean_luma(&self, acc: &[[f32; 3]]) -> f32 {
+        let mut sum = 0f64;
+        let mut count = 0usize;
+        for (a, v) in acc.iter().zip(self.vignette.iter()) {
+            if *v > 0.6 {
+                sum += f64::from(0.3 * a[0] + 0.59 * a[1] + 0.11 * a[2]);
+                count += 1;
+            }
+        }
+        (sum / count.max(1) as f64) as f32
+    }
+
     fn splat_particles(
         &self,
         img: &mut [[f32; 3]],
@@ -605,6 +919,16 @@ impl<'a> VideoRenderer<'a> {
         let (fx, _, _, _) = self.camera.pinhole();
         let inv = rot.inverse();
         for part in &self.particles {
+            let fade = match part.life {
+                None => 1.0,
+                Some((a, b, strength)) if t >= a - EPISODE_RAMP_S && t <= b + EPISODE_RAMP_S => {
+                    strength * ramp(t, a, b, EPISODE_RAMP_S)
+                }
+                Some(_) => continue,
+            };
+            if fade <= 0.0 {
+                continue;
+            }
             let p = part.p0 + part.velocity * t;
             let pc = inv * (p - pos);
             if pc.z < 0.6 || pc.z > 14.0 {
@@ -641,13 +965,82 @@ impl<'a> VideoRenderer<'a> {
                     } else {
                         (0.75, [0.35f32, 0.28, 0.2])
                     };
-                    let a = alpha * cover;
+                    let a = alpha * cover * fade;
                     for k in 0..3 {
                         img[i][k] = img[i][k] * (1.0 - a) + col[k] * light * a;
                     }
                 }
             }
         }
+    }
+}
+
+/// Blur (px) of a frame whose wall is this near: the median depth over the middle third of the
+/// view against [`NEAR_FOCUS_MM`].
+fn near_blur_px(depth: &[f32], w: usize, h: usize) -> f32 {
+    let mut mid: Vec<f32> = (h / 3..2 * h / 3)
+        .flat_map(|y| (w / 3..2 * w / 3).map(move |x| y * w + x))
+        .filter_map(|i| depth.get(i).copied())
+        .filter(|d| *d > 0.0)
+        .collect();
+    if mid.is_empty() {
+        return 0.0;
+    }
+    let k = mid.len() / 2;
+    let (_, median, _) = mid.select_nth_unstable_by(k, f32::total_cmp);
+    (NEAR_BLUR_PX * (NEAR_FOCUS_MM / median.max(0.05) - 1.0)).clamp(0.0, NEAR_BLUR_MAX_PX)
+}
+
+/// The bubbles of one cloud episode: released in front of the tip over the episode, rising
+/// through the fluid, each alive (and fading) with the episode.
+fn bubble_cloud(
+    anatomy: &Anatomy,
+    trajectory: &Trajectory,
+    e: &Episode,
+    seed: u64,
+    out: &mut Vec<Particle>,
+) {
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    let n = (CLOUD_BUBBLES * f64::from(e.strength)).round() as usize;
+    // Buoyancy: one direction per cloud (the phantom's "up" is not known to the camera).
+    let up = V3::new(
+        rng.gen_range(-1.0..1.0),
+        rng.gen_range(-1.0..1.0),
+        rng.gen_range(-1.0..1.0),
+    )
+    .try_normalize(1e-9)
+    .unwrap_or_else(V3::z);
+    let mut made = 0;
+    for _ in 0..n * 3 {
+        if made >= n {
+            break;
+        }
+        let t0 = rng.gen_range(e.start_s..e.end_s.max(e.start_s + 1e-3));
+        let (pos, rot) = trajectory.at(t0);
+        let z: f64 = rng.gen_range(0.6..3.5);
+        let local = V3::new(
+            rng.gen_range(-0.6..0.6) * z,
+            rng.gen_range(-0.6..0.6) * z,
+            z,
+        );
+        let p = pos + rot * local;
+        if anatomy.sdf(&p) > -0.1 {
+            continue;
+        }
+        let velocity = up * rng.gen_range(0.5..2.0)
+            + V3::new(
+                rng.gen_range(-0.3..0.3),
+                rng.gen_range(-0.3..0.3),
+                rng.gen_range(-0.3..0.3),
+            );
+        out.push(Particle {
+            p0: p - velocity * t0,
+            velocity,
+            radius_mm: rng.gen_range(0.1..0.6),
+            bubble: true,
+            life: Some((e.start_s, e.end_s, e.strength)),
+        });
+        made += 1;
     }
 }
 
@@ -686,6 +1079,152 @@ fn gaussian_blur(img: &[[f32; 3]], w: usize, h: usize, sigma: f32) -> Vec<[f32; 
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::colmap::camera::CameraModel;
+    use crate::synth::anatomy::AnatomyParams;
+    use crate::synth::path::{explore, Plan, Skill, SkillGroup};
+
+    /// Luminance mean inside the field of view, and the texture: mean absolute difference
+    /// between horizontal neighbours (both inside).
+    fn luma_stats(rgb: &[u8], rays: &[Option<V3f>], w: usize) -> (f64, f64) {
+        let luma = |i: usize| {
+            0.3 * f64::from(rgb[3 * i])
+                + 0.59 * f64::from(rgb[3 * i + 1])
+                + 0.11 * f64::from(rgb[3 * i + 2])
+        };
+        let inside: Vec<usize> = (0..rays.len()).filter(|i| rays[*i].is_some()).collect();
+        let mean = inside.iter().map(|i| luma(*i)).sum::<f64>() / inside.len() as f64;
+        let pairs: Vec<f64> = inside
+            .iter()
+            .filter(|i| (*i + 1) % w != 0 && rays[*i + 1].is_some())
+            .map(|i| (luma(*i + 1) - luma(*i)).abs())
+            .collect();
+        (mean, pairs.iter().sum::<f64>() / pairs.len() as f64)
+    }
+
+    #[test]
+    fn episodes_render_what_they_claim_and_deterministically() {
+        let anatomy = Anatomy::generate(&AnatomyParams::small(), 3).unwrap();
+        let grid = SdfGrid::build(&anatomy, 0.25);
+        let texture = WallTexture::new(9);
+        let camera = Camera::new(
+            CameraModel::Opencv,
+            96,
+            96,
+            vec![50.0, 50.0, 48.0, 48.0, -0.18, 0.03, 0.0, 0.0],
+        );
+        let rays = camera_rays(&camera, 45.0);
+        let traj = explore(
+            &anatomy,
+            &Skill::for_group(SkillGroup::Expert),
+            &Plan::Query {
+                duration_s: 12.0,
+                start_back_mm: 4.0,
+            },
+            &mut ChaCha8Rng::seed_from_u64(5),
+            0.45,
+        );
+        let reference = Appearance::same_equipment_reference();
+        let mut look = Appearance::same_equipment(&mut ChaCha8Rng::seed_from_u64(2), &reference);
+        let ep = |kind, start_s: f64| Episode {
+            kind,
+            start_s,
+            end_s: start_s + 1.5,
+            strength: 1.0,
+        };
+        look.episodes = vec![
+            ep(EpisodeKind::WallContact, 3.0),
+            ep(EpisodeKind::Bubbles, 6.0),
+            ep(EpisodeKind::Glare, 9.0),
+        ];
+        let render = |look: &Appearance, t: f64| {
+            let mut r = VideoRenderer::new(
+                &anatomy,
+                &grid,
+                &texture,
+                &camera,
+                &rays,
+                45.0,
+                look.clone(),
+                &traj,
+                &mut ChaCha8Rng::seed_from_u64(11),
+            );
+            // Settle the auto gain on the frames before, as in a video.
+            for k in (1..=4).rev() {
+                r.render_frame(&traj, t - 0.1 * k as f64, 0.012, 0);
+            }
+            r.render_frame(&traj, t, 0.012, 7)
+        };
+        let plain = Appearance {
+            episodes: Vec::new(),
+            ..look.clone()
+        };
+        for (t, what) in [(3.75, "contact"), (6.75, "bubbles"), (9.75, "glare")] {
+            let a = render(&look, t);
+            assert_eq!(a, render(&look, t), "{what}: same inputs, same bytes");
+            let b = render(&plain, t);
+            let (ma, sa) = luma_stats(&a, &rays, 96);
+            let (mb, sb) = luma_stats(&b, &rays, 96);
+            println!("{what}: mean {ma:.1} texture {sa:.2} vs without {mb:.1} texture {sb:.2}");
+            match what {
+                // Pink nothing: what is left between neighbours is mostly sensor noise.
+                "contact" => assert!(sa < 0.5 * sb, "{sa} vs {sb}"),
+                "bubbles" => {
+                    let changed = a
+                        .iter()
+                        .zip(&b)
+                        .filter(|(x, y)| x.abs_diff(**y) > 40)
+                        .count();
+                    assert!(changed > a.len() / 50, "{changed} of {}", a.len());
+                }
+                _ => {
+                    // The auto gain holds the mean; the highlights burn out.
+                    let sat = |img: &[u8]| img.iter().filter(|v| **v >= 250).count();
+                    println!("saturated: {} vs {}", sat(&a), sat(&b));
+                    assert!(sat(&a) > 2 * sat(&b) + 20, "{} vs {}", sat(&a), sat(&b));
+                }
+            }
+        }
+        // Outside every episode the episodes change nothing.
+        assert_eq!(render(&look, 1.0), render(&plain, 1.0));
+    }
+
+    #[test]
+    fn episodes_are_seeded_apart_and_inside_the_video() {
+        let rates = EpisodeRates {
+            turbid_per_min: 1.0,
+            bubbles_per_min: 1.0,
+            wall_contact_per_min: 1.0,
+            glare_per_min: 1.0,
+        };
+        let mut counts = [0usize; 4];
+        for seed in 0..200 {
+            let (bursts, eps) = Appearance::draw_episodes(seed, 60.0, &rates);
+            assert_eq!(
+                (bursts.clone(), eps.clone()),
+                Appearance::draw_episodes(seed, 60.0, &rates)
+            );
+            let mut spans: Vec<(f64, f64)> = bursts.iter().map(|b| (b.start_s, b.end_s)).collect();
+            spans.extend(eps.iter().map(|e| (e.start_s, e.end_s)));
+            spans.sort_by(|a, b| a.0.total_cmp(&b.0));
+            for w in spans.windows(2) {
+                assert!(w[1].0 > w[0].1 + 1.0, "{w:?}");
+            }
+            for (a, b) in &spans {
+                assert!(*a >= 2.0 && *b <= 58.0);
+            }
+            counts[0] += bursts.len();
+            for e in &eps {
+                counts[1 + e.kind as usize] += 1;
+            }
+        }
+        // About one of each a minute (a little less for the long bursts, which collide most).
+        for (k, c) in counts.iter().enumerate() {
+            let per_min = *c as f64 / 200.0;
+            assert!((0.75..=1.1).contains(&per_min), "kind {k}: {per_min}");
+        }
+        let none = Appearance::draw_episodes(1, 60.0, &rates.scaled(0.0));
+        assert!(none.0.is_empty() && none.1.is_empty());
+    }
 
     #[test]
     fn bursts_are_seeded_scale_with_severity_and_ramp() {

@@ -145,6 +145,7 @@ fn generate_tiny_once(dir: &Path, contact_sheet: bool, reference_skip: Vec<usize
             severity: None,
             reference_skip,
             trajectories_only: false,
+            episode_scale: None,
         };
         raul::synth::generate(&opts, &|_, _, _| {}).unwrap_or_else(|e| panic!("raul synth: {e}"));
         std::fs::write(dir.join(".complete"), "").unwrap();
