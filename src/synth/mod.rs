@@ -253,8 +253,18 @@ impl Spec {
                 queries: explorations(6),
                 ..Spec::of(Preset::Demo)
             },
-            // Calibrated on plain SfM only, over seeds 1–5 (phantom 1, queries p01–p03: one
-            // per group); the table is in the README.
+            // Frozen as bench2-1. Between-recording ranges: `render::SAME_EQUIPMENT` (exposure
+            // 0.8–1.2, white balance 0.95–1.05, turbidity / backscatter / particles 0.5–2,
+            // fluid colour 0.97–1.03, contrast loss 0.8–1.25, specular 0.9–1.1; noise, CRF and
+            // optics equal). Episodes: `bench2_rates`, `Appearance::draw_episodes`.
+            // Calibrated on plain SfM only (`raul baseline`, largest model, full size), seeds
+            // 1–5, phantom 1, queries p01 expert / p02 high PGY / p03 low PGY:
+            //   seed 1: 56.0 / 70.0 / 38.1%   seed 2: 85.6 / 27.6 / 37.8%
+            //   seed 3: 52.4 / 59.9 / 23.8%   seed 4: 64.4 / 26.4 / 43.6%
+            //   seed 5: 60.8 / 59.0 / 26.3%
+            // 48.8 ± 18.6% over the 15 (paper 50.5 ± 14.9%); expert 63.8, high 48.6, low 33.9.
+            // At 1.7 times these rates: 33.8 ± 21.4% (seeds 1–2); with bench's 2.5–5 s bursts
+            // and a third of the rates, seed 1 p01 / p02 100 / 92.5%.
             Preset::Bench2 => Spec {
                 phantoms: 3,
                 size_px: 288,
@@ -285,10 +295,10 @@ impl Spec {
 pub fn bench2_rates(level: f64) -> EpisodeRates {
     let l = level.clamp(-0.5, 2.5);
     EpisodeRates {
-        turbid_per_min: 3.2 + 0.64 * l,
-        bubbles_per_min: 1.6 + 0.48 * l,
-        wall_contact_per_min: 3.2 + 1.2 * l,
-        glare_per_min: 1.1,
+        turbid_per_min: 1.9 + 0.4 * l,
+        bubbles_per_min: 1.0 + 0.3 * l,
+        wall_contact_per_min: 1.9 + 0.7 * l,
+        glare_per_min: 0.7,
     }
 }
 
