@@ -106,7 +106,7 @@ pub struct CenterlineArgs {
     #[arg(long, requires = "mesh", allow_hyphen_values = true)]
     pub origin: Option<String>,
     /// Output JSON for --mesh (a .ply is written next to it); default: MESH-stem.centerline.json
-    /// next to the mesh.
+    /// in the current folder.
     #[arg(long, requires = "mesh")]
     pub out: Option<PathBuf>,
     /// How the branches are drawn for --mesh (a config says it in centerline.paths):

@@ -3,7 +3,7 @@
 //! Relative paths resolve against the config file's folder. Every error names the file, the
 //! key path (`query[3].video`), what was found and what was expected.
 
-use std::collections::HashSet;
+use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 
 use serde::{Deserialize, Serialize};
@@ -196,8 +196,12 @@ impl QueryVideo {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct VideoOptions {
-    /// Frames per second extracted from every video.
+    /// Frames per second extracted from every video. An image folder's images are all taken
+    /// (at its `image_fps`) unless `fps` is given here.
     pub fps: f64,
+    /// Whether the config gave `fps` (not serialized: stages hash the rate they use).
+    #[serde(skip)]
+    pub fps_given: bool,
     /// Longest side of extracted frames; larger frames are scaled down.
     pub max_side: Option<u32>,
     /// `[x, y, width, height]` in native pixels, applied before scaling.
@@ -208,6 +212,7 @@ impl Default for VideoOptions {
     fn default() -> Self {
         VideoOptions {
             fps: 10.0,
+            fps_given: false,
             max_side: None,
             crop: None,
         }
@@ -554,7 +559,7 @@ impl PhantomConfig {
         let mut config: PhantomConfig = serde_path_to_error::deserialize(de).map_err(|e| {
             let key = e.path().to_string();
             let inner = e.inner();
-            let mut message = inner.message().trim().to_string();
+            let mut message = plain_types(inner.message().trim());
             if let Some(span) = inner.span() {
                 let line = text[..span.start.min(text.len())].matches('\n').count() + 1;
                 message = format!("{message} (line {line})");
@@ -567,6 +572,11 @@ impl PhantomConfig {
             Error::config(source, key, message)
         })?;
         config.source = source.to_path_buf();
+        config.video.fps_given = text
+            .parse::<toml::Table>()
+            .ok()
+            .and_then(|t| t.get("video")?.as_table()?.get("fps").cloned())
+            .is_some();
         config.resolve_and_validate()?;
         Ok(config)
     }
@@ -581,9 +591,11 @@ impl PhantomConfig {
 
     fn resolve_and_validate(&mut self) -> Result<()> {
         let dir = self.dir().to_path_buf();
+        let home = std::env::var_os("HOME").map(PathBuf::from);
         let resolve = |p: &Path| -> PathBuf {
+            let p = expand_home(p, home.as_deref());
             if p.is_absolute() {
-                p.to_path_buf()
+                p
             } else {
                 dir.join(p)
             }
@@ -666,24 +678,30 @@ impl PhantomConfig {
             }
         }
 
-        let mut ids = HashSet::new();
+        let mut ids: HashMap<String, String> = HashMap::new();
         for i in 0..self.query.len() {
             let q = &mut self.query[i];
             q.video = resolve(&q.video);
             q.em = q.em.as_deref().map(resolve);
             let q = self.query[i].clone();
             check_id(&q.id).map_err(|m| self.err(&format!("query[{i}].id"), m))?;
-            if q.id == REFERENCE_ID {
+            if q.id.eq_ignore_ascii_case(REFERENCE_ID) {
                 return Err(self.err(
                     &format!("query[{i}].id"),
                     format!("\"{REFERENCE_ID}\" is the reference video's id; pick another"),
                 ));
             }
-            if !ids.insert(q.id.clone()) {
+            // Ids name folders: `p01` and `P01` are one folder on a case-insensitive disk.
+            if let Some(earlier) = ids.insert(q.id.to_ascii_lowercase(), q.id.clone()) {
+                let why = if earlier == q.id {
+                    String::new()
+                } else {
+                    format!(" (as \"{earlier}\": ids that differ only in case name the same folder on many disks)")
+                };
                 return Err(self.err(
                     &format!("query[{i}].id"),
                     format!(
-                        "\"{}\" is used by an earlier query; ids must be unique",
+                        "\"{}\" is used by an earlier query{why}; ids must be unique",
                         q.id
                     ),
                 ));
@@ -700,6 +718,9 @@ impl PhantomConfig {
                     format!("{m} (e.g. expert, high_pgy, low_pgy)"),
                 )
             })?;
+            let group =
+                normalise_group(&q.group).map_err(|m| self.err(&format!("query[{i}].group"), m))?;
+            self.query[i].group = group;
             self.check_source(&format!("query[{i}]"), &q.source())?;
             if let Some(em) = &q.em {
                 self.check_file(&format!("query[{i}].em"), em)?;
@@ -925,6 +946,25 @@ impl PhantomConfig {
                     format!("expected a radius > 0, found {r}"),
                 ));
             }
+            let (w, h) = (f64::from(self.camera.width), f64::from(self.camera.height));
+            if !(0.0..=w).contains(&cx) || !(0.0..=h).contains(&cy) {
+                return Err(self.err(
+                    "camera.fov.center",
+                    format!("[{cx}, {cy}] is outside the {w}x{h} image (native pixels, camera.width x camera.height)"),
+                ));
+            }
+            // A disc flattened at top and bottom is usual (the circle leaves the image there);
+            // one that covers every corner masks nothing: given for another resolution?
+            let corner = [(0.0, 0.0), (w, 0.0), (0.0, h), (w, h)]
+                .iter()
+                .map(|(x, y)| ((x - cx) * (x - cx) + (y - cy) * (y - cy)).sqrt())
+                .fold(0.0, f64::max);
+            if r >= corner {
+                return Err(self.err(
+                    "camera.fov.radius",
+                    format!("{r} covers the whole {w}x{h} image (its farthest corner is {corner:.1} px from the centre), so it masks nothing; expected the radius of the endoscope's disc in native pixels, or mode = \"none\""),
+                ));
+            }
         } else if fov.center.is_some() || fov.radius.is_some() {
             return Err(self.err(
                 "camera.fov",
@@ -990,7 +1030,9 @@ impl PhantomConfig {
 
     fn check_source(&self, key: &str, source: &VideoSource) -> Result<()> {
         let path = &source.video;
-        if path.is_dir() {
+        if let Some((dir, pattern)) = crate::video::image_folder(path) {
+            crate::video::list_images(&dir, pattern.as_deref())
+                .map_err(|e| self.err(&format!("{key}.video"), e.to_string()))?;
             match source.image_fps {
                 Some(f) if f.is_finite() && f > 0.0 => Ok(()),
                 Some(f) => Err(self.err(
@@ -1071,6 +1113,86 @@ impl PhantomConfig {
                 )
             })
     }
+}
+
+/// The study's own groups (`study::GROUPS`): a group is compared by its exact name, so
+/// spellings of these are made these, and near misses refused.
+const KNOWN_GROUPS: [&str; 3] = ["expert", "high_pgy", "low_pgy"];
+
+/// `Low_PGY` and `low-pgy` are `low_pgy`; `lowpgy` or `hihg_pgy` is refused with the group it
+/// looks like, since it would otherwise split a study into a fourth group. Any other name is
+/// a group of its own (a lab may have `novice`, `attending`).
+fn normalise_group(group: &str) -> std::result::Result<String, String> {
+    let norm = group.to_ascii_lowercase().replace('-', "_");
+    if KNOWN_GROUPS.contains(&norm.as_str()) {
+        return Ok(norm);
+    }
+    let squash = |s: &str| s.replace('_', "");
+    for known in KNOWN_GROUPS {
+        if squash(&norm) == squash(known) || edit_distance(&norm, known) <= 2 {
+            return Err(format!(
+                "\"{group}\" looks like the group \"{known}\"; write \"{known}\" (or a name that is clearly a group of its own)"
+            ));
+        }
+    }
+    Ok(group.to_string())
+}
+
+/// Levenshtein distance (for typo suggestions).
+fn edit_distance(a: &str, b: &str) -> usize {
+    let b: Vec<char> = b.chars().collect();
+    let mut row: Vec<usize> = (0..=b.len()).collect();
+    for (i, ca) in a.chars().enumerate() {
+        let mut prev = row[0];
+        row[0] = i + 1;
+        for j in 0..b.len() {
+            let cur = row[j + 1];
+            row[j + 1] = (prev + usize::from(ca != b[j]))
+                .min(row[j] + 1)
+                .min(cur + 1);
+            prev = cur;
+        }
+    }
+    row[b.len()]
+}
+
+/// `~` and `~/…` are the user's home folder, as in a shell (TOML does not expand them).
+fn expand_home(p: &Path, home: Option<&Path>) -> PathBuf {
+    match (p.strip_prefix("~"), home) {
+        (Ok(rest), Some(home)) => home.join(rest),
+        _ => p.to_path_buf(),
+    }
+}
+
+/// serde's type names as a person reads them: "expected u32" is "expected a whole number ≥ 0".
+fn plain_types(message: &str) -> String {
+    const PLAIN: [(&str, &str); 9] = [
+        ("u8", "a whole number ≥ 0"),
+        ("u16", "a whole number ≥ 0"),
+        ("u32", "a whole number ≥ 0"),
+        ("u64", "a whole number ≥ 0"),
+        ("usize", "a whole number ≥ 0"),
+        ("i32", "a whole number"),
+        ("i64", "a whole number"),
+        ("f32", "a number"),
+        ("f64", "a number"),
+    ];
+    let mut out = String::new();
+    let mut rest = message;
+    while let Some(at) = rest.find("expected ") {
+        let after = &rest[at + "expected ".len()..];
+        let word_len = after
+            .find(|c: char| !c.is_ascii_alphanumeric())
+            .unwrap_or(after.len());
+        out.push_str(&rest[..at + "expected ".len()]);
+        match PLAIN.iter().find(|(ty, _)| *ty == &after[..word_len]) {
+            Some((_, plain)) => out.push_str(plain),
+            None => out.push_str(&after[..word_len]),
+        }
+        rest = &after[word_len..];
+    }
+    out.push_str(rest);
+    out
 }
 
 /// Ids become folder and COLMAP image names: no spaces, no slashes.
@@ -1202,6 +1324,119 @@ group = "expert"
             "height = 320\nfov = { mode = \"circle\", radius = 150.0 }",
         );
         assert!(message(parse(&d, &text)).contains("camera.fov.center"));
+    }
+
+    #[test]
+    fn ids_equal_up_to_case_clash() {
+        let d = setup();
+        let text = format!("{MINIMAL}\n[[query]]\nid = \"P01\"\nvideo = \"q1.mp4\"\nparticipant = \"P02\"\ngroup = \"low_pgy\"\n");
+        let m = message(parse(&d, &text));
+        assert!(m.contains("query[1].id") && m.contains("\"p01\""), "{m}");
+        let text = MINIMAL.replace("id = \"p01\"", "id = \"Reference\"");
+        assert!(message(parse(&d, &text)).contains("reference video's id"));
+    }
+
+    #[test]
+    fn group_spellings_are_normalised_and_near_misses_refused() {
+        let d = setup();
+        for (given, expected) in [
+            ("Low_PGY", "low_pgy"),
+            ("high-pgy", "high_pgy"),
+            ("EXPERT", "expert"),
+            ("novice", "novice"),
+        ] {
+            let text = MINIMAL.replace("group = \"expert\"", &format!("group = \"{given}\""));
+            assert_eq!(
+                parse(&d, &text).unwrap().query[0].group,
+                expected,
+                "{given}"
+            );
+        }
+        for (given, suggested) in [
+            ("lowpgy", "low_pgy"),
+            ("hihg_pgy", "high_pgy"),
+            ("expret", "expert"),
+            ("low_pg", "low_pgy"),
+        ] {
+            let text = MINIMAL.replace("group = \"expert\"", &format!("group = \"{given}\""));
+            let m = message(parse(&d, &text));
+            assert!(
+                m.contains("query[0].group") && m.contains(&format!("write \"{suggested}\"")),
+                "{given}: {m}"
+            );
+        }
+    }
+
+    #[test]
+    fn home_folder_is_expanded() {
+        let home = Path::new("/home/tech");
+        assert_eq!(
+            expand_home(Path::new("~/runs/a"), Some(home)),
+            home.join("runs/a")
+        );
+        assert_eq!(expand_home(Path::new("~"), Some(home)), home.to_path_buf());
+        assert_eq!(
+            expand_home(Path::new("a/~/b"), Some(home)),
+            Path::new("a/~/b")
+        );
+        assert_eq!(
+            expand_home(Path::new("~x/b"), Some(home)),
+            Path::new("~x/b")
+        );
+        let d = setup();
+        let text = MINIMAL.replace(
+            "name = \"kidney-a\"",
+            "name = \"kidney-a\"\nworkspace = \"~/ws\"",
+        );
+        let c = parse(&d, &text).unwrap();
+        assert!(
+            !c.phantom.workspace.to_string_lossy().contains('~'),
+            "{}",
+            c.phantom.workspace.display()
+        );
+    }
+
+    #[test]
+    fn type_errors_read_plainly() {
+        let d = setup();
+        let text = MINIMAL.replace("width = 320", "width = -3");
+        let m = message(parse(&d, &text));
+        assert!(
+            m.contains("camera.width") && m.contains("expected a whole number ≥ 0"),
+            "{m}"
+        );
+        assert!(!m.contains("u32"), "{m}");
+        assert_eq!(
+            plain_types("invalid type: string, expected f64"),
+            "invalid type: string, expected a number"
+        );
+        assert_eq!(
+            plain_types("expected u32s, expected a map"),
+            "expected u32s, expected a map"
+        );
+    }
+
+    #[test]
+    fn fov_circle_must_lie_on_the_image_and_mask_something() {
+        let d = setup();
+        let with = |fov: &str| {
+            MINIMAL.replace(
+                "height = 320",
+                &format!("height = 320\nfov = {{ mode = \"circle\", {fov} }}"),
+            )
+        };
+        // Flattened at top and bottom: the circle leaves the image, which is fine.
+        parse(&d, &with("center = [160.0, 160.0], radius = 190.0")).unwrap();
+        let m = message(parse(&d, &with("center = [160.0, 160.0], radius = 400.0")));
+        assert!(
+            m.contains("camera.fov.radius") && m.contains("masks nothing"),
+            "{m}"
+        );
+        let m = message(parse(&d, &with("center = [480.0, 160.0], radius = 100.0")));
+        assert!(
+            m.contains("camera.fov.center") && m.contains("outside"),
+            "{m}"
+        );
     }
 
     #[test]

@@ -159,6 +159,23 @@ fn run(cli: &Cli, ui: Ui) -> Result<u8> {
         }
         Command::Config(ConfigCommand::Check { file }) => {
             let c = PhantomConfig::load(file)?;
+            // What can be known before extraction: every video's frames are the camera's size.
+            for id in c.video_ids() {
+                let source = c.video_source(id)?;
+                let (w, h) = raul::video::native_size(&source)?;
+                if (w, h) != (c.camera.width, c.camera.height) {
+                    return Err(Error::config(
+                        &c.source,
+                        "camera.width",
+                        format!(
+                            "[camera] says {}x{} but the frames of {id} ({}) are {w}x{h} pixels; camera.width, height and params describe the native video",
+                            c.camera.width,
+                            c.camera.height,
+                            source.video.display()
+                        ),
+                    ));
+                }
+            }
             let ws = Workspace::new(&c.phantom.workspace);
             let queries: Vec<_> = c
                 .query
@@ -248,8 +265,19 @@ fn run(cli: &Cli, ui: Ui) -> Result<u8> {
                     set.frames.first().map(|f| f.t_s).unwrap_or(0.0),
                     set.frames.last().map(|f| f.t_s).unwrap_or(0.0),
                 );
+                let of = match set.source_images {
+                    Some(n) if n != set.frames.len() => format!(" (of {n} images)"),
+                    _ => String::new(),
+                };
+                let left_out = match set.left_out.len() {
+                    0 => String::new(),
+                    k => format!(
+                        "\n  left out {k} file(s) that are not frames: {}",
+                        set.left_out.join(", ")
+                    ),
+                };
                 text += &format!(
-                    "{id}: {} frames {}x{} at {} fps, t = {t0:.3}..{t1:.3} s{}, {} in {}\n",
+                    "{id}: {} frames{of} {}x{} at {} fps, t = {t0:.3}..{t1:.3} s{}, {} in {}{left_out}\n",
                     set.frames.len(),
                     set.width,
                     set.height,
@@ -269,6 +297,8 @@ fn run(cli: &Cli, ui: Ui) -> Result<u8> {
                     "video": id,
                     "outcome": outcome,
                     "frames": set.frames.len(),
+                    "source_images": set.source_images,
+                    "left_out": set.left_out,
                     "width": set.width,
                     "height": set.height,
                     "fps": set.fps,
@@ -690,7 +720,14 @@ fn report_sfm(ui: Ui, s: &pipeline::reference::SfmSummary, dir: &std::path::Path
             s.mean_keypoints, s.pairs, s.verified_pairs
         );
         if !s.other_models.is_empty() {
-            out += &format!("  other models (not kept): {:?} frames\n", s.other_models);
+            out += &format!(
+                "  other models (not kept): {} frames (models can share frames, so with the kept one they may add up to more than the video has)\n",
+                s.other_models
+                    .iter()
+                    .map(|n| n.to_string())
+                    .collect::<Vec<_>>()
+                    .join(", ")
+            );
         }
         out += &format!(
             "  seconds: extraction {:.1}, vocabulary {:.1}, retrieval {:.1}, matching {:.1}, verification {:.1}, mapping {:.1}\n",

@@ -27,7 +27,10 @@ use crate::workspace::write_atomic_with;
 pub enum LocalizationStage {
     /// A query frame registered in the first round from its own matches to reference frames.
     Initial,
-    /// A query frame registered with keypoints of a 180°-rotated copy among its inliers.
+    /// A query frame registered with keypoints of a 180°-rotated copy among its inliers. The
+    /// copy is also a second feature detection (SIFT is not exactly rotation-invariant), so a
+    /// frame can take this route without any roll of the scope: it means "the rotated copy
+    /// contributed", not "the scope was upside down".
     RotationRefined,
     /// A query frame registered in a later round, through points triangulated from other
     /// query frames.

@@ -114,6 +114,9 @@ pub struct Frame {
     pub name: String,
     /// Presentation time in the source video (seconds).
     pub t_s: f64,
+    /// The image it was read from, for an image folder (file name inside the folder).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub source: Option<String>,
 }
 
 /// A circle in extracted-frame pixels (COLMAP convention: pixel centres at +0.5).
@@ -137,6 +140,13 @@ pub struct FrameSet {
     /// The field of view kept by the mask, if any.
     pub fov: Option<Circle>,
     pub frames: Vec<Frame>,
+    /// Image folder: how many images it offered (all of them, before `fps` subsampling).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub source_images: Option<usize>,
+    /// Image folder: files that are not frames of this video (another extension or naming
+    /// pattern than most of the folder's images, or outside the glob), left out.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub left_out: Vec<String>,
 }
 
 impl FrameSet {
@@ -177,8 +187,15 @@ pub fn extract_frames(
     progress: &mut (dyn FnMut(u64, u64) + Send),
 ) -> Result<FrameSet> {
     let src = &req.source.video;
-    let (native_w, native_h) = if src.is_dir() {
-        first_image_size(src)?
+    let folder = image_folder(src);
+    let listing = folder
+        .as_ref()
+        .map(|(dir, pattern)| list_images(dir, pattern.as_deref()))
+        .transpose()?;
+    let (native_w, native_h) = if let Some(listing) = &listing {
+        let first = &listing.images[0];
+        image::image_dimensions(first)
+            .map_err(|e| Error::input(first, format!("not a readable image: {e}")))?
     } else {
         let info = probe(src)?;
         (info.width, info.height)
@@ -200,10 +217,10 @@ pub fn extract_frames(
     let camera = req.camera.cropped_and_resized(crop, out_w, out_h);
 
     let tmp = fresh_temp_dir(out_dir)?;
-    let frames = if src.is_dir() {
+    let frames = if let Some(listing) = &listing {
         let rate = req.source.image_fps.unwrap_or(req.options.fps);
         extract_from_folder(
-            src,
+            &listing.images,
             rate,
             req.options.fps,
             crop,
@@ -256,9 +273,17 @@ pub fn extract_frames(
             .map_err(|e| Error::Internal(format!("{}: {e}", p.display())))?;
     }
 
-    let mut csv = String::from("frame,t_s\n");
+    // An image folder's frames also name the image each came from.
+    let mut csv = String::from(if listing.is_some() {
+        "frame,t_s,source\n"
+    } else {
+        "frame,t_s\n"
+    });
     for f in &frames {
-        csv.push_str(&format!("{},{:.6}\n", f.name, f.t_s));
+        match &f.source {
+            Some(source) => csv.push_str(&format!("{},{:.6},{source}\n", f.name, f.t_s)),
+            None => csv.push_str(&format!("{},{:.6}\n", f.name, f.t_s)),
+        }
     }
     write_atomic(&tmp.join("timestamps.csv"), csv.as_bytes())?;
     let set = FrameSet {
@@ -270,6 +295,8 @@ pub fn extract_frames(
         camera,
         fov,
         frames,
+        source_images: listing.as_ref().map(|l| l.images.len()),
+        left_out: listing.map(|l| l.left_out).unwrap_or_default(),
     };
     write_json_atomic(&tmp.join("frames.json"), &set)?;
     replace_dir(&tmp, out_dir)?;
@@ -352,7 +379,11 @@ fn extract_from_video(
                 "ffmpeg reported this frame but did not write it",
             ));
         }
-        frames.push(Frame { name, t_s: t });
+        frames.push(Frame {
+            name,
+            t_s: t,
+            source: None,
+        });
     }
     Ok(frames)
 }
@@ -366,40 +397,184 @@ fn parse_showinfo_pts_time(line: &str) -> Option<f64> {
     rest.split_whitespace().next()?.parse().ok()
 }
 
-fn list_images(dir: &Path) -> Result<Vec<PathBuf>> {
-    let mut files: Vec<PathBuf> = fs::read_dir(dir)
-        .map_err(io_err(dir))?
-        .filter_map(|e| e.ok().map(|e| e.path()))
-        .filter(|p| {
-            p.is_file()
-                && p.extension()
-                    .map(|e| {
-                        matches!(
-                            e.to_ascii_lowercase().to_str(),
-                            Some("png" | "jpg" | "jpeg" | "bmp" | "tif" | "tiff")
-                        )
-                    })
-                    .unwrap_or(false)
-        })
-        .collect();
-    files.sort();
-    if files.is_empty() {
-        return Err(Error::input(
-            dir,
-            "folder has no images (png, jpg, bmp, tif)",
-        ));
+/// The native frame size of a video file (ffprobe) or image folder (its first image).
+pub fn native_size(source: &VideoSource) -> Result<(u32, u32)> {
+    match image_folder(&source.video) {
+        Some((dir, pattern)) => {
+            let first = &list_images(&dir, pattern.as_deref())?.images[0];
+            image::image_dimensions(first)
+                .map_err(|e| Error::input(first, format!("not a readable image: {e}")))
+        }
+        None => probe(&source.video).map(|i| (i.width, i.height)),
     }
-    Ok(files)
 }
 
-fn first_image_size(dir: &Path) -> Result<(u32, u32)> {
-    let first = &list_images(dir)?[0];
-    image::image_dimensions(first)
-        .map_err(|e| Error::input(first, format!("not a readable image: {e}")))
+/// A folder of images, or a glob inside one (`frames/*.jpg`): the folder and the pattern.
+pub fn image_folder(src: &Path) -> Option<(PathBuf, Option<String>)> {
+    if src.is_dir() {
+        return Some((src.to_path_buf(), None));
+    }
+    let name = src.file_name()?.to_str()?;
+    let parent = src.parent()?;
+    (name.contains(['*', '?']) && parent.is_dir())
+        .then(|| (parent.to_path_buf(), Some(name.to_string())))
+}
+
+/// The images of a folder source, in natural order (`img_2` before `img_10`).
+#[derive(Debug, Clone, PartialEq)]
+pub struct ImageListing {
+    pub images: Vec<PathBuf>,
+    /// File names of the folder that are not taken (see [`FrameSet::left_out`]).
+    pub left_out: Vec<String>,
+}
+
+const IMAGE_EXTENSIONS: [&str; 6] = ["png", "jpg", "jpeg", "bmp", "tif", "tiff"];
+
+/// The frames of an image folder. With a glob, the images it matches. Without one, the
+/// images that share the folder's dominant extension and naming pattern (digit runs count
+/// as one: `frame_0001.png` and `frame_0420.png` share `frame_#.png`): a dataset folder's
+/// `mask.bmp` or `preview.jpg` is not a frame.
+pub fn list_images(dir: &Path, pattern: Option<&str>) -> Result<ImageListing> {
+    let mut names: Vec<String> = fs::read_dir(dir)
+        .map_err(io_err(dir))?
+        .filter_map(|e| e.ok())
+        .filter(|e| e.path().is_file())
+        .filter_map(|e| e.file_name().to_str().map(str::to_string))
+        .collect();
+    names.sort_by(|a, b| natural_cmp(a, b));
+    let is_image = |n: &str| {
+        Path::new(n)
+            .extension()
+            .and_then(|e| e.to_str())
+            .is_some_and(|e| IMAGE_EXTENSIONS.contains(&e.to_ascii_lowercase().as_str()))
+    };
+    let taken: Vec<String> = match pattern {
+        Some(p) => names
+            .iter()
+            .filter(|n| wildcard_match(p, n) && is_image(n))
+            .cloned()
+            .collect(),
+        None => {
+            let mut counts: Vec<(String, usize)> = Vec::new();
+            for n in names.iter().filter(|n| is_image(n)) {
+                let key = name_pattern(n);
+                match counts.iter_mut().find(|(k, _)| *k == key) {
+                    Some((_, c)) => *c += 1,
+                    None => counts.push((key, 1)),
+                }
+            }
+            // The most frequent pattern; on a tie, the first in name order.
+            let best = counts
+                .iter()
+                .enumerate()
+                .max_by_key(|(i, (_, c))| (*c, std::cmp::Reverse(*i)))
+                .map(|(_, (k, _))| k.clone());
+            names
+                .iter()
+                .filter(|n| is_image(n) && Some(name_pattern(n)) == best)
+                .cloned()
+                .collect()
+        }
+    };
+    if taken.is_empty() {
+        return Err(Error::input(
+            dir,
+            match pattern {
+                Some(p) => format!("no image (png, jpg, bmp, tif) in this folder matches \"{p}\""),
+                None => "folder has no images (png, jpg, bmp, tif)".to_string(),
+            },
+        ));
+    }
+    let left_out = names
+        .iter()
+        .filter(|n| !taken.contains(n))
+        .cloned()
+        .collect();
+    Ok(ImageListing {
+        images: taken.iter().map(|n| dir.join(n)).collect(),
+        left_out,
+    })
+}
+
+/// A file name with every run of digits as `#` and the extension in lower case.
+fn name_pattern(name: &str) -> String {
+    let (stem, ext) = match name.rsplit_once('.') {
+        Some((s, e)) => (s, e.to_ascii_lowercase()),
+        None => (name, String::new()),
+    };
+    let mut out = String::new();
+    for c in stem.chars() {
+        if c.is_ascii_digit() {
+            if !out.ends_with('#') {
+                out.push('#');
+            }
+        } else {
+            out.push(c);
+        }
+    }
+    format!("{out}.{ext}")
+}
+
+/// `*` any run of characters, `?` one character; everything else literally.
+fn wildcard_match(pattern: &str, name: &str) -> bool {
+    let (p, n): (Vec<char>, Vec<char>) = (pattern.chars().collect(), name.chars().collect());
+    let (mut pi, mut ni) = (0, 0);
+    let mut star: Option<(usize, usize)> = None;
+    while ni < n.len() {
+        if pi < p.len() && (p[pi] == '?' || p[pi] == n[ni]) {
+            pi += 1;
+            ni += 1;
+        } else if pi < p.len() && p[pi] == '*' {
+            star = Some((pi, ni));
+            pi += 1;
+        } else if let Some((sp, sn)) = star {
+            pi = sp + 1;
+            ni = sn + 1;
+            star = Some((sp, sn + 1));
+        } else {
+            return false;
+        }
+    }
+    p[pi..].iter().all(|&c| c == '*')
+}
+
+/// Names compared with their digit runs as numbers: `img_2.png` < `img_10.png`.
+fn natural_cmp(a: &str, b: &str) -> std::cmp::Ordering {
+    let (mut a, mut b) = (a, b);
+    loop {
+        match (a.chars().next(), b.chars().next()) {
+            (None, None) => return std::cmp::Ordering::Equal,
+            (None, _) => return std::cmp::Ordering::Less,
+            (_, None) => return std::cmp::Ordering::Greater,
+            (Some(x), Some(y)) if x.is_ascii_digit() && y.is_ascii_digit() => {
+                let da = a.find(|c: char| !c.is_ascii_digit()).unwrap_or(a.len());
+                let db = b.find(|c: char| !c.is_ascii_digit()).unwrap_or(b.len());
+                let (na, nb) = (
+                    a[..da].trim_start_matches('0'),
+                    b[..db].trim_start_matches('0'),
+                );
+                let ord = na
+                    .len()
+                    .cmp(&nb.len())
+                    .then_with(|| na.cmp(nb))
+                    .then(da.cmp(&db));
+                if ord != std::cmp::Ordering::Equal {
+                    return ord;
+                }
+                (a, b) = (&a[da..], &b[db..]);
+            }
+            (Some(x), Some(y)) => {
+                if x != y {
+                    return x.cmp(&y);
+                }
+                (a, b) = (&a[x.len_utf8()..], &b[y.len_utf8()..]);
+            }
+        }
+    }
 }
 
 fn extract_from_folder(
-    dir: &Path,
+    files: &[PathBuf],
     image_fps: f64,
     fps: f64,
     crop: Option<(u32, u32, u32, u32)>,
@@ -407,7 +582,6 @@ fn extract_from_folder(
     out: &Path,
     progress: &mut (dyn FnMut(u64, u64) + Send),
 ) -> Result<Vec<Frame>> {
-    let files = list_images(dir)?;
     let picks = subsample_indices(files.len(), image_fps, fps);
     let mut frames = Vec::with_capacity(picks.len());
     for (k, &i) in picks.iter().enumerate() {
@@ -429,6 +603,10 @@ fn extract_from_folder(
         frames.push(Frame {
             name,
             t_s: i as f64 / image_fps,
+            source: path
+                .file_name()
+                .and_then(|n| n.to_str())
+                .map(str::to_string),
         });
         progress(k as u64 + 1, picks.len() as u64);
     }
@@ -561,6 +739,24 @@ mod tests {
         assert_eq!(scaled_size(960, 720, Some(480)), (480, 360));
         assert_eq!(scaled_size(320, 240, Some(480)), (320, 240));
         assert_eq!(scaled_size(320, 240, None), (320, 240));
+    }
+
+    #[test]
+    fn folder_names_patterns_and_order() {
+        assert!(wildcard_match("*.jpg", "a.jpg"));
+        assert!(wildcard_match("frame_1*.png", "frame_1.png"));
+        assert!(wildcard_match("f?_*", "f1_x"));
+        assert!(!wildcard_match("*.jpg", "a.jpeg"));
+        assert!(!wildcard_match("frame_1*.png", "frame_2.png"));
+        assert_eq!(name_pattern("frame_0042.PNG"), "frame_#.png");
+        assert_eq!(name_pattern("cam2_000013.jpg"), "cam#_#.jpg");
+        let mut names = vec!["img_10.png", "img_2.png", "img_1.png", "img_02b.png"];
+        names.sort_by(|a, b| natural_cmp(a, b));
+        assert_eq!(
+            names,
+            ["img_1.png", "img_2.png", "img_02b.png", "img_10.png"]
+        );
+        assert_eq!(natural_cmp("a01", "a1"), std::cmp::Ordering::Greater);
     }
 
     #[test]

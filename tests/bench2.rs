@@ -194,4 +194,26 @@ fn same_seed_same_truth_and_a_changed_preset_says_so() {
         err.contains("--episodes") && err.contains("bench2"),
         "{err}"
     );
+
+    // A limit above what the preset has is refused, not quietly ignored.
+    for (flag, n, has) in [
+        ("--queries", "5", "2 per phantom"),
+        ("--phantoms", "3", "1 per study"),
+    ] {
+        let (rc, _, err) = common::raul_run(&[
+            "synth",
+            "--preset",
+            "tiny",
+            "--trajectories-only",
+            flag,
+            n,
+            "--out",
+            common::scratch("tiny_too_many").to_str().unwrap(),
+        ]);
+        assert_eq!(rc, 2, "{err}");
+        assert!(
+            err.contains(&format!("{flag} {n}")) && err.contains(has),
+            "{err}"
+        );
+    }
 }

@@ -227,6 +227,24 @@ fn register_centerline_localize_metrics_on_the_tiny_phantom() {
     assert_eq!(rc, 0, "{err}");
     assert!(out.contains("total length"), "{out}");
     assert!(out_json.is_file() && out_json.with_extension("ply").is_file());
+    // Without --out: into the current folder, not beside the CT input.
+    let cwd = common::scratch("ct_metrics_mesh_cwd");
+    let before = std::fs::read_dir(phantom.join("ct")).unwrap().count();
+    let o = common::raul()
+        .current_dir(&cwd)
+        .args([
+            "centerline",
+            "--mesh",
+            phantom.join("ct/surface.stl").to_str().unwrap(),
+        ])
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    assert!(cwd.join("surface.centerline.json").is_file());
+    assert_eq!(
+        std::fs::read_dir(phantom.join("ct")).unwrap().count(),
+        before
+    );
     // Inscribed paths through the binary: the convention is in the JSON, one end per calyx.
     let out_insc = scratch.join("surface.inscribed.json");
     let (rc, out, err) = common::raul_run(&[

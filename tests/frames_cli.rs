@@ -122,6 +122,89 @@ fn image_folder_input_with_auto_fov_mask() {
 }
 
 #[test]
+fn image_folder_takes_its_frames_only_and_names_their_sources() {
+    // A dataset folder: twelve frames named without padding, plus a mask, a preview and notes.
+    let dir = common::scratch("frames_dataset");
+    let imgs = dir.join("imgs");
+    std::fs::create_dir_all(&imgs).unwrap();
+    for i in 1..=12u32 {
+        let img = image::RgbImage::from_fn(160, 120, |x, y| {
+            let v = 40 + ((x * 3 + y * 5 + i * 11) % 180) as u8;
+            image::Rgb([v, v, v])
+        });
+        img.save(imgs.join(format!("frame_{i}.png"))).unwrap();
+    }
+    image::GrayImage::new(160, 120)
+        .save(imgs.join("undistorted_mask.bmp"))
+        .unwrap();
+    image::RgbImage::new(160, 120)
+        .save(imgs.join("preview.jpg"))
+        .unwrap();
+    std::fs::write(imgs.join("notes.txt"), "recorded 2026-11-02").unwrap();
+
+    // No [video] fps: the folder is taken whole, at its own rate.
+    let p = write_config(&dir, "imgs", "image_fps = 30.0\n");
+    let (rc, out, err) = common::raul_run(&[
+        "--json",
+        "frames",
+        p.to_str().unwrap(),
+        "--video",
+        "reference",
+    ]);
+    assert_eq!(rc, 0, "{err}");
+    let v: serde_json::Value = serde_json::from_str(out.trim()).unwrap();
+    let r = &v["videos"][0];
+    assert_eq!(r["frames"], 12, "{r}");
+    assert_eq!(r["fps"], 30.0, "{r}");
+    assert_eq!(r["source_images"], 12, "{r}");
+    let left: Vec<&str> = r["left_out"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|x| x.as_str().unwrap())
+        .collect();
+    assert_eq!(left, ["notes.txt", "preview.jpg", "undistorted_mask.bmp"]);
+    let csv = std::fs::read_to_string(dir.join("ws/frames/reference/timestamps.csv")).unwrap();
+    let lines: Vec<&str> = csv.lines().collect();
+    assert_eq!(lines[0], "frame,t_s,source");
+    // Natural order: frame_2 before frame_10.
+    assert_eq!(lines[2], "000001.png,0.033333,frame_2.png");
+    assert_eq!(lines[12], "000011.png,0.366667,frame_12.png");
+    let set = raul::video::FrameSet::load(&dir.join("ws/frames/reference")).unwrap();
+    assert_eq!(set.frames[9].source.as_deref(), Some("frame_10.png"));
+
+    // A glob picks exactly its files; [video] fps below image_fps says what it dropped.
+    let p = write_config(
+        &dir,
+        "imgs/frame_1*.png",
+        "image_fps = 30.0\n[video]\nfps = 10.0\n",
+    );
+    let (rc, out, err) = common::raul_run(&["frames", p.to_str().unwrap(), "--video", "reference"]);
+    assert_eq!(rc, 0, "{err}");
+    assert!(out.contains("reference: 2 frames (of 4 images)"), "{out}");
+    let csv = std::fs::read_to_string(dir.join("ws/frames/reference/timestamps.csv")).unwrap();
+    let sources: Vec<&str> = csv
+        .lines()
+        .skip(1)
+        .map(|l| l.rsplit(',').next().unwrap())
+        .collect();
+    assert_eq!(
+        sources,
+        ["frame_1.png", "frame_12.png"],
+        "frame_1, 10, 11, 12 at 30 fps taken at 10 fps"
+    );
+
+    // A glob that matches nothing: exit 2 naming the field.
+    let p = write_config(&dir, "imgs/*.tif", "image_fps = 30.0\n");
+    let (rc, _, err) = common::raul_run(&["config", "check", p.to_str().unwrap()]);
+    assert_eq!(rc, 2);
+    assert!(
+        err.contains("reference.video") && err.contains("matches \"*.tif\""),
+        "{err}"
+    );
+}
+
+#[test]
 fn cli_exit_codes_and_messages() {
     let dir = common::scratch("cli");
     common::testsrc_video(&dir.join("ref.mp4"), "160x120", 25, 1.0);
@@ -137,6 +220,11 @@ fn cli_exit_codes_and_messages() {
     let v: serde_json::Value = serde_json::from_str(out.trim()).unwrap();
     assert_eq!(v["videos"][0]["frames"], 10);
     assert_eq!(v["videos"][0]["outcome"], "computed");
+
+    // The baseline is a query's own SfM: "reference" is not one (as for `localize`).
+    let (rc, _, err) = common::raul_run(&["baseline", cfg_s, "--query", "reference"]);
+    assert_eq!(rc, 2, "{err}");
+    assert!(err.contains("no query with id \"reference\""), "{err}");
 
     // Unknown video id: bad input, exit 2.
     let (rc, _, err) = common::raul_run(&["frames", cfg_s, "--video", "nope"]);
@@ -176,6 +264,23 @@ fn cli_exit_codes_and_messages() {
         .unwrap()
         .count();
     assert!(kept >= 10, "earlier frames are kept");
+
+    // A camera that is not the video's size is caught before any extraction.
+    common::testsrc_video(&dir.join("ref.mp4"), "160x120", 25, 1.0);
+    let wrong = dir.join("wrong_size.toml");
+    std::fs::write(
+        &wrong,
+        std::fs::read_to_string(&cfg)
+            .unwrap()
+            .replace("width = 160", "width = 320"),
+    )
+    .unwrap();
+    let (rc, _, err) = common::raul_run(&["config", "check", wrong.to_str().unwrap()]);
+    assert_eq!(rc, 2, "{err}");
+    assert!(
+        err.contains("camera.width") && err.contains("320x120") && err.contains("160x120"),
+        "{err}"
+    );
 
     // A missing config file.
     let (rc, _, err) = common::raul_run(&["config", "check", "/nonexistent/x.toml"]);

@@ -30,7 +30,8 @@ pub fn run(
     force: bool,
     progress: &Progress,
 ) -> Result<SfmSummary> {
-    config.video_source(query_id)?;
+    // A query's own SfM; the reference has `raul reference`.
+    config.query_by_id(query_id)?;
     let (set, _) = frames::run(config, ws, query_id, false, &mut |d, t| {
         progress.update("frames", d, t)
     })?;

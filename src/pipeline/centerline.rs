@@ -135,13 +135,13 @@ pub fn parse_origin(text: &str) -> std::result::Result<Point3<f64>, String> {
 }
 
 /// Where `raul centerline --mesh FILE` writes without `--out`: `FILE-stem.centerline.json`
-/// next to the mesh.
+/// in the current folder (never into the CT input's folder, which may be a shared archive).
 pub fn default_output(mesh: &Path) -> PathBuf {
     let stem = mesh
         .file_stem()
         .map(|s| s.to_string_lossy().into_owned())
         .unwrap_or_else(|| "mesh".into());
-    mesh.with_file_name(format!("{stem}.centerline.json"))
+    PathBuf::from(format!("{stem}.centerline.json"))
 }
 
 #[cfg(test)]
@@ -159,7 +159,7 @@ mod tests {
         assert!(parse_origin("1,2,inf").is_err());
         assert_eq!(
             default_output(Path::new("/d/ct/surface.stl")),
-            PathBuf::from("/d/ct/surface.centerline.json")
+            PathBuf::from("surface.centerline.json")
         );
     }
 }

@@ -4,7 +4,7 @@ use serde::Serialize;
 
 use crate::config::PhantomConfig;
 use crate::error::Result;
-use crate::video::{extract_frames, ExtractRequest, FrameSet};
+use crate::video::{extract_frames, image_folder, ExtractRequest, FrameSet};
 use crate::workspace::Workspace;
 
 /// What happened to a stage.
@@ -25,15 +25,25 @@ pub fn run(
 ) -> Result<(FrameSet, Outcome)> {
     let source = config.video_source(video_id)?;
     let camera = config.camera()?;
+    let folder = image_folder(&source.video);
+    // An image folder is taken whole, at the rate it was recorded at, unless [video] fps says.
+    let mut options = config.video.clone();
+    if let (Some(_), Some(image_fps), false) = (&folder, source.image_fps, options.fps_given) {
+        options.fps = image_fps;
+    }
     let req = ExtractRequest {
         video_id,
         source: &source,
         camera: &camera,
-        options: &config.video,
+        options: &options,
         fov: &config.camera.fov,
     };
     let out_dir = ws.frames_dir(video_id);
-    let stage = ws.stage(&format!("frames/{video_id}"), &[&source.video], &req)?;
+    let input = folder
+        .as_ref()
+        .map(|(dir, _)| dir.clone())
+        .unwrap_or_else(|| source.video.clone());
+    let stage = ws.stage(&format!("frames/{video_id}"), &[&input], &req)?;
     if !force && stage.is_done() {
         if let Ok(set) = FrameSet::load(&out_dir) {
             tracing::info!(video = video_id, "frames are up to date");
@@ -43,6 +53,24 @@ pub fn run(
     stage.invalidate()?;
     tracing::info!(video = video_id, source = %source.video.display(), "extracting frames");
     let set = extract_frames(&req, &out_dir, progress)?;
+    if let (Some(n), Some(image_fps)) = (set.source_images, source.image_fps) {
+        if set.frames.len() < n {
+            tracing::info!(
+                video = video_id,
+                "took {} of {n} images (recorded at {image_fps} fps, extracted at [video] fps = {})",
+                set.frames.len(),
+                set.fps
+            );
+        }
+    }
+    if !set.left_out.is_empty() {
+        tracing::info!(
+            video = video_id,
+            "left out {} file(s) that are not frames of this video: {}",
+            set.left_out.len(),
+            set.left_out.join(", ")
+        );
+    }
     stage.finish(&[&out_dir])?;
     Ok((set, Outcome::Computed))
 }

@@ -480,6 +480,26 @@ pub fn generate(opts: &SynthOptions, progress: &dyn Fn(&str, u64, u64)) -> Resul
         }
         spec.episode_scale = k;
     }
+    // A limit is a subset of the preset's videos (the same bytes), never more of them.
+    for (flag, asked, has) in [
+        ("--queries", opts.queries, spec.queries.len()),
+        ("--phantoms", opts.phantoms, spec.phantoms),
+    ] {
+        if let Some(n) = asked.filter(|&n| n == 0 || n > has) {
+            return Err(Error::input(
+                &opts.out,
+                format!(
+                    "{flag} {n}: the {} preset has {has} per {}; expected 1 to {has}",
+                    opts.preset,
+                    if flag == "--queries" {
+                        "phantom"
+                    } else {
+                        "study"
+                    }
+                ),
+            ));
+        }
+    }
     mkdir(&opts.out)?;
     let mut timings = Timings::default();
     let mut phantoms = Vec::new();
