@@ -416,8 +416,9 @@ fn localize(cli_args: &cli::LocalizeArgs, ui: Ui) -> Result<u8> {
             Ok(s) => {
                 let dir = localize::QueryPaths::new(&ws, &c, &req).dir;
                 text += &format!(
-                    "{id}{}: {} of {} frames localized ({:.1}%): {} initial, {} rotation-refined, {} indirect, {} mapped{}; {:.2} s per frame\n  trajectory {}\n",
+                    "{id}{}{}: {} of {} frames localized ({:.1}%): {} initial, {} rotation-refined, {} indirect, {} mapped{}; {:.2} s per frame\n  trajectory {}\n",
                     s.variant.as_ref().map(|v| format!(" [{v}]")).unwrap_or_default(),
+                    up_to_date_note(s.up_to_date, s.computed_unix_s),
                     s.localized,
                     s.frames,
                     s.coverage_pct,
@@ -474,12 +475,20 @@ fn run_all(args: &cli::StageArgs, ui: Ui) -> Result<u8> {
         );
         for st in &s.steps {
             use pipeline::run::StepStatus;
-            let what = match &st.status {
-                StepStatus::Done => "done".to_string(),
-                StepStatus::Skipped(why) => format!("skipped: {why}"),
-                StepStatus::Failed(e) => format!("FAILED: {e}"),
-            };
-            out += &format!("  {:<16} {:>7.1} s  {what}\n", st.name, st.seconds);
+            match &st.status {
+                StepStatus::Done => {
+                    out += &format!("  {:<16} {:>7.1} s  done\n", st.name, st.seconds)
+                }
+                StepStatus::UpToDate(what) => {
+                    out += &format!("  {:<16}            up to date ({what})\n", st.name)
+                }
+                StepStatus::Skipped(why) => {
+                    out += &format!("  {:<16}            skipped: {why}\n", st.name)
+                }
+                StepStatus::Failed(e) => {
+                    out += &format!("  {:<16} {:>7.1} s  FAILED: {e}\n", st.name, st.seconds)
+                }
+            }
         }
         if let Some(r) = &s.reference {
             out += &format!(
@@ -707,13 +716,24 @@ fn command_line() -> String {
     std::env::args().collect::<Vec<_>>().join(" ")
 }
 
+/// " (up to date, computed 2 days ago)" for a stage that was reused, else "".
+fn up_to_date_note(up_to_date: bool, computed_unix_s: u64) -> String {
+    if !up_to_date {
+        return String::new();
+    }
+    match raul::workspace::ago(computed_unix_s, raul::workspace::now_unix_s()) {
+        a if a.is_empty() => " (up to date)".into(),
+        a => format!(" (up to date, computed {a})"),
+    }
+}
+
 fn report_sfm(ui: Ui, s: &pipeline::reference::SfmSummary, dir: &std::path::Path) {
     let value = json!({ "ok": true, "summary": s, "dir": dir });
     emit(ui, value, || {
         let t = &s.seconds;
         let mut out = format!(
-            "{}: {} of {} frames registered ({:.1}%), {} points, mean track length {:.2}, mean reprojection error {:.3} px\n",
-            s.video_id, s.registered, s.frames, s.registered_pct, s.points, s.mean_track_length, s.mean_reprojection_error_px
+            "{}{}: {} of {} frames registered ({:.1}%), {} points, mean track length {:.2}, mean reprojection error {:.3} px\n",
+            s.video_id, up_to_date_note(s.up_to_date, s.computed_unix_s), s.registered, s.frames, s.registered_pct, s.points, s.mean_track_length, s.mean_reprojection_error_px
         );
         out += &format!(
             "  {:.0} keypoints per frame, {} pairs, {} verified\n",

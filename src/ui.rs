@@ -1,6 +1,8 @@
 //! How the binary talks to a person: progress bars (hidden for `--quiet`, `--json` and
 //! non-terminals) and the log subscriber.
 
+use std::io::IsTerminal;
+
 use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
 
 #[derive(Debug, Clone, Copy)]
@@ -34,9 +36,14 @@ impl Ui {
         let pb = self.bar(title);
         let bar = pb.clone();
         let title = title.to_string();
+        // Without a terminal there is no bar to watch: each phase is a log line instead.
+        let log_phases = !self.quiet && !std::io::stderr().is_terminal();
         let progress = crate::pipeline::Progress::new(move |phase, done, total| {
             let msg = format!("{title}: {phase}");
             if bar.message() != msg {
+                if log_phases {
+                    tracing::info!("{msg}");
+                }
                 bar.set_message(msg);
                 bar.reset();
             }
@@ -48,12 +55,16 @@ impl Ui {
 }
 
 /// Log to stderr: warnings by default, info with -v, debug -vv, trace -vvv; errors only
-/// with --quiet. `RUST_LOG` overrides.
+/// with --quiet. When stderr is not a terminal (a log file, CI, a batch job) there are no
+/// progress bars, so the default is info (a line per stage and phase), without colour codes.
+/// `RUST_LOG` overrides.
 pub fn init_logging(verbose: u8, quiet: bool) {
+    let terminal = std::io::stderr().is_terminal();
     let level = if quiet {
         "error"
     } else {
         match verbose {
+            0 if !terminal => "info",
             0 => "warn",
             1 => "info",
             2 => "debug",
@@ -66,6 +77,7 @@ pub fn init_logging(verbose: u8, quiet: bool) {
     let _ = tracing_subscriber::fmt()
         .with_env_filter(filter)
         .with_writer(std::io::stderr)
+        .with_ansi(terminal)
         .with_target(false)
         .try_init();
 }

@@ -250,10 +250,7 @@ impl Stage {
             .iter()
             .map(|p| p.strip_prefix(&self.root).unwrap_or(p).to_path_buf())
             .collect();
-        self.record.finished_unix_s = std::time::SystemTime::now()
-            .duration_since(std::time::UNIX_EPOCH)
-            .map(|d| d.as_secs())
-            .unwrap_or(0);
+        self.record.finished_unix_s = now_unix_s();
         write_json_atomic(&self.record_path, &self.record)?;
         Ok(self.record)
     }
@@ -443,6 +440,30 @@ impl Drop for WorkspaceLock {
     }
 }
 
+/// Seconds since 1970 (0 if the clock is before it).
+pub fn now_unix_s() -> u64 {
+    std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map(|d| d.as_secs())
+        .unwrap_or(0)
+}
+
+/// How long ago `unix_s` was, as a person says it: "just now", "5 min ago", "3 h ago",
+/// "2 days ago" ("" for an unknown time, 0).
+pub fn ago(unix_s: u64, now_unix_s: u64) -> String {
+    if unix_s == 0 {
+        return String::new();
+    }
+    let d = now_unix_s.saturating_sub(unix_s);
+    match d {
+        0..=59 => "just now".into(),
+        60..=3599 => format!("{} min ago", d / 60),
+        3600..=86_399 => format!("{} h ago", d / 3600),
+        86_400..=172_799 => "1 day ago".into(),
+        _ => format!("{} days ago", d / 86_400),
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -543,5 +564,17 @@ mod tests {
         )
         .unwrap();
         assert!(ws.lock("y").is_ok());
+    }
+
+    #[test]
+    fn ages_read_as_a_person_says_them() {
+        let now = 1_800_000_000;
+        assert_eq!(ago(0, now), "");
+        assert_eq!(ago(now - 5, now), "just now");
+        assert_eq!(ago(now - 300, now), "5 min ago");
+        assert_eq!(ago(now - 3 * 3600 - 10, now), "3 h ago");
+        assert_eq!(ago(now - 86_400 - 1, now), "1 day ago");
+        assert_eq!(ago(now - 2 * 86_400, now), "2 days ago");
+        assert_eq!(ago(now + 100, now), "just now");
     }
 }

@@ -259,7 +259,12 @@ fn cli_exit_codes_and_messages() {
         err.contains("ref.mp4") && err.contains("not a readable video"),
         "{err}"
     );
-    assert_eq!(err.trim().lines().count(), 1, "one line: {err}");
+    // Not a terminal: the log says what ran (info lines, no colour codes), then one error.
+    assert!(!err.contains('\x1b'), "no ANSI codes when not a terminal: {err:?}");
+    assert!(err.contains("INFO") && err.contains("extracting frames"), "{err}");
+    let not_log: Vec<&str> = err.lines().filter(|l| !l.contains(" INFO ")).collect();
+    assert_eq!(not_log.len(), 1, "one error line: {err}");
+    assert!(not_log[0].starts_with("error: "), "{err}");
     let kept = std::fs::read_dir(dir.join("ws/frames/reference"))
         .unwrap()
         .count();

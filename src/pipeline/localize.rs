@@ -197,6 +197,12 @@ pub struct LocalizeSummary {
     pub reference_max_center_change: f64,
     pub seconds: LocalizeSeconds,
     pub seconds_per_frame: f64,
+    /// Reused: every stage was up to date, nothing was recomputed in this run.
+    #[serde(default)]
+    pub up_to_date: bool,
+    /// When it was computed (seconds since 1970).
+    #[serde(default)]
+    pub computed_unix_s: u64,
 }
 
 /// The bundle-adjustment schedule of the mapper that continues from fixed frames (see
@@ -713,7 +719,10 @@ fn write_trajectory(
     )?;
     if !force && stage.is_done() {
         if let Ok(s) = read_json::<LocalizeSummary>(&out.summary()) {
-            return Ok(s);
+            return Ok(LocalizeSummary {
+                up_to_date: true,
+                ..s
+            });
         }
     }
     stage.invalidate()?;
@@ -822,6 +831,8 @@ fn write_trajectory(
         reference_max_center_change: placement.reference_max_center_change,
         seconds_per_frame: total_s / nq.max(1) as f64,
         seconds,
+        up_to_date: false,
+        computed_unix_s: crate::workspace::now_unix_s(),
     };
     // Model-frame poses, and CT poses when the reference is registered (`raul register`
     // rewrites them in existing trajectories).

@@ -92,6 +92,12 @@ pub struct SfmSummary {
     pub pairs: usize,
     pub verified_pairs: usize,
     pub seconds: StageSeconds,
+    /// Reused: the stage was up to date, nothing was recomputed in this run.
+    #[serde(default)]
+    pub up_to_date: bool,
+    /// When it was computed (seconds since 1970).
+    #[serde(default)]
+    pub computed_unix_s: u64,
 }
 
 /// Seconds per step (0 for steps skipped because they were up to date).
@@ -226,7 +232,10 @@ pub fn reconstruct(
     )?;
     if !force && stage.is_done() {
         if let Ok(s) = read_json::<SfmSummary>(&paths.summary()) {
-            return Ok(s);
+            return Ok(SfmSummary {
+                up_to_date: true,
+                ..s
+            });
         }
     }
     stage.invalidate()?;
@@ -256,6 +265,8 @@ pub fn reconstruct(
         pairs: matching.pairs,
         verified_pairs: matching.verified_pairs,
         seconds,
+        up_to_date: false,
+        computed_unix_s: crate::workspace::now_unix_s(),
     };
     write_json_atomic(&paths.summary(), &summary)?;
     stage.finish(&[&paths.model(), &paths.summary()])?;

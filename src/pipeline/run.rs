@@ -16,11 +16,20 @@ use crate::pipeline::localize::{self, LocalizeRequest, LocalizeSummary};
 use crate::pipeline::{centerline, evaluate, metrics, reference, register, Progress};
 use crate::workspace::Workspace;
 
+fn ago(unix_s: u64) -> String {
+    match crate::workspace::ago(unix_s, crate::workspace::now_unix_s()) {
+        a if a.is_empty() => "earlier".into(),
+        a => a,
+    }
+}
+
 /// What happened to one step.
 #[derive(Debug, Clone, Serialize)]
 #[serde(rename_all = "snake_case", tag = "status", content = "detail")]
 pub enum StepStatus {
     Done,
+    /// Nothing to redo: its results are current (what they are and when they were computed).
+    UpToDate(String),
     /// Not applicable to this phantom (the reason is given).
     Skipped(String),
     Failed(String),
@@ -108,7 +117,16 @@ pub fn run(
     let t = Instant::now();
     let p = step_progress(0);
     let reference = reference::run(config, ws, colmap, force, &p)?;
-    record("reference", t, Ok(StepStatus::Done));
+    let status = if reference.up_to_date {
+        StepStatus::UpToDate(format!(
+            "{:.1}% of the frames registered, computed {}",
+            reference.registered_pct,
+            ago(reference.computed_unix_s)
+        ))
+    } else {
+        StepStatus::Done
+    };
+    record("reference", t, Ok(status));
 
     // CT registration and centerline, when the phantom has a CT.
     let mut registration_scale = None;
@@ -123,7 +141,14 @@ pub fn run(
             let p = step_progress(1);
             register::run(config, ws, force, &p).map(|s| {
                 registration_scale = Some(s.file.registration.model_to_ct.scale);
-                StepStatus::Done
+                if s.up_to_date {
+                    StepStatus::UpToDate(format!(
+                        "scale {:.4}",
+                        s.file.registration.model_to_ct.scale
+                    ))
+                } else {
+                    StepStatus::Done
+                }
             })
         }
     };
@@ -135,7 +160,11 @@ pub fn run(
             let p = step_progress(2);
             centerline::run(config, ws, force, &p).map(|s| {
                 centerline_length_mm = Some(s.total_length_mm);
-                StepStatus::Done
+                if s.up_to_date {
+                    StepStatus::UpToDate(format!("{:.1} mm", s.total_length_mm))
+                } else {
+                    StepStatus::Done
+                }
             })
         }
     };
@@ -149,8 +178,17 @@ pub fn run(
         let req = LocalizeRequest::from_config(config, &q.id);
         let r = localize::run(config, ws, colmap, &req, force, &p);
         let r = r.map(|s| {
+            let status = if s.up_to_date {
+                StepStatus::UpToDate(format!(
+                    "localized {:.1}%, computed {}",
+                    s.coverage_pct,
+                    ago(s.computed_unix_s)
+                ))
+            } else {
+                StepStatus::Done
+            };
             localizations.push(s);
-            StepStatus::Done
+            status
         });
         record(&format!("localize {}", q.id), t, r);
     }
@@ -165,8 +203,13 @@ pub fn run(
         ))
     } else {
         metrics::run(config, ws, None, force).map(|s| {
+            let current = s.queries.iter().all(|q| q.up_to_date);
             query_metrics = s.queries;
-            StepStatus::Done
+            if current {
+                StepStatus::UpToDate(format!("{} queries", query_metrics.len()))
+            } else {
+                StepStatus::Done
+            }
         })
     };
     record("metrics", t, r);
@@ -187,8 +230,13 @@ pub fn run(
         Ok(StepStatus::Skipped("no query was localized".into()))
     } else {
         evaluate::run(config, ws, None, force).map(|s| {
+            let current = s.queries.iter().all(|q| q.up_to_date);
             evaluations = s.queries;
-            StepStatus::Done
+            if current {
+                StepStatus::UpToDate(format!("{} queries", evaluations.len()))
+            } else {
+                StepStatus::Done
+            }
         })
     };
     record("evaluate", t, r);
