@@ -14,10 +14,11 @@ use raul::synth::truth::{read_poses, trajectory};
 use raul::synth::SynthSummary;
 use raul::trajectory::Trajectory;
 
-#[derive(Clone, Copy, Debug)]
+#[derive(Clone, Copy, Debug, PartialEq)]
 enum Pattern {
     Bursts,
     Fast,
+    Episodes,
 }
 
 /// `traj` with frames dropped until at most `coverage` of them are left.
@@ -31,11 +32,18 @@ fn drop_frames(
     let target = ((1.0 - coverage) * n as f64).round() as usize;
     let mut keep = vec![true; n];
     match pattern {
-        Pattern::Bursts => {
+        Pattern::Bursts | Pattern::Episodes => {
             let dt = traj.frame_interval_s().unwrap_or(0.1);
             let mut dropped = 0;
+            // Short losses (a dart, a brief flush) or whole episodes (a turbid burst, wall
+            // contact: what RAUL loses on the demo and bench2, 3–8 s).
+            let (lo, hi) = if pattern == Pattern::Episodes {
+                (3.0, 8.0)
+            } else {
+                (0.3, 3.0)
+            };
             while dropped < target {
-                let len = ((rng.gen_range(0.3..3.0) / dt).round() as usize).max(1);
+                let len = ((rng.gen_range(lo..hi) / dt).round() as usize).max(1);
                 let start = rng.gen_range(0..n);
                 for k in keep.iter_mut().skip(start).take(len) {
                     if *k && dropped < target {
@@ -99,7 +107,7 @@ fn main() {
             ));
         }
     }
-    let gaps = [0.25, 0.5, 1.0, 2.0];
+    let gaps = [0.5, 2.0, 5.0, 10.0];
     println!(
         "{} explorations; error of the metric on the trajectory with frames lost against its \
          complete truth: mean error (bias) / mean absolute error; L_norm and T_adj in % of the \
@@ -110,7 +118,7 @@ fn main() {
         "{:<7} {:>5} {:>7} | {:>15} | {:>15} | {:>15} | {:>15}",
         "pattern", "cov", "max_gap", "LDLJ_t", "LDLJ_a", "L_norm %", "T_adj %"
     );
-    for pattern in [Pattern::Bursts, Pattern::Fast] {
+    for pattern in [Pattern::Bursts, Pattern::Episodes, Pattern::Fast] {
         for coverage in [0.95, 0.85, 0.75, 0.6] {
             for max_gap_s in gaps {
                 let options = MetricsOptions {

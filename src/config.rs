@@ -440,7 +440,9 @@ impl Default for LocalizationOptions {
 pub struct MetricsOptions {
     /// Uniform rate the trajectory is resampled to before differentiation.
     pub resample_hz: f64,
-    /// Gaps longer than this split the trajectory; shorter ones are interpolated.
+    /// Gaps longer than this split the trajectory; shorter ones are interpolated. 5 s, chosen
+    /// by measurement (README, "How much lost frames move the metrics"): bridging only ever
+    /// brought the metrics closer to the truth, and 5 s covers the stretches RAUL loses.
     pub max_gap_s: f64,
     /// Faster moves are implausible and rejected (counted).
     pub max_speed_mm_s: f64,
@@ -454,7 +456,7 @@ impl Default for MetricsOptions {
     fn default() -> Self {
         MetricsOptions {
             resample_hz: 30.0,
-            max_gap_s: 0.5,
+            max_gap_s: 5.0,
             max_speed_mm_s: 150.0,
             lowpass_hz: None,
             lowpass_order: 4,

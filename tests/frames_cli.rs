@@ -260,8 +260,14 @@ fn cli_exit_codes_and_messages() {
         "{err}"
     );
     // Not a terminal: the log says what ran (info lines, no colour codes), then one error.
-    assert!(!err.contains('\x1b'), "no ANSI codes when not a terminal: {err:?}");
-    assert!(err.contains("INFO") && err.contains("extracting frames"), "{err}");
+    assert!(
+        !err.contains('\x1b'),
+        "no ANSI codes when not a terminal: {err:?}"
+    );
+    assert!(
+        err.contains("INFO") && err.contains("extracting frames"),
+        "{err}"
+    );
     let not_log: Vec<&str> = err.lines().filter(|l| !l.contains(" INFO ")).collect();
     assert_eq!(not_log.len(), 1, "one error line: {err}");
     assert!(not_log[0].starts_with("error: "), "{err}");

@@ -49,14 +49,23 @@ fn interrupted_run_resumes_to_the_same_trajectory() {
     let (code, again, err) = common::raul_run(&["run", whole.source.to_str().unwrap()]);
     assert_eq!(code, 0, "raul run again: {again}\n{err}");
     println!("{again}");
-    for step in ["reference", "register", "centerline", "localize p01", "metrics"] {
+    for step in [
+        "reference",
+        "register",
+        "centerline",
+        "localize p01",
+        "metrics",
+    ] {
         let line = again
             .lines()
             .find(|l| l.trim_start().starts_with(step))
             .unwrap_or_else(|| panic!("no line for {step}: {again}"));
         assert!(line.contains("up to date"), "{step}: {line}");
     }
-    assert!(again.contains("localized") && again.contains("computed"), "{again}");
+    assert!(
+        again.contains("localized") && again.contains("computed"),
+        "{again}"
+    );
     assert!(!again.contains(" done"), "{again}");
     // A synthetic query: the metrics also hold those of the truth of the same frames.
     let m: raul::metrics::Metrics =

@@ -627,7 +627,11 @@ fn place_query(
     stage.invalidate()?;
     let t = Instant::now();
     let work = ctx.work("place", &out.dir)?;
-    let db_path = db_dir.join("database.db");
+    // COLMAP's registrator and mapper write into the database they are given: they get a
+    // copy, so the input (this stage's fingerprint) is not changed and a rerun is up to date.
+    let db_path = work.join("database.db");
+    let db_src = db_dir.join("database.db");
+    std::fs::copy(&db_src, &db_path).map_err(io_err(&db_src))?;
     let ref_model = Reconstruction::read(&reference.model())?;
     let query_id_set: std::collections::HashSet<ImageId> = matched.q_ids.iter().copied().collect();
     let (model, round_of) = match req.strategy {
