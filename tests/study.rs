@@ -154,6 +154,67 @@ fn study_of_two_tiny_phantoms_writes_every_file() {
     for h in ["Table II", "Conventions", "Coverage", "Mann-Whitney"] {
         assert!(html.contains(h), "{h}");
     }
+    // Whether to trust it: the accuracy section, when and with what it was made.
+    assert!(
+        html.contains("<h2>Can these trajectories be trusted?</h2>"),
+        "accuracy section"
+    );
+    assert!(
+        html.contains("no EM export: accuracy not measured"),
+        "queries without EM say so"
+    );
+    let made = html
+        .split("<p class=\"made\">Made ")
+        .nth(1)
+        .expect("a made line");
+    let today = raul::study::utc_iso8601(raul::workspace::now_unix_s());
+    assert!(
+        made.starts_with(&today[..10]),
+        "dated today: {}",
+        &made[..40]
+    );
+    assert!(
+        made.contains(&format!("RAUL {}", env!("CARGO_PKG_VERSION"))),
+        "{}",
+        &made[..60]
+    );
+    let sha = {
+        use sha2::{Digest, Sha256};
+        format!("{:x}", Sha256::digest(std::fs::read(&a_cfg).unwrap()))
+    };
+    assert!(
+        html.contains(&format!("title=\"{sha}\"")),
+        "config hash of phantom A"
+    );
+    assert!(html.contains("How to read them") && html.contains("lower is smoother"));
+    assert!(
+        html.contains("<b>Split (s)</b>"),
+        "the columns are explained"
+    );
+    // No internal keys in what a person reads: text outside tags, <code>, <style> and images.
+    let mut visible = String::new();
+    let mut rest = text.as_str();
+    while let Some(i) = rest.find('<') {
+        let tag_end = rest[i..].find('>').map_or(rest.len(), |j| i + j + 1);
+        visible.push_str(&rest[..i]);
+        let tag = &rest[i..tag_end];
+        rest = &rest[tag_end..];
+        for (open, close) in [("<code", "</code>"), ("<style", "</style>")] {
+            if tag.starts_with(open) {
+                rest = rest.find(close).map_or("", |j| &rest[j + close.len()..]);
+            }
+        }
+        visible.push(' ');
+    }
+    visible.push_str(rest);
+    for key in [
+        "duration_adj_s_per_mm",
+        "path_length_norm",
+        "ldlj_t",
+        "ldlj_a",
+    ] {
+        assert!(!visible.contains(key), "internal key {key} in visible text");
+    }
 
     // metrics.csv: one row per query, with phantom, group and coverage.
     let csv = std::fs::read_to_string(out.join("metrics.csv")).unwrap();

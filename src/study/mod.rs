@@ -107,6 +107,27 @@ impl StudyMetric {
     }
 
     /// Decimals in tables (those of the paper's Table II).
+    /// What a value means, for a person reading the report.
+    pub fn reading(self) -> &'static str {
+        match self {
+            StudyMetric::LdljT => {
+                "how smoothly the scope's tip moves (log dimensionless jerk): lower is smoother; \
+                 1 more means e ≈ 2.7 times the jerk for the same duration and distance"
+            }
+            StudyMetric::LdljA => {
+                "the same for how the scope turns (its angular velocity): lower is smoother"
+            }
+            StudyMetric::LNorm => {
+                "the tip's path length divided by the length of the kidney's centerline: lower is \
+                 a more economical path (1 = once the length of the centerline)"
+            }
+            StudyMetric::TAdj => {
+                "seconds taken per millimetre of centerline: lower is quicker (the whole \
+                 exploration's time, so pauses count)"
+            }
+        }
+    }
+
     pub fn decimals(self) -> usize {
         match self {
             StudyMetric::LdljT | StudyMetric::LdljA => 1,
@@ -153,6 +174,35 @@ pub struct StudyQuery {
     pub trajectory_figure: Option<String>,
     pub metrics: Metrics,
     pub warnings: Vec<String>,
+    /// Accuracy against EM tracking, where `raul evaluate` has measured it.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub accuracy: Option<QueryAccuracy>,
+}
+
+/// How far a query's localized trajectory is from its EM track (`evaluation.json`).
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct QueryAccuracy {
+    pub translation_rmse_mm: f64,
+    pub rotation_rmse_deg: f64,
+    /// Frames with a translation error above 5 mm (% of those matched to EM).
+    pub over_5mm_pct: f64,
+    /// Per route (how a frame was placed): localized frames and their translation RMSE.
+    pub by_route: Vec<RouteAccuracy>,
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct RouteAccuracy {
+    pub route: String,
+    pub frames: usize,
+    pub translation_rmse_mm: Option<f64>,
+}
+
+/// How well the phantom's reference sits on its CT (`registration/model_to_ct.json`).
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct RegistrationCheck {
+    pub mean_point_error_mm: f64,
+    pub hd95_mm: f64,
+    pub landmark_rmse_after_icp_mm: f64,
 }
 
 /// One phantom of the study.
@@ -165,6 +215,11 @@ pub struct StudyPhantom {
     pub queries: usize,
     /// Queries of the config without `metrics.json` (left out of the study).
     pub without_metrics: Vec<String>,
+    /// SHA-256 of the config file as it was read: which settings made these numbers.
+    #[serde(default)]
+    pub config_sha256: String,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub registration: Option<RegistrationCheck>,
 }
 
 /// Mean ± SD (and quartiles) of each metric in one group.
@@ -257,6 +312,9 @@ pub struct OrderingCheck {
 #[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct Study {
     pub raul_version: String,
+    /// When the study was made (UTC, ISO 8601).
+    #[serde(default)]
+    pub created_utc: String,
     pub out: PathBuf,
     pub phantoms: Vec<StudyPhantom>,
     pub groups: Vec<GroupStats>,
@@ -492,6 +550,55 @@ fn slug(s: &str) -> String {
         .collect()
 }
 
+/// The accuracy block of a query's `evaluation.json`, if it has one.
+fn query_accuracy(path: &Path) -> Option<QueryAccuracy> {
+    let e: crate::pipeline::evaluate::Evaluation = read_json(path).ok()?;
+    Some(QueryAccuracy {
+        translation_rmse_mm: e.translation_rmse_mm,
+        rotation_rmse_deg: e.rotation_rmse_deg,
+        over_5mm_pct: e.over_5mm_pct,
+        by_route: e
+            .by_route
+            .iter()
+            .map(|(route, r)| RouteAccuracy {
+                route: route.clone(),
+                frames: r.frames,
+                translation_rmse_mm: r.translation_rmse_mm,
+            })
+            .collect(),
+    })
+}
+
+/// SHA-256 of a file in hex ("" if it cannot be read).
+fn file_sha256(path: &Path) -> String {
+    use sha2::{Digest, Sha256};
+    std::fs::read(path)
+        .map(|b| format!("{:x}", Sha256::digest(&b)))
+        .unwrap_or_default()
+}
+
+/// `2026-12-17T08:30:00Z` for seconds since 1970 (proleptic Gregorian, UTC).
+pub fn utc_iso8601(unix_s: u64) -> String {
+    let days = (unix_s / 86_400) as i64;
+    let secs = unix_s % 86_400;
+    // Civil date from days since 1970-01-01 (H. Hinnant's algorithm).
+    let z = days + 719_468;
+    let era = z.div_euclid(146_097);
+    let doe = z - era * 146_097;
+    let yoe = (doe - doe / 1460 + doe / 36_524 - doe / 146_096) / 365;
+    let doy = doe - (365 * yoe + yoe / 4 - yoe / 100);
+    let mp = (5 * doy + 2) / 153;
+    let d = doy - (153 * mp + 2) / 5 + 1;
+    let m = if mp < 10 { mp + 3 } else { mp - 9 };
+    let y = yoe + era * 400 + i64::from(m <= 2);
+    format!(
+        "{y:04}-{m:02}-{d:02}T{:02}:{:02}:{:02}Z",
+        secs / 3600,
+        secs % 3600 / 60,
+        secs % 60
+    )
+}
+
 fn older_than(a: &Path, b: &Path) -> bool {
     let m = |p: &Path| std::fs::metadata(p).and_then(|m| m.modified()).ok();
     matches!((m(a), m(b)), (Some(x), Some(y)) if x < y)
@@ -560,6 +667,7 @@ fn gather(configs: &[PathBuf]) -> Result<(Vec<StudyPhantom>, Vec<StudyQuery>, Ve
                 trajectory_figure: None,
                 metrics,
                 warnings: qw,
+                accuracy: query_accuracy(&ws.evaluation_json(&q.id)),
             });
         }
         if found == 0 {
@@ -587,6 +695,16 @@ fn gather(configs: &[PathBuf]) -> Result<(Vec<StudyPhantom>, Vec<StudyQuery>, Ve
             ct_mesh: config.ct.as_ref().map(|c| c.mesh.clone()),
             queries: config.query.len(),
             without_metrics: without,
+            config_sha256: file_sha256(&config.source),
+            registration: read_json::<crate::pipeline::register::RegistrationFile>(
+                &ws.model_to_ct_json(),
+            )
+            .ok()
+            .map(|r| RegistrationCheck {
+                mean_point_error_mm: r.registration.accuracy.mean_point_error_mm,
+                hd95_mm: r.registration.accuracy.hd95_mm,
+                landmark_rmse_after_icp_mm: r.landmark_rmse_after_icp_mm,
+            }),
         });
     }
     Ok((phantoms, queries, warnings))
@@ -701,6 +819,7 @@ fn gather_truth(
                     trajectory_figure: None,
                     warnings: metrics.warnings.clone(),
                     metrics,
+                    accuracy: None,
                 });
                 n += 1;
             }
@@ -714,6 +833,8 @@ fn gather_truth(
                 ct_mesh: p.mesh_stl.is_file().then(|| p.mesh_stl.clone()),
                 queries: n,
                 without_metrics: Vec::new(),
+                config_sha256: file_sha256(p.config.as_ref().unwrap_or(&summary_path)),
+                registration: None,
             });
         }
     }
@@ -820,6 +941,7 @@ fn write_study(
         };
         let study = Study {
             raul_version: env!("CARGO_PKG_VERSION").to_string(),
+            created_utc: utc_iso8601(crate::workspace::now_unix_s()),
             out: out.to_path_buf(),
             phantoms,
             groups,
@@ -974,7 +1096,16 @@ mod tests {
             trajectory_figure: None,
             metrics: metrics(v),
             warnings: Vec::new(),
+            accuracy: None,
         }
+    }
+
+    #[test]
+    fn dates_are_utc_iso8601() {
+        assert_eq!(utc_iso8601(0), "1970-01-01T00:00:00Z");
+        assert_eq!(utc_iso8601(951_782_400), "2000-02-29T00:00:00Z");
+        assert_eq!(utc_iso8601(1_797_492_768), "2026-12-17T07:32:48Z");
+        assert_eq!(utc_iso8601(4_107_542_399), "2100-02-28T23:59:59Z");
     }
 
     #[test]

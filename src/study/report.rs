@@ -82,7 +82,7 @@ pub fn table2_markdown(s: &Study) -> String {
         .flat_map(|(c, t)| {
             t.notes
                 .iter()
-                .map(move |n| format!("{}: {n} ({})", c.metric, method_name(t)))
+                .map(move |n| format!("{}: {n} ({})", metric_label(&c.metric), method_name(t)))
         })
         .collect();
     notes.extend(untested(s));
@@ -178,8 +178,20 @@ pub fn truth_check_markdown(t: &super::TruthCheck) -> String {
 fn untested(s: &Study) -> Vec<String> {
     s.comparisons
         .iter()
-        .filter_map(|c| c.message.as_ref().map(|m| format!("{}: {m}", c.metric)))
+        .filter_map(|c| {
+            c.message
+                .as_ref()
+                .map(|m| format!("{}: {m}", metric_label(&c.metric)))
+        })
         .collect()
+}
+
+/// A metric's name as the tables show it (`T_adj, s/mm`), never its key.
+fn metric_label(key: &str) -> String {
+    StudyMetric::ALL
+        .into_iter()
+        .find(|m| m.key() == key)
+        .map_or(key.to_string(), |m| m.label_with_unit_in_parens())
 }
 
 fn method_name(t: &crate::stats::MannWhitney) -> &'static str {
@@ -290,6 +302,86 @@ fn opt(v: Option<f64>, d: usize) -> String {
     v.map_or("–".into(), |x| format!("{x:.d$}"))
 }
 
+/// "Can these trajectories be trusted?": per query what was localized and, where an EM
+/// export exists, how far it is from it (by route), with a plain reading.
+fn trust_html(s: &Study) -> String {
+    let mut h = String::from(
+        "<h2>Can these trajectories be trusted?</h2>\n<p>Every number below comes from the \
+         trajectories in the next tables. <b>Coverage</b> is the share of a video's frames RAUL \
+         placed; frames it could not place are left out, never guessed, and a lost stretch \
+         takes its path with it (measured on synthetic truth: L_norm falls by about 1% per 1% \
+         of frames lost in bursts; T_adj hardly moves). The <b>EM error</b> is the distance \
+         between RAUL's camera positions and an electromagnetic tracker's after the best rigid \
+         fit (RMSE, mm), and the viewing-direction error with the scope's roll left out \
+         (degrees); the paper reports 0.5 ± 0.1 mm. <b>By route</b> splits the error by how a \
+         frame was placed (against the reference, through a rotated copy, in a later round, or \
+         by the mapper through the query's own links).</p>\n",
+    );
+    h += "<table><tr><th>Phantom</th><th>Query</th><th>Group</th><th>Coverage</th>\
+          <th>EM translation RMSE (mm)</th><th>EM viewing direction (°)</th><th>Frames &gt; 5 mm</th>\
+          <th>By route: RMSE (mm, frames)</th></tr>\n";
+    let (mut with_em, mut low_cov) = (0, 0);
+    for q in &s.queries {
+        if q.coverage < 0.7 {
+            low_cov += 1;
+        }
+        let (t, r, o, routes) = match &q.accuracy {
+            Some(a) => {
+                with_em += 1;
+                (
+                    format!("{:.2}", a.translation_rmse_mm),
+                    format!("{:.1}", a.rotation_rmse_deg),
+                    format!("{:.1}%", a.over_5mm_pct),
+                    a.by_route
+                        .iter()
+                        .map(|r| {
+                            format!(
+                                "{} {} ({})",
+                                r.route.replace('_', " "),
+                                opt(r.translation_rmse_mm, 2),
+                                r.frames
+                            )
+                        })
+                        .collect::<Vec<_>>()
+                        .join("; "),
+                )
+            }
+            None => (
+                "no EM".into(),
+                "–".into(),
+                "–".into(),
+                "no EM export: accuracy not measured".into(),
+            ),
+        };
+        h += &format!(
+            "<tr><td>{}</td><td>{}</td><td>{}</td><td>{:.1}%</td><td>{}</td><td>{}</td><td>{}</td><td style=\"text-align:left\">{}</td></tr>\n",
+            esc(&q.phantom),
+            esc(&q.query),
+            esc(&group_label(&q.group)),
+            100.0 * q.coverage,
+            esc(&t),
+            esc(&r),
+            esc(&o),
+            esc(&routes)
+        );
+    }
+    h += "</table>\n<p>";
+    h += &format!(
+        "{with_em} of {} queries have an EM track to check against. ",
+        s.queries.len()
+    );
+    if low_cov > 0 {
+        h += &format!(
+            "<span class=\"warn\">{low_cov} quer{} localized less than 70% of the frames: \
+             their path lengths are short by roughly the share lost.</span> ",
+            if low_cov == 1 { "y" } else { "ies" }
+        );
+    }
+    h += "The reference's fit to the CT (first table) is the mean distance of its 3-D points \
+          to the CT surface and the 95th percentile of the distances both ways (HD95).</p>\n";
+    h
+}
+
 /// The report page; `dir` holds the figures (the study folder being written).
 pub fn html(s: &Study, dir: &Path) -> Result<String> {
     let mut h = String::from(
@@ -304,23 +396,31 @@ pub fn html(s: &Study, dir: &Path) -> Result<String> {
          </style></head><body>\n<h1>RAUL skill study</h1>\n",
     );
     h += &format!(
-        "<p>{} queries of {} phantom(s); raul {}.</p>\n",
+        "<p class=\"made\">Made {} with RAUL {} from {} queries of {} phantom(s).</p>\n",
+        esc(&s.created_utc.replacen('T', " ", 1).replace('Z', " UTC")),
+        esc(&s.raul_version),
         s.queries.len(),
         s.phantoms.len(),
-        esc(&s.raul_version)
     );
-    h +=
-        "<table><tr><th>Phantom</th><th>Config</th><th>Queries</th><th>Without metrics</th></tr>\n";
+    h += "<table><tr><th>Phantom</th><th>Config</th><th>Config SHA-256</th><th>Queries</th>\
+          <th>Without metrics</th><th>Reference on the CT: mean error / HD95 (mm)</th></tr>\n";
     for p in &s.phantoms {
         h += &format!(
-            "<tr><td>{}</td><td><code>{}</code></td><td>{}</td><td>{}</td></tr>\n",
+            "<tr><td>{}</td><td><code>{}</code></td><td><code title=\"{}\">{}</code></td><td>{}</td><td>{}</td><td>{}</td></tr>\n",
             esc(&p.name),
             esc(&p.config.display().to_string()),
+            esc(&p.config_sha256),
+            esc(p.config_sha256.get(..12).unwrap_or(&p.config_sha256)),
             p.queries,
-            esc(&p.without_metrics.join(", "))
+            esc(&p.without_metrics.join(", ")),
+            p.registration.as_ref().map_or("not registered".into(), |r| format!(
+                "{:.2} / {:.2}",
+                r.mean_point_error_mm, r.hd95_mm
+            )),
         );
     }
     h += "</table>\n";
+    h += &trust_html(s);
 
     // Table II.
     h += "<h2>Skill metrics by group (Table II)</h2>\n<p>Mean ± SD; lower is better for every metric. \
@@ -359,15 +459,23 @@ pub fn html(s: &Study, dir: &Path) -> Result<String> {
         }
         h += "</tr>\n";
     }
-    h += "</table>\n";
+    h += "</table>\n<p>How to read them:</p><ul>";
+    for m in StudyMetric::ALL {
+        h += &format!("<li><b>{}</b>: {}</li>", esc(m.label()), esc(m.reading()));
+    }
+    h += "</ul>\n";
     let mut notes: Vec<String> = s
         .comparisons
         .iter()
         .filter_map(|c| c.test.as_ref().map(|t| (c, t)))
         .flat_map(|(c, t)| {
             t.notes.iter().map(move |n| match t.z {
-                Some(z) => format!("{}: {n} ({}, z = {z:.3})", c.metric, method_name(t)),
-                None => format!("{}: {n} ({})", c.metric, method_name(t)),
+                Some(z) => format!(
+                    "{}: {n} ({}, z = {z:.3})",
+                    metric_label(&c.metric),
+                    method_name(t)
+                ),
+                None => format!("{}: {n} ({})", metric_label(&c.metric), method_name(t)),
             })
         })
         .collect();
@@ -406,7 +514,8 @@ pub fn html(s: &Study, dir: &Path) -> Result<String> {
     h += "<h2>Queries: metrics and coverage</h2>\n<table><tr><th>Phantom</th><th>Query</th>\
           <th>Participant</th><th>Group</th><th>Coverage</th><th>Frames</th><th>T (s)</th>\
           <th>L (mm)</th><th>L_norm</th><th>T_adj (s/mm)</th><th>LDLJ_t</th><th>LDLJ_a</th>\
-          <th>Interpolated (s)</th><th>Split (s)</th></tr>\n";
+          <th title=\"time bridged by interpolation across short unlocalized stretches\">Interpolated (s)</th>\
+          <th title=\"time in long unlocalized stretches, where the trajectory is split\">Split (s)</th></tr>\n";
     for q in &s.queries {
         let m = &q.metrics;
         h += &format!(
@@ -429,7 +538,12 @@ pub fn html(s: &Study, dir: &Path) -> Result<String> {
             m.gaps.split_s,
         );
     }
-    h += "</table>\n";
+    h += "</table>\n<p><b>Interpolated (s)</b>: time in unlocalized stretches no longer than \
+          <code>max_gap_s</code> (see the conventions), bridged by interpolating the poses on \
+          either side. <b>Split (s)</b>: time in longer unlocalized stretches; there the \
+          trajectory is cut into pieces, and smoothness is taken over the pieces (it leaves \
+          out what happened in between). T and T_adj always count the whole time from the \
+          first to the last localized frame.</p>\n";
     let query_warnings: Vec<String> = s
         .queries
         .iter()
@@ -508,7 +622,7 @@ pub fn html(s: &Study, dir: &Path) -> Result<String> {
             (
                 "rates and limits",
                 format!(
-                    "resample_hz {}, max_gap_s {}, max_speed_mm_s {}",
+                    "[metrics] resample_hz = {}, max_gap_s = {}, max_speed_mm_s = {}",
                     m.resample_hz, m.max_gap_s, m.max_speed_mm_s
                 ),
             ),
