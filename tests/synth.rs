@@ -111,6 +111,25 @@ fn same_seed_gives_same_bytes() {
             files.push(format!("em/{}.csv", v.id));
         }
     }
+    // The contact sheet labels each tile under it (video and time): light text on the dark
+    // strip below the first tile, none in the strip's far end.
+    let sheet = image::open(dir_a.join("contact_sheet.png"))
+        .unwrap()
+        .to_rgb8();
+    let size = (sheet.width() - 4) / 6 - 4; // six tiles a row, 4 px apart
+    let lit = |x0: u32, x1: u32| {
+        (x0..x1)
+            .flat_map(|x| (size + 6..size + 20).map(move |y| (x, y)))
+            .filter(|&(x, y)| sheet.get_pixel(x, y).0[0] > 150)
+            .count()
+    };
+    assert!(lit(6, 120) > 30, "a label under the first tile");
+    assert_eq!(
+        lit(size - 30, size),
+        0,
+        "the label is short: {}",
+        lit(size - 30, size)
+    );
     for f in &files {
         let x = std::fs::read(dir_a.join(f)).unwrap();
         let y = std::fs::read(dir_b.join(f)).unwrap();

@@ -31,6 +31,25 @@ fn register_fonts() {
     });
 }
 
+/// Draw light text labels `(x, y, text)` (top-left corners, pixels) onto an RGB buffer.
+pub fn draw_labels(
+    rgb: &mut [u8],
+    (w, h): (u32, u32),
+    labels: &[(i32, i32, String)],
+    size_px: f64,
+) -> Result<()> {
+    register_fonts();
+    let err = |e: String| Error::Internal(format!("labels: {e}"));
+    let root = BitMapBackend::with_buffer(rgb, (w, h)).into_drawing_area();
+    let style = TextStyle::from((FONT, size_px).into_font()).color(&RGBColor(230, 230, 230));
+    for (x, y, text) in labels {
+        root.draw_text(text, &style, (*x, *y))
+            .map_err(|e| err(e.to_string()))?;
+    }
+    root.present().map_err(|e| err(e.to_string()))?;
+    Ok(())
+}
+
 /// Something drawn the same way on any plotters backend.
 trait Figure {
     fn size(&self) -> (u32, u32);

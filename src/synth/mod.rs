@@ -786,7 +786,7 @@ fn generate_phantom(
     let (camera, fov_radius) = preset_camera(opts.preset);
     let rays = render::camera_rays(&camera, fov_radius);
     let mut videos = Vec::new();
-    let mut samples_for_sheet: Vec<Vec<u8>> = Vec::new();
+    let mut samples_for_sheet: Vec<(String, Vec<u8>)> = Vec::new();
     let mut em_truths = Vec::new();
     let mut landmarks = Vec::new();
     for (vi, (vp, traj)) in plans.iter_mut().zip(&trajectories).enumerate() {
@@ -835,7 +835,7 @@ fn generate_phantom(
             hasher.update(&rgb);
             enc.push(&rgb)?;
             if opts.contact_sheet && f % sheet_every == sheet_every / 2 {
-                samples_for_sheet.push(rgb);
+                samples_for_sheet.push((format!("{} t = {time:.1} s", vp.id), rgb));
             }
             pose_row(&mut csv, f, time, traj);
             progress(&stage, f as u64 + 1, n_frames as u64);
@@ -1214,23 +1214,32 @@ fn phantom_toml(
     s
 }
 
-fn write_contact_sheet(path: &Path, frames: &[Vec<u8>], w: u32, h: u32) -> Result<()> {
+/// Sample frames in a grid, each labelled under it with its video and time.
+fn write_contact_sheet(path: &Path, frames: &[(String, Vec<u8>)], w: u32, h: u32) -> Result<()> {
     let cols = 6u32.min(frames.len().max(1) as u32);
     let rows = (frames.len() as u32).div_ceil(cols).max(1);
     let gap = 4;
+    let label_h = 18;
     let sw = cols * (w + gap) + gap;
-    let sh = rows * (h + gap) + gap;
+    let sh = rows * (h + label_h + gap) + gap;
     let mut sheet = image::RgbImage::from_pixel(sw, sh, image::Rgb([40, 40, 40]));
-    for (i, f) in frames.iter().enumerate() {
+    let mut labels = Vec::new();
+    for (i, (label, f)) in frames.iter().enumerate() {
         let (c, r) = (i as u32 % cols, i as u32 / cols);
-        let (ox, oy) = (gap + c * (w + gap), gap + r * (h + gap));
+        let (ox, oy) = (gap + c * (w + gap), gap + r * (h + label_h + gap));
         for y in 0..h {
             for x in 0..w {
                 let k = ((y * w + x) * 3) as usize;
                 sheet.put_pixel(ox + x, oy + y, image::Rgb([f[k], f[k + 1], f[k + 2]]));
             }
         }
+        labels.push((ox as i32 + 2, (oy + h + 2) as i32, label.clone()));
     }
+    let (sw, sh) = sheet.dimensions();
+    let mut rgb = sheet.into_raw();
+    crate::study::figures::draw_labels(&mut rgb, (sw, sh), &labels, 13.0)?;
+    let sheet = image::RgbImage::from_raw(sw, sh, rgb)
+        .ok_or_else(|| Error::Internal("contact sheet buffer size".into()))?;
     let tmp = tmp_path(path);
     sheet
         .save_with_format(&tmp, image::ImageFormat::Png)
