@@ -92,6 +92,8 @@ pub struct FovMask {
     pub center: Option<[f64; 2]>,
     /// Circle radius in native video pixels (mode = "circle").
     pub radius: Option<f64>,
+    /// A mask image at the native video size, white where the image is (mode = "file").
+    pub file: Option<PathBuf>,
     /// Pixels shaved off the inside of the circle's edge, in extracted-frame pixels.
     #[serde(default = "default_fov_margin")]
     pub margin_px: f64,
@@ -108,9 +110,13 @@ pub enum FovMode {
     None,
     /// A circle given by `center` and `radius`.
     Circle,
-    /// Detect the circle from the black border of the frames.
+    /// Detect the field of view from the black border of the frames: a circle fitted to
+    /// the border, less every pixel that is dark in all sampled frames (a disc flattened at
+    /// top and bottom, a notch).
     #[default]
     Auto,
+    /// A mask image (`file`), white where the image is.
+    File,
 }
 
 /// A video file, or a folder of images plus the rate they were recorded at.
@@ -610,6 +616,10 @@ impl PhantomConfig {
 
         self.camera()?;
         self.validate_fov()?;
+        if let Some(f) = self.camera.fov.file.as_deref().map(resolve) {
+            self.check_file("camera.fov.file", &f)?;
+            self.camera.fov.file = Some(f);
+        }
 
         self.reference.video = resolve(&self.reference.video);
         let reference = self.reference.clone();
@@ -972,6 +982,21 @@ impl PhantomConfig {
                 "camera.fov",
                 "center and radius are only used with mode = \"circle\"",
             ));
+        }
+        match (&fov.file, fov.mode) {
+            (None, FovMode::File) => {
+                return Err(self.err(
+                    "camera.fov.file",
+                    "mode = \"file\" needs file = \"mask.png\" (white where the image is, at the native video size)",
+                ))
+            }
+            (Some(_), m) if m != FovMode::File => {
+                return Err(self.err(
+                    "camera.fov.file",
+                    "a mask file is only used with mode = \"file\"",
+                ))
+            }
+            _ => {}
         }
         if fov.margin_px.is_nan() || fov.margin_px < 0.0 {
             return Err(self.err("camera.fov.margin_px", "expected a number >= 0"));

@@ -282,10 +282,16 @@ fn run(cli: &Cli, ui: Ui) -> Result<u8> {
                     set.width,
                     set.height,
                     set.fps,
-                    match &set.fov {
-                        Some(f) =>
+                    match (&set.fov, &set.mask) {
+                        (_, Some(m)) if m.source == "file" =>
+                            format!(", FOV mask from camera.fov.file keeps {:.1}% of the frame", m.kept_pct),
+                        (Some(f), Some(m)) => format!(
+                            ", FOV circle ({:.1}, {:.1}) r {:.1}, {:.1}% of it black and left out; the mask keeps {:.1}% of the frame",
+                            f.cx, f.cy, f.radius, m.black_in_circle_pct.unwrap_or(0.0), m.kept_pct
+                        ),
+                        (Some(f), None) =>
                             format!(", FOV circle ({:.1}, {:.1}) r {:.1}", f.cx, f.cy, f.radius),
-                        None => ", no FOV mask".into(),
+                        (None, _) => ", no FOV mask".into(),
                     },
                     match outcome {
                         pipeline::frames::Outcome::Computed => "written",
@@ -305,6 +311,7 @@ fn run(cli: &Cli, ui: Ui) -> Result<u8> {
                     "first_t_s": t0,
                     "last_t_s": t1,
                     "fov": set.fov,
+                    "mask": set.mask,
                     "dir": ws.frames_dir(id),
                     "timestamps": ws.timestamps_csv(id),
                 }));

@@ -137,8 +137,11 @@ pub struct FrameSet {
     pub height: u32,
     /// The camera of the extracted frames (crop and scale applied to the configured one).
     pub camera: Camera,
-    /// The field of view kept by the mask, if any.
+    /// The field of view kept by the mask, if it is a circle.
     pub fov: Option<Circle>,
+    /// How the mask was made, when it is not only `fov`'s circle (auto, file).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub mask: Option<MaskInfo>,
     pub frames: Vec<Frame>,
     /// Image folder: how many images it offered (all of them, before `fps` subsampling).
     #[serde(default, skip_serializing_if = "Option::is_none")]
@@ -149,7 +152,25 @@ pub struct FrameSet {
     pub left_out: Vec<String>,
 }
 
+/// The mask of an `auto` or `file` field of view.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct MaskInfo {
+    /// `auto` or `file`.
+    pub source: String,
+    /// Share of the frame the mask keeps (%).
+    pub kept_pct: f64,
+    /// `auto`: share of the fitted circle that is black in every sampled frame (%), left out
+    /// of the mask. Large values mean the disc is not round (flattened, notched).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub black_in_circle_pct: Option<f64>,
+}
+
 impl FrameSet {
+    /// Whether `fov_mask.png` exists for these frames (a circle, an auto or a file mask).
+    pub fn has_mask(&self) -> bool {
+        self.fov.is_some() || self.mask.is_some()
+    }
+
     pub fn load(dir: &Path) -> Result<FrameSet> {
         let p = dir.join("frames.json");
         let text = fs::read_to_string(&p).map_err(|e| {
@@ -236,8 +257,36 @@ pub fn extract_frames(
         return Err(Error::input(src, "no frames could be extracted"));
     }
 
+    let mut dark: Option<image::GrayImage> = None;
+    let mut file_mask: Option<image::GrayImage> = None;
     let fov = match req.fov.mode {
         FovMode::None => None,
+        FovMode::File => {
+            let path = req.fov.file.clone().unwrap_or_default();
+            let m = image::open(&path)
+                .map_err(|e| Error::input(&path, format!("camera.fov.file: not a readable image: {e}")))?
+                .to_luma8();
+            if m.dimensions() != (native_w, native_h) {
+                let _ = fs::remove_dir_all(&tmp);
+                return Err(Error::input(
+                    &path,
+                    format!(
+                        "camera.fov.file: the mask is {}x{} pixels, the video {native_w}x{native_h}; expected the native video size",
+                        m.width(),
+                        m.height()
+                    ),
+                ));
+            }
+            let m = match crop {
+                Some((x, y, w, h)) => image::imageops::crop_imm(&m, x, y, w, h).to_image(),
+                None => m,
+            };
+            let m = image::imageops::resize(&m, out_w, out_h, image::imageops::FilterType::Nearest);
+            file_mask = Some(image::GrayImage::from_fn(out_w, out_h, |x, y| {
+                image::Luma([if m.get_pixel(x, y).0[0] > 127 { 255 } else { 0 }])
+            }));
+            None
+        }
         FovMode::Circle => {
             let [cx, cy] = req.fov.center.unwrap_or([0.0, 0.0]);
             let (x0, y0) = crop
@@ -252,7 +301,13 @@ pub fn extract_frames(
             })
         }
         FovMode::Auto => {
-            let c = detect_fov(&tmp, &frames)?;
+            let found = detect_fov(&tmp, &frames)?;
+            let c = found.as_ref().map(|(c, _)| *c);
+            dark = found.map(|(_, max_img)| {
+                image::GrayImage::from_fn(out_w, out_h, |x, y| {
+                    image::Luma([u8::from(max_img.get_pixel(x, y).0[0] <= FOV_THRESHOLD)])
+                })
+            });
             if c.is_none() {
                 tracing::info!(
                     video = req.video_id,
@@ -266,10 +321,63 @@ pub fn extract_frames(
         radius: (c.radius - req.fov.margin_px).max(1.0),
         ..c
     });
-    if let Some(c) = &fov {
-        let mask = circle_mask(out_w, out_h, c);
+    // The mask: the circle, less (auto) what is black in every sampled frame, or the file's;
+    // shaved by margin_px from every dark pixel.
+    let mut mask_info = None;
+    let mask = match (&fov, &dark, file_mask) {
+        (_, _, Some(m)) => Some(erode(&m, req.fov.margin_px)),
+        (Some(c), Some(dark), None) => {
+            let circle = circle_mask(out_w, out_h, c);
+            let inside = circle.pixels().filter(|p| p.0[0] > 0).count();
+            let black = circle
+                .enumerate_pixels()
+                .filter(|(x, y, p)| p.0[0] > 0 && dark.get_pixel(*x, *y).0[0] > 0)
+                .count();
+            let black_pct = 100.0 * black as f64 / inside.max(1) as f64;
+            mask_info = Some(black_pct);
+            if black == 0 {
+                Some(circle)
+            } else {
+                if black_pct > 1.0 {
+                    tracing::warn!(
+                        video = req.video_id,
+                        "the fitted FOV circle takes in {black} black pixels ({black_pct:.1}% of it): the disc is not round; the mask leaves them out"
+                    );
+                }
+                // The circle (already inside the margin) and the lit region shaved by it.
+                let lit = image::GrayImage::from_fn(out_w, out_h, |x, y| {
+                    image::Luma([if dark.get_pixel(x, y).0[0] > 0 {
+                        0
+                    } else {
+                        255
+                    }])
+                });
+                let lit = erode(&lit, req.fov.margin_px);
+                Some(image::GrayImage::from_fn(out_w, out_h, |x, y| {
+                    image::Luma([circle.get_pixel(x, y).0[0].min(lit.get_pixel(x, y).0[0])])
+                }))
+            }
+        }
+        (Some(c), _, None) => Some(circle_mask(out_w, out_h, c)),
+        (None, _, None) => None,
+    };
+    let mask_info = match (req.fov.mode, &mask) {
+        (FovMode::Auto | FovMode::File, Some(m)) => Some(MaskInfo {
+            source: if req.fov.mode == FovMode::File {
+                "file"
+            } else {
+                "auto"
+            }
+            .into(),
+            kept_pct: 100.0 * m.pixels().filter(|p| p.0[0] > 0).count() as f64
+                / f64::from(out_w * out_h),
+            black_in_circle_pct: mask_info,
+        }),
+        _ => None,
+    };
+    if let Some(m) = &mask {
         let p = tmp.join("fov_mask.png");
-        mask.save(&p)
+        m.save(&p)
             .map_err(|e| Error::Internal(format!("{}: {e}", p.display())))?;
     }
 
@@ -294,6 +402,7 @@ pub fn extract_frames(
         height: out_h,
         camera,
         fov,
+        mask: mask_info,
         frames,
         source_images: listing.as_ref().map(|l| l.images.len()),
         left_out: listing.map(|l| l.left_out).unwrap_or_default(),
@@ -636,7 +745,39 @@ pub fn subsample_indices(n: usize, image_fps: f64, fps: f64) -> Vec<usize> {
 /// Find the circular field of view from the black border: the brightest value each pixel
 /// takes over a sample of frames, thresholded, and a least-squares circle through the edge
 /// of the lit region. `None` if there is no border.
-fn detect_fov(dir: &Path, frames: &[Frame]) -> Result<Option<Circle>> {
+/// Grey level at or below which a pixel of the brightest-over-frames image is border.
+const FOV_THRESHOLD: u8 = 24;
+
+/// `mask` with every kept pixel within `radius` px of a dropped one (or of the frame's edge
+/// where the mask touches it) dropped too.
+fn erode(mask: &image::GrayImage, radius: f64) -> image::GrayImage {
+    let (w, h) = mask.dimensions();
+    let r = radius.max(0.0).ceil() as i64;
+    let r2 = radius * radius;
+    image::GrayImage::from_fn(w, h, |x, y| {
+        if mask.get_pixel(x, y).0[0] == 0 {
+            return image::Luma([0]);
+        }
+        for dy in -r..=r {
+            for dx in -r..=r {
+                if (dx * dx + dy * dy) as f64 > r2 {
+                    continue;
+                }
+                let (nx, ny) = (x as i64 + dx, y as i64 + dy);
+                if nx < 0 || ny < 0 || nx >= w as i64 || ny >= h as i64 {
+                    continue;
+                }
+                if mask.get_pixel(nx as u32, ny as u32).0[0] == 0 {
+                    return image::Luma([0]);
+                }
+            }
+        }
+        image::Luma([255])
+    })
+}
+
+/// The FOV circle and the brightest-over-frames image it was fitted to.
+fn detect_fov(dir: &Path, frames: &[Frame]) -> Result<Option<(Circle, image::GrayImage)>> {
     let step = (frames.len() / 20).max(1);
     let mut max_img: Option<image::GrayImage> = None;
     for f in frames.iter().step_by(step) {
@@ -652,7 +793,7 @@ fn detect_fov(dir: &Path, frames: &[Frame]) -> Result<Option<Circle>> {
                 .for_each(|(a, b)| a.0[0] = a.0[0].max(b.0[0])),
         }
     }
-    Ok(max_img.and_then(|m| fit_fov_circle(&m, 24)))
+    Ok(max_img.and_then(|m| fit_fov_circle(&m, FOV_THRESHOLD).map(|c| (c, m))))
 }
 
 /// Least-squares (Kåsa) circle through the boundary between lit (> threshold) and dark

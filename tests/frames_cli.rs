@@ -122,6 +122,88 @@ fn image_folder_input_with_auto_fov_mask() {
 }
 
 #[test]
+fn fov_of_a_flattened_disc_and_from_a_mask_file() {
+    // A disc flattened at top and bottom by black bands (as many endoscope images are).
+    let dir = common::scratch("frames_flat_fov");
+    let imgs = dir.join("imgs");
+    std::fs::create_dir_all(&imgs).unwrap();
+    let (cx, cy, r) = (80.0, 60.0, 55.0);
+    let lit = |x: u32, y: u32| {
+        let (dx, dy) = (x as f64 + 0.5 - cx, y as f64 + 0.5 - cy);
+        dx * dx + dy * dy <= r * r && (18..102).contains(&y)
+    };
+    for i in 0..10u32 {
+        let img = image::RgbImage::from_fn(160, 120, |x, y| {
+            if lit(x, y) {
+                let v = 60 + ((x * 7 + y * 13 + i * 5) % 150) as u8;
+                image::Rgb([v, v / 2, v / 3])
+            } else {
+                image::Rgb([0, 0, 0])
+            }
+        });
+        img.save(imgs.join(format!("f{i:02}.png"))).unwrap();
+    }
+    let p = write_config(&dir, "imgs", "image_fps = 10.0\n");
+    let text = std::fs::read_to_string(&p).unwrap().replace(
+        "fov = { mode = \"none\" }",
+        "fov = { mode = \"auto\", margin_px = 2.0 }",
+    );
+    std::fs::write(&p, &text).unwrap();
+    let (rc, _, err) = common::raul_run(&["frames", p.to_str().unwrap(), "--video", "reference"]);
+    assert_eq!(rc, 0, "{err}");
+    let set = raul::video::FrameSet::load(&dir.join("ws/frames/reference")).unwrap();
+    let info = set.mask.clone().expect("auto mask info");
+    let mask = image::open(dir.join("ws/frames/reference/fov_mask.png"))
+        .unwrap()
+        .to_luma8();
+    let (mut kept_black, mut kept, mut lit_n) = (0, 0, 0);
+    for (x, y, p) in mask.enumerate_pixels() {
+        lit_n += usize::from(lit(x, y));
+        if p.0[0] > 0 {
+            kept += 1;
+            kept_black += usize::from(!lit(x, y));
+        }
+    }
+    println!("auto mask: {info:?}, {kept} kept of {lit_n} lit, {kept_black} black kept");
+    assert_eq!(kept_black, 0, "no black pixel in the mask");
+    // Measured: 6836 of 8236 (the 2 px margin shaved from both the circle and the bands).
+    assert!(kept as f64 > 0.8 * lit_n as f64, "{kept} of {lit_n}");
+    assert!(
+        info.black_in_circle_pct.unwrap() > 1.0,
+        "the black bands inside the circle are reported: {info:?}"
+    );
+
+    // The same disc from a mask file, at the native size.
+    let m = image::GrayImage::from_fn(160, 120, |x, y| {
+        image::Luma([if lit(x, y) { 255 } else { 0 }])
+    });
+    m.save(dir.join("mask.png")).unwrap();
+    let text2 = text.replace(
+        "fov = { mode = \"auto\", margin_px = 2.0 }",
+        "fov = { mode = \"file\", file = \"mask.png\", margin_px = 0.0 }",
+    );
+    std::fs::write(&p, &text2).unwrap();
+    let (rc, _, err) = common::raul_run(&["frames", p.to_str().unwrap(), "--video", "reference"]);
+    assert_eq!(rc, 0, "{err}");
+    let got = image::open(dir.join("ws/frames/reference/fov_mask.png"))
+        .unwrap()
+        .to_luma8();
+    assert_eq!(got, m, "margin 0: the file's mask as it is");
+    let set = raul::video::FrameSet::load(&dir.join("ws/frames/reference")).unwrap();
+    assert_eq!(set.mask.as_ref().map(|m| m.source.as_str()), Some("file"));
+    // A mask of another size: exit 2, naming the field.
+    image::GrayImage::new(80, 60)
+        .save(dir.join("mask.png"))
+        .unwrap();
+    let (rc, _, err) = common::raul_run(&["frames", p.to_str().unwrap(), "--video", "reference"]);
+    assert_eq!(rc, 2, "{err}");
+    assert!(
+        err.contains("camera.fov.file") && err.contains("80x60"),
+        "{err}"
+    );
+}
+
+#[test]
 fn image_folder_takes_its_frames_only_and_names_their_sources() {
     // A dataset folder: twelve frames named without padding, plus a mask, a preview and notes.
     let dir = common::scratch("frames_dataset");

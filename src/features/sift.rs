@@ -76,8 +76,8 @@ pub fn extract(
 ) -> Result<ExtractionSummary> {
     let names: Vec<String> = set.frames.iter().map(|f| set.colmap_name(f)).collect();
     let mask = set
-        .fov
-        .map(|_| frames_root.join(&set.video_id).join("fov_mask.png"));
+        .has_mask()
+        .then(|| frames_root.join(&set.video_id).join("fov_mask.png"));
     extract_images(
         colmap,
         database,

@@ -43,7 +43,12 @@ pub fn run(
         .as_ref()
         .map(|(dir, _)| dir.clone())
         .unwrap_or_else(|| source.video.clone());
-    let stage = ws.stage(&format!("frames/{video_id}"), &[&input], &req)?;
+    // A mask file is an input like the video: editing it redoes the frames.
+    let mut inputs: Vec<&std::path::Path> = vec![&input];
+    if let Some(f) = &config.camera.fov.file {
+        inputs.push(f);
+    }
+    let stage = ws.stage(&format!("frames/{video_id}"), &inputs, &req)?;
     if !force && stage.is_done() {
         if let Ok(set) = FrameSet::load(&out_dir) {
             tracing::info!(video = video_id, "frames are up to date");

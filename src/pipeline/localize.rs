@@ -978,8 +978,8 @@ fn refine_rotated(
                 .save(&dst)
                 .map_err(|e| Error::Internal(format!("{}: {e}", dst.display())))
         })?;
-        let mask = match set.fov {
-            Some(_) => {
+        let mask = match set.has_mask() {
+            true => {
                 let m = image::open(ws.fov_mask(&set.video_id))
                     .map_err(|e| {
                         Error::input(ws.fov_mask(&set.video_id), format!("unreadable mask: {e}"))
@@ -991,7 +991,7 @@ fn refine_rotated(
                     .map_err(|e| Error::Internal(format!("{}: {e}", p.display())))?;
                 Some(p)
             }
-            None => None,
+            false => None,
         };
         let scratch = root.join("rotated.db");
         colmap.create_database(&scratch)?;
