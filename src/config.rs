@@ -188,6 +188,38 @@ pub struct QueryVideo {
     /// EM time = video time + offset (seconds).
     #[serde(default)]
     pub em_time_offset_s: f64,
+    /// This query's own SIFT detection settings over `[sift]` (e.g. a lower
+    /// `peak_threshold` for a dark video). Only what leaves the descriptors comparable with
+    /// the reference's can differ.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub sift: Option<QuerySift>,
+}
+
+/// The `[sift]` settings a query may change without rebuilding the reference: detection
+/// only. `upright`, `estimate_affine_shape` and `domain_size_pooling` change what a
+/// descriptor is, so a query's could not be matched to the reference's; they stay global.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct QuerySift {
+    pub peak_threshold: Option<f64>,
+    pub edge_threshold: Option<f64>,
+    pub max_num_features: Option<u32>,
+    pub first_octave: Option<i32>,
+    pub num_octaves: Option<u32>,
+}
+
+impl QuerySift {
+    /// `base` with these overrides.
+    pub fn apply(&self, base: &SiftOptions) -> SiftOptions {
+        SiftOptions {
+            peak_threshold: self.peak_threshold.unwrap_or(base.peak_threshold),
+            edge_threshold: self.edge_threshold.unwrap_or(base.edge_threshold),
+            max_num_features: self.max_num_features.unwrap_or(base.max_num_features),
+            first_octave: self.first_octave.unwrap_or(base.first_octave),
+            num_octaves: self.num_octaves.unwrap_or(base.num_octaves),
+            ..base.clone()
+        }
+    }
 }
 
 impl QueryVideo {
@@ -776,6 +808,21 @@ impl PhantomConfig {
         if s.max_num_features == 0 {
             return Err(self.err("sift.max_num_features", "expected a count > 0"));
         }
+        for (i, q) in self.query.iter().enumerate() {
+            let Some(o) = &q.sift else { continue };
+            if o.peak_threshold.is_some_and(|t| t.is_nan() || t <= 0.0) {
+                return Err(self.err(
+                    &format!("query[{i}].sift.peak_threshold"),
+                    "expected a number > 0",
+                ));
+            }
+            if o.max_num_features == Some(0) {
+                return Err(self.err(
+                    &format!("query[{i}].sift.max_num_features"),
+                    "expected a count > 0",
+                ));
+            }
+        }
         let m = &self.matching;
         if !(m.max_ratio > 0.0 && m.max_ratio <= 1.0) {
             return Err(self.err(
@@ -1122,6 +1169,24 @@ impl PhantomConfig {
             .unwrap_or(self.mapping.abs_pose_min_num_inliers)
     }
 
+    /// The config as one video sees it: `[sift]` with that query's overrides (the reference
+    /// and queries without overrides: the config itself).
+    pub fn for_video(&self, id: &str) -> std::borrow::Cow<'_, PhantomConfig> {
+        match self
+            .query
+            .iter()
+            .find(|q| q.id == id)
+            .and_then(|q| q.sift.as_ref())
+        {
+            Some(o) => {
+                let mut c = self.clone();
+                c.sift = o.apply(&self.sift);
+                std::borrow::Cow::Owned(c)
+            }
+            None => std::borrow::Cow::Borrowed(self),
+        }
+    }
+
     pub fn video_source(&self, id: &str) -> Result<VideoSource> {
         if id == REFERENCE_ID {
             return Ok(self.reference.clone());
@@ -1464,6 +1529,31 @@ group = "expert"
             m.contains("camera.fov.center") && m.contains("outside"),
             "{m}"
         );
+    }
+
+    #[test]
+    fn a_query_may_change_detection_but_not_descriptors() {
+        let d = setup();
+        let text =
+            format!("{MINIMAL}[query.sift]\npeak_threshold = 0.001\nmax_num_features = 4000\n");
+        let c = parse(&d, &text).unwrap();
+        let q = c.for_video("p01");
+        assert_eq!(q.sift.peak_threshold, 0.001);
+        assert_eq!(q.sift.max_num_features, 4000);
+        assert_eq!(q.sift.num_octaves, c.sift.num_octaves);
+        assert_eq!(
+            c.for_video("reference").sift,
+            c.sift,
+            "the reference keeps [sift]"
+        );
+        let text = format!("{MINIMAL}[query.sift]\nupright = true\n");
+        let m = message(parse(&d, &text));
+        assert!(
+            m.contains("query[0].sift") && m.contains("unknown field `upright`"),
+            "{m}"
+        );
+        let text = format!("{MINIMAL}[query.sift]\npeak_threshold = -1.0\n");
+        assert!(message(parse(&d, &text)).contains("query[0].sift.peak_threshold"));
     }
 
     #[test]

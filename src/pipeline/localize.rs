@@ -295,6 +295,8 @@ pub fn run(
     progress: &Progress,
 ) -> Result<LocalizeSummary> {
     config.video_source(&req.query_id)?;
+    // This query's [sift] overrides, if any (detection only: compatible with the reference).
+    let config = &*config.for_video(&req.query_id);
     let reference = SfmPaths {
         dir: ws.reference_dir(),
     };
