@@ -806,10 +806,7 @@ pub fn fit_fov_circle(img: &image::GrayImage, threshold: u8) -> Option<Circle> {
     if lit_count == 0 || lit_count * 100 > total * 99 {
         return None;
     }
-    // Normal equations of x² + y² + D x + E y + F = 0.
-    let mut a = nalgebra::Matrix3::<f64>::zeros();
-    let mut b = nalgebra::Vector3::<f64>::zeros();
-    let mut n = 0usize;
+    let mut points = Vec::new();
     for y in 1..h.saturating_sub(1) {
         for x in 1..w.saturating_sub(1) {
             if !lit(x, y) {
@@ -818,15 +815,39 @@ pub fn fit_fov_circle(img: &image::GrayImage, threshold: u8) -> Option<Circle> {
             if lit(x - 1, y) && lit(x + 1, y) && lit(x, y - 1) && lit(x, y + 1) {
                 continue;
             }
-            let (px, py) = (f64::from(x) + 0.5, f64::from(y) + 0.5);
-            let row = nalgebra::Vector3::new(px, py, 1.0);
-            a += row * row.transpose();
-            b -= row * (px * px + py * py);
-            n += 1;
+            points.push((f64::from(x) + 0.5, f64::from(y) + 0.5));
         }
     }
-    if n < 20 {
+    let mut c = kasa_circle(&points)?;
+    // A disc flattened by black bands (or notched) has border points on chords, inside the
+    // circle: drop those well inside and fit again, until only the arcs are left.
+    for _ in 0..5 {
+        let kept: Vec<(f64, f64)> = points
+            .iter()
+            .copied()
+            .filter(|(x, y)| ((x - c.cx).powi(2) + (y - c.cy).powi(2)).sqrt() > c.radius - 2.0)
+            .collect();
+        if kept.len() == points.len() || kept.len() < 20 {
+            break;
+        }
+        points = kept;
+        c = kasa_circle(&points)?;
+    }
+    Some(c)
+}
+
+/// Least-squares (Kåsa) circle through `points`: normal equations of
+/// x² + y² + D x + E y + F = 0. `None` for fewer than 20 points or a degenerate fit.
+fn kasa_circle(points: &[(f64, f64)]) -> Option<Circle> {
+    if points.len() < 20 {
         return None;
+    }
+    let mut a = nalgebra::Matrix3::<f64>::zeros();
+    let mut b = nalgebra::Vector3::<f64>::zeros();
+    for &(px, py) in points {
+        let row = nalgebra::Vector3::new(px, py, 1.0);
+        a += row * row.transpose();
+        b -= row * (px * px + py * py);
     }
     let s = a.lu().solve(&b)?;
     let (cx, cy) = (-s[0] / 2.0, -s[1] / 2.0);
@@ -920,6 +941,18 @@ mod tests {
             "{c:?}"
         );
         assert!((c.radius - truth.radius).abs() < 1.0, "{c:?}");
+        // Flattened at top and bottom by black bands: the chords do not pull the circle in.
+        let flat = image::GrayImage::from_fn(160, 150, |x, y| {
+            let lit = m.get_pixel(x, y).0[0] > 0 && (30..112).contains(&y);
+            image::Luma([if lit { 200 } else { 0 }])
+        });
+        let c = fit_fov_circle(&flat, 24).unwrap();
+        assert!(
+            (c.cx - truth.cx).abs() < 1.0
+                && (c.cy - truth.cy).abs() < 1.0
+                && (c.radius - truth.radius).abs() < 1.0,
+            "flattened: {c:?}"
+        );
         // No border at all: no mask.
         let full = image::GrayImage::from_pixel(50, 50, image::Luma([200]));
         assert!(fit_fov_circle(&full, 24).is_none());

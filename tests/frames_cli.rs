@@ -166,8 +166,9 @@ fn fov_of_a_flattened_disc_and_from_a_mask_file() {
     }
     println!("auto mask: {info:?}, {kept} kept of {lit_n} lit, {kept_black} black kept");
     assert_eq!(kept_black, 0, "no black pixel in the mask");
-    // Measured: 6836 of 8236 (the 2 px margin shaved from both the circle and the bands).
-    assert!(kept as f64 > 0.8 * lit_n as f64, "{kept} of {lit_n}");
+    // Measured: 7484 of 8236 (the 2 px margin shaved from both the arcs and the bands; a fit
+    // pulled in by the bands' chords kept 6836).
+    assert!(kept as f64 > 0.88 * lit_n as f64, "{kept} of {lit_n}");
     assert!(
         info.black_in_circle_pct.unwrap() > 1.0,
         "the black bands inside the circle are reported: {info:?}"
