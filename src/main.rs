@@ -26,10 +26,10 @@ fn main() -> ExitCode {
         Err(e) => {
             let code = e.exit_code();
             if cli.json {
-                println!(
-                    "{}",
+                out(&format!(
+                    "{}\n",
                     json!({ "ok": false, "error": e.to_string(), "exit_code": code })
-                );
+                ));
             } else {
                 eprintln!("error: {e}");
             }
@@ -41,9 +41,24 @@ fn main() -> ExitCode {
 /// Print either the JSON value or the human text.
 fn emit(ui: Ui, value: serde_json::Value, text: impl FnOnce() -> String) {
     if ui.json {
-        println!("{value}");
+        out(&format!("{value}\n"));
     } else if !ui.quiet {
-        print!("{}", text());
+        out(&text());
+    }
+}
+
+/// Write to stdout; a reader that went away (`raul … | head -c 1`) ends the output quietly
+/// instead of a panic, as other command-line tools do.
+fn out(text: &str) {
+    use std::io::Write;
+    let mut stdout = std::io::stdout().lock();
+    if let Err(e) = stdout
+        .write_all(text.as_bytes())
+        .and_then(|()| stdout.flush())
+    {
+        if e.kind() != std::io::ErrorKind::BrokenPipe {
+            eprintln!("error: cannot write the output: {e}");
+        }
     }
 }
 

@@ -401,6 +401,18 @@ fn a_locked_workspace_names_the_other_run() {
 #[test]
 fn doctor_finds_both_tools() {
     let dir = common::scratch("doctor");
+    // A reader that goes away (`raul --json doctor | head -c 0`): no panic, success.
+    let mut child = common::raul()
+        .args(["--json", "doctor"])
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    drop(child.stdout.take());
+    let o = child.wait_with_output().unwrap();
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(!err.contains("panicked"), "{err}");
+    assert!(o.status.success(), "{:?} {err}", o.status);
     let (rc, out, err) = common::raul_run(&["--json", "doctor"]);
     assert_eq!(rc, 0, "{out}{err}");
     let v: serde_json::Value = serde_json::from_str(out.trim()).unwrap();
