@@ -39,11 +39,17 @@ pub fn check(workspace: &Path) -> DoctorReport {
             error: None,
         };
         if r.path.is_none() {
-            r.error = Some(format!(
-                "{} is not installed (apt-get install -y {})",
-                tool.program(),
-                tool.package()
-            ));
+            r.error = Some(match tool.override_setting() {
+                Some(o) => format!(
+                    "{o} is not an executable program (unset it to use {} from PATH)",
+                    tool.program()
+                ),
+                None => format!(
+                    "{} is not installed (apt-get install -y {})",
+                    tool.program(),
+                    tool.package()
+                ),
+            });
         } else {
             match tool.version() {
                 Ok(v) => {
@@ -55,7 +61,11 @@ pub fn check(workspace: &Path) -> DoctorReport {
                                     "COLMAP {n} found; RAUL is written against {COLMAP_VERSION} (Debian bookworm). It may work, but is not tested."
                                 ))
                             }
-                            None => r.warning = Some(format!("could not read COLMAP's version from {v:?}")),
+                            // Not COLMAP, or a broken one: RAUL is not ready.
+                            None => r.error = Some(format!(
+                                "could not read COLMAP's version from {} (it printed {v:?} for `colmap help`); is it COLMAP?",
+                                r.path.as_ref().map(|p| p.display().to_string()).unwrap_or_default()
+                            )),
                         }
                     }
                     r.version = Some(v);

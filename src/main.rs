@@ -76,7 +76,8 @@ fn run(cli: &Cli, ui: Ui) -> Result<u8> {
                 let mut s = String::new();
                 for t in &report.tools {
                     let status = match (&t.error, &t.warning) {
-                        (Some(_), _) => "MISSING",
+                        (Some(_), _) if t.path.is_none() => "MISSING",
+                        (Some(_), _) => "BROKEN",
                         (None, Some(_)) => "warning",
                         _ => "ok",
                     };
@@ -84,7 +85,7 @@ fn run(cli: &Cli, ui: Ui) -> Result<u8> {
                         "{:<8} {:<8} {}\n",
                         t.tool.program(),
                         status,
-                        t.version.as_deref().or(t.error.as_deref()).unwrap_or("")
+                        t.error.as_deref().or(t.version.as_deref()).unwrap_or("")
                     );
                     if let Some(p) = &t.path {
                         s += &format!("         at {}\n", p.display());

@@ -49,6 +49,14 @@ impl Tool {
         }
     }
 
+    /// The override variable and its value, when set (`RAUL_COLMAP=/opt/colmap/bin/colmap`).
+    pub fn override_setting(self) -> Option<String> {
+        match std::env::var(self.env_override()) {
+            Ok(p) if !p.is_empty() => Some(format!("{}={p}", self.env_override())),
+            _ => None,
+        }
+    }
+
     /// Where the program is, if anywhere.
     pub fn locate(self) -> Option<PathBuf> {
         match std::env::var(self.env_override()) {
@@ -61,7 +69,10 @@ impl Tool {
     pub fn require(self) -> Result<PathBuf> {
         self.locate().ok_or_else(|| {
             ToolError::NotFound {
-                program: self.program().to_string(),
+                program: match self.override_setting() {
+                    Some(o) => format!("{} ({o} is not an executable program)", self.program()),
+                    None => self.program().to_string(),
+                },
                 package: self.package().to_string(),
                 source: std::io::Error::new(std::io::ErrorKind::NotFound, "not on PATH"),
             }

@@ -413,6 +413,26 @@ fn doctor_finds_both_tools() {
     let err = String::from_utf8_lossy(&o.stderr);
     assert!(!err.contains("panicked"), "{err}");
     assert!(o.status.success(), "{:?} {err}", o.status);
+    // A bad RAUL_COLMAP is named; a program that is not COLMAP is not "ready".
+    for (value, expect) in [
+        (
+            "/nonexistent/colmap",
+            "RAUL_COLMAP=/nonexistent/colmap is not an executable program",
+        ),
+        ("/bin/true", "could not read COLMAP's version"),
+    ] {
+        let o = common::raul()
+            .env("RAUL_COLMAP", value)
+            .arg("doctor")
+            .output()
+            .unwrap();
+        let text = String::from_utf8_lossy(&o.stdout);
+        assert_eq!(o.status.code(), Some(1), "{text}");
+        assert!(
+            text.contains(expect) && !text.contains("RAUL is ready"),
+            "{text}"
+        );
+    }
     let (rc, out, err) = common::raul_run(&["--json", "doctor"]);
     assert_eq!(rc, 0, "{out}{err}");
     let v: serde_json::Value = serde_json::from_str(out.trim()).unwrap();
