@@ -23,8 +23,25 @@ impl Workspace {
 
     /// Create the workspace if needed and take its lock for the lifetime of the guard.
     pub fn lock(&self, command: &str) -> Result<WorkspaceLock> {
-        fs::create_dir_all(&self.root).map_err(io_err(&self.root))?;
-        WorkspaceLock::acquire(&self.root.join(".raul.lock"), command)
+        fs::create_dir_all(&self.root).map_err(|e| self.unwritable(e))?;
+        WorkspaceLock::acquire(&self.root.join(".raul.lock"), command).map_err(|e| match e {
+            Error::Io { source, .. } if not_writable(&source) => self.unwritable(source),
+            e => e,
+        })
+    }
+
+    /// A workspace RAUL may not write to is an input error that says what to do.
+    fn unwritable(&self, e: std::io::Error) -> Error {
+        if not_writable(&e) {
+            Error::input(
+                &self.root,
+                format!(
+                    "the workspace is not writable ({e}): set [phantom] workspace to a folder you can write to, or fix its permissions"
+                ),
+            )
+        } else {
+            io_err(&self.root)(e)
+        }
     }
 
     pub fn root(&self) -> &Path {
@@ -440,6 +457,13 @@ impl Drop for WorkspaceLock {
     }
 }
 
+fn not_writable(e: &std::io::Error) -> bool {
+    matches!(
+        e.kind(),
+        std::io::ErrorKind::PermissionDenied | std::io::ErrorKind::ReadOnlyFilesystem
+    )
+}
+
 /// Seconds since 1970 (0 if the clock is before it).
 pub fn now_unix_s() -> u64 {
     std::time::SystemTime::now()
@@ -564,6 +588,22 @@ mod tests {
         )
         .unwrap();
         assert!(ws.lock("y").is_ok());
+    }
+
+    #[test]
+    fn an_unwritable_workspace_says_what_to_do() {
+        let ws = Workspace::new("/srv/ws");
+        let e = ws.unwritable(std::io::Error::from(std::io::ErrorKind::PermissionDenied));
+        assert_eq!(e.exit_code(), 2);
+        let m = e.to_string();
+        assert!(
+            m.contains("/srv/ws")
+                && m.contains("not writable")
+                && m.contains("[phantom] workspace"),
+            "{m}"
+        );
+        let e = ws.unwritable(std::io::Error::from(std::io::ErrorKind::NotFound));
+        assert!(!e.to_string().contains("not writable"));
     }
 
     #[test]
