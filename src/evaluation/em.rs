@@ -267,6 +267,17 @@ impl EmTool {
                 poses.push(p);
             }
         }
+        if poses.is_empty() {
+            // Say it here: otherwise the pairing fails later and blames the trajectory.
+            return Err(Error::input(
+                path,
+                format!(
+                    "tool {}: none of its {} rows has a usable pose (all missing: tool state or sentinel values); the EM export has nothing to evaluate against",
+                    self.describe(),
+                    self.samples.len()
+                ),
+            ));
+        }
         Ok(EmTrack {
             times_s,
             poses,
@@ -578,6 +589,20 @@ mod tests {
         assert!(m.contains("2 tools match"), "{m}");
         let m = e.tool(Some("0x0C")).unwrap_err().to_string();
         assert!(m.contains("no tool matches") && m.contains("0x0B"), "{m}");
+        // A tool without one usable pose is said to be so, naming the export.
+        let mut empty = scope.clone();
+        for s in &mut empty.samples {
+            s.pose = None;
+        }
+        let e = empty
+            .track(Path::new("x.csv"), EmTimeSource::Auto, 40.0)
+            .unwrap_err();
+        assert_eq!(e.exit_code(), 2);
+        let m = e.to_string();
+        assert!(
+            m.contains("x.csv") && m.contains("none of its 6 rows has a usable pose"),
+            "{m}"
+        );
     }
 
     #[test]
