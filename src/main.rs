@@ -744,10 +744,10 @@ fn up_to_date_note(up_to_date: bool, computed_unix_s: u64) -> String {
     if !up_to_date {
         return String::new();
     }
-    match raul::workspace::ago(computed_unix_s, raul::workspace::now_unix_s()) {
-        a if a.is_empty() => " (up to date)".into(),
-        a => format!(" (up to date, computed {a})"),
-    }
+    format!(
+        " (up to date, {})",
+        raul::workspace::computed_ago(computed_unix_s)
+    )
 }
 
 fn report_sfm(ui: Ui, s: &pipeline::reference::SfmSummary, dir: &std::path::Path) {

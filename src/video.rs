@@ -213,14 +213,7 @@ pub fn extract_frames(
         .as_ref()
         .map(|(dir, pattern)| list_images(dir, pattern.as_deref()))
         .transpose()?;
-    let (native_w, native_h) = if let Some(listing) = &listing {
-        let first = &listing.images[0];
-        image::image_dimensions(first)
-            .map_err(|e| Error::input(first, format!("not a readable image: {e}")))?
-    } else {
-        let info = probe(src)?;
-        (info.width, info.height)
-    };
+    let (native_w, native_h) = native_size(req.source)?;
     if (native_w, native_h) != (req.camera.width, req.camera.height) {
         return Err(Error::input(
             src,
@@ -236,6 +229,15 @@ pub fn extract_frames(
         .unwrap_or((native_w, native_h));
     let (out_w, out_h) = scaled_size(cw, ch, req.options.max_side);
     let camera = req.camera.cropped_and_resized(crop, out_w, out_h);
+    let file_mask = match (req.fov.mode, &req.fov.file) {
+        (FovMode::File, Some(path)) => Some(read_mask_file(
+            path,
+            (native_w, native_h),
+            crop,
+            (out_w, out_h),
+        )?),
+        _ => None,
+    };
 
     let tmp = fresh_temp_dir(out_dir)?;
     let frames = if let Some(listing) = &listing {
@@ -257,36 +259,14 @@ pub fn extract_frames(
         return Err(Error::input(src, "no frames could be extracted"));
     }
 
-    let mut dark: Option<image::GrayImage> = None;
-    let mut file_mask: Option<image::GrayImage> = None;
-    let fov = match req.fov.mode {
-        FovMode::None => None,
-        FovMode::File => {
-            let path = req.fov.file.clone().unwrap_or_default();
-            let m = image::open(&path)
-                .map_err(|e| Error::input(&path, format!("camera.fov.file: not a readable image: {e}")))?
-                .to_luma8();
-            if m.dimensions() != (native_w, native_h) {
-                let _ = fs::remove_dir_all(&tmp);
-                return Err(Error::input(
-                    &path,
-                    format!(
-                        "camera.fov.file: the mask is {}x{} pixels, the video {native_w}x{native_h}; expected the native video size",
-                        m.width(),
-                        m.height()
-                    ),
-                ));
-            }
-            let m = match crop {
-                Some((x, y, w, h)) => image::imageops::crop_imm(&m, x, y, w, h).to_image(),
-                None => m,
-            };
-            let m = image::imageops::resize(&m, out_w, out_h, image::imageops::FilterType::Nearest);
-            file_mask = Some(image::GrayImage::from_fn(out_w, out_h, |x, y| {
-                image::Luma([if m.get_pixel(x, y).0[0] > 127 { 255 } else { 0 }])
-            }));
-            None
-        }
+    // The field of view: a circle (given or fitted), and the mask COLMAP reads.
+    let shrink = |c: Circle| Circle {
+        radius: (c.radius - req.fov.margin_px).max(1.0),
+        ..c
+    };
+    let (fov, mask, black_in_circle_pct) = match req.fov.mode {
+        FovMode::None => (None, None, None),
+        FovMode::File => (None, file_mask.map(|m| erode(&m, req.fov.margin_px)), None),
         FovMode::Circle => {
             let [cx, cy] = req.fov.center.unwrap_or([0.0, 0.0]);
             let (x0, y0) = crop
@@ -294,72 +274,27 @@ pub fn extract_frames(
                 .unwrap_or((0.0, 0.0));
             let sx = f64::from(out_w) / f64::from(cw);
             let sy = f64::from(out_h) / f64::from(ch);
-            Some(Circle {
+            let c = shrink(Circle {
                 cx: (cx - x0) * sx,
                 cy: (cy - y0) * sy,
                 radius: req.fov.radius.unwrap_or(0.0) * 0.5 * (sx + sy),
-            })
-        }
-        FovMode::Auto => {
-            let found = detect_fov(&tmp, &frames)?;
-            let c = found.as_ref().map(|(c, _)| *c);
-            dark = found.map(|(_, max_img)| {
-                image::GrayImage::from_fn(out_w, out_h, |x, y| {
-                    image::Luma([u8::from(max_img.get_pixel(x, y).0[0] <= FOV_THRESHOLD)])
-                })
             });
-            if c.is_none() {
+            (Some(c), Some(circle_mask(out_w, out_h, &c)), None)
+        }
+        FovMode::Auto => match detect_fov(&tmp, &frames)? {
+            Some((c, max_img)) => {
+                let c = shrink(c);
+                let (m, black_pct) = auto_mask(&c, &max_img, req.fov.margin_px, req.video_id);
+                (Some(c), Some(m), Some(black_pct))
+            }
+            None => {
                 tracing::info!(
                     video = req.video_id,
                     "no black border found: frames are not masked"
                 );
+                (None, None, None)
             }
-            c
-        }
-    }
-    .map(|c| Circle {
-        radius: (c.radius - req.fov.margin_px).max(1.0),
-        ..c
-    });
-    // The mask: the circle, less (auto) what is black in every sampled frame, or the file's;
-    // shaved by margin_px from every dark pixel.
-    let mut mask_info = None;
-    let mask = match (&fov, &dark, file_mask) {
-        (_, _, Some(m)) => Some(erode(&m, req.fov.margin_px)),
-        (Some(c), Some(dark), None) => {
-            let circle = circle_mask(out_w, out_h, c);
-            let inside = circle.pixels().filter(|p| p.0[0] > 0).count();
-            let black = circle
-                .enumerate_pixels()
-                .filter(|(x, y, p)| p.0[0] > 0 && dark.get_pixel(*x, *y).0[0] > 0)
-                .count();
-            let black_pct = 100.0 * black as f64 / inside.max(1) as f64;
-            mask_info = Some(black_pct);
-            if black == 0 {
-                Some(circle)
-            } else {
-                if black_pct > 1.0 {
-                    tracing::warn!(
-                        video = req.video_id,
-                        "the fitted FOV circle takes in {black} black pixels ({black_pct:.1}% of it): the disc is not round; the mask leaves them out"
-                    );
-                }
-                // The circle (already inside the margin) and the lit region shaved by it.
-                let lit = image::GrayImage::from_fn(out_w, out_h, |x, y| {
-                    image::Luma([if dark.get_pixel(x, y).0[0] > 0 {
-                        0
-                    } else {
-                        255
-                    }])
-                });
-                let lit = erode(&lit, req.fov.margin_px);
-                Some(image::GrayImage::from_fn(out_w, out_h, |x, y| {
-                    image::Luma([circle.get_pixel(x, y).0[0].min(lit.get_pixel(x, y).0[0])])
-                }))
-            }
-        }
-        (Some(c), _, None) => Some(circle_mask(out_w, out_h, c)),
-        (None, _, None) => None,
+        },
     };
     let mask_info = match (req.fov.mode, &mask) {
         (FovMode::Auto | FovMode::File, Some(m)) => Some(MaskInfo {
@@ -371,7 +306,7 @@ pub fn extract_frames(
             .into(),
             kept_pct: 100.0 * m.pixels().filter(|p| p.0[0] > 0).count() as f64
                 / f64::from(out_w * out_h),
-            black_in_circle_pct: mask_info,
+            black_in_circle_pct,
         }),
         _ => None,
     };
@@ -745,6 +680,74 @@ pub fn subsample_indices(n: usize, image_fps: f64, fps: f64) -> Vec<usize> {
 /// Find the circular field of view from the black border: the brightest value each pixel
 /// takes over a sample of frames, thresholded, and a least-squares circle through the edge
 /// of the lit region. `None` if there is no border.
+/// `camera.fov.file` at the native size, cropped and scaled like the frames, as 0 / 255.
+fn read_mask_file(
+    path: &Path,
+    native: (u32, u32),
+    crop: Option<(u32, u32, u32, u32)>,
+    (out_w, out_h): (u32, u32),
+) -> Result<image::GrayImage> {
+    let m = image::open(path)
+        .map_err(|e| Error::input(path, format!("camera.fov.file: not a readable image: {e}")))?
+        .to_luma8();
+    if m.dimensions() != native {
+        return Err(Error::input(
+            path,
+            format!(
+                "camera.fov.file: the mask is {}x{} pixels, the video {}x{}; expected the native video size",
+                m.width(),
+                m.height(),
+                native.0,
+                native.1
+            ),
+        ));
+    }
+    let m = match crop {
+        Some((x, y, w, h)) => image::imageops::crop_imm(&m, x, y, w, h).to_image(),
+        None => m,
+    };
+    let m = image::imageops::resize(&m, out_w, out_h, image::imageops::FilterType::Nearest);
+    Ok(image::GrayImage::from_fn(out_w, out_h, |x, y| {
+        image::Luma([if m.get_pixel(x, y).0[0] > 127 { 255 } else { 0 }])
+    }))
+}
+
+/// The `auto` mask: the fitted circle `c` (already inside the margin), less every pixel that
+/// is dark in `max_img` (the brightest value over the sampled frames) and the margin around
+/// those. Also the share of the circle that was dark (%).
+fn auto_mask(
+    c: &Circle,
+    max_img: &image::GrayImage,
+    margin_px: f64,
+    video_id: &str,
+) -> (image::GrayImage, f64) {
+    let (w, h) = max_img.dimensions();
+    let circle = circle_mask(w, h, c);
+    let dark = |x: u32, y: u32| max_img.get_pixel(x, y).0[0] <= FOV_THRESHOLD;
+    let inside = circle.pixels().filter(|p| p.0[0] > 0).count();
+    let black = circle
+        .enumerate_pixels()
+        .filter(|(x, y, p)| p.0[0] > 0 && dark(*x, *y))
+        .count();
+    let black_pct = 100.0 * black as f64 / inside.max(1) as f64;
+    if black == 0 {
+        return (circle, black_pct);
+    }
+    if black_pct > 1.0 {
+        tracing::warn!(
+            video = video_id,
+            "the fitted FOV circle takes in {black} black pixels ({black_pct:.1}% of it): the disc is not round; the mask leaves them out"
+        );
+    }
+    let lit =
+        image::GrayImage::from_fn(w, h, |x, y| image::Luma([if dark(x, y) { 0 } else { 255 }]));
+    let lit = erode(&lit, margin_px);
+    let mask = image::GrayImage::from_fn(w, h, |x, y| {
+        image::Luma([circle.get_pixel(x, y).0[0].min(lit.get_pixel(x, y).0[0])])
+    });
+    (mask, black_pct)
+}
+
 /// Grey level at or below which a pixel of the brightest-over-frames image is border.
 const FOV_THRESHOLD: u8 = 24;
 

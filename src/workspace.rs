@@ -457,6 +457,14 @@ impl Drop for WorkspaceLock {
     }
 }
 
+/// "computed 2 days ago" for a result made at `unix_s` ("computed earlier" if unknown).
+pub fn computed_ago(unix_s: u64) -> String {
+    match ago(unix_s, now_unix_s()) {
+        a if a.is_empty() => "computed earlier".into(),
+        a => format!("computed {a}"),
+    }
+}
+
 fn not_writable(e: &std::io::Error) -> bool {
     matches!(
         e.kind(),

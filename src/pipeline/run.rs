@@ -14,12 +14,14 @@ use crate::config::PhantomConfig;
 use crate::error::{Error, Result};
 use crate::pipeline::localize::{self, LocalizeRequest, LocalizeSummary};
 use crate::pipeline::{centerline, evaluate, metrics, reference, register, Progress};
-use crate::workspace::Workspace;
+use crate::workspace::{computed_ago, Workspace};
 
-fn ago(unix_s: u64) -> String {
-    match crate::workspace::ago(unix_s, crate::workspace::now_unix_s()) {
-        a if a.is_empty() => "earlier".into(),
-        a => a,
+/// `Done`, or `UpToDate` with what the reused step holds.
+fn status(up_to_date: bool, what: impl FnOnce() -> String) -> StepStatus {
+    if up_to_date {
+        StepStatus::UpToDate(what())
+    } else {
+        StepStatus::Done
     }
 }
 
@@ -117,16 +119,14 @@ pub fn run(
     let t = Instant::now();
     let p = step_progress(0);
     let reference = reference::run(config, ws, colmap, force, &p)?;
-    let status = if reference.up_to_date {
-        StepStatus::UpToDate(format!(
-            "{:.1}% of the frames registered, computed {}",
+    let st = status(reference.up_to_date, || {
+        format!(
+            "{:.1}% of the frames registered, {}",
             reference.registered_pct,
-            ago(reference.computed_unix_s)
-        ))
-    } else {
-        StepStatus::Done
-    };
-    record("reference", t, Ok(status));
+            computed_ago(reference.computed_unix_s)
+        )
+    });
+    record("reference", t, Ok(st));
 
     // CT registration and centerline, when the phantom has a CT.
     let mut registration_scale = None;
@@ -141,14 +141,9 @@ pub fn run(
             let p = step_progress(1);
             register::run(config, ws, force, &p).map(|s| {
                 registration_scale = Some(s.file.registration.model_to_ct.scale);
-                if s.up_to_date {
-                    StepStatus::UpToDate(format!(
-                        "scale {:.4}",
-                        s.file.registration.model_to_ct.scale
-                    ))
-                } else {
-                    StepStatus::Done
-                }
+                status(s.up_to_date, || {
+                    format!("scale {:.4}", s.file.registration.model_to_ct.scale)
+                })
             })
         }
     };
@@ -160,11 +155,7 @@ pub fn run(
             let p = step_progress(2);
             centerline::run(config, ws, force, &p).map(|s| {
                 centerline_length_mm = Some(s.total_length_mm);
-                if s.up_to_date {
-                    StepStatus::UpToDate(format!("{:.1} mm", s.total_length_mm))
-                } else {
-                    StepStatus::Done
-                }
+                status(s.up_to_date, || format!("{:.1} mm", s.total_length_mm))
             })
         }
     };
@@ -178,17 +169,15 @@ pub fn run(
         let req = LocalizeRequest::from_config(config, &q.id);
         let r = localize::run(config, ws, colmap, &req, force, &p);
         let r = r.map(|s| {
-            let status = if s.up_to_date {
-                StepStatus::UpToDate(format!(
-                    "localized {:.1}%, computed {}",
+            let st = status(s.up_to_date, || {
+                format!(
+                    "localized {:.1}%, {}",
                     s.coverage_pct,
-                    ago(s.computed_unix_s)
-                ))
-            } else {
-                StepStatus::Done
-            };
+                    computed_ago(s.computed_unix_s)
+                )
+            });
             localizations.push(s);
-            status
+            st
         });
         record(&format!("localize {}", q.id), t, r);
     }
@@ -205,11 +194,7 @@ pub fn run(
         metrics::run(config, ws, None, force).map(|s| {
             let current = s.queries.iter().all(|q| q.up_to_date);
             query_metrics = s.queries;
-            if current {
-                StepStatus::UpToDate(format!("{} queries", query_metrics.len()))
-            } else {
-                StepStatus::Done
-            }
+            status(current, || format!("{} queries", query_metrics.len()))
         })
     };
     record("metrics", t, r);
@@ -232,11 +217,7 @@ pub fn run(
         evaluate::run(config, ws, None, force).map(|s| {
             let current = s.queries.iter().all(|q| q.up_to_date);
             evaluations = s.queries;
-            if current {
-                StepStatus::UpToDate(format!("{} queries", evaluations.len()))
-            } else {
-                StepStatus::Done
-            }
+            status(current, || format!("{} queries", evaluations.len()))
         })
     };
     record("evaluate", t, r);
