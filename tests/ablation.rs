@@ -38,6 +38,15 @@ fn ablation_writes_table_one_and_the_full_configuration_is_accurate() {
     assert!(coverage >= 85.0, "coverage {coverage}%");
     let sfm = rows.iter().find(|r| r["configuration"] == "sfm").unwrap();
     assert_eq!(sfm["alignment"], "sim3");
+    let (in_sfm, missed) = (
+        sfm["sfm_all_models"].as_u64().unwrap(),
+        full["sfm_all_models"].as_u64().unwrap(),
+    );
+    println!("plain SfM's models hold {in_sfm} frames; the full configuration misses {missed}");
+    assert!(
+        in_sfm >= sfm["localized"].as_u64().unwrap() && missed <= in_sfm,
+        "{in_sfm} frames in all of plain SfM's models, {missed} missed"
+    );
     assert!(
         sfm["mean_point_error_mm"].is_null(),
         "the baseline has no CT accuracy"

@@ -53,6 +53,27 @@ fn frames_where_the_reference_never_looked_are_placed_through_the_query() {
             "{q}: RAUL keeps {} frames, plain SfM {sfm_kept}",
             s.localized
         );
+        // Not only more: every frame of every model plain SfM made (its largest and the
+        // others), under the same rule.
+        let path = QueryPaths::new(&ws, &config, &req).trajectory_csv();
+        let raul: std::collections::BTreeSet<String> = Trajectory::read_csv(&path)
+            .unwrap()
+            .frames
+            .into_iter()
+            .filter(|f| f.localized())
+            .map(|f| f.frame)
+            .collect();
+        let all = baseline::frames_in_any_model(&ws, q, rule).unwrap();
+        let missed: Vec<&String> = all.difference(&raul).collect();
+        println!(
+            "{q}: plain SfM holds {} frames in all its models; RAUL misses {}",
+            all.len(),
+            missed.len()
+        );
+        assert!(
+            missed.is_empty(),
+            "{q}: plain SfM's frames RAUL misses: {missed:?}"
+        );
 
         // The trajectory with its routes and quality columns reads back to the same bytes.
         let path = QueryPaths::new(&ws, &config, &req).trajectory_csv();

@@ -107,6 +107,9 @@ pub struct AblationRow {
     pub by_route: BTreeMap<String, RouteErrors>,
     pub mean_point_error_mm: Option<f64>,
     pub hd95_mm: Option<f64>,
+    /// Frames plain SfM holds in any of its models (largest or not, same inlier rule): for
+    /// the `sfm` row how many; for the others how many of them this row did not localize.
+    pub sfm_all_models: Option<usize>,
     pub trajectory: PathBuf,
 }
 
@@ -155,6 +158,9 @@ pub struct TableRow {
     pub by_route: BTreeMap<String, RouteErrors>,
     /// Explorations on which this row kept fewer frames than `sfm` (same inlier rule).
     pub below_sfm: Vec<String>,
+    /// Pooled: for `sfm` the frames in any of its models, for the others how many of those
+    /// they left unlocalized (0: a superset of every model plain SfM made).
+    pub sfm_all_models: Option<usize>,
     pub mean_point_error_mm: Option<MeanSd>,
     pub hd95_mm: Option<MeanSd>,
 }
@@ -362,6 +368,7 @@ fn sfm_row(job: &Job, em: &Path, rule: usize) -> Result<AblationRow> {
         by_route: evaluate::errors_by_route(&traj, &sim3_errors),
         mean_point_error_mm: None,
         hd95_mm: None,
+        sfm_all_models: Some(baseline::frames_in_any_model(ws, &q.id, rule)?.len()),
         trajectory: path,
     })
 }
@@ -396,6 +403,27 @@ fn localized_row(
         em_tum: None,
     };
     let e = evaluate::evaluate_file(config, ws, q, &path, &outputs)?;
+    // Plain SfM's frames (all its models) this row left out, when the baseline has run.
+    let sfm_all_models = if baseline::paths(ws, &q.id)
+        .model()
+        .join("images.bin")
+        .is_file()
+    {
+        let localized: std::collections::BTreeSet<String> = Trajectory::read_csv(&path)?
+            .frames
+            .into_iter()
+            .filter(|f| f.localized())
+            .map(|f| f.frame)
+            .collect();
+        let rule = config.localization_min_inliers() as usize;
+        Some(
+            baseline::frames_in_any_model(ws, &q.id, rule)?
+                .difference(&localized)
+                .count(),
+        )
+    } else {
+        None
+    };
     Ok(AblationRow {
         phantom: config.phantom.name.clone(),
         query: q.id.clone(),
@@ -415,6 +443,7 @@ fn localized_row(
         by_route: e.by_route.clone(),
         mean_point_error_mm: accuracy.map(|a| a.mean_point_error_mm),
         hd95_mm: accuracy.map(|a| a.hd95_mm),
+        sfm_all_models,
         trajectory: path,
     })
 }
@@ -480,6 +509,7 @@ pub fn table(rows: &[AblationRow]) -> Vec<TableRow> {
                 seconds_per_frame: col(&|x| x.seconds_per_frame),
                 by_route,
                 below_sfm,
+                sfm_all_models: r.iter().map(|x| x.sfm_all_models).sum::<Option<usize>>(),
                 mean_point_error_mm: col(&|x| x.mean_point_error_mm),
                 hd95_mm: col(&|x| x.hd95_mm),
             }
@@ -489,11 +519,11 @@ pub fn table(rows: &[AblationRow]) -> Vec<TableRow> {
 
 pub fn markdown_table(table: &[TableRow]) -> String {
     let mut s = String::from(
-        "| configuration | explorations | translation RMSE (mm) | rotation RMSE (°) | coverage (%) | frames > 5 mm (%) | s per frame | below sfm | mean point error (mm) | HD95 (mm) |\n|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|\n",
+        "| configuration | explorations | translation RMSE (mm) | rotation RMSE (°) | coverage (%) | frames > 5 mm (%) | s per frame | below sfm | SfM frames missed | mean point error (mm) | HD95 (mm) |\n|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|\n",
     );
     for r in table {
         s += &format!(
-            "| {} | {} | {} | {} | {} | {} | {} | {} | {} | {} |\n",
+            "| {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} |\n",
             r.configuration,
             r.explorations,
             MeanSd::show(r.translation_rmse_mm, 3),
@@ -506,11 +536,16 @@ pub fn markdown_table(table: &[TableRow]) -> String {
             } else {
                 r.below_sfm.len().to_string()
             },
+            match (r.configuration == CONFIGURATIONS[0], r.sfm_all_models) {
+                (_, None) => "–".to_string(),
+                (true, Some(n)) => format!("({n} in all its models)"),
+                (false, Some(n)) => n.to_string(),
+            },
             MeanSd::show(r.mean_point_error_mm, 3),
             MeanSd::show(r.hd95_mm, 3),
         );
     }
-    s += "\nMean ± SD across explorations. sfm: Sim3 alignment (its scale is arbitrary); the others: SE3 in CT mm. Rotation: viewing direction, roll excluded. One inlier rule for every row. below sfm: explorations on which the row kept fewer frames than plain SfM.\n";
+    s += "\nMean ± SD across explorations. sfm: Sim3 alignment (its scale is arbitrary); the others: SE3 in CT mm. Rotation: viewing direction, roll excluded. One inlier rule for every row. below sfm: explorations on which the row kept fewer frames than plain SfM. SfM frames missed: frames that any of plain SfM's models holds (its largest and every other, pooled over the explorations) and the row did not localize; 0 means the row holds everything the query's own reconstruction could.\n";
     s += "\nBy route (all explorations pooled; frames, share of the row's localized frames, translation RMSE and frames > 5 mm of those paired with EM):\n\n| configuration | route | frames | share (%) | translation RMSE (mm) | > 5 mm |\n|---|---|---:|---:|---:|---:|\n";
     for r in table {
         let all: usize = r.by_route.values().map(|e| e.frames).sum();
@@ -530,11 +565,11 @@ pub fn markdown_table(table: &[TableRow]) -> String {
 }
 
 fn csv_rows(rows: &[AblationRow]) -> String {
-    let mut s = String::from("phantom,query,group,configuration,frames,localized,coverage_pct,alignment,translation_rmse_mm,translation_max_mm,translation_rmse_sim3_mm,rotation_rmse_deg,over_5mm_pct,seconds_per_frame,mean_point_error_mm,hd95_mm\n");
+    let mut s = String::from("phantom,query,group,configuration,frames,localized,coverage_pct,alignment,translation_rmse_mm,translation_max_mm,translation_rmse_sim3_mm,rotation_rmse_deg,over_5mm_pct,seconds_per_frame,mean_point_error_mm,hd95_mm,sfm_all_models\n");
     let opt = |v: Option<f64>| v.map(|x| x.to_string()).unwrap_or_default();
     for r in rows {
         s += &format!(
-            "{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{}\n",
+            "{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{}\n",
             r.phantom,
             r.query,
             r.group,
@@ -550,7 +585,8 @@ fn csv_rows(rows: &[AblationRow]) -> String {
             r.over_5mm_pct,
             opt(r.seconds_per_frame),
             opt(r.mean_point_error_mm),
-            opt(r.hd95_mm)
+            opt(r.hd95_mm),
+            r.sfm_all_models.map(|n| n.to_string()).unwrap_or_default()
         );
     }
     s
@@ -580,6 +616,7 @@ mod tests {
             by_route: BTreeMap::new(),
             mean_point_error_mm: (c != "sfm").then_some(0.25),
             hd95_mm: (c != "sfm").then_some(1.0),
+            sfm_all_models: Some(if c == "sfm" { 7 } else { 1 }),
             trajectory: PathBuf::new(),
         }
     }
@@ -633,9 +670,19 @@ mod tests {
         let mut sb = row("sfm", 1.0, 50.0);
         sb.query = "r".into();
         sb.localized = 4;
+        b.sfm_all_models = None;
         let t = table(&[sa, sb, a, b]);
         let full = &t[1];
         assert_eq!(full.below_sfm, ["A/r"]);
+        assert_eq!(
+            t[0].sfm_all_models,
+            Some(14),
+            "pooled over the explorations"
+        );
+        assert_eq!(
+            full.sfm_all_models, None,
+            "unknown on one exploration: unknown"
+        );
         let init = &full.by_route["initial"];
         assert_eq!((init.frames, init.matched_to_em), (9, 8));
         // sqrt((6·1² + 2·4²) / 8)
@@ -677,6 +724,15 @@ mod tests {
         let main = md.split("By route").next().unwrap();
         assert_eq!(main.lines().filter(|l| l.starts_with("| ")).count(), 4);
         assert!(md.contains("| sfm | 2 | 2.000 ± 1.414 |"), "{md}");
+        assert!(md.contains("| – | (14 in all its models) |"), "{md}");
+        let full = main
+            .lines()
+            .find(|l| l.starts_with("| reference+rotation |"))
+            .unwrap();
+        assert!(
+            full.contains("| 0 | 2 | 0.250"),
+            "below sfm 0, 2 SfM frames missed: {full}"
+        );
         assert!(md.contains("| reference | 1 | 0.500 |"), "{md}");
     }
 }

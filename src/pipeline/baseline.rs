@@ -45,6 +45,38 @@ pub fn run(
     Ok(summary)
 }
 
+/// The frames (names as in the trajectory) that any of the baseline's models holds with at
+/// least `rule` inliers: the largest model and every other one the mapper made
+/// (`other_models/`), whose frames the largest-model trajectory leaves out. A localization that
+/// is a superset of the query's own reconstruction localizes all of them.
+pub fn frames_in_any_model(
+    ws: &Workspace,
+    query_id: &str,
+    rule: usize,
+) -> Result<std::collections::BTreeSet<String>> {
+    let p = paths(ws, query_id);
+    let mut models = vec![Reconstruction::read(&p.model())?];
+    models.extend(p.read_other_models()?);
+    let prefix = format!("{query_id}/");
+    Ok(models
+        .iter()
+        .flat_map(|m| m.images.values())
+        .filter(|im| {
+            im.points2d
+                .iter()
+                .filter(|p| p.point3d_id.is_some())
+                .count()
+                >= rule
+        })
+        .map(|im| {
+            im.name
+                .strip_prefix(&prefix)
+                .unwrap_or(&im.name)
+                .to_string()
+        })
+        .collect())
+}
+
 /// `queries/<id>/baseline/trajectory.csv` (and `.tum` next to it).
 pub fn trajectory_csv(ws: &Workspace, query_id: &str) -> PathBuf {
     paths(ws, query_id).dir.join("trajectory.csv")

@@ -56,6 +56,23 @@ impl SfmPaths {
     pub fn model(&self) -> PathBuf {
         self.dir.join("model")
     }
+    /// The mapper's other models, largest first: `other_models/1/`, `other_models/2/`, …
+    /// (the query's own sub-models, for bridging; empty when the mapper made one model).
+    pub fn other_models(&self) -> PathBuf {
+        self.dir.join("other_models")
+    }
+    /// Every model in `other_models/`, in the order written (largest first).
+    pub fn read_other_models(&self) -> Result<Vec<Reconstruction>> {
+        let mut out = Vec::new();
+        for k in 1.. {
+            let dir = self.other_models().join(k.to_string());
+            if !dir.join("images.bin").is_file() {
+                break;
+            }
+            out.push(Reconstruction::read(&dir)?);
+        }
+        Ok(out)
+    }
     pub fn summary(&self) -> PathBuf {
         self.dir.join("summary.json")
     }
@@ -247,7 +264,13 @@ pub fn reconstruct(
 
     let tmp_model = fresh_temp_dir(&paths.model())?;
     model.write_bin(&tmp_model)?;
+    let tmp_others = fresh_temp_dir(&paths.other_models())?;
+    for (k, m) in others.iter().enumerate() {
+        m.write_bin(&tmp_others.join((k + 1).to_string()))?;
+    }
     replace_dir(&tmp_model, &paths.model())?;
+    replace_dir(&tmp_others, &paths.other_models())?;
+    let others: Vec<usize> = others.iter().map(|m| m.images.len()).collect();
 
     let points = model.points3d.len();
     let observations: usize = model.points3d.values().map(|p| p.track.len()).sum();
@@ -269,7 +292,7 @@ pub fn reconstruct(
         computed_unix_s: crate::workspace::now_unix_s(),
     };
     write_json_atomic(&paths.summary(), &summary)?;
-    stage.finish(&[&paths.model(), &paths.summary()])?;
+    stage.finish(&[&paths.model(), &paths.other_models(), &paths.summary()])?;
     Ok(summary)
 }
 
@@ -665,7 +688,7 @@ fn map(
     features: &ExtractionSummary,
     matching: &MatchingSummary,
     progress: &Progress,
-) -> Result<(Reconstruction, Vec<usize>)> {
+) -> Result<(Reconstruction, Vec<Reconstruction>)> {
     let sparse = fresh_temp_dir(&paths.dir.join("sparse"))?;
     let total = set.frames.len() as u64;
     // COLMAP writes to every database it opens (schema version, journal), so the mapper gets
@@ -704,11 +727,11 @@ fn map(
         return Err(Error::input(&set.source, hint()));
     }
     let best = models.remove(0);
-    let others: Vec<usize> = models.iter().map(|m| m.images.len()).collect();
-    if !others.is_empty() {
-        tracing::warn!(video = %set.video_id, kept = best.images.len(), others = ?others, "the mapper made several models; keeping the largest");
+    if !models.is_empty() {
+        let others: Vec<usize> = models.iter().map(|m| m.images.len()).collect();
+        tracing::warn!(video = %set.video_id, kept = best.images.len(), others = ?others, "the mapper made several models; the largest is the model, the others are kept in other_models/");
     }
-    Ok((best, others))
+    Ok((best, models))
 }
 
 /// RAUL's and COLMAP's verification of the same raw matches, one after the other: each gets a
