@@ -179,8 +179,11 @@ impl FrameSet {
                 format!("no extracted frames here ({e}); run `raul frames` first"),
             )
         })?;
-        serde_json::from_str(&text)
-            .map_err(|e| Error::input(&p, format!("unreadable frames.json: {e}")))
+        let mut set: FrameSet = serde_json::from_str(&text)
+            .map_err(|e| Error::input(&p, format!("unreadable frames.json: {e}")))?;
+        // Stored relative to the frames folder (older folders: absolute).
+        set.source = crate::workspace::resolve_from(dir, &set.source);
+        Ok(set)
     }
 
     /// Name of the frame in COLMAP's image list, relative to the frames root: `<id>/<name>`.
@@ -342,7 +345,13 @@ pub fn extract_frames(
         source_images: listing.as_ref().map(|l| l.images.len()),
         left_out: listing.map(|l| l.left_out).unwrap_or_default(),
     };
-    write_json_atomic(&tmp.join("frames.json"), &set)?;
+    // The source relative to the frames folder: a phantom folder copied whole holds the same
+    // bytes, so what was computed from these frames stays up to date.
+    let stored = FrameSet {
+        source: crate::workspace::relative_to(out_dir, &set.source),
+        ..set.clone()
+    };
+    write_json_atomic(&tmp.join("frames.json"), &stored)?;
     replace_dir(&tmp, out_dir)?;
     Ok(set)
 }

@@ -119,25 +119,26 @@ impl Workspace {
         let mut fingerprints = Vec::with_capacity(inputs.len());
         for p in inputs {
             let mut f = InputFingerprint::of(p)?;
-            // Inside the workspace, relative: a copied or moved workspace stays up to date.
-            if let Ok(rel) = f.path.strip_prefix(&self.root) {
-                f.path = rel.to_path_buf();
-            }
+            f.path = absolute(&f.path);
             fingerprints.push(f);
         }
         let options = serde_json::to_value(options).map_err(|e| Error::Internal(e.to_string()))?;
+        let mut record = StageRecord {
+            stage: name.to_string(),
+            raul_version: env!("CARGO_PKG_VERSION").to_string(),
+            inputs: fingerprints,
+            options,
+            outputs: Vec::new(),
+            finished_unix_s: 0,
+        };
+        // Paths relative to the workspace (`../videos/p01.mp4` for the phantom's video): a
+        // phantom folder copied or moved whole stays up to date.
+        record.relativize(&self.root);
         Ok(Stage {
             record_path: self
                 .stages_dir()
                 .join(format!("{}.json", name.replace('/', "__"))),
-            record: StageRecord {
-                stage: name.to_string(),
-                raul_version: env!("CARGO_PKG_VERSION").to_string(),
-                inputs: fingerprints,
-                options,
-                outputs: Vec::new(),
-                finished_unix_s: 0,
-            },
+            record,
             root: self.root.clone(),
         })
     }
@@ -204,11 +205,58 @@ pub struct StageRecord {
 }
 
 impl StageRecord {
+    /// Every absolute path in the record (inputs, and strings of the options) relative to the
+    /// workspace `root`, as records are written.
+    fn relativize(&mut self, root: &Path) {
+        for f in &mut self.inputs {
+            if f.path.is_absolute() {
+                f.path = relative_to(root, &f.path);
+            }
+        }
+        fn walk(v: &mut serde_json::Value, root: &Path) {
+            match v {
+                serde_json::Value::String(s) if Path::new(s.as_str()).is_absolute() => {
+                    *s = relative_to(root, Path::new(s.as_str()))
+                        .to_string_lossy()
+                        .into_owned();
+                }
+                serde_json::Value::Array(a) => a.iter_mut().for_each(|x| walk(x, root)),
+                serde_json::Value::Object(o) => o.values_mut().for_each(|x| walk(x, root)),
+                _ => {}
+            }
+        }
+        walk(&mut self.options, root);
+    }
+
+    /// The same stage of the same version on inputs of the same content with the same
+    /// options. Where an input lies and the paths in the options do not count: a phantom
+    /// folder copied or moved (whole, or its workspace alone) stays up to date, and a record
+    /// written before paths were relative still matches.
     fn same_computation(&self, other: &StageRecord) -> bool {
+        fn without_paths(v: &serde_json::Value) -> serde_json::Value {
+            use serde_json::Value;
+            match v {
+                Value::String(s) if Path::new(s.as_str()).is_absolute() || s.starts_with("..") => {
+                    Value::String("<path>".into())
+                }
+                Value::Array(a) => Value::Array(a.iter().map(without_paths).collect()),
+                Value::Object(o) => Value::Object(
+                    o.iter()
+                        .map(|(k, x)| (k.clone(), without_paths(x)))
+                        .collect(),
+                ),
+                other => other.clone(),
+            }
+        }
         self.stage == other.stage
             && self.raul_version == other.raul_version
-            && self.inputs == other.inputs
-            && self.options == other.options
+            && self.inputs.len() == other.inputs.len()
+            && self
+                .inputs
+                .iter()
+                .zip(&other.inputs)
+                .all(|(a, b)| a.bytes == b.bytes && a.sha256 == b.sha256)
+            && without_paths(&self.options) == without_paths(&other.options)
     }
 }
 
@@ -274,6 +322,62 @@ impl Stage {
 
     pub fn name(&self) -> &str {
         &self.record.stage
+    }
+}
+
+/// `path` made absolute against the current folder and lexically normalised (`.` dropped,
+/// `a/..` folded; symbolic links are not followed).
+pub fn absolute(path: &Path) -> PathBuf {
+    use std::path::Component;
+    let joined = if path.is_absolute() {
+        path.to_path_buf()
+    } else {
+        std::env::current_dir().unwrap_or_default().join(path)
+    };
+    let mut out = PathBuf::new();
+    for c in joined.components() {
+        match c {
+            Component::CurDir => {}
+            Component::ParentDir => {
+                if !out.pop() {
+                    out.push(c);
+                }
+            }
+            other => out.push(other),
+        }
+    }
+    out
+}
+
+/// `path` relative to the folder `base` (e.g. `../videos/p01.mp4`), lexically.
+pub fn relative_to(base: &Path, path: &Path) -> PathBuf {
+    let (base, path) = (absolute(base), absolute(path));
+    let b: Vec<_> = base.components().collect();
+    let p: Vec<_> = path.components().collect();
+    let common = b.iter().zip(&p).take_while(|(x, y)| x == y).count();
+    if common == 0 {
+        return path;
+    }
+    let mut out = PathBuf::new();
+    for _ in common..b.len() {
+        out.push("..");
+    }
+    for c in &p[common..] {
+        out.push(c);
+    }
+    if out.as_os_str().is_empty() {
+        out.push(".");
+    }
+    out
+}
+
+/// A path stored by [`relative_to`]`(base, …)` read back: `base` joined and normalised
+/// (absolute paths, as older artifacts hold them, are returned as they are).
+pub fn resolve_from(base: &Path, stored: &Path) -> PathBuf {
+    if stored.is_absolute() {
+        stored.to_path_buf()
+    } else {
+        absolute(&base.join(stored))
     }
 }
 
@@ -553,6 +657,106 @@ mod tests {
             ws.stage("demo", &[&input], &("opt", 1)).unwrap().status(),
             StageStatus::OutputMissing(_)
         ));
+    }
+
+    #[test]
+    fn paths_relative_to_a_folder_and_back() {
+        let base = Path::new("/data/phantom/workspace");
+        for (p, rel) in [
+            ("/data/phantom/videos/p01.mp4", "../videos/p01.mp4"),
+            ("/data/phantom/workspace/frames/p01", "frames/p01"),
+            ("/data/phantom/workspace", "."),
+            ("/other/ct.stl", "../../../other/ct.stl"),
+            ("/data/phantom/./videos/../ct/x.stl", "../ct/x.stl"),
+        ] {
+            assert_eq!(relative_to(base, Path::new(p)), Path::new(rel), "{p}");
+            assert_eq!(
+                resolve_from(base, &relative_to(base, Path::new(p))),
+                absolute(Path::new(p)),
+                "{p}"
+            );
+        }
+        assert_eq!(resolve_from(base, Path::new("/abs/x")), Path::new("/abs/x"));
+    }
+
+    #[test]
+    fn a_workspace_copied_whole_with_its_inputs_stays_up_to_date() {
+        let d = tempfile::tempdir().unwrap();
+        let a = d.path().join("a");
+        fs::create_dir_all(a.join("videos")).unwrap();
+        fs::write(a.join("videos/p01.mp4"), "video").unwrap();
+        let ws = Workspace::new(a.join("workspace"));
+        let video = a.join("videos/p01.mp4");
+        let opts = serde_json::json!({ "source": video, "fps": 10 });
+        let stage = ws.stage("frames/p01", &[&video], &opts).unwrap();
+        assert_eq!(stage.status(), StageStatus::NeverRun);
+        fs::create_dir_all(ws.root().join("frames/p01")).unwrap();
+        stage.finish(&[&ws.root().join("frames/p01")]).unwrap();
+        let text = fs::read_to_string(ws.stages_dir().join("frames__p01.json")).unwrap();
+        assert!(
+            !text.contains(&*d.path().to_string_lossy()),
+            "no absolute path in the record: {text}"
+        );
+        // Copy the phantom folder elsewhere: the same stage is done there.
+        let b = d.path().join("b");
+        copy_tree(&a, &b);
+        let ws_b = Workspace::new(b.join("workspace"));
+        let video_b = b.join("videos/p01.mp4");
+        let opts_b = serde_json::json!({ "source": video_b, "fps": 10 });
+        assert_eq!(
+            ws_b.stage("frames/p01", &[&video_b], &opts_b)
+                .unwrap()
+                .status(),
+            StageStatus::Done
+        );
+        // The workspace alone copied elsewhere, the inputs where they were: done too.
+        let ws_c = Workspace::new(d.path().join("elsewhere/deeper/workspace"));
+        copy_tree(ws.root(), ws_c.root());
+        assert_eq!(
+            ws_c.stage("frames/p01", &[&video], &opts).unwrap().status(),
+            StageStatus::Done
+        );
+        // Other options are a change.
+        let other = serde_json::json!({ "source": video_b, "fps": 5 });
+        assert_eq!(
+            ws_b.stage("frames/p01", &[&video_b], &other)
+                .unwrap()
+                .status(),
+            StageStatus::Changed
+        );
+        // A different video there is a change.
+        fs::write(&video_b, "other").unwrap();
+        assert_eq!(
+            ws_b.stage("frames/p01", &[&video_b], &opts_b)
+                .unwrap()
+                .status(),
+            StageStatus::Changed
+        );
+        // A record written with absolute paths (before they were relative) still matches.
+        let mut old: StageRecord = serde_json::from_str(&text).unwrap();
+        old.inputs[0].path = video.clone();
+        old.options = opts.clone();
+        fs::write(
+            ws.stages_dir().join("frames__p01.json"),
+            serde_json::to_string(&old).unwrap(),
+        )
+        .unwrap();
+        assert_eq!(
+            ws.stage("frames/p01", &[&video], &opts).unwrap().status(),
+            StageStatus::Done
+        );
+    }
+
+    fn copy_tree(from: &Path, to: &Path) {
+        fs::create_dir_all(to).unwrap();
+        for e in fs::read_dir(from).unwrap().flatten() {
+            let t = to.join(e.file_name());
+            if e.path().is_dir() {
+                copy_tree(&e.path(), &t);
+            } else {
+                fs::copy(e.path(), t).unwrap();
+            }
+        }
     }
 
     #[test]

@@ -67,6 +67,47 @@ fn interrupted_run_resumes_to_the_same_trajectory() {
         "{again}"
     );
     assert!(!again.contains(" done"), "{again}");
+
+    // The phantom folder copied whole (config, videos, CT, EM, truth and the finished
+    // workspace) to another place: `raul run` there finds everything up to date.
+    let phantom = whole.source.parent().unwrap();
+    let copy = common::scratch("run_copied");
+    for e in std::fs::read_dir(phantom).unwrap().flatten() {
+        let name = e.file_name();
+        if e.path().is_dir() && name != "workspace" {
+            common::copy_dir(&e.path(), &copy.join(&name));
+        }
+    }
+    common::copy_dir(ws, &copy.join("workspace"));
+    std::fs::remove_file(copy.join("workspace/.raul.lock")).ok();
+    let text = std::fs::read_to_string(&whole.source).unwrap().replace(
+        &format!("workspace = \"{}\"", ws.display()),
+        "workspace = \"workspace\"",
+    );
+    assert!(text.contains("workspace = \"workspace\""), "{text}");
+    std::fs::write(copy.join("phantom.toml"), text).unwrap();
+    let (code, there, err) =
+        common::raul_run(&["run", copy.join("phantom.toml").to_str().unwrap()]);
+    assert_eq!(code, 0, "raul run on the copy: {there}\n{err}");
+    println!("{there}");
+    for step in [
+        "reference",
+        "register",
+        "centerline",
+        "localize p01",
+        "metrics",
+    ] {
+        let line = there
+            .lines()
+            .find(|l| l.trim_start().starts_with(step))
+            .unwrap_or_else(|| panic!("no line for {step}: {there}"));
+        assert!(line.contains("up to date"), "copied folder, {step}: {line}");
+    }
+    assert_eq!(
+        trajectory(&copy.join("workspace")),
+        a,
+        "the copy's trajectory is the original's"
+    );
     // A synthetic query: the metrics also hold those of the truth of the same frames.
     let m: raul::metrics::Metrics =
         serde_json::from_slice(&std::fs::read(ws.join("queries/p01/metrics.json")).unwrap())

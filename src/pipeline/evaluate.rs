@@ -193,7 +193,7 @@ pub fn reconstruction_accuracy(ws: &Workspace) -> Result<Option<ReconstructionAc
     if !p.is_file() {
         return Ok(None);
     }
-    let f: RegistrationFile = read_json(&p)?;
+    let f = RegistrationFile::read(&p)?;
     let a = &f.registration.accuracy;
     Ok(Some(ReconstructionAccuracy {
         mean_point_error_mm: a.mean_point_error_mm,

@@ -284,6 +284,27 @@ pub struct RegistrationFile {
     pub registered_points_ply: PathBuf,
 }
 
+impl RegistrationFile {
+    /// `model_to_ct.json`, its paths (stored relative to its folder) made whole again.
+    pub fn read(path: &Path) -> Result<RegistrationFile> {
+        let mut f: RegistrationFile = read_json(path)?;
+        let dir = path.parent().unwrap_or(Path::new("."));
+        f.mesh = crate::workspace::resolve_from(dir, &f.mesh);
+        f.registered_points_ply = crate::workspace::resolve_from(dir, &f.registered_points_ply);
+        Ok(f)
+    }
+
+    /// Written with its paths relative to its folder, so a copied phantom folder holds the
+    /// same bytes.
+    fn write(&self, path: &Path) -> Result<()> {
+        let dir = path.parent().unwrap_or(Path::new("."));
+        let mut f = self.clone();
+        f.mesh = crate::workspace::relative_to(dir, &f.mesh);
+        f.registered_points_ply = crate::workspace::relative_to(dir, &f.registered_points_ply);
+        write_json_atomic(path, &f)
+    }
+}
+
 /// What `raul register` did.
 #[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct RegisterSummary {
@@ -373,10 +394,7 @@ pub fn run(
         &(&ct.landmarks, ct.mesh_coordinates, &config.registration),
     )?;
     if !force && stage.is_done() {
-        if let (Ok(file), Some(sim)) = (
-            read_json::<RegistrationFile>(&json_path),
-            load_model_to_ct(ws)?,
-        ) {
+        if let (Ok(file), Some(sim)) = (RegistrationFile::read(&json_path), load_model_to_ct(ws)?) {
             let updated = update_trajectories(ws, &sim)?;
             return Ok(RegisterSummary {
                 up_to_date: true,
@@ -434,7 +452,7 @@ pub fn run(
     };
     let registered: Vec<Point3<f64>> = points.iter().map(|p| sim.apply(p)).collect();
     write_points_ply(&ply_path, &registered)?;
-    write_json_atomic(&json_path, &file)?;
+    file.write(&json_path)?;
     stage.finish(&[&json_path, &ply_path])?;
     progress.update("ICP", 3, 3);
     // The similarity as every later reader sees it (a JSON round trip may move the last bit of

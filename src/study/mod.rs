@@ -696,15 +696,13 @@ fn gather(configs: &[PathBuf]) -> Result<(Vec<StudyPhantom>, Vec<StudyQuery>, Ve
             queries: config.query.len(),
             without_metrics: without,
             config_sha256: file_sha256(&config.source),
-            registration: read_json::<crate::pipeline::register::RegistrationFile>(
-                &ws.model_to_ct_json(),
-            )
-            .ok()
-            .map(|r| RegistrationCheck {
-                mean_point_error_mm: r.registration.accuracy.mean_point_error_mm,
-                hd95_mm: r.registration.accuracy.hd95_mm,
-                landmark_rmse_after_icp_mm: r.landmark_rmse_after_icp_mm,
-            }),
+            registration: crate::pipeline::register::RegistrationFile::read(&ws.model_to_ct_json())
+                .ok()
+                .map(|r| RegistrationCheck {
+                    mean_point_error_mm: r.registration.accuracy.mean_point_error_mm,
+                    hd95_mm: r.registration.accuracy.hd95_mm,
+                    landmark_rmse_after_icp_mm: r.landmark_rmse_after_icp_mm,
+                }),
         });
     }
     Ok((phantoms, queries, warnings))
