@@ -24,10 +24,106 @@ impl Workspace {
     /// Create the workspace if needed and take its lock for the lifetime of the guard.
     pub fn lock(&self, command: &str) -> Result<WorkspaceLock> {
         fs::create_dir_all(&self.root).map_err(|e| self.unwritable(e))?;
-        WorkspaceLock::acquire(&self.root.join(".raul.lock"), command).map_err(|e| match e {
-            Error::Io { source, .. } if not_writable(&source) => self.unwritable(source),
-            e => e,
+        let lock =
+            WorkspaceLock::acquire(&self.root.join(".raul.lock"), command).map_err(
+                |e| match e {
+                    Error::Io { source, .. } if not_writable(&source) => self.unwritable(source),
+                    e => e,
+                },
+            )?;
+        let (n, bytes) = self.remove_leftovers();
+        if n > 0 {
+            tracing::info!(
+                entries = n,
+                mb = format!("{:.1}", bytes as f64 / 1e6),
+                "removed what interrupted runs left in the workspace"
+            );
+        }
+        Ok(lock)
+    }
+
+    /// Whether the finished stage `name` was computed from `input` as it is now: `Some(true)`
+    /// when its record holds an input of this path (or, for older records, of any path) with
+    /// the file's current content, `Some(false)` when it holds another content, `None` when
+    /// there is no record or the file cannot be read.
+    pub fn computed_from_current(&self, name: &str, input: &Path) -> Option<bool> {
+        let record_path = self
+            .stages_dir()
+            .join(format!("{}.json", name.replace('/', "__")));
+        let record: StageRecord =
+            serde_json::from_str(&fs::read_to_string(record_path).ok()?).ok()?;
+        let now = InputFingerprint::of(input).ok()?;
+        let rel = relative_to(&self.root, input);
+        let mine: Vec<&InputFingerprint> = record
+            .inputs
+            .iter()
+            .filter(|f| f.path == rel || absolute(&f.path) == absolute(input))
+            .collect();
+        Some(if mine.is_empty() {
+            record.inputs.iter().any(|f| f.sha256 == now.sha256)
+        } else {
+            mine.iter().any(|f| f.sha256 == now.sha256)
         })
+    }
+
+    /// Remove what runs that died left behind: temporary siblings (`.NAME.tmp-PID`,
+    /// `.NAME.old-PID`) whose process is gone, and the stages' scratch folders in `tmp/`.
+    /// Called with the lock held, so no other run is using them. Returns (entries, bytes).
+    pub fn remove_leftovers(&self) -> (usize, u64) {
+        fn size(p: &Path) -> u64 {
+            if p.is_dir() {
+                fs::read_dir(p)
+                    .map(|r| r.flatten().map(|e| size(&e.path())).sum())
+                    .unwrap_or(0)
+            } else {
+                fs::metadata(p).map(|m| m.len()).unwrap_or(0)
+            }
+        }
+        fn dead_temp(name: &str) -> bool {
+            let Some(rest) = name.strip_prefix('.') else {
+                return false;
+            };
+            [".tmp-", ".old-"].iter().any(|tag| {
+                rest.rsplit_once(tag)
+                    .and_then(|(_, pid)| pid.parse::<u32>().ok())
+                    .is_some_and(|pid| {
+                        pid != std::process::id() && !Path::new(&format!("/proc/{pid}")).exists()
+                    })
+            })
+        }
+        fn walk(dir: &Path, depth: usize, found: &mut Vec<PathBuf>) {
+            let Ok(entries) = fs::read_dir(dir) else {
+                return;
+            };
+            for e in entries.flatten() {
+                let name = e.file_name().to_string_lossy().into_owned();
+                let is_dir = e.file_type().map(|t| t.is_dir()).unwrap_or(false);
+                if dead_temp(&name) {
+                    found.push(e.path());
+                } else if is_dir && depth > 0 {
+                    walk(&e.path(), depth - 1, found);
+                }
+            }
+        }
+        let mut found = Vec::new();
+        walk(&self.root, 5, &mut found);
+        if let Ok(entries) = fs::read_dir(self.tmp_dir()) {
+            found.extend(entries.flatten().map(|e| e.path()));
+        }
+        let (mut n, mut bytes) = (0, 0);
+        for p in found {
+            let b = size(&p);
+            let gone = if p.is_dir() {
+                fs::remove_dir_all(&p)
+            } else {
+                fs::remove_file(&p)
+            };
+            if gone.is_ok() {
+                n += 1;
+                bytes += b;
+            }
+        }
+        (n, bytes)
     }
 
     /// A workspace RAUL may not write to is an input error that says what to do.
@@ -757,6 +853,44 @@ mod tests {
                 fs::copy(e.path(), t).unwrap();
             }
         }
+    }
+
+    #[test]
+    fn leftovers_of_dead_runs_are_removed_when_the_lock_is_taken() {
+        let d = tempfile::tempdir().unwrap();
+        let ws = Workspace::new(d.path().join("ws"));
+        let dead = 4_000_000_000u32; // no such process
+        let own = std::process::id();
+        let q = ws.root().join("queries/p01");
+        fs::create_dir_all(q.join(format!(".model.tmp-{dead}"))).unwrap();
+        fs::write(
+            q.join(format!(".model.tmp-{dead}/images.bin")),
+            vec![0u8; 1000],
+        )
+        .unwrap();
+        fs::create_dir_all(ws.root().join("reference")).unwrap();
+        fs::write(
+            ws.root().join(format!("reference/.features.db.tmp-{dead}")),
+            "x",
+        )
+        .unwrap();
+        fs::write(q.join(format!(".trajectory.csv.tmp-{own}")), "mine").unwrap();
+        fs::write(q.join("trajectory.csv"), "kept").unwrap();
+        fs::write(q.join(".hidden.tmp-notapid"), "kept").unwrap();
+        fs::create_dir_all(ws.tmp_dir().join("match-queries_p01_matched")).unwrap();
+        let _lock = ws.lock("test").unwrap();
+        assert!(!q.join(format!(".model.tmp-{dead}")).exists());
+        assert!(!ws
+            .root()
+            .join(format!("reference/.features.db.tmp-{dead}"))
+            .exists());
+        assert!(!ws.tmp_dir().join("match-queries_p01_matched").exists());
+        assert!(
+            q.join(format!(".trajectory.csv.tmp-{own}")).exists(),
+            "this run's own"
+        );
+        assert!(q.join("trajectory.csv").exists());
+        assert!(q.join(".hidden.tmp-notapid").exists());
     }
 
     #[test]

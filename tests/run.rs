@@ -108,6 +108,35 @@ fn interrupted_run_resumes_to_the_same_trajectory() {
         a,
         "the copy's trajectory is the original's"
     );
+
+    // There, p01's video replaced by a broken one: its localization fails, the earlier
+    // results stay on disk marked superseded, and nothing presents them as current.
+    let cfg = copy.join("phantom.toml");
+    let video = copy.join("videos/p01.mp4");
+    let good = std::fs::read(&video).unwrap();
+    std::fs::write(&video, b"not a video").unwrap();
+    let (code, out, err) = common::raul_run(&["run", cfg.to_str().unwrap()]);
+    assert_ne!(code, 0, "a failed localization fails the run: {out}\n{err}");
+    println!("{out}");
+    assert!(out.contains("FAILED"), "{out}");
+    let ws_copy = copy.join("workspace");
+    assert!(
+        ws_copy.join("queries/p01/failed.json").is_file(),
+        "marked superseded"
+    );
+    assert_eq!(trajectory(&ws_copy), a, "the earlier trajectory is kept");
+    let (code, _, err) = common::raul_run(&["metrics", cfg.to_str().unwrap(), "--query", "p01"]);
+    assert_eq!(code, 2, "{err}");
+    assert!(err.contains("latest localization failed"), "{err}");
+    // The video back: the run recomputes the frames and finds the rest up to date.
+    std::fs::write(&video, good).unwrap();
+    let (code, out, err) = common::raul_run(&["run", cfg.to_str().unwrap()]);
+    assert_eq!(code, 0, "{out}\n{err}");
+    assert!(
+        !ws_copy.join("queries/p01/failed.json").exists(),
+        "a success removes the mark"
+    );
+    assert_eq!(trajectory(&ws_copy), a);
     // A synthetic query: the metrics also hold those of the truth of the same frames.
     let m: raul::metrics::Metrics =
         serde_json::from_slice(&std::fs::read(ws.join("queries/p01/metrics.json")).unwrap())

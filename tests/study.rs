@@ -292,6 +292,70 @@ fn study_of_two_tiny_phantoms_writes_every_file() {
     ]);
     assert_eq!(rc, 2);
     assert!(err.contains("not a RAUL study folder"), "{err}");
+
+    // A file of the user's in an earlier study folder: refused, named, kept.
+    std::fs::write(out.join("my_notes.txt"), "mine").unwrap();
+    let (rc, _, err) = common::raul_run(&[
+        "study",
+        a_cfg.to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    assert_eq!(rc, 2, "{err}");
+    assert!(err.contains("my_notes.txt"), "{err}");
+    assert_eq!(
+        std::fs::read_to_string(out.join("my_notes.txt")).unwrap(),
+        "mine"
+    );
+    std::fs::remove_file(out.join("my_notes.txt")).unwrap();
+
+    // A query localized again (here: fewer frames) after its metrics: the study refuses the
+    // old metrics, naming the query, until `raul metrics` has run on the new trajectory.
+    let c = raul::config::PhantomConfig::load(&a_cfg).unwrap();
+    let ws = raul::workspace::Workspace::new(&c.phantom.workspace);
+    let q = &c.query[0].id;
+    let relocalized = truth_trajectory(&a_dir, q, 0..20);
+    relocalized.write_csv(&ws.trajectory_csv(q)).unwrap();
+    // An old modification time does not hide it (the check is on content).
+    let old = std::time::SystemTime::now() - std::time::Duration::from_secs(3600);
+    std::fs::File::options()
+        .write(true)
+        .open(ws.trajectory_csv(q))
+        .unwrap()
+        .set_modified(old)
+        .unwrap();
+    let (rc, _, err) = common::raul_run(&[
+        "study",
+        a_cfg.to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    assert_eq!(rc, 2, "stale metrics used: {err}");
+    assert!(
+        err.contains(&format!("query {q}")) && err.contains("raul metrics"),
+        "{err}"
+    );
+    let (rc, _, err) = common::raul_run(&["metrics", a_cfg.to_str().unwrap()]);
+    assert_eq!(rc, 0, "{err}");
+    let (rc, stdout, err) = common::raul_run(&[
+        "study",
+        a_cfg.to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+        "--json",
+    ]);
+    assert_eq!(rc, 0, "{err}");
+    let v: serde_json::Value = serde_json::from_str(stdout.trim()).unwrap();
+    let cov = v["study"]["queries"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .find(|x| x["query"] == q.as_str())
+        .map(|x| x["coverage"].as_f64().unwrap())
+        .unwrap();
+    let expected = relocalized.coverage();
+    println!("after raul metrics: coverage {cov:.3} (the new trajectory's {expected:.3})");
+    assert!((cov - expected).abs() < 1e-9, "{cov} vs {expected}");
 }
 
 #[test]

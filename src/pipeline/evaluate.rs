@@ -421,6 +421,21 @@ pub fn run(
             summary.not_localized.push(q.id.clone());
             continue;
         }
+        // Its latest localization failed: the trajectory on disk is an earlier one's.
+        if let Some(f) = crate::pipeline::localize::latest_failure(ws, &q.id) {
+            if query.is_some() {
+                return Err(Error::input(
+                    ws.query_dir(&q.id).join("failed.json"),
+                    format!(
+                        "query {}: its latest localization failed ({}); the earlier trajectory \
+                         is kept but not evaluated",
+                        q.id, f.error
+                    ),
+                ));
+            }
+            summary.not_localized.push(q.id.clone());
+            continue;
+        }
         let json = ws.evaluation_json(&q.id);
         let csv = evaluation_csv(ws, &q.id);
         let registration = ws.model_to_ct_json();

@@ -294,6 +294,57 @@ pub fn run(
     force: bool,
     progress: &Progress,
 ) -> Result<LocalizeSummary> {
+    let r = run_stages(config, ws, colmap, req, force, progress);
+    // The outcome of the latest attempt: a failure leaves the earlier results on disk but
+    // marks them superseded (`failed.json`), so metrics and studies do not pass them off as
+    // current; a success removes the mark.
+    let marker = failed_marker(&QueryPaths::new(ws, config, req).dir);
+    match &r {
+        Ok(_) => {
+            let _ = std::fs::remove_file(&marker);
+        }
+        // Only where earlier results exist to be marked.
+        Err(e) if !matches!(e, Error::Locked { .. }) => {
+            if marker.parent().is_some_and(|d| d.is_dir()) {
+                let _ = write_json_atomic(
+                    &marker,
+                    &FailedAttempt {
+                        error: e.to_string(),
+                        failed_unix_s: crate::workspace::now_unix_s(),
+                    },
+                );
+            }
+        }
+        Err(_) => {}
+    }
+    r
+}
+
+/// `failed.json` in a query's folder: its latest localization failed.
+pub fn failed_marker(query_dir: &Path) -> PathBuf {
+    query_dir.join("failed.json")
+}
+
+/// What `failed.json` holds.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct FailedAttempt {
+    pub error: String,
+    pub failed_unix_s: u64,
+}
+
+/// The latest localization of query `id` (the configured variant) failed: its error.
+pub fn latest_failure(ws: &Workspace, id: &str) -> Option<FailedAttempt> {
+    read_json(&failed_marker(&ws.query_dir(id))).ok()
+}
+
+fn run_stages(
+    config: &PhantomConfig,
+    ws: &Workspace,
+    colmap: &Colmap,
+    req: &LocalizeRequest,
+    force: bool,
+    progress: &Progress,
+) -> Result<LocalizeSummary> {
     config.video_source(&req.query_id)?;
     // This query's [sift] overrides, if any (detection only: compatible with the reference).
     let config = &*config.for_video(&req.query_id);

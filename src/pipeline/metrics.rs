@@ -145,6 +145,21 @@ pub fn run(
             not_localized.push(id.to_string());
             continue;
         }
+        // Its latest localization failed: the trajectory on disk is an earlier one's.
+        if let Some(f) = crate::pipeline::localize::latest_failure(ws, id) {
+            let message = format!(
+                "query {id}: its latest localization failed ({}); the earlier trajectory is kept \
+                 but not used. Fix it and run `raul localize {} --query {id}` again",
+                f.error,
+                config.source.display()
+            );
+            if query.is_some() {
+                return Err(Error::input(ws.query_dir(id).join("failed.json"), message));
+            }
+            warnings.push(message);
+            not_localized.push(id.to_string());
+            continue;
+        }
         let json = ws.metrics_json(id);
         let centerline_json = ws.centerline_json();
         let truth = truth_poses(config, id);

@@ -633,18 +633,42 @@ fn gather(configs: &[PathBuf]) -> Result<(Vec<StudyPhantom>, Vec<StudyQuery>, Ve
         for q in &config.query {
             let json = ws.metrics_json(&q.id);
             let trajectory = ws.trajectory_csv(&q.id);
+            if let Some(f) = crate::pipeline::localize::latest_failure(&ws, &q.id) {
+                warnings.push(format!(
+                    "{}: query {} left out: its latest localization failed ({}); its earlier \
+                     results are kept on disk but not used",
+                    path.display(),
+                    q.id,
+                    f.error
+                ));
+                continue;
+            }
             if !json.is_file() {
                 without.push(q.id.clone());
                 continue;
             }
             let metrics: Metrics = read_json(&json)?;
             let mut qw = Vec::new();
-            if older_than(&json, &trajectory) {
-                qw.push(format!(
-                    "metrics.json is older than trajectory.csv: rerun `raul metrics {} --query {}`",
-                    path.display(),
-                    q.id
-                ));
+            // Metrics of another trajectory than the one on disk are never used.
+            let stale = || {
+                Error::input(
+                    &json,
+                    format!(
+                        "query {}: these metrics were computed from an earlier trajectory.csv \
+                         (it was localized again since); run `raul metrics {} --query {}` (or \
+                         `raul run`) first",
+                        q.id,
+                        path.display(),
+                        q.id
+                    ),
+                )
+            };
+            match ws.computed_from_current(&format!("queries/{}/metrics", q.id), &trajectory) {
+                Some(false) => return Err(stale()),
+                Some(true) => {}
+                None if !trajectory.is_file() => {}
+                None if older_than(&json, &trajectory) => return Err(stale()),
+                None => {}
             }
             let coverage = if metrics.frames.total > 0 {
                 metrics.frames.localized as f64 / metrics.frames.total as f64
@@ -708,7 +732,8 @@ fn gather(configs: &[PathBuf]) -> Result<(Vec<StudyPhantom>, Vec<StudyQuery>, Ve
     Ok((phantoms, queries, warnings))
 }
 
-/// The folder DIR may be replaced only if it is absent, empty or an earlier study.
+/// The folder DIR may be replaced only if it is absent, empty or an earlier study holding
+/// nothing but what a study writes (a file of the user's in it would be lost: refused, named).
 fn check_out(out: &Path) -> Result<()> {
     if !out.exists() {
         return Ok(());
@@ -716,20 +741,54 @@ fn check_out(out: &Path) -> Result<()> {
     if !out.is_dir() {
         return Err(Error::input(out, "exists and is not a folder"));
     }
-    let empty = std::fs::read_dir(out)
+    let entries: Vec<std::fs::DirEntry> = std::fs::read_dir(out)
         .map_err(io_err(out))?
-        .next()
-        .is_none();
-    if empty || out.join("study.json").is_file() {
-        Ok(())
-    } else {
-        Err(Error::input(
+        .flatten()
+        .collect();
+    if entries.is_empty() {
+        return Ok(());
+    }
+    if !out.join("study.json").is_file() {
+        return Err(Error::input(
             out,
             "exists and is not a RAUL study folder (no study.json): it would be replaced; choose \
              another --out",
-        ))
+        ));
     }
+    let mut foreign = Vec::new();
+    for e in entries {
+        let name = e.file_name().to_string_lossy().into_owned();
+        let path = e.path();
+        if name == "figures" && path.is_dir() {
+            for f in std::fs::read_dir(&path).map_err(io_err(&path))?.flatten() {
+                let fname = f.file_name().to_string_lossy().into_owned();
+                let written =
+                    f.path().is_file() && (fname.ends_with(".png") || fname.ends_with(".svg"));
+                if !written {
+                    foreign.push(format!("figures/{fname}"));
+                }
+            }
+        } else if !(path.is_file() && STUDY_FILES.contains(&name.as_str())) {
+            foreign.push(name);
+        }
+    }
+    if foreign.is_empty() {
+        return Ok(());
+    }
+    foreign.sort();
+    Err(Error::input(
+        out,
+        format!(
+            "is an earlier study, but also holds {} that a study does not write: {}; replacing the \
+             folder would delete them. Move them out or choose another --out",
+            if foreign.len() == 1 { "a file" } else { "files" },
+            foreign.join(", ")
+        ),
+    ))
 }
+
+/// The files a study writes at the top of its folder (besides `figures/`).
+const STUDY_FILES: [&str; 4] = ["study.json", "metrics.csv", "table2.md", "report.html"];
 
 /// `raul study CONFIG... --out DIR`.
 pub fn run(configs: &[PathBuf], out: &Path) -> Result<Study> {
@@ -1228,7 +1287,20 @@ mod tests {
         let e = check_out(d.path()).unwrap_err();
         assert_eq!(e.exit_code(), 2);
         std::fs::write(d.path().join("study.json"), "{}").unwrap();
-        assert!(check_out(d.path()).is_ok());
+        // An earlier study with a file of the user's in it: refused, the file named.
+        let e = check_out(d.path()).unwrap_err();
+        assert_eq!(e.exit_code(), 2);
+        assert!(e.to_string().contains("notes.txt"), "{e}");
+        std::fs::remove_file(d.path().join("notes.txt")).unwrap();
+        for f in STUDY_FILES {
+            std::fs::write(d.path().join(f), "x").unwrap();
+        }
+        std::fs::create_dir_all(d.path().join("figures")).unwrap();
+        std::fs::write(d.path().join("figures/box_ldlj_t.png"), "x").unwrap();
+        assert!(check_out(d.path()).is_ok(), "only what a study writes");
+        std::fs::write(d.path().join("figures/my_edit.xcf"), "x").unwrap();
+        let e = check_out(d.path()).unwrap_err();
+        assert!(e.to_string().contains("figures/my_edit.xcf"), "{e}");
         assert_eq!(slug("a b/c-d_e"), "a_b_c-d_e");
     }
 }
