@@ -244,6 +244,10 @@ pub struct VideoOptions {
     pub max_side: Option<u32>,
     /// `[x, y, width, height]` in native pixels, applied before scaling.
     pub crop: Option<[u32; 4]>,
+    /// Use a video that decodes to fewer frames than its container's duration promises (a
+    /// truncated or damaged file is refused otherwise). Only written to stage records when set.
+    #[serde(skip_serializing_if = "std::ops::Not::not")]
+    pub accept_early_end: bool,
 }
 
 impl Default for VideoOptions {
@@ -253,6 +257,7 @@ impl Default for VideoOptions {
             fps_given: false,
             max_side: None,
             crop: None,
+            accept_early_end: false,
         }
     }
 }

@@ -255,7 +255,13 @@ pub fn extract_frames(
             progress,
         )?
     } else {
-        extract_from_video(src, req.options.fps, crop, (out_w, out_h), &tmp, progress)?
+        let frames =
+            extract_from_video(src, req.options.fps, crop, (out_w, out_h), &tmp, progress)?;
+        if let Err(e) = check_complete(src, frames.len(), req.options) {
+            let _ = std::fs::remove_dir_all(&tmp);
+            return Err(e);
+        }
+        frames
     };
     if frames.is_empty() {
         let _ = fs::remove_dir_all(&tmp);
@@ -368,6 +374,43 @@ pub fn scaled_size(w: u32, h: u32, max_side: Option<u32>) -> (u32, u32) {
         }
         _ => (w, h),
     }
+}
+
+/// A video that decodes to fewer frames than its container's duration promises (more than
+/// two missing at the extraction rate) is refused: a truncated or damaged file would give the
+/// metrics of part of an exploration. `[video] accept_early_end` takes what decodes.
+fn check_complete(video: &Path, decoded: usize, options: &VideoOptions) -> Result<()> {
+    let info = probe(video)?;
+    let Some(expected) = expected_frames(info.duration_s, options.fps) else {
+        return Ok(());
+    };
+    if decoded as u64 + 2 >= expected {
+        return Ok(());
+    }
+    let decoded_s = decoded as f64 / options.fps;
+    if options.accept_early_end {
+        tracing::warn!(
+            video = %video.display(),
+            decoded,
+            expected,
+            "the video ends early ([video] accept_early_end): using what decodes"
+        );
+        return Ok(());
+    }
+    Err(Error::input(
+        video,
+        format!(
+            "the video ends early: {decoded} frames decode at {} fps ({decoded_s:.1} s), but its \
+             container says {:.1} s ({expected} frames). A truncated or damaged file? Copy it \
+             again from the recorder; to use what decodes, set [video] accept_early_end = true",
+            options.fps, info.duration_s
+        ),
+    ))
+}
+
+/// Frames a video of `duration_s` gives at `fps` (none when the container gives no duration).
+fn expected_frames(duration_s: f64, fps: f64) -> Option<u64> {
+    (duration_s > 0.0 && fps > 0.0).then(|| (duration_s * fps).round() as u64)
 }
 
 fn frame_name(i: usize) -> String {
@@ -895,6 +938,12 @@ mod tests {
             parse_showinfo_pts_time("[Parsed_showinfo_1 @ 0x5] config in time_base: 1/5"),
             None
         );
+    }
+
+    #[test]
+    fn expected_frames_of_a_duration() {
+        assert_eq!(expected_frames(4.6, 10.0), Some(46));
+        assert_eq!(expected_frames(0.0, 10.0), None);
     }
 
     #[test]

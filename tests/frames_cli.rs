@@ -82,6 +82,55 @@ fn video_frames_have_the_expected_count_and_timestamps() {
 }
 
 #[test]
+fn a_truncated_video_is_refused_unless_accepted() {
+    let dir = common::scratch("frames_truncated");
+    // 4 s whose index is at the front (as recorders that stream write it): cut in half, the
+    // file still says 4 s and decodes to its first part without an error from ffmpeg.
+    let full = dir.join("full.mp4");
+    let status = std::process::Command::new("ffmpeg")
+        .args(["-nostdin", "-loglevel", "error", "-y", "-f", "lavfi", "-i"])
+        .arg("testsrc=size=160x120:rate=25")
+        .args(["-t", "4", "-pix_fmt", "yuv420p", "-c:v", "libx264"])
+        .args(["-movflags", "+faststart"])
+        .arg(&full)
+        .status()
+        .unwrap();
+    assert!(status.success());
+    let bytes = std::fs::read(&full).unwrap();
+    std::fs::write(dir.join("ref.mp4"), &bytes[..bytes.len() / 2]).unwrap();
+    let cfg = write_config(&dir, "ref.mp4", "[video]\nfps = 10.0\n");
+    let (code, _, err) =
+        common::raul_run(&["frames", cfg.to_str().unwrap(), "--video", "reference"]);
+    println!("{err}");
+    assert_eq!(code, 2, "{err}");
+    assert!(
+        err.contains("ref.mp4") && err.contains("ends early") && err.contains("4.0 s (40 frames)"),
+        "names the file and both numbers: {err}"
+    );
+    assert!(
+        !dir.join("ws/frames/reference/frames.json").exists(),
+        "no frames written"
+    );
+    // The whole file passes; the cut one with the override too.
+    std::fs::copy(&full, dir.join("whole.mp4")).unwrap();
+    let ok = write_config(&dir, "whole.mp4", "[video]\nfps = 10.0\n");
+    let (code, _, err) =
+        common::raul_run(&["frames", ok.to_str().unwrap(), "--video", "reference"]);
+    assert_eq!(code, 0, "{err}");
+    let cfg = write_config(
+        &dir,
+        "ref.mp4",
+        "[video]\nfps = 10.0\naccept_early_end = true\n",
+    );
+    let (code, _, err) =
+        common::raul_run(&["frames", cfg.to_str().unwrap(), "--video", "reference"]);
+    assert_eq!(code, 0, "{err}");
+    let set = raul::video::FrameSet::load(&dir.join("ws/frames/reference")).unwrap();
+    println!("accepted: {} frames of the promised 40", set.frames.len());
+    assert!(set.frames.len() < 38, "{} frames", set.frames.len());
+}
+
+#[test]
 fn image_folder_input_with_auto_fov_mask() {
     let dir = common::scratch("frames_folder");
     let imgs = dir.join("imgs");
