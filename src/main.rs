@@ -21,8 +21,21 @@ fn main() -> ExitCode {
         quiet: cli.quiet,
         json: cli.json,
     };
+    raul::process::handle_interrupts(std::time::Duration::from_secs(5), INTERRUPTED);
     match run(&cli, ui) {
         Ok(code) => ExitCode::from(code),
+        Err(_) if raul::process::interrupted().is_some() => {
+            let sig = raul::process::interrupted().unwrap_or(2);
+            if cli.json {
+                out(&format!(
+                    "{}\n",
+                    json!({ "ok": false, "error": "interrupted", "exit_code": 128 + sig })
+                ));
+            } else {
+                eprintln!("{INTERRUPTED}");
+            }
+            ExitCode::from((128 + sig) as u8)
+        }
         Err(e) => {
             let code = e.exit_code();
             if cli.json {
@@ -37,6 +50,10 @@ fn main() -> ExitCode {
         }
     }
 }
+
+/// The one line an interrupted command ends with.
+const INTERRUPTED: &str =
+    "interrupted; run the same command again to resume (finished stages are kept)";
 
 /// Print either the JSON value or the human text.
 fn emit(ui: Ui, value: serde_json::Value, text: impl FnOnce() -> String) {

@@ -198,6 +198,7 @@ pub async fn run(
     };
 
     let cancel = cmd.cancel.clone().unwrap_or_default();
+    let interrupt = interrupt_token();
     let deadline = async {
         match cmd.timeout {
             Some(d) => tokio::time::sleep(d).await,
@@ -236,6 +237,10 @@ pub async fn run(
                 break;
             }
             _ = cancel.cancelled() => {
+                stopped = Some(Failure::Cancelled);
+                break;
+            }
+            _ = interrupt.cancelled() => {
                 stopped = Some(Failure::Cancelled);
                 break;
             }
@@ -284,6 +289,80 @@ fn classify(status: std::process::ExitStatus, lines: &[String]) -> Failure {
         (None, Some(sig)) => Failure::Signal(sig),
         (None, None) => Failure::ExitCode(-1),
     }
+}
+
+// ---- Ctrl-C and SIGTERM ----
+
+static INTERRUPT: std::sync::OnceLock<CancellationToken> = std::sync::OnceLock::new();
+static SIGNAL: std::sync::atomic::AtomicI32 = std::sync::atomic::AtomicI32::new(0);
+static HELD_LOCKS: std::sync::Mutex<Vec<PathBuf>> = std::sync::Mutex::new(Vec::new());
+
+/// Cancelled when the process gets SIGINT or SIGTERM: every running tool is stopped.
+pub fn interrupt_token() -> CancellationToken {
+    INTERRUPT.get_or_init(CancellationToken::new).clone()
+}
+
+/// The signal (2: SIGINT, 15: SIGTERM) that interrupted this process, if one did.
+pub fn interrupted() -> Option<i32> {
+    match SIGNAL.load(std::sync::atomic::Ordering::SeqCst) {
+        0 => None,
+        s => Some(s),
+    }
+}
+
+/// A workspace lock file this process holds (removed by an interrupt that cannot wait).
+pub fn hold_lock(path: &std::path::Path) {
+    if let Ok(mut l) = HELD_LOCKS.lock() {
+        l.push(path.to_path_buf());
+    }
+}
+
+/// The lock file was released.
+pub fn release_lock(path: &std::path::Path) {
+    if let Ok(mut l) = HELD_LOCKS.lock() {
+        l.retain(|p| p != path);
+    }
+}
+
+/// Catch SIGINT and SIGTERM: the running COLMAP or ffmpeg is stopped (its step fails, the
+/// error unwinds, locks are released on the way and `main` ends with one line and exit code
+/// 128 + signal). A step of RAUL's own code that does not finish within `grace` is not
+/// waited for: the held locks are removed and the process exits with the same line (what it
+/// left in the workspace is removed by the next run). `line` is that line.
+pub fn handle_interrupts(grace: Duration, line: &'static str) {
+    let Ok(rt) = tokio::runtime::Builder::new_current_thread()
+        .enable_all()
+        .build()
+    else {
+        return;
+    };
+    use tokio::signal::unix::{signal, SignalKind};
+    let Ok((mut int, mut term)) = rt.block_on(async {
+        Ok::<_, std::io::Error>((
+            signal(SignalKind::interrupt())?,
+            signal(SignalKind::terminate())?,
+        ))
+    }) else {
+        return;
+    };
+    std::thread::spawn(move || {
+        rt.block_on(async move {
+            let sig = tokio::select! {
+                _ = int.recv() => 2,
+                _ = term.recv() => 15,
+            };
+            SIGNAL.store(sig, std::sync::atomic::Ordering::SeqCst);
+            interrupt_token().cancel();
+            tokio::time::sleep(grace).await;
+            if let Ok(l) = HELD_LOCKS.lock() {
+                for p in l.iter() {
+                    let _ = std::fs::remove_file(p);
+                }
+            }
+            eprintln!("{line}");
+            std::process::exit(128 + sig);
+        })
+    });
 }
 
 /// Run `cmd` to completion from synchronous code.

@@ -608,6 +608,7 @@ impl WorkspaceLock {
                     let text = serde_json::to_string(&info).unwrap_or_default();
                     f.write_all(text.as_bytes()).map_err(io_err(path))?;
                     f.sync_all().map_err(io_err(path))?;
+                    crate::process::hold_lock(path);
                     return Ok(WorkspaceLock {
                         path: path.to_path_buf(),
                     });
@@ -654,6 +655,7 @@ impl WorkspaceLock {
 impl Drop for WorkspaceLock {
     fn drop(&mut self) {
         let _ = fs::remove_file(&self.path);
+        crate::process::release_lock(&self.path);
     }
 }
 

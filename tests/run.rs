@@ -220,3 +220,82 @@ fn interrupted_run_resumes_to_the_same_trajectory() {
     assert!(worst_mm < 0.1, "centres differ by {worst_mm} mm");
     assert!(worst_deg < 1.0, "rotations differ by {worst_deg} deg");
 }
+
+/// The pids of running `colmap` processes whose command line mentions `needle`.
+fn colmap_children(needle: &str) -> Vec<(u32, String)> {
+    let mut found = Vec::new();
+    for e in std::fs::read_dir("/proc").unwrap().flatten() {
+        let Ok(pid) = e.file_name().to_string_lossy().parse::<u32>() else {
+            continue;
+        };
+        let Ok(cmd) = std::fs::read(e.path().join("cmdline")) else {
+            continue;
+        };
+        let cmd = String::from_utf8_lossy(&cmd).replace('\0', " ");
+        if cmd.contains("colmap ") && cmd.contains(needle) {
+            found.push((pid, cmd));
+        }
+    }
+    found
+}
+
+#[test]
+fn ctrl_c_stops_colmap_releases_the_lock_and_the_run_resumes() {
+    let config = common::tiny_workspace("run_sigint", common::only_p01);
+    let ws = config.phantom.workspace.clone();
+    let child = common::raul()
+        .args(["run", config.source.to_str().unwrap()])
+        .stdout(Stdio::null())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    // Wait for a COLMAP child working on this workspace's query (registration or mapping).
+    let needle = ws.join("tmp").to_string_lossy().into_owned();
+    let t = Instant::now();
+    let mut seen = String::new();
+    while t.elapsed() < Duration::from_secs(600) {
+        if let Some((_, cmd)) = colmap_children(&needle)
+            .into_iter()
+            .find(|(_, c)| c.contains("image_registrator") || c.contains("mapper"))
+        {
+            seen = cmd;
+            break;
+        }
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    assert!(!seen.is_empty(), "no COLMAP registration or mapper started");
+    println!("interrupting during: {}", &seen[..seen.len().min(120)]);
+    let status = std::process::Command::new("kill")
+        .args(["-INT", &child.id().to_string()])
+        .status()
+        .unwrap();
+    assert!(status.success());
+    let out = child.wait_with_output().unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(130), "{err}");
+    let last = err.lines().last().unwrap_or_default();
+    assert!(
+        last.starts_with("interrupted; run the same command again"),
+        "{last}"
+    );
+    assert!(!ws.join(".raul.lock").exists(), "the lock is released");
+    assert!(
+        colmap_children(&needle).is_empty(),
+        "COLMAP was stopped with it"
+    );
+    // Run again: it resumes (the reference and the query's matching are not redone), and what
+    // the interrupted run left in tmp/ is gone.
+    let (code, again, err) = common::raul_run(&["run", config.source.to_str().unwrap()]);
+    assert_eq!(code, 0, "{again}\n{err}");
+    println!("{again}");
+    let line = again
+        .lines()
+        .find(|l| l.trim_start().starts_with("reference"))
+        .unwrap();
+    assert!(line.contains("up to date"), "{line}");
+    assert!(ws.join("queries/p01/trajectory.csv").is_file());
+    let left: Vec<_> = std::fs::read_dir(ws.join("tmp"))
+        .map(|r| r.flatten().map(|e| e.file_name()).collect())
+        .unwrap_or_default();
+    assert!(left.is_empty(), "left in tmp/: {left:?}");
+}

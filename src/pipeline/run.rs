@@ -148,6 +148,7 @@ pub fn run(
         }
     };
     record("register", t, r);
+    stop_if_interrupted()?;
     let t = Instant::now();
     let r = match &config.ct {
         None => Ok(StepStatus::Skipped("no [ct] section in the config".into())),
@@ -160,6 +161,7 @@ pub fn run(
         }
     };
     record("centerline", t, r);
+    stop_if_interrupted()?;
 
     // Every query; one failing does not stop the others.
     let mut localizations = Vec::new();
@@ -180,6 +182,7 @@ pub fn run(
             st
         });
         record(&format!("localize {}", q.id), t, r);
+        stop_if_interrupted()?;
     }
 
     // Metrics of every localized query (they need the trajectory in the CT frame).
@@ -198,6 +201,7 @@ pub fn run(
         })
     };
     record("metrics", t, r);
+    stop_if_interrupted()?;
 
     // Accuracy against EM tracking, for the queries that have an export.
     let t = Instant::now();
@@ -250,4 +254,13 @@ pub fn run(
         queries,
         seconds: started.elapsed().as_secs_f64(),
     })
+}
+
+/// After Ctrl-C or SIGTERM the run stops at the step that was interrupted (the others would
+/// fail one after the other); what finished is kept.
+fn stop_if_interrupted() -> Result<()> {
+    match crate::process::interrupted() {
+        Some(sig) => Err(Error::Internal(format!("interrupted by signal {sig}"))),
+        None => Ok(()),
+    }
 }
