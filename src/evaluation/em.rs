@@ -304,9 +304,11 @@ struct Block {
 
 impl Block {
     fn last_needed(&self) -> usize {
-        [self.frame, self.state, self.q[3], self.t[2]]
+        [self.label, self.frame, self.state, self.q[3], self.t[2]]
             .into_iter()
             .chain(self.time)
+            .chain(self.time_ns)
+            .chain(self.port)
             .max()
             .unwrap_or(0)
     }
@@ -603,6 +605,16 @@ mod tests {
             m.contains("x.csv") && m.contains("none of its 6 rows has a usable pose"),
             "{m}"
         );
+    }
+
+    #[test]
+    fn a_row_cut_before_its_port_column_is_an_error_not_a_panic() {
+        // Found by tests/fuzz.rs: the port handle lies after the frame column.
+        let text =
+            "#Tools,ToolInfo,Frame#,PortHandle,Face#,TransformStatus,Q0,Qx,Qy,Qz,Tx,Ty,Tz,Error\n\
+                    1,610066 s/n:3A57C11E,1000\n";
+        let e = parse_em_export(text).unwrap_err();
+        assert!(e.contains("line 2") && e.contains("columns"), "{e}");
     }
 
     #[test]
