@@ -180,6 +180,16 @@ pub async fn run(
     if let Some(dir) = &cmd.current_dir {
         command.current_dir(dir);
     }
+    // If RAUL is killed outright (SIGKILL, no chance to stop its children), the kernel stops
+    // the tool too, instead of leaving it running on into a workspace that the next run
+    // cleans up.
+    // SAFETY: prctl is async-signal-safe and touches only the new process.
+    unsafe {
+        command.pre_exec(|| {
+            libc::prctl(libc::PR_SET_PDEATHSIG, libc::SIGKILL);
+            Ok(())
+        });
+    }
     let mut child = command.spawn().map_err(|source| ToolError::NotFound {
         program: cmd.program.to_string_lossy().into_owned(),
         package: cmd.package.clone(),

@@ -83,9 +83,14 @@ impl Workspace {
             let Some(rest) = name.strip_prefix('.') else {
                 return false;
             };
+            // `.NAME.tmp-PID`, and SQLite's `-wal`/`-shm`/`-journal` files beside it.
             [".tmp-", ".old-"].iter().any(|tag| {
                 rest.rsplit_once(tag)
-                    .and_then(|(_, pid)| pid.parse::<u32>().ok())
+                    .and_then(|(_, pid)| {
+                        let digits: String =
+                            pid.chars().take_while(|c| c.is_ascii_digit()).collect();
+                        digits.parse::<u32>().ok()
+                    })
                     .is_some_and(|pid| {
                         pid != std::process::id() && !Path::new(&format!("/proc/{pid}")).exists()
                     })
@@ -879,6 +884,12 @@ mod tests {
         fs::write(q.join(format!(".trajectory.csv.tmp-{own}")), "mine").unwrap();
         fs::write(q.join("trajectory.csv"), "kept").unwrap();
         fs::write(q.join(".hidden.tmp-notapid"), "kept").unwrap();
+        fs::write(
+            ws.root()
+                .join(format!("reference/.database.db.tmp-{dead}-wal")),
+            "x",
+        )
+        .unwrap();
         fs::create_dir_all(ws.tmp_dir().join("match-queries_p01_matched")).unwrap();
         let _lock = ws.lock("test").unwrap();
         assert!(!q.join(format!(".model.tmp-{dead}")).exists());
