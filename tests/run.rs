@@ -299,3 +299,29 @@ fn ctrl_c_stops_colmap_releases_the_lock_and_the_run_resumes() {
         .unwrap_or_default();
     assert!(left.is_empty(), "left in tmp/: {left:?}");
 }
+
+#[test]
+fn a_failed_registration_is_named_by_the_steps_it_stops() {
+    let config = common::tiny_workspace("run_bad_register", |t| {
+        common::only_p01(t).replacen("frame = \"000045.png\"", "frame = \"000999.png\"", 1)
+    });
+    let (code, out, err) = common::raul_run(&["run", config.source.to_str().unwrap()]);
+    println!("{out}");
+    assert_ne!(code, 0, "{out}\n{err}");
+    let line = |step: &str| {
+        out.lines()
+            .find(|l| l.trim_start().starts_with(step))
+            .unwrap_or_else(|| panic!("no line for {step}: {out}"))
+            .to_string()
+    };
+    assert!(line("register").contains("FAILED"), "{out}");
+    assert!(
+        line("register").contains("000999.png"),
+        "names the landmark: {out}"
+    );
+    for step in ["metrics", "evaluate"] {
+        let l = line(step);
+        assert!(l.contains("the CT registration failed"), "{step}: {l}");
+        assert!(!l.contains("not registered"), "{step}: {l}");
+    }
+}

@@ -147,6 +147,14 @@ pub fn run(
             })
         }
     };
+    // A failed registration is named as such by the steps it stops (not "not registered":
+    // an earlier model_to_ct.json may well exist).
+    let unregistered = match &r {
+        Err(_) => {
+            "the CT registration failed (see register above), so there is no trajectory in mm"
+        }
+        Ok(_) => "the reference is not registered to a CT, so there is no trajectory in mm",
+    };
     record("register", t, r);
     stop_if_interrupted()?;
     let t = Instant::now();
@@ -190,9 +198,7 @@ pub fn run(
     progress.update(&format!("[{}/{total}] metrics", total - 1), 0, 1);
     let mut query_metrics = Vec::new();
     let r = if registration_scale.is_none() {
-        Ok(StepStatus::Skipped(
-            "the reference is not registered to a CT, so there is no trajectory in mm".into(),
-        ))
+        Ok(StepStatus::Skipped(unregistered.into()))
     } else {
         metrics::run(config, ws, None, force).map(|s| {
             let current = s.queries.iter().all(|q| q.up_to_date);
@@ -212,9 +218,7 @@ pub fn run(
             "no query has an EM export (query.em)".into(),
         ))
     } else if registration_scale.is_none() {
-        Ok(StepStatus::Skipped(
-            "the reference is not registered to a CT, so there is no trajectory in mm".into(),
-        ))
+        Ok(StepStatus::Skipped(unregistered.into()))
     } else if localizations.is_empty() {
         Ok(StepStatus::Skipped("no query was localized".into()))
     } else {
