@@ -255,9 +255,9 @@ pub fn extract_frames(
             progress,
         )?
     } else {
-        let frames =
+        let (frames, info) =
             extract_from_video(src, req.options.fps, crop, (out_w, out_h), &tmp, progress)?;
-        if let Err(e) = check_complete(src, frames.len(), req.options) {
+        if let Err(e) = check_complete(src, &info, frames.len(), req.options) {
             let _ = std::fs::remove_dir_all(&tmp);
             return Err(e);
         }
@@ -379,8 +379,12 @@ pub fn scaled_size(w: u32, h: u32, max_side: Option<u32>) -> (u32, u32) {
 /// A video that decodes to fewer frames than its container's duration promises (more than
 /// two missing at the extraction rate) is refused: a truncated or damaged file would give the
 /// metrics of part of an exploration. `[video] accept_early_end` takes what decodes.
-fn check_complete(video: &Path, decoded: usize, options: &VideoOptions) -> Result<()> {
-    let info = probe(video)?;
+fn check_complete(
+    video: &Path,
+    info: &VideoInfo,
+    decoded: usize,
+    options: &VideoOptions,
+) -> Result<()> {
     let Some(expected) = expected_frames(info.duration_s, options.fps) else {
         return Ok(());
     };
@@ -424,7 +428,7 @@ fn extract_from_video(
     (out_w, out_h): (u32, u32),
     out: &Path,
     progress: &mut (dyn FnMut(u64, u64) + Send),
-) -> Result<Vec<Frame>> {
+) -> Result<(Vec<Frame>, VideoInfo)> {
     let info = probe(video)?;
     let mut filters = vec![format!("fps={fps}")];
     if let Some((x, y, w, h)) = crop {
@@ -454,7 +458,7 @@ fn extract_from_video(
         "0".as_ref(),
         pattern.as_os_str(),
     ]);
-    let expected = ((info.duration_s * fps).round() as u64).max(1);
+    let expected = expected_frames(info.duration_s, fps).unwrap_or(1).max(1);
     let mut times = Vec::new();
     run_blocking(&cmd, &mut |stream, line| {
         if stream == Stream::Stderr {
@@ -481,7 +485,7 @@ fn extract_from_video(
             source: None,
         });
     }
-    Ok(frames)
+    Ok((frames, info))
 }
 
 /// `pts_time:1.2` from an ffmpeg showinfo line.

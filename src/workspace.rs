@@ -79,23 +79,6 @@ impl Workspace {
                 fs::metadata(p).map(|m| m.len()).unwrap_or(0)
             }
         }
-        fn dead_temp(name: &str) -> bool {
-            let Some(rest) = name.strip_prefix('.') else {
-                return false;
-            };
-            // `.NAME.tmp-PID`, and SQLite's `-wal`/`-shm`/`-journal` files beside it.
-            [".tmp-", ".old-"].iter().any(|tag| {
-                rest.rsplit_once(tag)
-                    .and_then(|(_, pid)| {
-                        let digits: String =
-                            pid.chars().take_while(|c| c.is_ascii_digit()).collect();
-                        digits.parse::<u32>().ok()
-                    })
-                    .is_some_and(|pid| {
-                        pid != std::process::id() && !Path::new(&format!("/proc/{pid}")).exists()
-                    })
-            })
-        }
         fn walk(dir: &Path, depth: usize, found: &mut Vec<PathBuf>) {
             let Ok(entries) = fs::read_dir(dir) else {
                 return;
@@ -103,7 +86,7 @@ impl Workspace {
             for e in entries.flatten() {
                 let name = e.file_name().to_string_lossy().into_owned();
                 let is_dir = e.file_type().map(|t| t.is_dir()).unwrap_or(false);
-                if dead_temp(&name) {
+                if is_dead_temp(&name) {
                     found.push(e.path());
                 } else if is_dir && depth > 0 {
                     walk(&e.path(), depth - 1, found);
@@ -424,6 +407,26 @@ impl Stage {
     pub fn name(&self) -> &str {
         &self.record.stage
     }
+}
+
+/// A temporary sibling left by a process that is gone: `.NAME.tmp-PID` or `.NAME.old-PID`
+/// (also SQLite's `-wal`/`-shm`/`-journal` beside such a database), PID not alive and not this
+/// process.
+pub fn is_dead_temp(name: &str) -> bool {
+    let Some(rest) = name.strip_prefix('.') else {
+        return false;
+    };
+    // `.NAME.tmp-PID`, and SQLite's `-wal`/`-shm`/`-journal` files beside it.
+    [".tmp-", ".old-"].iter().any(|tag| {
+        rest.rsplit_once(tag)
+            .and_then(|(_, pid)| {
+                let digits: String = pid.chars().take_while(|c| c.is_ascii_digit()).collect();
+                digits.parse::<u32>().ok()
+            })
+            .is_some_and(|pid| {
+                pid != std::process::id() && !Path::new(&format!("/proc/{pid}")).exists()
+            })
+    })
 }
 
 /// `path` made absolute against the current folder and lexically normalised (`.` dropped,

@@ -138,19 +138,17 @@ fn killed_at_random_moments_and_resumed_the_run_ends_whole() {
     assert!(tmp.is_empty(), "left in tmp/: {tmp:?}");
     let (code, again, err) = common::raul_run(&["run", cfg.to_str().unwrap()]);
     assert_eq!(code, 0, "{again}\n{err}");
-    for step in [
-        "reference",
-        "register",
-        "centerline",
-        "localize p01",
-        "metrics",
-    ] {
-        let line = again
-            .lines()
-            .find(|l| l.trim_start().starts_with(step))
-            .unwrap_or_else(|| panic!("no line for {step}: {again}"));
-        assert!(line.contains("up to date"), "{step}: {line}");
-    }
+    common::assert_up_to_date(
+        &again,
+        &[
+            "reference",
+            "register",
+            "centerline",
+            "localize p01",
+            "metrics",
+        ],
+        "",
+    );
     // The reference model: the same frames at the same places as the uninterrupted one.
     let a = Reconstruction::read(&shared.phantom.workspace.join("reference/model")).unwrap();
     let b = Reconstruction::read(&ws.join("reference/model")).unwrap();

@@ -49,19 +49,17 @@ fn interrupted_run_resumes_to_the_same_trajectory() {
     let (code, again, err) = common::raul_run(&["run", whole.source.to_str().unwrap()]);
     assert_eq!(code, 0, "raul run again: {again}\n{err}");
     println!("{again}");
-    for step in [
-        "reference",
-        "register",
-        "centerline",
-        "localize p01",
-        "metrics",
-    ] {
-        let line = again
-            .lines()
-            .find(|l| l.trim_start().starts_with(step))
-            .unwrap_or_else(|| panic!("no line for {step}: {again}"));
-        assert!(line.contains("up to date"), "{step}: {line}");
-    }
+    common::assert_up_to_date(
+        &again,
+        &[
+            "reference",
+            "register",
+            "centerline",
+            "localize p01",
+            "metrics",
+        ],
+        "",
+    );
     assert!(
         again.contains("localized") && again.contains("computed"),
         "{again}"
@@ -90,19 +88,17 @@ fn interrupted_run_resumes_to_the_same_trajectory() {
         common::raul_run(&["run", copy.join("phantom.toml").to_str().unwrap()]);
     assert_eq!(code, 0, "raul run on the copy: {there}\n{err}");
     println!("{there}");
-    for step in [
-        "reference",
-        "register",
-        "centerline",
-        "localize p01",
-        "metrics",
-    ] {
-        let line = there
-            .lines()
-            .find(|l| l.trim_start().starts_with(step))
-            .unwrap_or_else(|| panic!("no line for {step}: {there}"));
-        assert!(line.contains("up to date"), "copied folder, {step}: {line}");
-    }
+    common::assert_up_to_date(
+        &there,
+        &[
+            "reference",
+            "register",
+            "centerline",
+            "localize p01",
+            "metrics",
+        ],
+        "copied folder, ",
+    );
     assert_eq!(
         trajectory(&copy.join("workspace")),
         a,
@@ -288,10 +284,7 @@ fn ctrl_c_stops_colmap_releases_the_lock_and_the_run_resumes() {
     let (code, again, err) = common::raul_run(&["run", config.source.to_str().unwrap()]);
     assert_eq!(code, 0, "{again}\n{err}");
     println!("{again}");
-    let line = again
-        .lines()
-        .find(|l| l.trim_start().starts_with("reference"))
-        .unwrap();
+    let line = common::step_line(&again, "reference");
     assert!(line.contains("up to date"), "{line}");
     assert!(ws.join("queries/p01/trajectory.csv").is_file());
     let left: Vec<_> = std::fs::read_dir(ws.join("tmp"))
@@ -308,12 +301,7 @@ fn a_failed_registration_is_named_by_the_steps_it_stops() {
     let (code, out, err) = common::raul_run(&["run", config.source.to_str().unwrap()]);
     println!("{out}");
     assert_ne!(code, 0, "{out}\n{err}");
-    let line = |step: &str| {
-        out.lines()
-            .find(|l| l.trim_start().starts_with(step))
-            .unwrap_or_else(|| panic!("no line for {step}: {out}"))
-            .to_string()
-    };
+    let line = |step: &str| common::step_line(&out, step).to_string();
     assert!(line("register").contains("FAILED"), "{out}");
     assert!(
         line("register").contains("000999.png"),

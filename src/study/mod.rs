@@ -1053,14 +1053,8 @@ fn remove_stale_siblings(out: &Path) {
     };
     for e in entries.flatten() {
         let file = e.file_name().to_string_lossy().into_owned();
-        let pid = [".tmp-", ".old-"].iter().find_map(|tag| {
-            file.strip_prefix(&format!(".{name}{tag}"))
-                .and_then(|p| p.parse::<u32>().ok())
-        });
-        if let Some(pid) = pid {
-            if pid != std::process::id() && !Path::new(&format!("/proc/{pid}")).exists() {
-                let _ = std::fs::remove_dir_all(e.path());
-            }
+        if file.starts_with(&format!(".{name}.")) && crate::workspace::is_dead_temp(&file) {
+            let _ = std::fs::remove_dir_all(e.path());
         }
     }
 }

@@ -368,3 +368,19 @@ pub fn dir_digest(dir: &Path) -> Vec<(String, Vec<u8>)> {
     out.sort();
     out
 }
+
+/// The line of `raul run`'s summary for `step` (e.g. "localize p01").
+pub fn step_line<'a>(summary: &'a str, step: &str) -> &'a str {
+    summary
+        .lines()
+        .find(|l| l.trim_start().starts_with(step))
+        .unwrap_or_else(|| panic!("no line for {step}: {summary}"))
+}
+
+/// Every one of `steps` is reported up to date in `raul run`'s summary.
+pub fn assert_up_to_date(summary: &str, steps: &[&str], context: &str) {
+    for step in steps {
+        let line = step_line(summary, step);
+        assert!(line.contains("up to date"), "{context}{step}: {line}");
+    }
+}
