@@ -47,6 +47,8 @@ pub struct PhantomConfig {
     #[serde(default)]
     pub centerline: crate::anatomy::CenterlineOptions,
     #[serde(default)]
+    pub anatomy: crate::anatomy::AnatomyOptions,
+    #[serde(default)]
     pub evaluation: EvaluationOptions,
 }
 
@@ -927,6 +929,37 @@ impl PhantomConfig {
                     ),
                 ));
             }
+        }
+        let an = &self.anatomy;
+        for (key, value) in [
+            ("anatomy.calyx_reach", an.calyx_reach),
+            ("anatomy.max_speed_mm_s", an.max_speed_mm_s),
+            ("anatomy.wall_threshold_mm", an.wall_threshold_mm),
+        ] {
+            if !(value.is_finite() && value > 0.0) {
+                return Err(self.err(key, format!("expected a number > 0, found {value}")));
+            }
+        }
+        if !(an.merge_s.is_finite() && an.merge_s >= 0.0) {
+            return Err(self.err(
+                "anatomy.merge_s",
+                format!("expected seconds >= 0, found {}", an.merge_s),
+            ));
+        }
+        if !(an.inspect_angle_deg > 0.0 && an.inspect_angle_deg <= 180.0) {
+            return Err(self.err(
+                "anatomy.inspect_angle_deg",
+                format!(
+                    "expected degrees in (0, 180], found {}",
+                    an.inspect_angle_deg
+                ),
+            ));
+        }
+        if !an.tip_offset_mm.is_finite() {
+            return Err(self.err(
+                "anatomy.tip_offset_mm",
+                format!("expected a number of mm, found {}", an.tip_offset_mm),
+            ));
         }
         let rg = &self.registration;
         if rg.max_iterations == 0 {

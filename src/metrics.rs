@@ -177,6 +177,9 @@ pub struct Metrics {
     /// and centerline length; see [`with_truth`].
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub truth: Option<Box<Metrics>>,
+    /// Calyx visits and wall proximity (issue #20), when the centerline is there.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub anatomy: Option<crate::anatomy::AnatomyMetrics>,
 }
 
 /// `metrics` with `truth` (the metrics of the truth trajectory of the same frames) attached.
@@ -502,6 +505,7 @@ pub fn compute_metrics(
         conventions: conventions(options),
         warnings,
         truth: None,
+        anatomy: None,
     })
 }
 
@@ -653,7 +657,7 @@ pub struct MetricsRow<'a> {
 }
 
 /// The columns of `metrics.csv`, in order.
-pub const METRICS_CSV_COLUMNS: [&str; 23] = [
+pub const METRICS_CSV_COLUMNS: [&str; 35] = [
     "query",
     "participant",
     "group",
@@ -678,13 +682,26 @@ pub const METRICS_CSV_COLUMNS: [&str; 23] = [
     "truth_duration_adj_s_per_mm",
     "truth_ldlj_t",
     "truth_ldlj_a",
+    // Calyx visits and wall proximity (empty without a centerline; wall without the CT mesh).
+    "calyces_total",
+    "calyces_visited",
+    "calyces_missed",
+    "calyces_unknown",
+    "calyces_inspected",
+    "calyx_reentries",
+    "pelvis_crossings",
+    "wall_min_mm",
+    "wall_close_s",
+    "wall_close_episodes",
+    "truth_calyces_visited",
+    "truth_calyces_missed",
 ];
 
 /// The cells of `metrics` in `metrics.csv`: the columns after query, participant and group
 /// (empty for metrics that could not be computed).
 pub fn metrics_csv_fields(m: &Metrics) -> Vec<String> {
     let opt = |v: Option<f64>| v.map(|x| x.to_string()).unwrap_or_default();
-    vec![
+    let mut cells = vec![
         m.duration_s.to_string(),
         m.path_length_mm.to_string(),
         opt(m.centerline_length_mm),
@@ -705,7 +722,33 @@ pub fn metrics_csv_fields(m: &Metrics) -> Vec<String> {
         opt(m.truth.as_ref().and_then(|t| t.duration_adj_s_per_mm)),
         opt(m.truth.as_ref().and_then(|t| t.ldlj_t)),
         opt(m.truth.as_ref().and_then(|t| t.ldlj_a)),
-    ]
+    ];
+    let a = m.anatomy.as_ref();
+    let count = |f: fn(&crate::anatomy::AnatomyMetrics) -> usize| {
+        a.map(|a| f(a).to_string()).unwrap_or_default()
+    };
+    let wall = a.and_then(|a| a.wall.as_ref());
+    let truth = m.truth.as_ref().and_then(|t| t.anatomy.as_ref());
+    cells.extend([
+        count(|a| a.calyces_total),
+        count(|a| a.calyces_visited),
+        count(|a| a.calyces_missed),
+        count(|a| a.calyces_unknown),
+        count(|a| a.calyces_inspected),
+        count(|a| a.reentries),
+        count(|a| a.pelvis_crossings),
+        opt(wall.and_then(|w| w.min_mm)),
+        opt(wall.map(|w| w.close_s)),
+        wall.map(|w| w.close_episodes.to_string())
+            .unwrap_or_default(),
+        truth
+            .map(|t| t.calyces_visited.to_string())
+            .unwrap_or_default(),
+        truth
+            .map(|t| t.calyces_missed.to_string())
+            .unwrap_or_default(),
+    ]);
+    cells
 }
 
 /// `metrics.csv` of many queries (one row each, with participant and group); empty cells for

@@ -8,8 +8,11 @@ use std::path::{Path, PathBuf};
 use serde::{Deserialize, Serialize};
 
 use crate::anatomy::centerline::Centerline;
+use crate::anatomy::visits::FramePlace;
+use crate::anatomy::{anatomy_metrics, CalyxMap};
 use crate::config::PhantomConfig;
 use crate::error::{Error, Result};
+use crate::geometry::mesh::MeshSurface;
 use crate::metrics::{compute_metrics, write_metrics_csv, write_metrics_json, Metrics, MetricsRow};
 use crate::trajectory::Trajectory;
 use crate::workspace::{read_json, Workspace};
@@ -62,6 +65,60 @@ pub fn centerline_length(ws: &Workspace) -> Result<Option<f64>> {
     Ok(Some(c.total_length_mm))
 }
 
+/// What the anatomy metrics need: the calyces of the centerline, and the CT surface for the
+/// wall distance.
+pub struct AnatomyInputs {
+    pub map: CalyxMap,
+    pub surface: Option<MeshSurface>,
+}
+
+/// The anatomy inputs of the workspace: `None` without `anatomy/centerline.json`; the wall
+/// distance only when `ct.mesh` reads.
+pub fn anatomy_inputs(config: &PhantomConfig, ws: &Workspace) -> Result<Option<AnatomyInputs>> {
+    let p = ws.centerline_json();
+    if !p.is_file() {
+        return Ok(None);
+    }
+    let c: Centerline = read_json(&p)?;
+    let frame = config
+        .ct
+        .as_ref()
+        .map(|ct| ct.mesh_coordinates)
+        .unwrap_or_default();
+    let surface = match &config.ct {
+        Some(ct) if ct.mesh.is_file() => Some(MeshSurface::read(&ct.mesh)?),
+        _ => None,
+    };
+    let map = CalyxMap::new(&c, config.anatomy.calyx_reach, frame);
+    Ok(Some(AnatomyInputs { map, surface }))
+}
+
+/// `queries/<id>/anatomy.csv`: where each localized frame was (calyx, depth, pelvis, wall).
+pub fn anatomy_csv(ws: &Workspace, id: &str) -> PathBuf {
+    ws.query_dir(id).join("anatomy.csv")
+}
+
+fn write_anatomy_csv(path: &Path, map: &CalyxMap, places: &[FramePlace]) -> Result<()> {
+    let mut s = String::from("frame,t_s,calyx,calyx_name,depth,in_pelvis,wall_mm\n");
+    let f = |v: Option<f64>| v.map_or(String::new(), |x| format!("{x:.4}"));
+    for p in places {
+        let (id, name) = p.calyx.map_or((String::new(), String::new()), |k| {
+            (map.calyces[k].id.clone(), map.calyces[k].name.clone())
+        });
+        s += &format!(
+            "{},{},{},\"{}\",{},{},{}\n",
+            p.frame,
+            p.t_s,
+            id,
+            name,
+            f(p.depth),
+            p.in_pelvis,
+            f(p.wall_mm)
+        );
+    }
+    crate::workspace::write_atomic(path, s.as_bytes())
+}
+
 /// The ground-truth poses of query `id` if the phantom is synthetic: `truth/<id>_poses.csv`
 /// next to the config, as `raul synth` writes it.
 pub fn truth_poses(config: &PhantomConfig, id: &str) -> Option<PathBuf> {
@@ -78,12 +135,19 @@ pub fn metrics_of_file(
     centerline_length_mm: Option<f64>,
     config: &PhantomConfig,
     truth: Option<&Path>,
-) -> Result<Metrics> {
+    anatomy: Option<&AnatomyInputs>,
+) -> Result<(Metrics, Vec<FramePlace>)> {
     let traj = Trajectory::read_csv(trajectory)?;
-    let metrics = compute_metrics(&traj, centerline_length_mm, &config.metrics)
+    let mut metrics = compute_metrics(&traj, centerline_length_mm, &config.metrics)
         .map_err(|e| e.for_trajectory(trajectory))?;
+    let mut places = Vec::new();
+    if let Some(a) = anatomy {
+        let (m, p) = anatomy_metrics(&traj, &a.map, a.surface.as_ref(), &config.anatomy);
+        metrics.anatomy = Some(m);
+        places = p;
+    }
     let Some(truth) = truth else {
-        return Ok(metrics);
+        return Ok((metrics, places));
     };
     let poses = crate::synth::truth::read_poses(truth)?;
     // Truth that does not cover the frames is another video's (a trajectory copied in by
@@ -96,11 +160,15 @@ pub fn metrics_of_file(
             traj.frames.first().map_or(0.0, |f| f.t_s),
             traj.frames.last().map_or(0.0, |f| f.t_s)
         );
-        return Ok(metrics);
+        return Ok((metrics, places));
     };
-    let truth_metrics = compute_metrics(&truth_traj, centerline_length_mm, &config.metrics)
+    let mut truth_metrics = compute_metrics(&truth_traj, centerline_length_mm, &config.metrics)
         .map_err(|e| e.for_trajectory(truth))?;
-    Ok(crate::metrics::with_truth(metrics, truth_metrics))
+    if let Some(a) = anatomy {
+        let (m, _) = anatomy_metrics(&truth_traj, &a.map, a.surface.as_ref(), &config.anatomy);
+        truth_metrics.anatomy = Some(m);
+    }
+    Ok((crate::metrics::with_truth(metrics, truth_metrics), places))
 }
 
 /// `raul metrics CONFIG [--query ID]`.
@@ -115,6 +183,7 @@ pub fn run(
         None => config.query.iter().map(|q| q.id.as_str()).collect(),
     };
     let centerline = centerline_length(ws)?;
+    let anatomy = anatomy_inputs(config, ws)?;
     let mut warnings = Vec::new();
     if centerline.is_none() {
         warnings.push(format!(
@@ -167,13 +236,19 @@ pub fn run(
         if centerline.is_some() {
             inputs.push(&centerline_json);
         }
+        let mesh = config.ct.as_ref().map(|ct| ct.mesh.as_path());
+        if let (Some(m), Some(a)) = (mesh, &anatomy) {
+            if a.surface.is_some() {
+                inputs.push(m);
+            }
+        }
         if let Some(t) = &truth {
             inputs.push(t);
         }
         let stage = ws.stage(
             &format!("queries/{id}/metrics"),
             &inputs,
-            &(&config.metrics, centerline),
+            &(&config.metrics, centerline, &config.anatomy),
         )?;
         if !force && stage.is_done() {
             if let Ok(metrics) = read_json::<Metrics>(&json) {
@@ -190,9 +265,22 @@ pub fn run(
             }
         }
         stage.invalidate()?;
-        let metrics = metrics_of_file(&trajectory, centerline, config, truth.as_deref())?;
+        let (metrics, places) = metrics_of_file(
+            &trajectory,
+            centerline,
+            config,
+            truth.as_deref(),
+            anatomy.as_ref(),
+        )?;
+        let mut outputs = vec![json.clone()];
+        if let Some(a) = &anatomy {
+            let csv = anatomy_csv(ws, id);
+            write_anatomy_csv(&csv, &a.map, &places)?;
+            outputs.push(csv);
+        }
         write_metrics_json(&json, &metrics)?;
-        stage.finish(&[&json])?;
+        let outputs: Vec<&Path> = outputs.iter().map(|p| p.as_path()).collect();
+        stage.finish(&outputs)?;
         queries.push(QueryMetrics {
             query_id: id.to_string(),
             participant: q.participant.clone(),

@@ -1,0 +1,313 @@
+//! Calyx visitation against the synthetic truth (issue #20's targets): for every query of the
+//! given phantom folders (`raul synth` output; rendered or `--trajectories-only`), RAUL's calyx
+//! statuses and entry times — from the truth trajectory itself (sampled at `--fps`, default 10,
+//! the analysis rate) and, where the phantom's workspace has one, from RAUL's trajectory — are
+//! compared with `truth/<id>_calyces.json`. Calyces are paired by their tips (RAUL's centerline
+//! end nearest to each truth cup centre).
+//!
+//! A pair is right when both say visited, both say missed, or RAUL says unknown and the truth
+//! entered the calyx only while RAUL had no localization. "Missed while localized" counts the
+//! worst error: RAUL says missed and the truth entered the calyx at a localized frame.
+//!
+//! `cargo run --release --example calyx_accuracy -- PHANTOM_DIR... [--fps F]`
+
+use std::path::{Path, PathBuf};
+
+use nalgebra::Point3;
+use raul::anatomy::visits::AnatomyMetrics;
+use raul::anatomy::{anatomy_metrics, centerline_from_file, AnatomyOptions, CalyxMap, CalyxStatus};
+use raul::config::AnatomicalFrame;
+use raul::geometry::mesh::MeshSurface;
+use raul::synth::truth::{read_poses, trajectory_at_frames};
+use raul::trajectory::{Trajectory, TrajectoryFrame};
+use serde_json::Value;
+
+#[derive(Default)]
+struct Tally {
+    pairs: usize,
+    right: usize,
+    missed_while_localized: usize,
+    unknown_wrong: usize,
+    visited_wrong: usize,
+    entry_errors: Vec<f64>,
+    wall_truth: usize,
+    wall_found: usize,
+}
+
+impl Tally {
+    fn print(&self, what: &str) {
+        let mut e = self.entry_errors.clone();
+        e.sort_by(f64::total_cmp);
+        let within = e.iter().filter(|x| **x <= 0.5).count();
+        println!(
+            "{what}: {} (query, calyx) pairs, {} right ({:.1}%); missed while localized {}, unknown \
+             but truth missed {}, visited but truth missed {}; entry time within 0.5 s {} of {} \
+             (median {:.2} s, max {:.2} s)",
+            self.pairs,
+            self.right,
+            100.0 * self.right as f64 / self.pairs.max(1) as f64,
+            self.missed_while_localized,
+            self.unknown_wrong,
+            self.visited_wrong,
+            within,
+            e.len(),
+            e.get(e.len() / 2).copied().unwrap_or(f64::NAN),
+            e.last().copied().unwrap_or(f64::NAN),
+        );
+        if self.wall_truth > 0 {
+            println!(
+                "  wall episodes < 1 mm of the truth trajectory found by this one: {} of {} ({:.0}%)",
+                self.wall_found,
+                self.wall_truth,
+                100.0 * self.wall_found as f64 / self.wall_truth as f64
+            );
+        }
+    }
+}
+
+/// Every `step`-th truth frame, as a trajectory of the analysis rate.
+fn sampled(poses: &[raul::synth::truth::TruthPose], fps: f64) -> Trajectory {
+    let t_end = poses.last().map_or(0.0, |p| p.t_s);
+    let n = (t_end * fps).floor() as usize + 1;
+    let frames = Trajectory::new(
+        (0..n)
+            .map(|i| TrajectoryFrame {
+                frame: format!("{i:06}.png"),
+                t_s: i as f64 / fps,
+                localization: None,
+            })
+            .collect(),
+    );
+    trajectory_at_frames(poses, &frames).expect("truth covers its own span")
+}
+
+fn localized_at(traj: &Trajectory, t: f64) -> bool {
+    // The frame nearest to t.
+    traj.frames
+        .iter()
+        .min_by(|a, b| (a.t_s - t).abs().total_cmp(&(b.t_s - t).abs()))
+        .is_some_and(|f| f.localization.and_then(|l| l.camera_to_ct).is_some())
+}
+
+#[allow(clippy::too_many_arguments)]
+fn compare(
+    tally: &mut Tally,
+    label: &str,
+    traj: &Trajectory,
+    got: &AnatomyMetrics,
+    truth: &Value,
+    pairing: &[usize],
+    verbose: bool,
+) {
+    for tc in truth["calyces"].as_array().into_iter().flatten() {
+        let ti = tc["calyx"].as_u64().unwrap() as usize;
+        let k = pairing[ti];
+        let c = &got.calyces[k];
+        let enters: Vec<f64> = tc["visits"]
+            .as_array()
+            .into_iter()
+            .flatten()
+            .filter_map(|v| v["enter_s"].as_f64())
+            .collect();
+        let exits: Vec<f64> = tc["visits"]
+            .as_array()
+            .into_iter()
+            .flatten()
+            .filter_map(|v| v["exit_s"].as_f64())
+            .collect();
+        let visited = !enters.is_empty();
+        // Entered at a localized frame: some localized frame lies inside a truth visit.
+        let seen = enters.iter().zip(&exits).any(|(&a, &b)| {
+            traj.frames.iter().any(|f| {
+                f.t_s >= a && f.t_s <= b && f.localization.and_then(|l| l.camera_to_ct).is_some()
+            }) || localized_at(traj, a)
+        });
+        tally.pairs += 1;
+        let right = match (c.status, visited) {
+            (CalyxStatus::Visited, true) | (CalyxStatus::Missed, false) => true,
+            (CalyxStatus::Unknown, true) => !seen,
+            _ => false,
+        };
+        if right {
+            tally.right += 1;
+        }
+        match (c.status, visited) {
+            (CalyxStatus::Missed, true) if seen => tally.missed_while_localized += 1,
+            (CalyxStatus::Unknown, false) => tally.unknown_wrong += 1,
+            (CalyxStatus::Visited, false) => tally.visited_wrong += 1,
+            _ => {}
+        }
+        if let (CalyxStatus::Visited, Some(t0), Some(r0)) =
+            (c.status, enters.first(), c.first_entry_s)
+        {
+            tally.entry_errors.push((t0 - r0).abs());
+        }
+        if verbose || !right {
+            println!(
+                "  {label} truth calyx {ti} = {} ({}): truth {} {:?}, RAUL {} {:?}{}",
+                c.id,
+                c.name,
+                if visited { "visited" } else { "missed" },
+                enters
+                    .iter()
+                    .map(|t| (t * 100.0).round() / 100.0)
+                    .collect::<Vec<_>>(),
+                c.status.as_str(),
+                c.visits
+                    .iter()
+                    .map(|v| (v.enter_s * 100.0).round() / 100.0)
+                    .collect::<Vec<_>>(),
+                if right { "" } else { "  <- wrong" }
+            );
+        }
+    }
+}
+
+fn main() {
+    let args: Vec<String> = std::env::args().skip(1).collect();
+    let mut fps = 10.0;
+    let mut verbose = false;
+    let mut dirs = Vec::new();
+    let mut i = 0;
+    while i < args.len() {
+        match args[i].as_str() {
+            "--fps" => {
+                fps = args[i + 1].parse().unwrap();
+                i += 1;
+            }
+            "-v" => verbose = true,
+            d => dirs.push(PathBuf::from(d)),
+        }
+        i += 1;
+    }
+    let mut opts = AnatomyOptions::default();
+    if let Ok(f) = std::env::var("REACH") {
+        opts.calyx_reach = f.parse().unwrap();
+    }
+    if let Ok(v) = std::env::var("VMAX") {
+        opts.max_speed_mm_s = v.parse().unwrap();
+    }
+    let mut on_truth = Tally::default();
+    let mut on_raul = Tally::default();
+    for dir in &dirs {
+        let truth_dir = dir.join("truth");
+        let ws_centerline = dir.join("workspace/anatomy/centerline.json");
+        let mesh = ["ct/surface.ply", "ct/surface.stl"]
+            .iter()
+            .map(|m| dir.join(m))
+            .find(|p| p.is_file())
+            .expect("ct/surface.ply or .stl");
+        let centerline = if ws_centerline.is_file() {
+            serde_json::from_str(&std::fs::read_to_string(&ws_centerline).unwrap()).unwrap()
+        } else {
+            centerline_from_file(&mesh, None, &Default::default()).unwrap()
+        };
+        let surface = MeshSurface::read(&mesh).unwrap();
+        let map = CalyxMap::new(&centerline, opts.calyx_reach, AnatomicalFrame::Ras);
+        let tc: Value = serde_json::from_str(
+            &std::fs::read_to_string(truth_dir.join("centerline.json")).unwrap(),
+        )
+        .unwrap();
+        let tips: Vec<Point3<f64>> = tc["calyx_tips"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|i| {
+                let p = &tc["nodes"][i.as_u64().unwrap() as usize]["position_mm"];
+                Point3::new(
+                    p[0].as_f64().unwrap(),
+                    p[1].as_f64().unwrap(),
+                    p[2].as_f64().unwrap(),
+                )
+            })
+            .collect();
+        let pairing: Vec<usize> = tips
+            .iter()
+            .map(|t| {
+                (0..map.calyces.len())
+                    .min_by(|&a, &b| {
+                        let da = (Point3::from(map.calyces[a].tip_mm) - t).norm();
+                        let db = (Point3::from(map.calyces[b].tip_mm) - t).norm();
+                        da.total_cmp(&db)
+                    })
+                    .unwrap()
+            })
+            .collect();
+        println!(
+            "{}: {} truth calyces, {} RAUL calyces, pairing {:?}",
+            dir.display(),
+            tips.len(),
+            map.calyces.len(),
+            pairing
+        );
+        let mut ids: Vec<String> = std::fs::read_dir(&truth_dir)
+            .unwrap()
+            .filter_map(|e| e.ok())
+            .filter_map(|e| {
+                let n = e.file_name().to_string_lossy().into_owned();
+                n.strip_suffix("_calyces.json").map(String::from)
+            })
+            .filter(|n| n != "reference")
+            .collect();
+        ids.sort();
+        for id in &ids {
+            let truth: Value = serde_json::from_str(
+                &std::fs::read_to_string(truth_dir.join(format!("{id}_calyces.json"))).unwrap(),
+            )
+            .unwrap();
+            let poses = read_poses(&truth_dir.join(format!("{id}_poses.csv"))).unwrap();
+            let full = sampled(&poses, fps);
+            let (m, _) = anatomy_metrics(&full, &map, Some(&surface), &opts);
+            compare(
+                &mut on_truth,
+                &format!("{id} truth"),
+                &full,
+                &m,
+                &truth,
+                &pairing,
+                verbose,
+            );
+            let traj_path: &Path = &dir.join(format!("workspace/queries/{id}/trajectory.csv"));
+            if traj_path.is_file() {
+                let traj = Trajectory::read_csv(traj_path).unwrap();
+                let (r, _) = anatomy_metrics(&traj, &map, Some(&surface), &opts);
+                compare(
+                    &mut on_raul,
+                    &format!("{id} RAUL"),
+                    &traj,
+                    &r,
+                    &truth,
+                    &pairing,
+                    verbose,
+                );
+                // Wall episodes: those of the truth at RAUL's frames, found by RAUL's.
+                let truth_at = trajectory_at_frames(&poses, &traj).unwrap();
+                let (_, tp) = anatomy_metrics(&truth_at, &map, Some(&surface), &opts);
+                let (_, rp) = anatomy_metrics(&traj, &map, Some(&surface), &opts);
+                let close_t: Vec<f64> = rp
+                    .iter()
+                    .filter(|p| p.wall_mm.is_some_and(|w| w < opts.wall_threshold_mm))
+                    .map(|p| p.t_s)
+                    .collect();
+                let mut prev: Option<f64> = None;
+                for p in &tp {
+                    let close = p.wall_mm.is_some_and(|w| w < opts.wall_threshold_mm);
+                    if close && prev.map_or(true, |t| p.t_s - t > 0.25) {
+                        // A new truth episode: found if RAUL is close within ±0.3 s of it.
+                        on_raul.wall_truth += 1;
+                        if close_t.iter().any(|t| (t - p.t_s).abs() <= 0.3) {
+                            on_raul.wall_found += 1;
+                        }
+                    }
+                    if close {
+                        prev = Some(p.t_s);
+                    }
+                }
+            }
+        }
+    }
+    on_truth.print("RAUL's rule on the truth trajectories");
+    if on_raul.pairs > 0 {
+        on_raul.print("RAUL's trajectories");
+    }
+}
