@@ -280,8 +280,13 @@ fn main() {
                     &pairing,
                     verbose,
                 );
-                // Wall episodes: those of the truth at RAUL's frames, found by RAUL's.
-                let truth_at = trajectory_at_frames(&poses, &traj).unwrap();
+                // Wall episodes: those of the truth at RAUL's localized frames, found by RAUL's.
+                let mut truth_at = trajectory_at_frames(&poses, &traj).unwrap();
+                for (t, f) in truth_at.frames.iter_mut().zip(&traj.frames) {
+                    if f.localization.and_then(|l| l.camera_to_ct).is_none() {
+                        t.localization = None;
+                    }
+                }
                 let (_, tp) = anatomy_metrics(&truth_at, &map, Some(&surface), &opts);
                 let (_, rp) = anatomy_metrics(&traj, &map, Some(&surface), &opts);
                 let close_t: Vec<f64> = rp

@@ -121,8 +121,9 @@ fn study_of_two_tiny_phantoms_writes_every_file() {
         .iter()
         .map(|f| f.as_str().unwrap().to_string())
         .collect();
-    // 4 box plots + 4 trajectories, PNG and SVG each.
-    assert_eq!(figures.len(), 16, "{figures:?}");
+    // 6 box plots (Table II's four, calyces missed, time near the wall) + 4 trajectories,
+    // PNG and SVG each.
+    assert_eq!(figures.len(), 20, "{figures:?}");
     for f in &figures {
         let p = out.join(f);
         assert!(
@@ -132,6 +133,19 @@ fn study_of_two_tiny_phantoms_writes_every_file() {
     }
     // report.html embeds every PNG and names every figure.
     let html = std::fs::read_to_string(out.join("report.html")).unwrap();
+    // The calyx table of every query (issue #20), and the new metrics compared by group.
+    assert_eq!(html.matches("<h3>").count(), 4, "one calyx table per query");
+    assert!(html.contains("Calyces reached and missed"));
+    let keys: Vec<&str> = study["comparisons"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|c| c["metric"].as_str().unwrap())
+        .collect();
+    assert!(
+        keys.contains(&"calyces_missed") && keys.contains(&"wall_close_s"),
+        "{keys:?}"
+    );
     for f in figures.iter().filter(|f| f.ends_with(".png")) {
         assert!(
             html.contains(&format!("data-file=\"{f}\"")),

@@ -8,8 +8,9 @@
 //!   far back as the fork). A ball, not the nearest point of the tree, because a wavefront tree
 //!   forks only where its rings part, about a lumen radius beyond the anatomical branching:
 //!   its end branches are short, and a shallow entry into a cup is nearer to the trunk than to
-//!   them. The camera must also be near the cup along the tree (within the ball's radius plus
-//!   the fork's lumen radius), so a part of the tree that only passes by a cup is not in it.
+//!   them. The camera must also be near the cup along the tree (within 1.5 times the ball's
+//!   radius plus the fork's lumen radius), so a part of the tree that only passes by a cup is
+//!   not in it.
 //!   Measured on the synthetic truth (README, "Calyces"). Depth is 1 at the cup's centre
 //!   and 0 at the ball's edge.
 //! - **Ids** `C1, C2, …` run from the most superior tip down (ties: anterior first), so they
@@ -29,6 +30,10 @@ use serde::{Deserialize, Serialize};
 
 use super::centerline::Centerline;
 use crate::config::AnatomicalFrame;
+
+/// Inside a calyx, the camera is at most this many times the ball's radius (plus the fork's
+/// lumen radius) from the cup's centre along the tree.
+const ALONG_TREE: f64 = 1.5;
 
 /// One calyx: an end branch of the centerline tree.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -243,7 +248,8 @@ impl CalyxMap {
         let r = c.reach_mm;
         // Near along the tree too: not a part of the tree that only passes by the cup.
         let along = self.tree_distance(l, &self.node_location(c.end_node));
-        (r > 0.0 && d <= r && along <= r + self.radius[c.branch_node]).then(|| (k, 1.0 - d / r))
+        (r > 0.0 && d <= r && along <= ALONG_TREE * r + self.radius[c.branch_node])
+            .then(|| (k, 1.0 - d / r))
     }
 
     /// Whether the location is in the pelvis (within its node's radius along the tree).
@@ -403,8 +409,9 @@ pub(crate) mod tests {
         let p2 = Point3::new(1.2, 0.0, 11.6);
         assert!(map.calyx_at(&p2, &map.locate(&p2).unwrap()).is_none());
         assert!(map.in_pelvis(&map.locate(&p2).unwrap()));
-        // Within C2's ball but 11 mm from its tip along the tree: not inside.
-        let p3 = Point3::new(1.0, 0.0, 7.0);
+        // Within C2's ball (7.6 mm from its tip) but 14.4 mm from it along the tree: not
+        // inside.
+        let p3 = Point3::new(4.0, 0.0, 3.6);
         assert!(map.calyx_at(&p3, &map.locate(&p3).unwrap()).is_none());
         // Tip of C1 to tip of C2: 16 mm along the tree; trunk point at z = 4 to C1's tip: 14.
         let t1 = map.node_location(map.calyces[0].end_node);

@@ -101,6 +101,8 @@ pub struct Gap {
 pub struct CalyxReport {
     pub id: String,
     pub name: String,
+    /// The cup's centre (the centerline end), CT mm.
+    pub tip_mm: [f64; 3],
     pub status: CalyxStatus,
     pub first_entry_s: Option<f64>,
     pub time_s: f64,
@@ -342,6 +344,7 @@ pub fn anatomy_metrics(
         calyces.push(CalyxReport {
             id: c.id.clone(),
             name: c.name.clone(),
+            tip_mm: c.tip_mm,
             status,
             first_entry_s: vs.first().map(|v| v.enter_s),
             time_s: vs.iter().map(|v| v.exit_s - v.enter_s + dt).sum::<f64>() + 0.0,

@@ -569,6 +569,23 @@ struct TrajectoryFigure<'a> {
     title: &'a str,
     points: TrajectoryPoints,
     silhouettes: Option<&'a Silhouettes>,
+    calyces: &'a [CalyxMark],
+}
+
+/// A calyx drawn on the trajectory figure: its cup centre, id and status.
+#[derive(Debug, Clone)]
+pub struct CalyxMark {
+    pub id: String,
+    pub tip_mm: [f64; 3],
+    pub status: crate::anatomy::CalyxStatus,
+}
+
+fn status_color(s: crate::anatomy::CalyxStatus) -> RGBColor {
+    match s {
+        crate::anatomy::CalyxStatus::Visited => RGBColor(30, 140, 60),
+        crate::anatomy::CalyxStatus::Missed => RGBColor(210, 30, 30),
+        crate::anatomy::CalyxStatus::Unknown => RGBColor(230, 150, 0),
+    }
 }
 
 const TRAJ_W: u32 = 1280;
@@ -696,6 +713,20 @@ impl TrajectoryFigure<'_> {
                     .map_err(e)?;
             }
         }
+        for c in self.calyces {
+            let p = uv(&Point3::from(c.tip_mm));
+            let col = status_color(c.status);
+            chart
+                .draw_series([Circle::new(p, 6, col.stroke_width(2))])
+                .map_err(e)?;
+            chart
+                .draw_series([Text::new(
+                    c.id.clone(),
+                    (p.0 + 0.02 * hu, p.1 + 0.02 * hv),
+                    font(13).color(&col),
+                )])
+                .map_err(e)?;
+        }
         if let Some(first) = self.points.runs.first().and_then(|r| r.first()) {
             chart
                 .draw_series([
@@ -792,6 +823,26 @@ impl TrajectoryFigure<'_> {
         .map_err(e)?;
         area.draw(&Text::new("CT mesh", (x0 + 22, y + 83), font(13)))
             .map_err(e)?;
+        if !self.calyces.is_empty() {
+            for (k, (name, st)) in [
+                ("calyx visited", crate::anatomy::CalyxStatus::Visited),
+                ("calyx missed", crate::anatomy::CalyxStatus::Missed),
+                ("calyx unknown", crate::anatomy::CalyxStatus::Unknown),
+            ]
+            .into_iter()
+            .enumerate()
+            {
+                let yy = y + 108 + 22 * k as i32;
+                area.draw(&Circle::new(
+                    (x0 + 8, yy - 4),
+                    7,
+                    status_color(st).stroke_width(3),
+                ))
+                .map_err(e)?;
+                area.draw(&Text::new(name, (x0 + 22, yy - 10), font(13)))
+                    .map_err(e)?;
+            }
+        }
         Ok(())
     }
 }
@@ -829,11 +880,13 @@ pub fn write_trajectory_plot(
     title: &str,
     trajectory: &Trajectory,
     silhouettes: Option<&Silhouettes>,
+    calyces: &[CalyxMark],
 ) -> Result<()> {
     let fig = TrajectoryFigure {
         title,
         points: TrajectoryPoints::of(trajectory),
         silhouettes,
+        calyces,
     };
     write_figure(dir, stem, &fig)
 }

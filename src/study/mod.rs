@@ -41,21 +41,27 @@ pub fn group_label(group: &str) -> String {
     }
 }
 
-/// The four metrics of Table II.
+/// The four metrics of Table II, then the anatomy metrics (issue #20).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum StudyMetric {
     LdljT,
     LdljA,
     LNorm,
     TAdj,
+    /// Calyces no localized frame was in and no localization gap could have hidden.
+    CalycesMissed,
+    /// Time the tip spent closer to the wall than `anatomy.wall_threshold_mm`.
+    WallCloseS,
 }
 
 impl StudyMetric {
-    pub const ALL: [StudyMetric; 4] = [
+    pub const ALL: [StudyMetric; 6] = [
         StudyMetric::LdljT,
         StudyMetric::LdljA,
         StudyMetric::LNorm,
         StudyMetric::TAdj,
+        StudyMetric::CalycesMissed,
+        StudyMetric::WallCloseS,
     ];
 
     /// Key in `study.json` and file names (the `metrics.json` field it comes from).
@@ -65,6 +71,8 @@ impl StudyMetric {
             StudyMetric::LdljA => "ldlj_a",
             StudyMetric::LNorm => "path_length_norm",
             StudyMetric::TAdj => "duration_adj_s_per_mm",
+            StudyMetric::CalycesMissed => "calyces_missed",
+            StudyMetric::WallCloseS => "wall_close_s",
         }
     }
 
@@ -75,6 +83,8 @@ impl StudyMetric {
             StudyMetric::LdljA => "LDLJ_a",
             StudyMetric::LNorm => "L_norm",
             StudyMetric::TAdj => "T_adj",
+            StudyMetric::CalycesMissed => "Calyces missed",
+            StudyMetric::WallCloseS => "Wall < 1 mm",
         }
     }
 
@@ -85,6 +95,8 @@ impl StudyMetric {
             StudyMetric::LdljA => "LDLJ_a",
             StudyMetric::LNorm => "L_norm",
             StudyMetric::TAdj => "T_adj (s/mm)",
+            StudyMetric::CalycesMissed => "Calyces missed",
+            StudyMetric::WallCloseS => "Time near the wall (s)",
         }
     }
 
@@ -92,6 +104,8 @@ impl StudyMetric {
     pub fn label_with_unit_in_parens(self) -> String {
         match self {
             StudyMetric::TAdj => "T_adj, s/mm".into(),
+            StudyMetric::WallCloseS => "s".into(),
+            StudyMetric::CalycesMissed => "count".into(),
             m => m.symbol().into(),
         }
     }
@@ -103,6 +117,8 @@ impl StudyMetric {
             StudyMetric::LdljA => "Angular LDLJ",
             StudyMetric::LNorm => "Normalized path length",
             StudyMetric::TAdj => "Centerline-adjusted duration",
+            StudyMetric::CalycesMissed => "Calyces missed",
+            StudyMetric::WallCloseS => "Time within the wall threshold",
         }
     }
 
@@ -125,6 +141,15 @@ impl StudyMetric {
                 "seconds taken per millimetre of centerline: lower is quicker (the whole \
                  exploration's time, so pauses count)"
             }
+            StudyMetric::CalycesMissed => {
+                "calyces the scope never entered, where the localization leaves no doubt (a \
+                 calyx that a stretch without localization could have hidden is unknown, not \
+                 missed): lower is more complete; a missed calyx can be a missed stone"
+            }
+            StudyMetric::WallCloseS => {
+                "seconds the scope's tip spent closer to the CT wall than the threshold \
+                 (default 1 mm), a proxy for wall contacts: lower is more careful"
+            }
         }
     }
 
@@ -132,6 +157,8 @@ impl StudyMetric {
         match self {
             StudyMetric::LdljT | StudyMetric::LdljA => 1,
             StudyMetric::LNorm | StudyMetric::TAdj => 2,
+            StudyMetric::CalycesMissed => 1,
+            StudyMetric::WallCloseS => 1,
         }
     }
 
@@ -141,6 +168,12 @@ impl StudyMetric {
             StudyMetric::LdljA => m.ldlj_a,
             StudyMetric::LNorm => m.path_length_norm,
             StudyMetric::TAdj => m.duration_adj_s_per_mm,
+            StudyMetric::CalycesMissed => m.anatomy.as_ref().map(|a| a.calyces_missed as f64),
+            StudyMetric::WallCloseS => m
+                .anatomy
+                .as_ref()
+                .and_then(|a| a.wall.as_ref())
+                .map(|w| w.close_s),
         }
         .filter(|v| v.is_finite())
     }
@@ -983,7 +1016,25 @@ fn write_study(
                 group_label(&q.group),
                 100.0 * q.coverage
             );
-            figures::write_trajectory_plot(&fig_dir, &stem, &title, &trajectory, silhouettes)?;
+            let marks: Vec<figures::CalyxMark> = q
+                .metrics
+                .anatomy
+                .iter()
+                .flat_map(|a| &a.calyces)
+                .map(|c| figures::CalyxMark {
+                    id: c.id.clone(),
+                    tip_mm: c.tip_mm,
+                    status: c.status,
+                })
+                .collect();
+            figures::write_trajectory_plot(
+                &fig_dir,
+                &stem,
+                &title,
+                &trajectory,
+                silhouettes,
+                &marks,
+            )?;
             q.trajectory_figure = Some(format!("figures/{stem}.png"));
             figure_files.push(format!("figures/{stem}.png"));
             figure_files.push(format!("figures/{stem}.svg"));

@@ -275,6 +275,91 @@ fn truth_check_html(t: &super::TruthCheck) -> String {
     h + "</table>\n"
 }
 
+/// Per query: which calyces were reached, missed or unknown, when, and how close the tip came
+/// to the wall.
+fn calyces_html(s: &Study) -> String {
+    let with: Vec<&super::StudyQuery> = s
+        .queries
+        .iter()
+        .filter(|q| q.metrics.anatomy.is_some())
+        .collect();
+    if with.is_empty() {
+        return String::new();
+    }
+    let mut h = String::from(
+        "<h2>Calyces reached and missed</h2>\n<p>A calyx is <b>visited</b> when a localized \
+         frame was inside it, <b>missed</b> when none was and no stretch without localization \
+         was long enough to hide a visit, and <b>unknown</b> otherwise (the stretches are \
+         given): a gap is never counted as a miss. Times are seconds of video; <i>inspected</i>: \
+         the scope looked into the cup from inside it. Wall: the tip's closest distance to the \
+         CT surface, and the time and episodes closer than the threshold.</p>\n",
+    );
+    for q in with {
+        let a = q.metrics.anatomy.as_ref().expect("filtered");
+        let wall = a.wall.as_ref().map_or("no CT surface".to_string(), |w| {
+            format!(
+                "closest {} mm; {:.1} s in {} episodes closer than {} mm",
+                opt(w.min_mm, 2),
+                w.close_s,
+                w.close_episodes,
+                w.threshold_mm
+            )
+        });
+        h += &format!(
+            "<h3>{} / {} ({}, {})</h3>\n<p>{} of {} calyces visited, {} missed, {} unknown, {} \
+             inspected; order {}; {} re-entries, {} returns through the pelvis. Wall: {}.</p>\n\
+             <table><tr><th>Calyx</th><th>Where</th><th>Status</th><th>First entry (s)</th>\
+             <th>Time (s)</th><th>Entries</th><th>Depth</th><th>Inspected</th>\
+             <th>Closest to wall (mm)</th><th>Could hide a visit (s)</th></tr>\n",
+            esc(&q.phantom),
+            esc(&q.query),
+            esc(&q.participant),
+            esc(&group_label(&q.group)),
+            a.calyces_visited,
+            a.calyces_total,
+            a.calyces_missed,
+            a.calyces_unknown,
+            a.calyces_inspected,
+            if a.order.is_empty() {
+                "–".to_string()
+            } else {
+                esc(&a.order.join(" → "))
+            },
+            a.reentries,
+            a.pelvis_crossings,
+            esc(&wall),
+        );
+        for c in &a.calyces {
+            let gaps: Vec<String> = c
+                .gaps
+                .iter()
+                .map(|g| format!("{:.1}–{:.1}", g.start_s, g.end_s))
+                .collect();
+            h += &format!(
+                "<tr class=\"{}\"><td>{}</td><td>{}</td><td>{}</td><td>{}</td><td>{:.1}</td>\
+                 <td>{}</td><td>{}</td><td>{}</td><td>{}</td><td>{}</td></tr>\n",
+                c.status.as_str(),
+                esc(&c.id),
+                esc(&c.name),
+                c.status.as_str(),
+                opt(c.first_entry_s, 1),
+                c.time_s,
+                c.entries,
+                if c.entries > 0 {
+                    format!("{:.0}%", 100.0 * c.max_depth)
+                } else {
+                    "–".into()
+                },
+                if c.inspected { "yes" } else { "no" },
+                opt(c.min_wall_mm, 2),
+                esc(&gaps.join(", ")),
+            );
+        }
+        h += "</table>\n";
+    }
+    h
+}
+
 fn esc(s: &str) -> String {
     s.replace('&', "&amp;")
         .replace('<', "&lt;")
@@ -393,6 +478,7 @@ pub fn html(s: &Study, dir: &Path) -> Result<String> {
          .grid{display:grid;grid-template-columns:1fr 1fr;gap:8px}figure{margin:8px 0}\
          figure img{max-width:100%;border:1px solid #ddd}figcaption{font-size:12px;color:#555}\
          .warn{color:#a40}code{font-size:12px}dt{font-weight:bold;margin-top:6px}\
+         tr.missed td{background:#fdd}tr.unknown td{background:#ffe9b3}tr.visited td{background:#e6f4e6}\
          </style></head><body>\n<h1>RAUL skill study</h1>\n",
     );
     h += &format!(
@@ -560,6 +646,8 @@ pub fn html(s: &Study, dir: &Path) -> Result<String> {
         }
         h += "</ul>\n";
     }
+
+    h += &calyces_html(s);
 
     // Trajectories.
     h += "<h2>Trajectories in the CT frame (Fig. 4)</h2>\n";
