@@ -1387,6 +1387,27 @@ group = "expert"
     }
 
     #[test]
+    fn bad_anatomy_options_name_the_field() {
+        let d = setup();
+        for (section, key) in [
+            ("calyx_reach = 0.0", "anatomy.calyx_reach"),
+            ("max_speed_mm_s = -1.0", "anatomy.max_speed_mm_s"),
+            ("wall_threshold_mm = nan", "anatomy.wall_threshold_mm"),
+            ("merge_s = -0.1", "anatomy.merge_s"),
+            ("inspect_angle_deg = 200.0", "anatomy.inspect_angle_deg"),
+            ("tip_offset_mm = inf", "anatomy.tip_offset_mm"),
+        ] {
+            let m = message(parse(&d, &format!("{MINIMAL}\n[anatomy]\n{section}\n")));
+            assert!(m.contains(key) && m.contains("phantom.toml"), "{section}: {m}");
+        }
+        let c = parse(&d, &format!("{MINIMAL}\n[anatomy]\nwall_threshold_mm = 0.5\n")).unwrap();
+        assert_eq!(c.anatomy.wall_threshold_mm, 0.5);
+        assert_eq!(c.anatomy.calyx_reach, 1.0);
+        let m = message(parse(&d, &format!("{MINIMAL}\n[anatomy]\nneck = 1\n")));
+        assert!(m.contains("neck"), "{m}");
+    }
+
+    #[test]
     fn minimal_config_resolves_paths_and_defaults() {
         let d = setup();
         let c = parse(&d, MINIMAL).unwrap();

@@ -340,7 +340,7 @@ pub fn run(
 pub fn table(summary: &MetricsSummary) -> String {
     let opt = |v: Option<f64>, p: usize| v.map_or("-".to_string(), |x| format!("{x:.p$}"));
     let mut s = format!(
-        "{:<10} {:<10} {:<10} {:>7} {:>9} {:>7} {:>9} {:>7} {:>7} {:>9}\n",
+        "{:<10} {:<10} {:<10} {:>7} {:>9} {:>7} {:>9} {:>7} {:>7} {:>9} {:>17} {:>10}\n",
         "query",
         "participant",
         "group",
@@ -350,12 +350,28 @@ pub fn table(summary: &MetricsSummary) -> String {
         "T_adj s/mm",
         "LDLJ_t",
         "LDLJ_a",
-        "localized"
+        "localized",
+        "calyces v/m/?",
+        "wall<thr s"
     );
+    let calyces = |m: &Metrics| {
+        m.anatomy.as_ref().map_or("-".to_string(), |a| {
+            format!(
+                "{}/{}/{} of {}",
+                a.calyces_visited, a.calyces_missed, a.calyces_unknown, a.calyces_total
+            )
+        })
+    };
+    let wall = |m: &Metrics| {
+        m.anatomy
+            .as_ref()
+            .and_then(|a| a.wall.as_ref())
+            .map_or("-".to_string(), |w| format!("{:.1}", w.close_s))
+    };
     for q in &summary.queries {
         let m = &q.metrics;
         s += &format!(
-            "{:<10} {:<10} {:<10} {:>7.2} {:>9.2} {:>7} {:>9} {:>7} {:>7} {:>9}\n",
+            "{:<10} {:<10} {:<10} {:>7.2} {:>9.2} {:>7} {:>9} {:>7} {:>7} {:>9} {:>17} {:>10}\n",
             q.query_id,
             q.participant,
             q.group,
@@ -366,10 +382,12 @@ pub fn table(summary: &MetricsSummary) -> String {
             opt(m.ldlj_t, 2),
             opt(m.ldlj_a, 2),
             format!("{}/{}", m.frames.localized, m.frames.total),
+            calyces(m),
+            wall(m),
         );
         if let Some(t) = &m.truth {
             s += &format!(
-                "{:<10} {:<10} {:<10} {:>7.2} {:>9.2} {:>7} {:>9} {:>7} {:>7} {:>9}\n",
+                "{:<10} {:<10} {:<10} {:>7.2} {:>9.2} {:>7} {:>9} {:>7} {:>7} {:>9} {:>17} {:>10}\n",
                 "  truth",
                 "",
                 "",
@@ -380,6 +398,8 @@ pub fn table(summary: &MetricsSummary) -> String {
                 opt(t.ldlj_t, 2),
                 opt(t.ldlj_a, 2),
                 format!("{}/{}", t.frames.localized, t.frames.total),
+                calyces(t),
+                wall(t),
             );
         }
     }

@@ -330,14 +330,18 @@ fn calyces_html(s: &Study) -> String {
             esc(&wall),
         );
         for c in &a.calyces {
-            let gaps: Vec<String> = c
+            let mut gaps: Vec<String> = c
                 .gaps
                 .iter()
+                .take(4)
                 .map(|g| format!("{:.1}–{:.1}", g.start_s, g.end_s))
                 .collect();
+            if c.gaps.len() > 4 {
+                gaps.push(format!("and {} more", c.gaps.len() - 4));
+            }
             h += &format!(
-                "<tr class=\"{}\"><td>{}</td><td>{}</td><td>{}</td><td>{}</td><td>{:.1}</td>\
-                 <td>{}</td><td>{}</td><td>{}</td><td>{}</td><td>{}</td></tr>\n",
+                "<tr class=\"{}\"><td>{}</td><td class=\"l\">{}</td><td class=\"l\">{}</td><td>{}</td><td>{:.1}</td>\
+                 <td>{}</td><td>{}</td><td>{}</td><td>{}</td><td class=\"l\">{}</td></tr>\n",
                 c.status.as_str(),
                 esc(&c.id),
                 esc(&c.name),
@@ -478,7 +482,7 @@ pub fn html(s: &Study, dir: &Path) -> Result<String> {
          .grid{display:grid;grid-template-columns:1fr 1fr;gap:8px}figure{margin:8px 0}\
          figure img{max-width:100%;border:1px solid #ddd}figcaption{font-size:12px;color:#555}\
          .warn{color:#a40}code{font-size:12px}dt{font-weight:bold;margin-top:6px}\
-         tr.missed td{background:#fdd}tr.unknown td{background:#ffe9b3}tr.visited td{background:#e6f4e6}\
+         td.l{text-align:left;white-space:normal}tr.missed td{background:#fdd}tr.unknown td{background:#ffe9b3}tr.visited td{background:#e6f4e6}\
          </style></head><body>\n<h1>RAUL skill study</h1>\n",
     );
     h += &format!(
