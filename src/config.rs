@@ -1398,9 +1398,16 @@ group = "expert"
             ("tip_offset_mm = inf", "anatomy.tip_offset_mm"),
         ] {
             let m = message(parse(&d, &format!("{MINIMAL}\n[anatomy]\n{section}\n")));
-            assert!(m.contains(key) && m.contains("phantom.toml"), "{section}: {m}");
+            assert!(
+                m.contains(key) && m.contains("phantom.toml"),
+                "{section}: {m}"
+            );
         }
-        let c = parse(&d, &format!("{MINIMAL}\n[anatomy]\nwall_threshold_mm = 0.5\n")).unwrap();
+        let c = parse(
+            &d,
+            &format!("{MINIMAL}\n[anatomy]\nwall_threshold_mm = 0.5\n"),
+        )
+        .unwrap();
         assert_eq!(c.anatomy.wall_threshold_mm, 0.5);
         assert_eq!(c.anatomy.calyx_reach, 1.0);
         let m = message(parse(&d, &format!("{MINIMAL}\n[anatomy]\nneck = 1\n")));
