@@ -935,6 +935,10 @@ impl PhantomConfig {
             ("anatomy.calyx_reach", an.calyx_reach),
             ("anatomy.max_speed_mm_s", an.max_speed_mm_s),
             ("anatomy.wall_threshold_mm", an.wall_threshold_mm),
+            (
+                "anatomy.inspect_max_distance_mm",
+                an.inspect_max_distance_mm,
+            ),
         ] {
             if !(value.is_finite() && value > 0.0) {
                 return Err(self.err(key, format!("expected a number > 0, found {value}")));
@@ -953,6 +957,21 @@ impl PhantomConfig {
                     "expected degrees in (0, 180], found {}",
                     an.inspect_angle_deg
                 ),
+            ));
+        }
+        if !(an.inspect_max_incidence_deg > 0.0 && an.inspect_max_incidence_deg <= 90.0) {
+            return Err(self.err(
+                "anatomy.inspect_max_incidence_deg",
+                format!(
+                    "expected degrees in (0, 90], found {}",
+                    an.inspect_max_incidence_deg
+                ),
+            ));
+        }
+        if !(an.inspect_every_s.is_finite() && an.inspect_every_s >= 0.0) {
+            return Err(self.err(
+                "anatomy.inspect_every_s",
+                format!("expected seconds >= 0, found {}", an.inspect_every_s),
             ));
         }
         if !an.tip_offset_mm.is_finite() {

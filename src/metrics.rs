@@ -657,7 +657,7 @@ pub struct MetricsRow<'a> {
 }
 
 /// The columns of `metrics.csv`, in order.
-pub const METRICS_CSV_COLUMNS: [&str; 35] = [
+pub const METRICS_CSV_COLUMNS: [&str; 37] = [
     "query",
     "participant",
     "group",
@@ -695,6 +695,8 @@ pub const METRICS_CSV_COLUMNS: [&str; 35] = [
     "wall_close_episodes",
     "truth_calyces_visited",
     "truth_calyces_missed",
+    "inspected_pct",
+    "truth_inspected_pct",
 ];
 
 /// The cells of `metrics` in `metrics.csv`: the columns after query, participant and group
@@ -747,6 +749,12 @@ pub fn metrics_csv_fields(m: &Metrics) -> Vec<String> {
         truth
             .map(|t| t.calyces_missed.to_string())
             .unwrap_or_default(),
+        opt(a
+            .and_then(|a| a.inspected_surface.as_ref())
+            .map(|i| i.seen_pct)),
+        opt(truth
+            .and_then(|a| a.inspected_surface.as_ref())
+            .map(|i| i.seen_pct)),
     ]);
     cells
 }

@@ -196,10 +196,10 @@ fn register_centerline_localize_metrics_on_the_tiny_phantom() {
         "metrics",
         &mut bad,
     );
-    // An unfiltered run has no filter convention: the only null allowed.
-    bad.retain(|p| {
-        p != "metrics.conventions.lowpass (null)" && p != "metrics.truth.conventions.lowpass (null)"
-    });
+    // An unfiltered run has no filter convention, a calyx never entered no entry time and no
+    // closest wall distance inside it: the only nulls allowed.
+    bad.retain(|p| !allowed_null(p));
+    assert_calyx_nulls_are_unvisited(&q.metrics);
     assert!(bad.is_empty(), "not finite: {bad:?}");
     assert!(q.metrics.path_length_mm > 0.0 && q.metrics.duration_s > 0.0);
     assert!(q.json.is_file());
@@ -381,8 +381,26 @@ fn register_and_metrics_on_the_reference_trajectory() {
         "metrics",
         &mut bad,
     );
-    bad.retain(|p| {
-        p != "metrics.conventions.lowpass (null)" && p != "metrics.truth.conventions.lowpass (null)"
-    });
+    bad.retain(|p| !allowed_null(p));
+    assert_calyx_nulls_are_unvisited(&m.queries[0].metrics);
     assert!(bad.is_empty(), "not finite: {bad:?}");
+}
+
+/// Nulls that mean "none" rather than a failed computation.
+fn allowed_null(p: &str) -> bool {
+    p.ends_with("conventions.lowpass (null)")
+        || (p.contains(".anatomy.calyces[")
+            && (p.ends_with(".first_entry_s (null)") || p.ends_with(".min_wall_mm (null)")))
+}
+
+/// A calyx without an entry time was never entered.
+fn assert_calyx_nulls_are_unvisited(m: &raul::metrics::Metrics) {
+    let a = m
+        .anatomy
+        .as_ref()
+        .expect("the centerline is there: anatomy metrics");
+    for c in &a.calyces {
+        assert_eq!(c.first_entry_s.is_none(), c.entries == 0, "{c:?}");
+        assert!(c.min_wall_mm.is_none() || c.entries > 0, "{c:?}");
+    }
 }

@@ -131,6 +131,12 @@ fn explorations_order_the_groups_on_their_truth() {
         assert!(e < h && h < l, "{metric}: {e} {h} {l}");
     }
     for c in study["comparisons"].as_array().unwrap() {
+        // Without a CT centerline the anatomy metrics have no values, and no test.
+        if ["calyces_missed", "wall_close_s", "inspected_pct"]
+            .contains(&c["metric"].as_str().unwrap())
+        {
+            continue;
+        }
         let p = c["test"]["p_value"].as_f64().unwrap();
         let r = c["test"]["rank_biserial"].as_f64().unwrap();
         println!("{}: p = {p:.2e}, r = {r:+.2}", c["metric"]);

@@ -121,9 +121,9 @@ fn study_of_two_tiny_phantoms_writes_every_file() {
         .iter()
         .map(|f| f.as_str().unwrap().to_string())
         .collect();
-    // 6 box plots (Table II's four, calyces missed, time near the wall) + 4 trajectories,
-    // PNG and SVG each.
-    assert_eq!(figures.len(), 20, "{figures:?}");
+    // 7 box plots (Table II's four, calyces missed, time near the wall, wall inspected) + 4
+    // trajectories, PNG and SVG each.
+    assert_eq!(figures.len(), 22, "{figures:?}");
     for f in &figures {
         let p = out.join(f);
         assert!(
@@ -156,8 +156,8 @@ fn study_of_two_tiny_phantoms_writes_every_file() {
     }
     assert_eq!(
         html.matches("src=\"data:image/png;base64,").count(),
-        8,
-        "8 embedded images"
+        figures.len() / 2,
+        "every PNG embedded"
     );
     // No NaN or infinity in the text (the base64 images left out).
     let text: String = html

@@ -5,6 +5,7 @@
 pub mod calyces;
 pub mod centerline;
 pub mod inscribed;
+pub mod inspected;
 pub mod visits;
 
 pub use calyces::{Calyx, CalyxMap};

@@ -47,6 +47,12 @@ pub struct AnatomyOptions {
     pub wall_threshold_mm: f64,
     /// The tip lies this far in front of the camera centre along the optical axis (mm).
     pub tip_offset_mm: f64,
+    /// Inspected surface: the wall counts as seen from at most this far (mm)…
+    pub inspect_max_distance_mm: f64,
+    /// …and when the viewing ray meets it within this angle of its normal (degrees).
+    pub inspect_max_incidence_deg: f64,
+    /// Frames at most this often are used for the inspected surface (s; 0: none).
+    pub inspect_every_s: f64,
 }
 
 impl Default for AnatomyOptions {
@@ -58,6 +64,9 @@ impl Default for AnatomyOptions {
             max_speed_mm_s: 20.0,
             wall_threshold_mm: 1.0,
             tip_offset_mm: 0.0,
+            inspect_max_distance_mm: 20.0,
+            inspect_max_incidence_deg: 75.0,
+            inspect_every_s: 0.5,
         }
     }
 }
@@ -144,6 +153,9 @@ pub struct AnatomyMetrics {
     pub pelvis_crossings: usize,
     pub calyces: Vec<CalyxReport>,
     pub wall: Option<WallProximity>,
+    /// Which share of the wall the scope saw (with the CT surface and the camera).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub inspected_surface: Option<super::inspected::InspectedSurface>,
     pub conventions: String,
 }
 
@@ -401,6 +413,7 @@ pub fn anatomy_metrics(
         pelvis_crossings,
         calyces,
         wall,
+        inspected_surface: None,
         conventions: CONVENTIONS.to_string(),
     };
     (metrics, places)

@@ -714,6 +714,112 @@ struct BvhNode {
     count: u32,
 }
 
+impl Aabb {
+    /// Entry distance of the ray `o + t·d` (`inv` = 1/d per axis) into the box, if it enters
+    /// before `t_max`.
+    fn ray_entry(&self, o: &Point3<f64>, inv: &Vector3<f64>, t_max: f64) -> Option<f64> {
+        let (mut t0, mut t1) = (0.0f64, t_max);
+        for k in 0..3 {
+            let (a, b) = ((self.min[k] - o[k]) * inv[k], (self.max[k] - o[k]) * inv[k]);
+            let (lo, hi) = if a <= b { (a, b) } else { (b, a) };
+            // NaN (a zero direction on a face plane) keeps the interval as it is.
+            if lo > t0 {
+                t0 = lo;
+            }
+            if hi < t1 {
+                t1 = hi;
+            }
+            if t0 > t1 {
+                return None;
+            }
+        }
+        Some(t0)
+    }
+}
+
+impl Bvh {
+    /// The primitive with the smallest hit distance `hit(prim)` (None: missed) below `t_max`.
+    fn first_hit(
+        &self,
+        o: &Point3<f64>,
+        d: &Vector3<f64>,
+        t_max: f64,
+        mut hit: impl FnMut(u32) -> Option<f64>,
+    ) -> Option<(u32, f64)> {
+        let inv = Vector3::new(1.0 / d.x, 1.0 / d.y, 1.0 / d.z);
+        let mut best: Option<(u32, f64)> = None;
+        let t_root = self.nodes[0].bounds.ray_entry(o, &inv, t_max)?;
+        let mut stack: Vec<(u32, f64)> = vec![(0, t_root)];
+        while let Some((n, t_box)) = stack.pop() {
+            let limit = best.map_or(t_max, |b| b.1);
+            if t_box > limit {
+                continue;
+            }
+            let node = &self.nodes[n as usize];
+            if node.count > 0 {
+                let s = node.first as usize;
+                for &prim in &self.order[s..s + node.count as usize] {
+                    if let Some(t) = hit(prim) {
+                        if t < best.map_or(t_max, |b| b.1) {
+                            best = Some((prim, t));
+                        }
+                    }
+                }
+            } else {
+                let limit = best.map_or(t_max, |b| b.1);
+                let (l, r) = (node.first, node.first + 1);
+                let tl = self.nodes[l as usize].bounds.ray_entry(o, &inv, limit);
+                let tr = self.nodes[r as usize].bounds.ray_entry(o, &inv, limit);
+                // Push the farther first so the nearer child is searched first.
+                match (tl, tr) {
+                    (Some(a), Some(b)) if a <= b => {
+                        stack.push((r, b));
+                        stack.push((l, a));
+                    }
+                    (Some(a), Some(b)) => {
+                        stack.push((l, a));
+                        stack.push((r, b));
+                    }
+                    (Some(a), None) => stack.push((l, a)),
+                    (None, Some(b)) => stack.push((r, b)),
+                    (None, None) => {}
+                }
+            }
+        }
+        best
+    }
+}
+
+/// Möller–Trumbore: the distance along `d` (unit or not) at which the ray from `o` meets the
+/// triangle, if it does (both sides).
+pub fn ray_triangle(
+    o: &Point3<f64>,
+    d: &Vector3<f64>,
+    a: &Point3<f64>,
+    b: &Point3<f64>,
+    c: &Point3<f64>,
+) -> Option<f64> {
+    let (e1, e2) = (b - a, c - a);
+    let p = d.cross(&e2);
+    let det = e1.dot(&p);
+    if det.abs() < 1e-14 {
+        return None;
+    }
+    let inv = 1.0 / det;
+    let s = o - a;
+    let u = s.dot(&p) * inv;
+    if !(0.0..=1.0).contains(&u) {
+        return None;
+    }
+    let q = s.cross(&e1);
+    let v = d.dot(&q) * inv;
+    if v < 0.0 || u + v > 1.0 {
+        return None;
+    }
+    let t = e2.dot(&q) * inv;
+    (t > 1e-9).then_some(t)
+}
+
 /// A BVH over primitives given by their bounds: median splits along the longest axis of the
 /// centroids, up to 4 primitives per leaf.
 #[derive(Debug, Clone)]
@@ -953,6 +1059,23 @@ impl MeshSurface {
 
     pub fn distance(&self, p: &Point3<f64>) -> f64 {
         self.closest_point(p).distance_mm
+    }
+
+    /// The first triangle the ray from `o` along unit `d` meets within `max_mm`, and the
+    /// distance to it.
+    pub fn ray_hit(&self, o: &Point3<f64>, d: &Vector3<f64>, max_mm: f64) -> Option<(usize, f64)> {
+        let mesh = &self.mesh;
+        self.bvh
+            .first_hit(o, d, max_mm, |t| {
+                let [a, b, c] = mesh.triangle(t as usize);
+                ray_triangle(o, d, &a, &b, &c)
+            })
+            .map(|(t, dist)| (t as usize, dist))
+    }
+
+    /// The unit normal of triangle `t`.
+    pub fn normal(&self, t: usize) -> Vector3<f64> {
+        self.normals[t]
     }
 }
 

@@ -8,8 +8,10 @@ use std::path::{Path, PathBuf};
 use serde::{Deserialize, Serialize};
 
 use crate::anatomy::centerline::Centerline;
+use crate::anatomy::inspected::{inspected_surface, write_seen_ply, CameraView};
 use crate::anatomy::visits::FramePlace;
 use crate::anatomy::{anatomy_metrics, CalyxMap};
+use crate::colmap::camera::Camera;
 use crate::config::PhantomConfig;
 use crate::error::{Error, Result};
 use crate::geometry::mesh::MeshSurface;
@@ -70,6 +72,29 @@ pub fn centerline_length(ws: &Workspace) -> Result<Option<f64>> {
 pub struct AnatomyInputs {
     pub map: CalyxMap,
     pub surface: Option<MeshSurface>,
+}
+
+/// The camera of a query's frames (`frames/<id>/frames.json`), for the inspected surface;
+/// `None` when it is off or the frames are not there.
+pub fn camera_view(ws: &Workspace, id: &str, on: bool) -> Option<CameraView> {
+    if !on {
+        return None;
+    }
+    let v: serde_json::Value = read_json(&ws.frames_json(id)).ok()?;
+    let camera: Camera = serde_json::from_value(v.get("camera")?.clone()).ok()?;
+    let fov = v.get("fov").and_then(|f| {
+        Some((
+            f.get("cx")?.as_f64()?,
+            f.get("cy")?.as_f64()?,
+            f.get("radius")?.as_f64()?,
+        ))
+    });
+    Some(CameraView { camera, fov })
+}
+
+/// `queries/<id>/seen.ply`: the CT mesh coloured by what the scope saw.
+pub fn seen_ply(ws: &Workspace, id: &str) -> PathBuf {
+    ws.query_dir(id).join("seen.ply")
 }
 
 /// The anatomy inputs of the workspace: `None` without `anatomy/centerline.json`; the wall
@@ -136,18 +161,37 @@ pub fn metrics_of_file(
     config: &PhantomConfig,
     truth: Option<&Path>,
     anatomy: Option<&AnatomyInputs>,
-) -> Result<(Metrics, Vec<FramePlace>)> {
+    view: Option<&CameraView>,
+) -> Result<(Metrics, Vec<FramePlace>, Option<Vec<bool>>)> {
     let traj = Trajectory::read_csv(trajectory)?;
     let mut metrics = compute_metrics(&traj, centerline_length_mm, &config.metrics)
         .map_err(|e| e.for_trajectory(trajectory))?;
     let mut places = Vec::new();
+    let mut seen = None;
+    let an = &config.anatomy;
+    let inspect = |t: &Trajectory, a: &AnatomyInputs| {
+        let (s, v) = (a.surface.as_ref()?, view?);
+        Some(inspected_surface(
+            t,
+            s,
+            v,
+            &a.map,
+            an.inspect_max_distance_mm,
+            an.inspect_max_incidence_deg,
+            an.inspect_every_s,
+        ))
+    };
     if let Some(a) = anatomy {
-        let (m, p) = anatomy_metrics(&traj, &a.map, a.surface.as_ref(), &config.anatomy);
+        let (mut m, p) = anatomy_metrics(&traj, &a.map, a.surface.as_ref(), an);
+        if let Some((summary, s)) = inspect(&traj, a) {
+            m.inspected_surface = Some(summary);
+            seen = Some(s);
+        }
         metrics.anatomy = Some(m);
         places = p;
     }
     let Some(truth) = truth else {
-        return Ok((metrics, places));
+        return Ok((metrics, places, seen));
     };
     let poses = crate::synth::truth::read_poses(truth)?;
     // Truth that does not cover the frames is another video's (a trajectory copied in by
@@ -160,15 +204,20 @@ pub fn metrics_of_file(
             traj.frames.first().map_or(0.0, |f| f.t_s),
             traj.frames.last().map_or(0.0, |f| f.t_s)
         );
-        return Ok((metrics, places));
+        return Ok((metrics, places, seen));
     };
     let mut truth_metrics = compute_metrics(&truth_traj, centerline_length_mm, &config.metrics)
         .map_err(|e| e.for_trajectory(truth))?;
     if let Some(a) = anatomy {
-        let (m, _) = anatomy_metrics(&truth_traj, &a.map, a.surface.as_ref(), &config.anatomy);
+        let (mut m, _) = anatomy_metrics(&truth_traj, &a.map, a.surface.as_ref(), an);
+        m.inspected_surface = inspect(&truth_traj, a).map(|x| x.0);
         truth_metrics.anatomy = Some(m);
     }
-    Ok((crate::metrics::with_truth(metrics, truth_metrics), places))
+    Ok((
+        crate::metrics::with_truth(metrics, truth_metrics),
+        places,
+        seen,
+    ))
 }
 
 /// `raul metrics CONFIG [--query ID]`.
@@ -237,9 +286,14 @@ pub fn run(
             inputs.push(&centerline_json);
         }
         let mesh = config.ct.as_ref().map(|ct| ct.mesh.as_path());
+        let frames_json = ws.frames_json(id);
         if let (Some(m), Some(a)) = (mesh, &anatomy) {
             if a.surface.is_some() {
                 inputs.push(m);
+                // The camera of the inspected surface.
+                if config.anatomy.inspect_every_s > 0.0 && frames_json.is_file() {
+                    inputs.push(&frames_json);
+                }
             }
         }
         if let Some(t) = &truth {
@@ -265,18 +319,25 @@ pub fn run(
             }
         }
         stage.invalidate()?;
-        let (metrics, places) = metrics_of_file(
+        let view = camera_view(ws, id, config.anatomy.inspect_every_s > 0.0);
+        let (metrics, places, seen) = metrics_of_file(
             &trajectory,
             centerline,
             config,
             truth.as_deref(),
             anatomy.as_ref(),
+            view.as_ref(),
         )?;
         let mut outputs = vec![json.clone()];
         if let Some(a) = &anatomy {
             let csv = anatomy_csv(ws, id);
             write_anatomy_csv(&csv, &a.map, &places)?;
             outputs.push(csv);
+            if let (Some(s), Some(seen)) = (&a.surface, &seen) {
+                let ply = seen_ply(ws, id);
+                write_seen_ply(&ply, s, seen)?;
+                outputs.push(ply);
+            }
         }
         write_metrics_json(&json, &metrics)?;
         let outputs: Vec<&Path> = outputs.iter().map(|p| p.as_path()).collect();

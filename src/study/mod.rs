@@ -28,7 +28,7 @@ pub const GROUPS: [&str; 3] = ["expert", "high_pgy", "low_pgy"];
 
 /// The two groups compared by the U test, in the order passed to it: U₁ is low PGY's, so
 /// r > 0 means low PGY values tend to be larger — the sign the paper reports (r = +0.58 for
-/// LDLJ_t with high PGY lower). Lower is better for all four metrics.
+/// LDLJ_t with high PGY lower). Lower is better for all but the inspected share of the wall.
 pub const COMPARED: (&str, &str) = ("low_pgy", "high_pgy");
 
 /// How a group is written for people.
@@ -52,16 +52,19 @@ pub enum StudyMetric {
     CalycesMissed,
     /// Time the tip spent closer to the wall than `anatomy.wall_threshold_mm`.
     WallCloseS,
+    /// Share of the collecting system's wall the scope saw (higher is better).
+    InspectedPct,
 }
 
 impl StudyMetric {
-    pub const ALL: [StudyMetric; 6] = [
+    pub const ALL: [StudyMetric; 7] = [
         StudyMetric::LdljT,
         StudyMetric::LdljA,
         StudyMetric::LNorm,
         StudyMetric::TAdj,
         StudyMetric::CalycesMissed,
         StudyMetric::WallCloseS,
+        StudyMetric::InspectedPct,
     ];
 
     /// Key in `study.json` and file names (the `metrics.json` field it comes from).
@@ -73,6 +76,7 @@ impl StudyMetric {
             StudyMetric::TAdj => "duration_adj_s_per_mm",
             StudyMetric::CalycesMissed => "calyces_missed",
             StudyMetric::WallCloseS => "wall_close_s",
+            StudyMetric::InspectedPct => "inspected_pct",
         }
     }
 
@@ -85,6 +89,7 @@ impl StudyMetric {
             StudyMetric::TAdj => "T_adj",
             StudyMetric::CalycesMissed => "Calyces missed",
             StudyMetric::WallCloseS => "Wall < 1 mm",
+            StudyMetric::InspectedPct => "Inspected %",
         }
     }
 
@@ -97,6 +102,7 @@ impl StudyMetric {
             StudyMetric::TAdj => "T_adj (s/mm)",
             StudyMetric::CalycesMissed => "Calyces missed",
             StudyMetric::WallCloseS => "Time near the wall (s)",
+            StudyMetric::InspectedPct => "Wall inspected (%)",
         }
     }
 
@@ -106,6 +112,7 @@ impl StudyMetric {
             StudyMetric::TAdj => "T_adj, s/mm".into(),
             StudyMetric::WallCloseS => "s".into(),
             StudyMetric::CalycesMissed => "count".into(),
+            StudyMetric::InspectedPct => "%".into(),
             m => m.symbol().into(),
         }
     }
@@ -119,6 +126,7 @@ impl StudyMetric {
             StudyMetric::TAdj => "Centerline-adjusted duration",
             StudyMetric::CalycesMissed => "Calyces missed",
             StudyMetric::WallCloseS => "Time within the wall threshold",
+            StudyMetric::InspectedPct => "Wall surface inspected",
         }
     }
 
@@ -150,6 +158,10 @@ impl StudyMetric {
                 "seconds the scope's tip spent closer to the CT wall than the threshold \
                  (default 1 mm), a proxy for wall contacts: lower is more careful"
             }
+            StudyMetric::InspectedPct => {
+                "the share of the collecting system's wall the camera saw (within 20 mm, not \
+                 edge-on): HIGHER is more thorough — the one metric here where more is better"
+            }
         }
     }
 
@@ -159,6 +171,7 @@ impl StudyMetric {
             StudyMetric::LNorm | StudyMetric::TAdj => 2,
             StudyMetric::CalycesMissed => 1,
             StudyMetric::WallCloseS => 1,
+            StudyMetric::InspectedPct => 1,
         }
     }
 
@@ -174,6 +187,11 @@ impl StudyMetric {
                 .as_ref()
                 .and_then(|a| a.wall.as_ref())
                 .map(|w| w.close_s),
+            StudyMetric::InspectedPct => m
+                .anatomy
+                .as_ref()
+                .and_then(|a| a.inspected_surface.as_ref())
+                .map(|i| i.seen_pct),
         }
         .filter(|v| v.is_finite())
     }

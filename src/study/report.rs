@@ -33,7 +33,7 @@ fn test_cells(s: &Study, metric: StudyMetric) -> [String; 4] {
 pub fn table2_markdown(s: &Study) -> String {
     let mut out = String::from(
         "# Skill metrics by group (Table II)\n\nMean ± SD per group; lower is better for every \
-         metric.\n",
+         metric but the wall inspected (%), where higher is.\n",
     );
     out += &format!(
         "Mann-Whitney U (two-sided) of {} vs {}: U = U₁ of {}, r = 2U₁/(n₁n₂) − 1 (r > 0: {} \
@@ -513,7 +513,7 @@ pub fn html(s: &Study, dir: &Path) -> Result<String> {
     h += &trust_html(s);
 
     // Table II.
-    h += "<h2>Skill metrics by group (Table II)</h2>\n<p>Mean ± SD; lower is better for every metric. \
+    h += "<h2>Skill metrics by group (Table II)</h2>\n<p>Mean ± SD; lower is better for every metric but the wall inspected (%), where higher is. \
           Mann-Whitney U, two-sided, ";
     h += &format!(
         "{} vs {} (U = U₁ of {}; r &gt; 0: {} larger).</p>\n<table><tr><th>Metric</th>",
