@@ -720,9 +720,15 @@ impl Aabb {
     fn ray_entry(&self, o: &Point3<f64>, inv: &Vector3<f64>, t_max: f64) -> Option<f64> {
         let (mut t0, mut t1) = (0.0f64, t_max);
         for k in 0..3 {
+            if !inv[k].is_finite() {
+                // Parallel to the slab: inside it or never.
+                if o[k] < self.min[k] || o[k] > self.max[k] {
+                    return None;
+                }
+                continue;
+            }
             let (a, b) = ((self.min[k] - o[k]) * inv[k], (self.max[k] - o[k]) * inv[k]);
             let (lo, hi) = if a <= b { (a, b) } else { (b, a) };
-            // NaN (a zero direction on a face plane) keeps the interval as it is.
             if lo > t0 {
                 t0 = lo;
             }
@@ -807,13 +813,15 @@ pub fn ray_triangle(
     }
     let inv = 1.0 / det;
     let s = o - a;
+    // A little slack: a ray through an edge or a vertex meets both triangles, not neither.
+    const EPS: f64 = 1e-9;
     let u = s.dot(&p) * inv;
-    if !(0.0..=1.0).contains(&u) {
+    if !(-EPS..=1.0 + EPS).contains(&u) {
         return None;
     }
     let q = s.cross(&e1);
     let v = d.dot(&q) * inv;
-    if v < 0.0 || u + v > 1.0 {
+    if v < -EPS || u + v > 1.0 + EPS {
         return None;
     }
     let t = e2.dot(&q) * inv;
