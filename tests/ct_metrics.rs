@@ -200,6 +200,20 @@ fn register_centerline_localize_metrics_on_the_tiny_phantom() {
     // closest wall distance inside it: the only nulls allowed.
     bad.retain(|p| !allowed_null(p));
     assert_calyx_nulls_are_unvisited(&q.metrics);
+    // The inspected surface from the localized frames (the camera of frames.json), and its
+    // coloured mesh; the truth of the same frames sees at least about as much.
+    let a = q.metrics.anatomy.as_ref().unwrap();
+    let seen = a.inspected_surface.as_ref().expect("inspected surface");
+    let truth_seen = q.metrics.truth.as_ref().unwrap().anatomy.as_ref().unwrap();
+    let truth_seen = truth_seen.inspected_surface.as_ref().unwrap();
+    println!(
+        "inspected: {:.1}% of the wall (truth of all frames {:.1}%), {} frames used",
+        seen.seen_pct, truth_seen.seen_pct, seen.frames_used
+    );
+    assert!(seen.seen_pct > 5.0 && seen.seen_pct <= 100.0, "{seen:?}");
+    assert!(truth_seen.seen_pct >= seen.seen_pct - 5.0);
+    assert!(q.json.with_file_name("seen.ply").is_file());
+    assert!(q.json.with_file_name("anatomy.csv").is_file());
     assert!(bad.is_empty(), "not finite: {bad:?}");
     assert!(q.metrics.path_length_mm > 0.0 && q.metrics.duration_s > 0.0);
     assert!(q.json.is_file());

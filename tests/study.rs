@@ -268,8 +268,15 @@ fn study_of_two_tiny_phantoms_writes_every_file() {
     let check = &study["truth_check"];
     assert_eq!(check["queries"], 4);
     let errors = check["errors"].as_array().unwrap();
-    assert_eq!(errors.len(), 4);
+    // Table II's four and the three anatomy metrics.
+    assert_eq!(errors.len(), 7);
     for e in errors {
+        // These workspaces have trajectories but no frames, so no camera: no inspected
+        // surface.
+        if e["metric"] == "inspected_pct" {
+            assert_eq!(e["n"], 0, "{e}");
+            continue;
+        }
         assert_eq!(e["n"], 4, "{e}");
         let (bias, mae) = (e["bias"].as_f64().unwrap(), e["mae"].as_f64().unwrap());
         assert!(mae >= bias.abs() && mae.is_finite(), "{e}");
