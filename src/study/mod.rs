@@ -87,9 +87,9 @@ impl StudyMetric {
             StudyMetric::LdljA => "LDLJ_a",
             StudyMetric::LNorm => "L_norm",
             StudyMetric::TAdj => "T_adj",
-            StudyMetric::CalycesMissed => "Calyces missed",
-            StudyMetric::WallCloseS => "Wall < 1 mm",
-            StudyMetric::InspectedPct => "Inspected %",
+            StudyMetric::CalycesMissed => "N_missed",
+            StudyMetric::WallCloseS => "T_wall",
+            StudyMetric::InspectedPct => "A_seen",
         }
     }
 
@@ -100,9 +100,9 @@ impl StudyMetric {
             StudyMetric::LdljA => "LDLJ_a",
             StudyMetric::LNorm => "L_norm",
             StudyMetric::TAdj => "T_adj (s/mm)",
-            StudyMetric::CalycesMissed => "Calyces missed",
-            StudyMetric::WallCloseS => "Time near the wall (s)",
-            StudyMetric::InspectedPct => "Wall inspected (%)",
+            StudyMetric::CalycesMissed => "N_missed (calyces)",
+            StudyMetric::WallCloseS => "T_wall (s)",
+            StudyMetric::InspectedPct => "A_seen (%)",
         }
     }
 
@@ -110,9 +110,8 @@ impl StudyMetric {
     pub fn label_with_unit_in_parens(self) -> String {
         match self {
             StudyMetric::TAdj => "T_adj, s/mm".into(),
-            StudyMetric::WallCloseS => "s".into(),
-            StudyMetric::CalycesMissed => "count".into(),
-            StudyMetric::InspectedPct => "%".into(),
+            StudyMetric::WallCloseS => "T_wall, s".into(),
+            StudyMetric::InspectedPct => "A_seen, %".into(),
             m => m.symbol().into(),
         }
     }
