@@ -233,6 +233,23 @@ fn main() {
                     .unwrap()
             })
             .collect();
+        if std::env::var("TIPS").is_ok() {
+            for (i, t) in tips.iter().enumerate() {
+                let c = &map.calyces[pairing[i]];
+                let tip = Point3::from(c.tip_mm);
+                let fork = Point3::from(centerline.nodes[c.branch_node].position_mm);
+                let u = (tip - fork).normalize();
+                let off = t - tip;
+                println!(
+                    "  tip offset {:.2} mm, along fork->tip {:+.2}, branch {:.2}, wall at RAUL tip {:.2}, at truth tip {:.2}",
+                    off.norm(),
+                    off.dot(&u),
+                    c.length_mm,
+                    surface.distance(&tip),
+                    surface.distance(t)
+                );
+            }
+        }
         println!(
             "{}: {} truth calyces, {} RAUL calyces, pairing {:?}",
             dir.display(),
