@@ -218,6 +218,33 @@ pub fn write_seen_ply(path: &Path, surface: &MeshSurface, vertex_seen: &[bool]) 
     crate::workspace::write_atomic(path, s.as_bytes())
 }
 
+/// The vertices of a `seen.ply` this module wrote, and whether each was seen (green).
+pub fn read_seen_ply(path: &Path) -> Result<Vec<(Point3<f64>, bool)>> {
+    let text = std::fs::read_to_string(path).map_err(crate::error::io_err(path))?;
+    let bad = |m: &str| crate::error::Error::artifact(path, m.to_string());
+    let (header, body) = text
+        .split_once("end_header\n")
+        .ok_or_else(|| bad("no end_header"))?;
+    let n: usize = header
+        .lines()
+        .find_map(|l| l.strip_prefix("element vertex "))
+        .and_then(|n| n.trim().parse().ok())
+        .ok_or_else(|| bad("no vertex count"))?;
+    body.lines()
+        .take(n)
+        .map(|l| {
+            let v: Vec<f64> = l
+                .split_whitespace()
+                .filter_map(|x| x.parse().ok())
+                .collect();
+            if v.len() != 6 {
+                return Err(bad("expected x y z red green blue per vertex"));
+            }
+            Ok((Point3::new(v[0], v[1], v[2]), v[4] as u8 == 170))
+        })
+        .collect()
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -334,5 +361,8 @@ mod tests {
         write_seen_ply(&d.path().join("seen.ply"), &surface, &seen).unwrap();
         let text = std::fs::read_to_string(d.path().join("seen.ply")).unwrap();
         assert!(text.contains("property uchar green") && text.contains(" 40 170 70\n"));
+        let back = read_seen_ply(&d.path().join("seen.ply")).unwrap();
+        assert_eq!(back.len(), seen.len());
+        assert!(back.iter().zip(&seen).all(|(b, s)| b.1 == *s));
     }
 }

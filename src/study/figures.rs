@@ -439,17 +439,44 @@ impl Silhouette {
 
     /// Horizontal runs of occupied cells as rectangles (mm).
     fn runs(&self) -> Vec<[(f64, f64); 2]> {
+        self.runs_where(&self.occupied)
+    }
+
+    /// Which occupied cells most of the seen points project into (`points`: position, seen).
+    fn seen_cells(&self, points: &[(Point3<f64>, bool)]) -> Vec<bool> {
+        let mut counts = vec![(0u32, 0u32); self.nu * self.nv];
+        for (p, seen) in points {
+            let iu = ((p[self.axes.0] - self.origin.0) / self.cell_mm).floor();
+            let iv = ((p[self.axes.1] - self.origin.1) / self.cell_mm).floor();
+            if iu < 0.0 || iv < 0.0 || iu as usize >= self.nu || iv as usize >= self.nv {
+                continue;
+            }
+            let c = &mut counts[iv as usize * self.nu + iu as usize];
+            c.1 += 1;
+            if *seen {
+                c.0 += 1;
+            }
+        }
+        counts
+            .iter()
+            .zip(&self.occupied)
+            .map(|(c, o)| *o && c.1 > 0 && 2 * c.0 >= c.1)
+            .collect()
+    }
+
+    /// Horizontal runs of the cells `mask` marks, as rectangles (mm).
+    fn runs_where(&self, mask: &[bool]) -> Vec<[(f64, f64); 2]> {
         let mut out = Vec::new();
         let (u0, v0, h) = (self.origin.0, self.origin.1, self.cell_mm);
         for iv in 0..self.nv {
             let mut iu = 0;
             while iu < self.nu {
-                if !self.occupied[iv * self.nu + iu] {
+                if !mask[iv * self.nu + iu] {
                     iu += 1;
                     continue;
                 }
                 let start = iu;
-                while iu < self.nu && self.occupied[iv * self.nu + iu] {
+                while iu < self.nu && mask[iv * self.nu + iu] {
                     iu += 1;
                 }
                 out.push([
@@ -570,7 +597,11 @@ struct TrajectoryFigure<'a> {
     points: TrajectoryPoints,
     silhouettes: Option<&'a Silhouettes>,
     calyces: &'a [CalyxMark],
+    /// Mesh vertices and whether the scope saw them (`seen.ply`), to shade the silhouette.
+    seen: Option<&'a [(Point3<f64>, bool)]>,
 }
+
+const SEEN_COLOR: RGBColor = RGBColor(160, 214, 168);
 
 /// A calyx drawn on the trajectory figure: its cup centre, id and status.
 #[derive(Debug, Clone)]
@@ -665,6 +696,16 @@ impl TrajectoryFigure<'_> {
                         .map(|r| Rectangle::new(r, RGBColor(214, 218, 226).filled())),
                 )
                 .map_err(e)?;
+            if let Some(points) = self.seen {
+                let mask = sil.seen_cells(points);
+                chart
+                    .draw_series(
+                        sil.runs_where(&mask)
+                            .into_iter()
+                            .map(|r| Rectangle::new(r, SEEN_COLOR.filled())),
+                    )
+                    .map_err(e)?;
+            }
             chart
                 .draw_series(sil.outline().into_iter().map(|seg| {
                     PathElement::new(seg.to_vec(), RGBColor(140, 146, 160).stroke_width(1))
@@ -757,7 +798,7 @@ impl TrajectoryFigure<'_> {
     {
         let e = |e: DrawingAreaErrorKind<DB::ErrorType>| e.to_string();
         let (_, h) = area.dim_in_pixel();
-        let (top, bottom) = (60i32, h as i32 - 200);
+        let (top, bottom) = (60i32, h as i32 - 250);
         let steps = 64;
         let x0 = 20i32;
         for k in 0..steps {
@@ -823,6 +864,17 @@ impl TrajectoryFigure<'_> {
         .map_err(e)?;
         area.draw(&Text::new("CT mesh", (x0 + 22, y + 83), font(13)))
             .map_err(e)?;
+        let mut y = y;
+        if self.seen.is_some() {
+            area.draw(&Rectangle::new(
+                [(x0, y + 106), (x0 + 16, y + 118)],
+                SEEN_COLOR.filled(),
+            ))
+            .map_err(e)?;
+            area.draw(&Text::new("wall seen", (x0 + 22, y + 105), font(13)))
+                .map_err(e)?;
+            y += 22;
+        }
         if !self.calyces.is_empty() {
             for (k, (name, st)) in [
                 ("calyx visited", crate::anatomy::CalyxStatus::Visited),
@@ -832,7 +884,7 @@ impl TrajectoryFigure<'_> {
             .into_iter()
             .enumerate()
             {
-                let yy = y + 108 + 22 * k as i32;
+                let yy = y + 114 + 20 * k as i32;
                 area.draw(&Circle::new(
                     (x0 + 8, yy - 4),
                     7,
@@ -881,12 +933,14 @@ pub fn write_trajectory_plot(
     trajectory: &Trajectory,
     silhouettes: Option<&Silhouettes>,
     calyces: &[CalyxMark],
+    seen: Option<&[(Point3<f64>, bool)]>,
 ) -> Result<()> {
     let fig = TrajectoryFigure {
         title,
         points: TrajectoryPoints::of(trajectory),
         silhouettes,
         calyces,
+        seen,
     };
     write_figure(dir, stem, &fig)
 }

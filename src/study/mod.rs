@@ -1044,6 +1044,16 @@ fn write_study(
                     status: c.status,
                 })
                 .collect();
+            // The wall the scope saw, next to the trajectory (`raul metrics` wrote it).
+            let seen = match q.source {
+                TrajectorySource::Localized => {
+                    let p = q.trajectory_csv.with_file_name("seen.ply");
+                    p.is_file()
+                        .then(|| crate::anatomy::inspected::read_seen_ply(&p).ok())
+                        .flatten()
+                }
+                TrajectorySource::Truth => None,
+            };
             figures::write_trajectory_plot(
                 &fig_dir,
                 &stem,
@@ -1051,6 +1061,7 @@ fn write_study(
                 &trajectory,
                 silhouettes,
                 &marks,
+                seen.as_deref(),
             )?;
             q.trajectory_figure = Some(format!("figures/{stem}.png"));
             figure_files.push(format!("figures/{stem}.png"));
