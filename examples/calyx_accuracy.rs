@@ -191,7 +191,11 @@ fn main() {
     let mut on_raul = Tally::default();
     for dir in &dirs {
         let truth_dir = dir.join("truth");
-        let ws_centerline = dir.join("workspace/anatomy/centerline.json");
+        let ws_centerline = dir.join(if std::env::var("WAVEFRONT").is_ok() {
+            "workspace/anatomy/centerline.json"
+        } else {
+            "workspace/anatomy/calyx_tree.json"
+        });
         let mesh = ["ct/surface.ply", "ct/surface.stl"]
             .iter()
             .map(|m| dir.join(m))
@@ -200,7 +204,13 @@ fn main() {
         let centerline = if ws_centerline.is_file() {
             serde_json::from_str(&std::fs::read_to_string(&ws_centerline).unwrap()).unwrap()
         } else {
-            centerline_from_file(&mesh, None, &Default::default()).unwrap()
+            // The tree the metrics read the calyces from (`anatomy/calyx_tree.json`);
+            // WAVEFRONT=1: the wavefront tree instead.
+            let mut o = raul::anatomy::CenterlineOptions::default();
+            if std::env::var("WAVEFRONT").is_err() {
+                o.paths = raul::anatomy::CenterlinePaths::Inscribed;
+            }
+            centerline_from_file(&mesh, None, &o).unwrap()
         };
         let surface = MeshSurface::read(&mesh).unwrap();
         let map = CalyxMap::new(&centerline, opts.calyx_reach, AnatomicalFrame::Ras);

@@ -1428,7 +1428,7 @@ group = "expert"
         )
         .unwrap();
         assert_eq!(c.anatomy.wall_threshold_mm, 0.5);
-        assert_eq!(c.anatomy.calyx_reach, 1.0);
+        assert_eq!(c.anatomy.calyx_reach, 0.5);
         let m = message(parse(&d, &format!("{MINIMAL}\n[anatomy]\nneck = 1\n")));
         assert!(m.contains("neck"), "{m}");
     }

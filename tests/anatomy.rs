@@ -38,8 +38,13 @@ fn truth_at_10fps(phantom: &Path, video: &str) -> Trajectory {
 /// RAUL's calyx map of the phantom, and for each truth calyx the RAUL calyx at its cup.
 fn calyces(phantom: &Path) -> (CalyxMap, MeshSurface, Vec<usize>) {
     let mesh = phantom.join("ct/surface.ply");
-    let centerline = centerline_from_file(&mesh, None, &Default::default()).unwrap();
-    let map = CalyxMap::new(&centerline, 1.0, AnatomicalFrame::Ras);
+    // As the metrics do: the calyces from the inscribed tree (`anatomy/calyx_tree.json`).
+    let options = raul::anatomy::CenterlineOptions {
+        paths: raul::anatomy::CenterlinePaths::Inscribed,
+        ..Default::default()
+    };
+    let centerline = centerline_from_file(&mesh, None, &options).unwrap();
+    let map = CalyxMap::new(&centerline, 0.5, AnatomicalFrame::Ras);
     let tc = json(&phantom.join("truth/centerline.json"));
     let pairing: Vec<usize> = tc["calyx_tips"]
         .as_array()

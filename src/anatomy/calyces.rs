@@ -4,11 +4,12 @@
 //! - A **calyx** is an end branch of the tree: from a tree end (the cup's centre) back to the
 //!   nearest node where the tree forks (its *branch node*), `length_mm` long along the tree.
 //!   The scope is *inside* the calyx while the camera is nearer to this cup's centre than to
-//!   any other's and within `reach · length_mm` of it (`[anatomy] calyx_reach`, default 1: as
-//!   far back as the fork). A ball, not the nearest point of the tree, because a wavefront tree
-//!   forks only where its rings part, about a lumen radius beyond the anatomical branching:
-//!   its end branches are short, and a shallow entry into a cup is nearer to the trunk than to
-//!   them. The camera must also be near the cup along the tree (within 1.5 times the ball's
+//!   any other's and within `reach · length_mm` of it (`[anatomy] calyx_reach`, default 0.5
+//!   on the inscribed tree the metrics use, `anatomy/calyx_tree.json`). A ball, not the
+//!   nearest point of the tree past a fraction of the branch (the synthetic truth's own rule),
+//!   because RAUL's forks do not lie where the anatomy branches (a wavefront tree forks where its
+//!   rings part, about a lumen radius beyond): a shallow entry into a cup can be nearer to the
+//!   trunk than to its branch. The camera must also be near the cup along the tree (within 1.5 times the ball's
 //!   radius plus the fork's lumen radius), so a part of the tree that only passes by a cup is
 //!   not in it.
 //!   Measured on the synthetic truth (README, "Calyces"). Depth is 1 at the cup's centre

@@ -58,7 +58,7 @@ pub struct AnatomyOptions {
 impl Default for AnatomyOptions {
     fn default() -> Self {
         AnatomyOptions {
-            calyx_reach: 1.0,
+            calyx_reach: 0.5,
             merge_s: 0.3,
             inspect_angle_deg: 45.0,
             max_speed_mm_s: 20.0,

@@ -105,6 +105,7 @@ pub fn anatomy_inputs(config: &PhantomConfig, ws: &Workspace) -> Result<Option<A
         return Ok(None);
     }
     let c: Centerline = read_json(&p)?;
+    let c = calyx_tree(config, ws, c)?;
     let frame = config
         .ct
         .as_ref()
@@ -116,6 +117,46 @@ pub fn anatomy_inputs(config: &PhantomConfig, ws: &Workspace) -> Result<Option<A
     };
     let map = CalyxMap::new(&c, config.anatomy.calyx_reach, frame);
     Ok(Some(AnatomyInputs { map, surface }))
+}
+
+/// `anatomy/calyx_tree.json`: the tree the calyces are read from.
+pub fn calyx_tree_json(ws: &Workspace) -> PathBuf {
+    ws.root().join("anatomy").join("calyx_tree.json")
+}
+
+/// The centerline tree the calyces come from: its branches drawn through the middle of the
+/// lumen to each cup's largest inscribed sphere (`paths = "inscribed"`), whatever
+/// `[centerline] paths` is for the centerline length. A wavefront tree forks where its rings
+/// part, about a lumen radius beyond the anatomical branching; measured on the synthetic truth
+/// (README, "Calyces reached and missed") the inscribed tree places visits much closer to it.
+/// Cached in `anatomy/calyx_tree.json` with its own stage record; without a readable CT mesh
+/// the centerline itself.
+fn calyx_tree(
+    config: &PhantomConfig,
+    ws: &Workspace,
+    centerline: Centerline,
+) -> Result<Centerline> {
+    let Some(ct) = config.ct.as_ref().filter(|ct| ct.mesh.is_file()) else {
+        return Ok(centerline);
+    };
+    if centerline.paths == crate::anatomy::CenterlinePaths::Inscribed {
+        return Ok(centerline);
+    }
+    let mut options = config.centerline.clone();
+    options.paths = crate::anatomy::CenterlinePaths::Inscribed;
+    let path = calyx_tree_json(ws);
+    let stage = ws.stage("calyx_tree", &[&ct.mesh], &(ct.ureter_origin_mm, &options))?;
+    if stage.is_done() {
+        if let Ok(c) = read_json::<Centerline>(&path) {
+            return Ok(c);
+        }
+    }
+    stage.invalidate()?;
+    let origin = ct.ureter_origin_mm.map(nalgebra::Point3::from);
+    let tree = crate::anatomy::centerline_from_file(&ct.mesh, origin, &options)?;
+    tree.write_json(&path)?;
+    stage.finish(&[&path])?;
+    Ok(tree)
 }
 
 /// `queries/<id>/anatomy.csv`: where each localized frame was (calyx, depth, pelvis, wall).
@@ -284,6 +325,10 @@ pub fn run(
         let mut inputs: Vec<&Path> = vec![&trajectory];
         if centerline.is_some() {
             inputs.push(&centerline_json);
+        }
+        let tree_json = calyx_tree_json(ws);
+        if anatomy.is_some() && tree_json.is_file() {
+            inputs.push(&tree_json);
         }
         let mesh = config.ct.as_ref().map(|ct| ct.mesh.as_path());
         let frames_json = ws.frames_json(id);
