@@ -6,7 +6,8 @@
 //! within `inspect_max_incidence_deg` of its normal (a wall seen edge-on is not inspected), and
 //! nothing of the mesh lies in between (a ray cast to it meets it first). A triangle counts
 //! with the share of its vertices seen; the seen area is a share of the whole mesh's, and per
-//! calyx of the triangles whose centroid is in the calyx ([`CalyxMap::calyx_at`]).
+//! calyx of its wall: the triangles nearest to its cup centre and within its reach plus the
+//! lumen's radius there (+0.5 mm).
 
 use std::path::Path;
 
@@ -18,6 +19,9 @@ use crate::colmap::camera::Camera;
 use crate::error::Result;
 use crate::geometry::mesh::MeshSurface;
 use crate::trajectory::Trajectory;
+
+/// How far beyond the lumen's radius at the cup centre its wall still counts (mm).
+const WALL_MARGIN_MM: f64 = 0.5;
 
 /// A calibrated camera and its field of view, for visibility.
 #[derive(Debug, Clone)]
@@ -151,16 +155,30 @@ pub fn inspected_surface(
     };
     let total: f64 = (0..nt).map(area).sum();
     let seen_mm2: f64 = (0..nt).map(|t| area(t) * seen_share(t)).sum();
+    // A calyx's wall: the triangles nearest to its cup centre, within its reach plus the
+    // lumen's radius there (the wall lies beyond the ball the camera must enter).
+    let tips: Vec<(Point3<f64>, f64)> = map
+        .calyces
+        .iter()
+        .map(|c| {
+            let tip = Point3::from(c.tip_mm);
+            (tip, c.reach_mm + surface.distance(&tip) + WALL_MARGIN_MM)
+        })
+        .collect();
     let mut per = vec![(0.0f64, 0.0f64); map.calyces.len()];
     for t in 0..nt {
         let [a, b, c] = mesh.triangle(t);
         let centroid = Point3::from((a.coords + b.coords + c.coords) / 3.0);
-        let Some(loc) = map.locate(&centroid) else {
-            continue;
-        };
-        if let Some((k, _)) = map.calyx_at(&centroid, &loc) {
-            per[k].0 += area(t);
-            per[k].1 += area(t) * seen_share(t);
+        let nearest = tips
+            .iter()
+            .enumerate()
+            .map(|(k, (tip, r))| (k, (tip - centroid).norm(), *r))
+            .min_by(|x, y| x.1.total_cmp(&y.1));
+        if let Some((k, d, r)) = nearest {
+            if d <= r {
+                per[k].0 += area(t);
+                per[k].1 += area(t) * seen_share(t);
+            }
         }
     }
     let pct = |part: f64, whole: f64| {
