@@ -41,7 +41,9 @@ pub struct AnatomyOptions {
     /// this angle of the cup's centre (degrees).
     pub inspect_angle_deg: f64,
     /// The fastest the scope is assumed to move along the tree during a gap (mm/s): how far
-    /// it could have gone while it was not localized.
+    /// it could have gone while it was not localized. 12: above the fastest net displacement
+    /// over 2 s of every synthetic trainee (p99 9.2, max 11.6 mm/s; bench seeds 2–4, study
+    /// seed 2).
     pub max_speed_mm_s: f64,
     /// Closer to the wall than this counts as a contact (mm; a collision proxy).
     pub wall_threshold_mm: f64,
@@ -61,7 +63,7 @@ impl Default for AnatomyOptions {
             calyx_reach: 0.5,
             merge_s: 0.3,
             inspect_angle_deg: 45.0,
-            max_speed_mm_s: 20.0,
+            max_speed_mm_s: 12.0,
             wall_threshold_mm: 1.0,
             tip_offset_mm: 0.0,
             inspect_max_distance_mm: 20.0,
@@ -524,14 +526,15 @@ mod tests {
             }
             t
         };
-        let opts = AnatomyOptions::default(); // 20 mm/s
-                                              // 0.3 s without localization: 6 mm of budget, not enough.
+        // 12 mm/s.
+        let opts = AnatomyOptions::default();
+        // 0.3 s without localization: 3.6 mm of budget for 16.3 mm, not enough.
         let (m, _) = anatomy_metrics(&with_gap(19, 21), &map, None, &opts);
         assert_eq!((m.calyces_missed, m.calyces_unknown), (2, 0));
-        // 1.1 s: 22 mm, enough to have gone to the fork and back.
-        let (m, _) = anatomy_metrics(&with_gap(15, 25), &map, None, &opts);
+        // 1.7 s: 20.4 mm for 17.7, enough to have gone to the fork and back.
+        let (m, _) = anatomy_metrics(&with_gap(12, 28), &map, None, &opts);
         assert_eq!((m.calyces_missed, m.calyces_unknown), (0, 2));
-        assert!((m.calyces[0].gaps[0].start_s - 1.4).abs() < 1e-9);
+        assert!((m.calyces[0].gaps[0].start_s - 1.1).abs() < 1e-9);
     }
 
     #[test]
