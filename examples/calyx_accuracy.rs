@@ -297,7 +297,7 @@ fn main() {
             let traj_path: &Path = &dir.join(format!("workspace/queries/{id}/trajectory.csv"));
             if traj_path.is_file() {
                 let traj = Trajectory::read_csv(traj_path).unwrap();
-                let (r, _) = anatomy_metrics(&traj, &map, Some(&surface), &opts);
+                let (r, rp) = anatomy_metrics(&traj, &map, Some(&surface), &opts);
                 compare(
                     &mut on_raul,
                     &format!("{id} RAUL"),
@@ -315,7 +315,6 @@ fn main() {
                     }
                 }
                 let (_, tp) = anatomy_metrics(&truth_at, &map, Some(&surface), &opts);
-                let (_, rp) = anatomy_metrics(&traj, &map, Some(&surface), &opts);
                 let close_t: Vec<f64> = rp
                     .iter()
                     .filter(|p| p.wall_mm.is_some_and(|w| w < opts.wall_threshold_mm))

@@ -20,6 +20,10 @@ use crate::error::Result;
 use crate::geometry::mesh::MeshSurface;
 use crate::trajectory::Trajectory;
 
+/// Vertex colours of `seen.ply`: seen, not seen.
+const SEEN_RGB: (u8, u8, u8) = (40, 170, 70);
+const UNSEEN_RGB: (u8, u8, u8) = (190, 190, 190);
+
 /// How far beyond the lumen's radius at the cup centre its wall still counts (mm).
 const WALL_MARGIN_MM: f64 = 0.5;
 
@@ -27,8 +31,8 @@ const WALL_MARGIN_MM: f64 = 0.5;
 #[derive(Debug, Clone)]
 pub struct CameraView {
     pub camera: Camera,
-    /// `(cx, cy, radius)` in pixels; radius 0 or none: the whole image.
-    pub fov: Option<(f64, f64, f64)>,
+    /// The field-of-view circle (pixels); none or radius 0: the whole image.
+    pub fov: Option<crate::video::Circle>,
 }
 
 impl CameraView {
@@ -50,8 +54,8 @@ impl CameraView {
         {
             return false;
         }
-        match self.fov.filter(|f| f.2 > 0.0) {
-            Some((fcx, fcy, r)) => (x - fcx).powi(2) + (y - fcy).powi(2) <= r * r,
+        match self.fov.filter(|f| f.radius > 0.0) {
+            Some(f) => (x - f.cx).powi(2) + (y - f.cy).powi(2) <= f.radius * f.radius,
             None => true,
         }
     }
@@ -224,9 +228,9 @@ pub fn write_seen_ply(path: &Path, surface: &MeshSurface, vertex_seen: &[bool]) 
     );
     for (v, p) in mesh.vertices().iter().enumerate() {
         let (r, g, b) = if vertex_seen.get(v).copied().unwrap_or(false) {
-            (40, 170, 70)
+            SEEN_RGB
         } else {
-            (190, 190, 190)
+            UNSEEN_RGB
         };
         s += &format!("{} {} {} {r} {g} {b}\n", p.x as f32, p.y as f32, p.z as f32);
     }
@@ -258,7 +262,8 @@ pub fn read_seen_ply(path: &Path) -> Result<Vec<(Point3<f64>, bool)>> {
             if v.len() != 6 {
                 return Err(bad("expected x y z red green blue per vertex"));
             }
-            Ok((Point3::new(v[0], v[1], v[2]), v[4] as u8 == 170))
+            let rgb = (v[3] as u8, v[4] as u8, v[5] as u8);
+            Ok((Point3::new(v[0], v[1], v[2]), rgb == SEEN_RGB))
         })
         .collect()
 }

@@ -178,6 +178,26 @@ seen inside but a localization gap could hold a visit at max_speed_mm_s along th
 inspected = optical axis within inspect_angle_deg of the cup centre from inside; wall distance \
 from the tip (camera centre + tip_offset_mm along the optical axis) to the CT surface";
 
+/// A localized frame placed on the tree.
+struct Sample {
+    t: f64,
+    loc: TreeLocation,
+    /// The calyx it is in, and how deep.
+    calyx: Option<(usize, f64)>,
+    /// From inside its calyx, looking into the cup.
+    looks_in: bool,
+    wall: Option<f64>,
+}
+
+/// A stretch without localization between the samples `before` and `after` (`None`: the start
+/// or the end of the video).
+struct GapRec {
+    before: Option<usize>,
+    after: Option<usize>,
+    start: f64,
+    end: f64,
+}
+
 /// The anatomy metrics of `traj` (CT poses; frames without one count as unlocalized), and
 /// the place of every localized frame.
 pub fn anatomy_metrics(
@@ -187,28 +207,84 @@ pub fn anatomy_metrics(
     opts: &AnatomyOptions,
 ) -> (AnatomyMetrics, Vec<FramePlace>) {
     let dt = traj.frame_interval_s().unwrap_or(0.1);
-    // Localized frames with their place; gaps between them.
-    struct Sample {
-        t: f64,
-        loc: TreeLocation,
-        calyx: Option<(usize, f64)>,
-        looks_in: bool,
-        wall: Option<f64>,
-    }
-    /// A stretch without localization between the samples `before` and `after` (`None`:
-    /// the start or the end of the video).
-    struct GapRec {
-        before: Option<usize>,
-        after: Option<usize>,
-        start: f64,
-        end: f64,
-    }
+    let (samples, places, gaps) = place_frames(traj, map, surface, opts);
+    let visits = collect_visits(&samples, map.calyces.len(), opts.merge_s);
+    let (order, reentries, pelvis_crossings) = order_and_crossings(&visits, &samples, map);
+    let calyces: Vec<CalyxReport> = map
+        .calyces
+        .iter()
+        .enumerate()
+        .map(|(k, c)| {
+            let vs = &visits.per_calyx[k];
+            let possible = if vs.is_empty() {
+                gaps_that_could_hide(k, &gaps, &samples, map, opts.max_speed_mm_s)
+            } else {
+                Vec::new()
+            };
+            let status = match (vs.is_empty(), possible.is_empty()) {
+                (false, _) => CalyxStatus::Visited,
+                (true, true) => CalyxStatus::Missed,
+                (true, false) => CalyxStatus::Unknown,
+            };
+            CalyxReport {
+                id: c.id.clone(),
+                name: c.name.clone(),
+                tip_mm: c.tip_mm,
+                status,
+                first_entry_s: vs.first().map(|v| v.enter_s),
+                time_s: vs.iter().map(|v| v.exit_s - v.enter_s + dt).sum::<f64>() + 0.0,
+                entries: vs.len(),
+                max_depth: vs.iter().map(|v| v.max_depth).fold(0.0, f64::max),
+                inspected: visits.inspected[k],
+                visits: vs.clone(),
+                gaps: possible,
+                min_wall_mm: visits.min_wall[k],
+            }
+        })
+        .collect();
+    let wall = surface.map(|_| wall_proximity(&samples, dt, opts));
+    let count = |st: CalyxStatus| calyces.iter().filter(|c| c.status == st).count();
+    let metrics = AnatomyMetrics {
+        calyces_total: map.calyces.len(),
+        calyces_visited: count(CalyxStatus::Visited),
+        calyces_missed: count(CalyxStatus::Missed),
+        calyces_unknown: count(CalyxStatus::Unknown),
+        calyces_inspected: calyces.iter().filter(|c| c.inspected).count(),
+        order,
+        reentries,
+        pelvis_crossings,
+        calyces,
+        wall,
+        inspected_surface: None,
+        conventions: CONVENTIONS.to_string(),
+    };
+    (metrics, places)
+}
+
+/// Every localized frame on the tree (with its calyx, gaze and wall distance), its row of
+/// `anatomy.csv`, and the stretches without localization between them.
+fn place_frames(
+    traj: &Trajectory,
+    map: &CalyxMap,
+    surface: Option<&MeshSurface>,
+    opts: &AnatomyOptions,
+) -> (Vec<Sample>, Vec<FramePlace>, Vec<GapRec>) {
     let mut samples: Vec<Sample> = Vec::new();
     let mut places = Vec::new();
     let mut gaps: Vec<GapRec> = Vec::new();
     let mut in_gap = false;
     let first_t = traj.frames.first().map_or(0.0, |f| f.t_s);
     let last_t = traj.frames.last().map_or(0.0, |f| f.t_s);
+    // A gap ending before sample `after` (`None`: at the end of the video).
+    let gap = |samples: &[Sample], after: Option<usize>, end: f64| {
+        let before = samples.len().checked_sub(1);
+        GapRec {
+            before,
+            after,
+            start: before.map_or(first_t, |i| samples[i].t),
+            end,
+        }
+    };
     for f in &traj.frames {
         let pose = f.localization.and_then(|l| l.camera_to_ct);
         let located = pose.and_then(|p| Some((p, map.locate(&p.center())?)));
@@ -216,17 +292,11 @@ pub fn anatomy_metrics(
             in_gap = true;
             continue;
         };
+        if std::mem::take(&mut in_gap) {
+            gaps.push(gap(&samples, Some(samples.len()), f.t_s));
+        }
         let c = pose.center();
         let z: Vector3<f64> = pose.rotation() * Vector3::z();
-        if std::mem::take(&mut in_gap) {
-            let before = samples.len().checked_sub(1);
-            gaps.push(GapRec {
-                before,
-                after: Some(samples.len()),
-                start: before.map_or(first_t, |i| samples[i].t),
-                end: f.t_s,
-            });
-        }
         let calyx = map.calyx_at(&c, &loc);
         let looks_in = calyx.is_some_and(|(k, _)| {
             let to = Point3::from(map.calyces[k].tip_mm) - c;
@@ -252,55 +322,69 @@ pub fn anatomy_metrics(
         });
     }
     if in_gap {
-        let before = samples.len().checked_sub(1);
-        gaps.push(GapRec {
-            before,
-            after: None,
-            start: before.map_or(first_t, |i| samples[i].t),
-            end: last_t,
-        });
+        gaps.push(gap(&samples, None, last_t));
     }
+    (samples, places, gaps)
+}
 
-    // Visits: runs of samples inside one calyx, merged when less than merge_s apart.
-    let n_cal = map.calyces.len();
-    let mut visits: Vec<Vec<Visit>> = vec![Vec::new(); n_cal];
-    let mut inspected = vec![false; n_cal];
-    let mut min_wall: Vec<Option<f64>> = vec![None; n_cal];
-    let mut events: Vec<(f64, usize)> = Vec::new(); // (entry time, calyx) of each visit
+/// The visits of every calyx, and the visits in time order.
+struct Visits {
+    per_calyx: Vec<Vec<Visit>>,
+    inspected: Vec<bool>,
+    min_wall: Vec<Option<f64>>,
+    /// (calyx, index into its visits) of every visit, by entry time.
+    in_order: Vec<(usize, usize)>,
+}
+
+/// Runs of samples inside one calyx, merged when less than `merge_s` apart.
+fn collect_visits(samples: &[Sample], n_calyces: usize, merge_s: f64) -> Visits {
+    let mut v = Visits {
+        per_calyx: vec![Vec::new(); n_calyces],
+        inspected: vec![false; n_calyces],
+        min_wall: vec![None; n_calyces],
+        in_order: Vec::new(),
+    };
     let mut current: Option<usize> = None;
-    for s in &samples {
-        match s.calyx {
-            Some((k, depth)) => {
-                inspected[k] |= s.looks_in;
-                if let Some(w) = s.wall {
-                    min_wall[k] = Some(min_wall[k].map_or(w, |m: f64| m.min(w)));
-                }
-                let list = &mut visits[k];
-                let continues = current == Some(k)
-                    || list
-                        .last()
-                        .is_some_and(|v| s.t - v.exit_s < opts.merge_s && current.is_none());
-                if continues && !list.is_empty() {
-                    let v = list.last_mut().unwrap();
-                    v.exit_s = s.t;
-                    v.max_depth = v.max_depth.max(depth);
-                } else {
-                    list.push(Visit {
-                        enter_s: s.t,
-                        exit_s: s.t,
-                        max_depth: depth,
-                    });
-                    events.push((s.t, k));
-                }
-                current = Some(k);
-            }
-            None => current = None,
+    for s in samples {
+        let Some((k, depth)) = s.calyx else {
+            current = None;
+            continue;
+        };
+        v.inspected[k] |= s.looks_in;
+        if let Some(w) = s.wall {
+            v.min_wall[k] = Some(v.min_wall[k].map_or(w, |m: f64| m.min(w)));
         }
+        let list = &mut v.per_calyx[k];
+        let merged = current.is_none() && list.last().is_some_and(|l| s.t - l.exit_s < merge_s);
+        match list.last_mut() {
+            Some(last) if current == Some(k) || merged => {
+                last.exit_s = s.t;
+                last.max_depth = last.max_depth.max(depth);
+            }
+            _ => {
+                list.push(Visit {
+                    enter_s: s.t,
+                    exit_s: s.t,
+                    max_depth: depth,
+                });
+                v.in_order.push((k, list.len() - 1));
+            }
+        }
+        current = Some(k);
     }
-    events.sort_by(|a, b| a.0.total_cmp(&b.0));
+    v
+}
+
+/// Calyx ids by first entry, the entries after a first, and the returns to the pelvis between
+/// visits of two different calyces (a localized frame in the pelvis between them).
+fn order_and_crossings(
+    visits: &Visits,
+    samples: &[Sample],
+    map: &CalyxMap,
+) -> (Vec<String>, usize, usize) {
     let mut order: Vec<String> = Vec::new();
     let mut reentries = 0;
-    for &(_, k) in &events {
+    for &(k, _) in &visits.in_order {
         let id = &map.calyces[k].id;
         if order.contains(id) {
             reentries += 1;
@@ -308,117 +392,69 @@ pub fn anatomy_metrics(
             order.push(id.clone());
         }
     }
-    // Pelvis crossings: between two visits of different calyces, a localized frame in the
-    // pelvis.
-    let mut pelvis_crossings = 0;
-    for w in events.windows(2) {
-        let ((t0, k0), (t1, k1)) = (w[0], w[1]);
-        if k0 == k1 {
-            continue;
-        }
-        let exit0 = visits[k0]
-            .iter()
-            .find(|v| v.enter_s == t0)
-            .map_or(t0, |v| v.exit_s);
-        if samples
-            .iter()
-            .any(|s| s.t > exit0 && s.t < t1 && map.in_pelvis(&s.loc))
-        {
-            pelvis_crossings += 1;
-        }
-    }
-
-    // Status; gaps that could hold a visit.
-    let mut calyces = Vec::new();
-    for (k, c) in map.calyces.iter().enumerate() {
-        let vs = &visits[k];
-        let (status, possible) = if !vs.is_empty() {
-            (CalyxStatus::Visited, Vec::new())
-        } else {
-            let neck = map.entrance_location(k);
-            let possible: Vec<Gap> = gaps
+    let visit = |&(k, i): &(usize, usize)| &visits.per_calyx[k][i];
+    let pelvis_crossings = visits
+        .in_order
+        .windows(2)
+        .filter(|w| w[0].0 != w[1].0)
+        .filter(|w| {
+            let (from, to) = (visit(&w[0]).exit_s, visit(&w[1]).enter_s);
+            samples
                 .iter()
-                .filter(|g| {
-                    let way = |i: Option<usize>| {
-                        i.map_or(0.0, |i| map.tree_distance(&samples[i].loc, &neck))
-                    };
-                    way(g.before) + way(g.after) <= opts.max_speed_mm_s * (g.end - g.start)
-                })
-                .map(|g| Gap {
-                    start_s: g.start,
-                    end_s: g.end,
-                })
-                .collect();
-            if possible.is_empty() {
-                (CalyxStatus::Missed, possible)
-            } else {
-                (CalyxStatus::Unknown, possible)
+                .any(|s| s.t > from && s.t < to && map.in_pelvis(&s.loc))
+        })
+        .count();
+    (order, reentries, pelvis_crossings)
+}
+
+/// The gaps long enough to go from the frame before them to calyx `k`'s entrance (its fork)
+/// and back to the frame after them along the tree at `max_speed_mm_s`.
+fn gaps_that_could_hide(
+    k: usize,
+    gaps: &[GapRec],
+    samples: &[Sample],
+    map: &CalyxMap,
+    max_speed_mm_s: f64,
+) -> Vec<Gap> {
+    let entrance = map.entrance_location(k);
+    let way = |i: Option<usize>| i.map_or(0.0, |i| map.tree_distance(&samples[i].loc, &entrance));
+    gaps.iter()
+        .filter(|g| way(g.before) + way(g.after) <= max_speed_mm_s * (g.end - g.start))
+        .map(|g| Gap {
+            start_s: g.start,
+            end_s: g.end,
+        })
+        .collect()
+}
+
+/// Closest, median, and the time and episodes closer than the threshold (a gap longer than
+/// a frame or two ends an episode).
+fn wall_proximity(samples: &[Sample], dt: f64, opts: &AnatomyOptions) -> WallProximity {
+    let mut sorted: Vec<f64> = samples.iter().filter_map(|s| s.wall).collect();
+    sorted.sort_by(f64::total_cmp);
+    let mut episodes = 0;
+    let mut close_frames = 0;
+    let mut prev: Option<(bool, f64)> = None;
+    for s in samples {
+        let close = s.wall.is_some_and(|w| w < opts.wall_threshold_mm);
+        let joined = prev.is_some_and(|(c, t)| c && s.t - t <= 2.5 * dt);
+        if close {
+            close_frames += 1;
+            if !joined {
+                episodes += 1;
             }
-        };
-        calyces.push(CalyxReport {
-            id: c.id.clone(),
-            name: c.name.clone(),
-            tip_mm: c.tip_mm,
-            status,
-            first_entry_s: vs.first().map(|v| v.enter_s),
-            time_s: vs.iter().map(|v| v.exit_s - v.enter_s + dt).sum::<f64>() + 0.0,
-            entries: vs.len(),
-            max_depth: vs.iter().map(|v| v.max_depth).fold(0.0, f64::max),
-            inspected: inspected[k],
-            visits: vs.clone(),
-            gaps: possible,
-            min_wall_mm: min_wall[k],
-        });
+        }
+        prev = Some((close, s.t));
     }
-
-    let wall = surface.map(|_| {
-        let d: Vec<f64> = samples.iter().filter_map(|s| s.wall).collect();
-        let mut sorted = d.clone();
-        sorted.sort_by(f64::total_cmp);
-        let mut episodes = 0;
-        let mut close_frames = 0;
-        let mut prev_close = false;
-        let mut prev_t = f64::NEG_INFINITY;
-        for s in &samples {
-            let close = s.wall.is_some_and(|w| w < opts.wall_threshold_mm);
-            // A gap longer than a frame or two ends an episode.
-            let joined = prev_close && s.t - prev_t <= 2.5 * dt;
-            if close {
-                close_frames += 1;
-                if !joined {
-                    episodes += 1;
-                }
-            }
-            prev_close = close;
-            prev_t = s.t;
-        }
-        WallProximity {
-            threshold_mm: opts.wall_threshold_mm,
-            tip_offset_mm: opts.tip_offset_mm,
-            min_mm: sorted.first().copied(),
-            median_mm: (!sorted.is_empty()).then(|| crate::stats::quantile_sorted(&sorted, 0.5)),
-            close_s: close_frames as f64 * dt,
-            close_episodes: episodes,
-            close_frames,
-        }
-    });
-
-    let count = |st: CalyxStatus| calyces.iter().filter(|c| c.status == st).count();
-    let metrics = AnatomyMetrics {
-        calyces_total: n_cal,
-        calyces_visited: count(CalyxStatus::Visited),
-        calyces_missed: count(CalyxStatus::Missed),
-        calyces_unknown: count(CalyxStatus::Unknown),
-        calyces_inspected: calyces.iter().filter(|c| c.inspected).count(),
-        order,
-        reentries,
-        pelvis_crossings,
-        calyces,
-        wall,
-        inspected_surface: None,
-        conventions: CONVENTIONS.to_string(),
-    };
-    (metrics, places)
+    WallProximity {
+        threshold_mm: opts.wall_threshold_mm,
+        tip_offset_mm: opts.tip_offset_mm,
+        min_mm: sorted.first().copied(),
+        median_mm: (!sorted.is_empty()).then(|| crate::stats::quantile_sorted(&sorted, 0.5)),
+        close_s: close_frames as f64 * dt,
+        close_episodes: episodes,
+        close_frames,
+    }
 }
 
 #[cfg(test)]

@@ -11,7 +11,6 @@ use crate::anatomy::centerline::Centerline;
 use crate::anatomy::inspected::{inspected_surface, write_seen_ply, CameraView};
 use crate::anatomy::visits::FramePlace;
 use crate::anatomy::{anatomy_metrics, CalyxMap};
-use crate::colmap::camera::Camera;
 use crate::config::PhantomConfig;
 use crate::error::{Error, Result};
 use crate::geometry::mesh::MeshSurface;
@@ -80,16 +79,11 @@ pub fn camera_view(ws: &Workspace, id: &str, on: bool) -> Option<CameraView> {
     if !on {
         return None;
     }
-    let v: serde_json::Value = read_json(&ws.frames_json(id)).ok()?;
-    let camera: Camera = serde_json::from_value(v.get("camera")?.clone()).ok()?;
-    let fov = v.get("fov").and_then(|f| {
-        Some((
-            f.get("cx")?.as_f64()?,
-            f.get("cy")?.as_f64()?,
-            f.get("radius")?.as_f64()?,
-        ))
-    });
-    Some(CameraView { camera, fov })
+    let frames = crate::video::FrameSet::load(ws.frames_json(id).parent()?).ok()?;
+    Some(CameraView {
+        camera: frames.camera,
+        fov: frames.fov,
+    })
 }
 
 /// `queries/<id>/seen.ply`: the CT mesh coloured by what the scope saw.
