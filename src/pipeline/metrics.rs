@@ -313,83 +313,15 @@ pub fn run(
             not_localized.push(id.to_string());
             continue;
         }
-        let json = ws.metrics_json(id);
-        let centerline_json = ws.centerline_json();
-        let truth = truth_poses(config, id);
-        let mut inputs: Vec<&Path> = vec![&trajectory];
-        if centerline.is_some() {
-            inputs.push(&centerline_json);
-        }
-        let tree_json = calyx_tree_json(ws);
-        if anatomy.is_some() && tree_json.is_file() {
-            inputs.push(&tree_json);
-        }
-        let mesh = config.ct.as_ref().map(|ct| ct.mesh.as_path());
-        let frames_json = ws.frames_json(id);
-        if let (Some(m), Some(a)) = (mesh, &anatomy) {
-            if a.surface.is_some() {
-                inputs.push(m);
-                // The camera of the inspected surface.
-                if config.anatomy.inspect_every_s > 0.0 && frames_json.is_file() {
-                    inputs.push(&frames_json);
-                }
-            }
-        }
-        if let Some(t) = &truth {
-            inputs.push(t);
-        }
-        let stage = ws.stage(
-            &format!("queries/{id}/metrics"),
-            &inputs,
-            &(&config.metrics, centerline, &config.anatomy),
-        )?;
-        if !force && stage.is_done() {
-            if let Ok(metrics) = read_json::<Metrics>(&json) {
-                queries.push(QueryMetrics {
-                    query_id: id.to_string(),
-                    participant: q.participant.clone(),
-                    group: q.group.clone(),
-                    up_to_date: true,
-                    trajectory,
-                    json,
-                    metrics,
-                });
-                continue;
-            }
-        }
-        stage.invalidate()?;
-        let view = camera_view(ws, id, config.anatomy.inspect_every_s > 0.0);
-        let (metrics, places, seen) = metrics_of_file(
-            &trajectory,
-            centerline,
+        queries.push(query_metrics(
             config,
-            truth.as_deref(),
-            anatomy.as_ref(),
-            view.as_ref(),
-        )?;
-        let mut outputs = vec![json.clone()];
-        if let Some(a) = &anatomy {
-            let csv = anatomy_csv(ws, id);
-            write_anatomy_csv(&csv, &a.map, &places)?;
-            outputs.push(csv);
-            if let (Some(s), Some(seen)) = (&a.surface, &seen) {
-                let ply = seen_ply(ws, id);
-                write_seen_ply(&ply, s, seen)?;
-                outputs.push(ply);
-            }
-        }
-        write_metrics_json(&json, &metrics)?;
-        let outputs: Vec<&Path> = outputs.iter().map(|p| p.as_path()).collect();
-        stage.finish(&outputs)?;
-        queries.push(QueryMetrics {
-            query_id: id.to_string(),
-            participant: q.participant.clone(),
-            group: q.group.clone(),
-            up_to_date: false,
+            ws,
+            q,
             trajectory,
-            json,
-            metrics,
-        });
+            centerline,
+            anatomy.as_ref(),
+            force,
+        )?);
     }
     if queries.is_empty() {
         return Err(Error::input(
@@ -401,8 +333,113 @@ pub fn run(
         ));
     }
 
-    // metrics.csv: every query of the config that has metrics, in config order (those not
-    // computed in this run from their metrics.json).
+    let csv = write_phantom_csv(config, ws, &queries)?;
+    Ok(MetricsSummary {
+        centerline_length_mm: centerline,
+        queries,
+        not_localized,
+        csv,
+        warnings,
+    })
+}
+
+/// The metrics of one localized query: from its stage record when up to date, else computed
+/// and written (`metrics.json`, with the anatomy `anatomy.csv` and `seen.ply`).
+fn query_metrics(
+    config: &PhantomConfig,
+    ws: &Workspace,
+    q: &crate::config::QueryVideo,
+    trajectory: PathBuf,
+    centerline: Option<f64>,
+    anatomy: Option<&AnatomyInputs>,
+    force: bool,
+) -> Result<QueryMetrics> {
+    let id = q.id.as_str();
+    let json = ws.metrics_json(id);
+    let centerline_json = ws.centerline_json();
+    let truth = truth_poses(config, id);
+    let mut inputs: Vec<&Path> = vec![&trajectory];
+    if centerline.is_some() {
+        inputs.push(&centerline_json);
+    }
+    let tree_json = calyx_tree_json(ws);
+    if anatomy.is_some() && tree_json.is_file() {
+        inputs.push(&tree_json);
+    }
+    let mesh = config.ct.as_ref().map(|ct| ct.mesh.as_path());
+    let frames_json = ws.frames_json(id);
+    if let (Some(m), Some(a)) = (mesh, anatomy) {
+        if a.surface.is_some() {
+            inputs.push(m);
+            // The camera of the inspected surface.
+            if config.anatomy.inspect_every_s > 0.0 && frames_json.is_file() {
+                inputs.push(&frames_json);
+            }
+        }
+    }
+    if let Some(t) = &truth {
+        inputs.push(t);
+    }
+    let stage = ws.stage(
+        &format!("queries/{id}/metrics"),
+        &inputs,
+        &(&config.metrics, centerline, &config.anatomy),
+    )?;
+    if !force && stage.is_done() {
+        if let Ok(metrics) = read_json::<Metrics>(&json) {
+            return Ok(QueryMetrics {
+                query_id: id.to_string(),
+                participant: q.participant.clone(),
+                group: q.group.clone(),
+                up_to_date: true,
+                trajectory,
+                json,
+                metrics,
+            });
+        }
+    }
+    stage.invalidate()?;
+    let view = camera_view(ws, id, config.anatomy.inspect_every_s > 0.0);
+    let (metrics, places, seen) = metrics_of_file(
+        &trajectory,
+        centerline,
+        config,
+        truth.as_deref(),
+        anatomy,
+        view.as_ref(),
+    )?;
+    let mut outputs = vec![json.clone()];
+    if let Some(a) = anatomy {
+        let csv = anatomy_csv(ws, id);
+        write_anatomy_csv(&csv, &a.map, &places)?;
+        outputs.push(csv);
+        if let (Some(s), Some(seen)) = (&a.surface, &seen) {
+            let ply = seen_ply(ws, id);
+            write_seen_ply(&ply, s, seen)?;
+            outputs.push(ply);
+        }
+    }
+    write_metrics_json(&json, &metrics)?;
+    let outputs: Vec<&Path> = outputs.iter().map(|p| p.as_path()).collect();
+    stage.finish(&outputs)?;
+    Ok(QueryMetrics {
+        query_id: id.to_string(),
+        participant: q.participant.clone(),
+        group: q.group.clone(),
+        up_to_date: false,
+        trajectory,
+        json,
+        metrics,
+    })
+}
+
+/// `metrics.csv`: every query of the config that has metrics, in config order (those not
+/// computed in this run from their metrics.json).
+fn write_phantom_csv(
+    config: &PhantomConfig,
+    ws: &Workspace,
+    queries: &[QueryMetrics],
+) -> Result<PathBuf> {
     let mut all: Vec<(String, String, String, Metrics)> = Vec::new();
     for q in &config.query {
         if let Some(m) = queries.iter().find(|m| m.query_id == q.id) {
@@ -427,13 +464,7 @@ pub fn run(
         .collect();
     let csv = metrics_csv(ws);
     write_metrics_csv(&csv, &rows)?;
-    Ok(MetricsSummary {
-        centerline_length_mm: centerline,
-        queries,
-        not_localized,
-        csv,
-        warnings,
-    })
+    Ok(csv)
 }
 
 /// A small text table of the metrics (one row per query).
