@@ -264,6 +264,63 @@ impl Default for VideoOptions {
     }
 }
 
+/// `[sift] query_first_octave`: a number, or `"auto"`: 0 (no doubled image) when the
+/// reference's frames have at least [`QueryFirstOctave::AUTO_MIN_KEYPOINTS`] keypoints per
+/// frame at the scales octave 0 detects (σ ≥ [`QueryFirstOctave::OCTAVE0_MIN_SCALE_PX`]),
+/// else the reference's own first octave. Small or smooth frames need the doubled image to
+/// have enough features to match; larger ones do not, and skip its cost.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum QueryFirstOctave {
+    #[default]
+    Auto,
+    Fixed(i32),
+}
+
+impl QueryFirstOctave {
+    /// Keypoints per reference frame (at octave-0 scales) above which queries skip the
+    /// doubled image. Measured: the tiny phantom's 192² frames keep 128 (queries at octave 0
+    /// lose frames plain SfM holds), the bench's 320² frames 336 (octave 0 localizes 1.3
+    /// points more, 3x faster); the demo's 282.
+    pub const AUTO_MIN_KEYPOINTS: f64 = 200.0;
+    /// The smallest scale (px) of the keypoints an extraction from octave 0 finds (measured
+    /// on the bench reference: 95% of them are above 1.86 px; extraction from octave -1
+    /// finds 336 per frame above 1.8 px where octave 0 alone finds 333).
+    pub const OCTAVE0_MIN_SCALE_PX: f32 = 1.8;
+
+    pub fn is_auto(&self) -> bool {
+        matches!(self, QueryFirstOctave::Auto)
+    }
+}
+
+impl Serialize for QueryFirstOctave {
+    fn serialize<S: serde::Serializer>(&self, s: S) -> std::result::Result<S::Ok, S::Error> {
+        match self {
+            QueryFirstOctave::Auto => s.serialize_str("auto"),
+            QueryFirstOctave::Fixed(v) => s.serialize_i32(*v),
+        }
+    }
+}
+
+impl<'de> Deserialize<'de> for QueryFirstOctave {
+    fn deserialize<D: serde::Deserializer<'de>>(d: D) -> std::result::Result<Self, D::Error> {
+        #[derive(Deserialize)]
+        #[serde(untagged)]
+        enum Raw {
+            Number(i64),
+            Text(String),
+        }
+        match Raw::deserialize(d)? {
+            Raw::Number(v) => i32::try_from(v)
+                .map(QueryFirstOctave::Fixed)
+                .map_err(|_| serde::de::Error::custom(format!("{v} is not an octave"))),
+            Raw::Text(t) if t == "auto" => Ok(QueryFirstOctave::Auto),
+            Raw::Text(t) => Err(serde::de::Error::custom(format!(
+                "expected \"auto\" or an octave number, found \"{t}\""
+            ))),
+        }
+    }
+}
+
 /// COLMAP `SiftExtraction.*`. The default `peak_threshold` is RAUL's, not COLMAP's: on
 /// endoscope-like frames COLMAP's 0.00667 finds ~35 keypoints and no model forms.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -272,7 +329,17 @@ pub struct SiftOptions {
     pub peak_threshold: f64,
     pub edge_threshold: f64,
     pub max_num_features: u32,
+    /// The reference's first octave (-1: the image doubled first, the most and the most
+    /// precise small features; the reference is built once, so it can afford them).
     pub first_octave: i32,
+    /// The query videos' first octave (a query's own `sift.first_octave` overrides it):
+    /// `"auto"` (default) or a number. 0 skips the doubled image: about a third of the
+    /// keypoints, 5x faster extraction and 3x faster matching; `"auto"` takes it when the
+    /// reference's frames keep enough keypoints without it (see [`QueryFirstOctave`]).
+    /// Omitted from the stage records at its default, so references built before it
+    /// existed stay up to date.
+    #[serde(skip_serializing_if = "QueryFirstOctave::is_auto")]
+    pub query_first_octave: QueryFirstOctave,
     pub num_octaves: u32,
     pub upright: bool,
     pub estimate_affine_shape: bool,
@@ -288,6 +355,7 @@ impl Default for SiftOptions {
             edge_threshold: 10.0,
             max_num_features: 8192,
             first_octave: -1,
+            query_first_octave: QueryFirstOctave::Auto,
             num_octaves: 4,
             upright: false,
             estimate_affine_shape: false,
@@ -1226,9 +1294,26 @@ impl PhantomConfig {
             .unwrap_or(self.mapping.abs_pose_min_num_inliers)
     }
 
-    /// The config as one video sees it: `[sift]` with that query's overrides (the reference
-    /// and queries without overrides: the config itself).
+    /// The config as one video sees it: `[sift]` with the queries' first octave (when it is
+    /// a number; `"auto"` is decided against the reference by `pipeline::localize`) and that
+    /// query's own overrides (the reference: the config itself).
     pub fn for_video(&self, id: &str) -> std::borrow::Cow<'_, PhantomConfig> {
+        let Some(q) = self.query.iter().find(|q| q.id == id) else {
+            return std::borrow::Cow::Borrowed(self);
+        };
+        let mut c = self.clone();
+        if let QueryFirstOctave::Fixed(o) = c.sift.query_first_octave {
+            c.sift.first_octave = o;
+        }
+        if let Some(o) = &q.sift {
+            c.sift = o.apply(&c.sift);
+        }
+        std::borrow::Cow::Owned(c)
+    }
+
+    /// The config for a structure from motion of one video on its own (the plain-SfM
+    /// baseline): built like the reference (`[sift]` as it is), with that query's overrides.
+    pub fn for_sfm(&self, id: &str) -> std::borrow::Cow<'_, PhantomConfig> {
         match self
             .query
             .iter()
@@ -1626,6 +1711,37 @@ group = "expert"
         assert_eq!(q.sift.peak_threshold, 0.001);
         assert_eq!(q.sift.max_num_features, 4000);
         assert_eq!(q.sift.num_octaves, c.sift.num_octaves);
+        assert_eq!(c.sift.query_first_octave, QueryFirstOctave::Auto);
+        assert_eq!(
+            q.sift.first_octave, -1,
+            "auto is decided by the localization"
+        );
+        assert_eq!(
+            c.for_sfm("p01").sift.first_octave,
+            -1,
+            "plain SfM as the reference"
+        );
+        assert_eq!(c.for_sfm("p01").sift.peak_threshold, 0.001);
+        let text =
+            format!("{MINIMAL}[sift]\nquery_first_octave = 0\n[query.sift]\nfirst_octave = 1\n");
+        let c2 = parse(&d, &text).unwrap();
+        assert_eq!(
+            c2.for_video("p01").sift.first_octave,
+            1,
+            "the query's own wins"
+        );
+        let text = format!("{MINIMAL}[sift]\nquery_first_octave = 0\n");
+        let c3 = parse(&d, &text).unwrap();
+        assert_eq!(c3.for_video("p01").sift.first_octave, 0);
+        assert_eq!(c3.for_video("reference").sift.first_octave, -1);
+        let m = message(parse(
+            &d,
+            &format!("{MINIMAL}[sift]\nquery_first_octave = \"fast\"\n"),
+        ));
+        assert!(
+            m.contains("sift.query_first_octave") && m.contains("auto"),
+            "{m}"
+        );
         assert_eq!(
             c.for_video("reference").sift,
             c.sift,

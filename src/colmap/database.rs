@@ -66,6 +66,17 @@ impl Keypoints {
         (self.data[i * self.cols], self.data[i * self.cols + 1])
     }
 
+    /// The scale of keypoint `i` in pixels (COLMAP's 4-column `scale`, or the square root of
+    /// the 6-column affine shape's determinant); `None` for positions-only keypoints.
+    pub fn scale(&self, i: usize) -> Option<f32> {
+        let r = self.row(i);
+        match self.cols {
+            4 => Some(r[2]),
+            6 => Some((r[2] * r[5] - r[3] * r[4]).abs().sqrt()),
+            _ => None,
+        }
+    }
+
     /// The full row of keypoint `i` (2, 4 or 6 values).
     pub fn row(&self, i: usize) -> &[f32] {
         &self.data[i * self.cols..(i + 1) * self.cols]

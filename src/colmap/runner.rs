@@ -1,9 +1,11 @@
 //! Running COLMAP commands: the argument list (always CPU, always logging to stderr), output
 //! streamed to `tracing`, progress lines understood, failures typed with COLMAP's last lines.
 
+use std::collections::BTreeMap;
 use std::ffi::OsString;
 use std::path::{Path, PathBuf};
-use std::time::Duration;
+use std::sync::Mutex;
+use std::time::{Duration, Instant};
 
 use tokio_util::sync::CancellationToken;
 
@@ -144,6 +146,37 @@ impl ColmapCommand {
     }
 }
 
+/// Wall time of the COLMAP calls of this process, per subcommand: what a profile of a run
+/// (`scripts/bench`) reads. Kept process-wide because every stage runs its own commands.
+static CALLS: Mutex<BTreeMap<String, CallTime>> = Mutex::new(BTreeMap::new());
+
+/// Calls of one COLMAP subcommand and their summed wall time.
+#[derive(Debug, Clone, Copy, Default, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct CallTime {
+    pub calls: u64,
+    pub seconds: f64,
+}
+
+/// The COLMAP calls made so far by this process (failed ones included), by subcommand.
+pub fn call_profile() -> BTreeMap<String, CallTime> {
+    CALLS.lock().map(|m| m.clone()).unwrap_or_default()
+}
+
+/// Forget the calls recorded so far (a profile of the next step starts at zero).
+pub fn reset_call_profile() {
+    if let Ok(mut m) = CALLS.lock() {
+        m.clear();
+    }
+}
+
+fn record_call(subcommand: &str, seconds: f64) {
+    if let Ok(mut m) = CALLS.lock() {
+        let c = m.entry(subcommand.to_string()).or_default();
+        c.calls += 1;
+        c.seconds += seconds;
+    }
+}
+
 /// The COLMAP binary, with the timeout and cancellation every command gets.
 #[derive(Debug, Clone)]
 pub struct Colmap {
@@ -181,6 +214,7 @@ impl Colmap {
     ) -> Result<ToolOutput> {
         let t = self.tool_command(cmd);
         tracing::debug!(target: "colmap", "{}", t.command_line());
+        let started = Instant::now();
         let out = process::run_blocking(&t, &mut |stream, line| {
             match stream {
                 Stream::Stdout => tracing::trace!(target: "colmap", "{line}"),
@@ -189,8 +223,9 @@ impl Colmap {
             if let Some(p) = parse_progress(line) {
                 progress(p);
             }
-        })?;
-        Ok(out)
+        });
+        record_call(&cmd.subcommand, started.elapsed().as_secs_f64());
+        Ok(out?)
     }
 
     /// Run without caring about progress.

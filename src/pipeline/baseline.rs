@@ -32,7 +32,7 @@ pub fn run(
 ) -> Result<SfmSummary> {
     // A query's own SfM; the reference has `raul reference`.
     config.query_by_id(query_id)?;
-    let config = &*config.for_video(query_id);
+    let config = &*config.for_sfm(query_id);
     let (set, _) = frames::run(config, ws, query_id, false, &mut |d, t| {
         progress.update("frames", d, t)
     })?;

@@ -17,7 +17,7 @@ use serde::{Deserialize, Serialize};
 use crate::colmap::database::{Database, Descriptors, ImageId, Keypoints};
 use crate::colmap::model::Reconstruction;
 use crate::colmap::runner::{Colmap, ColmapCommand, ColmapProgress};
-use crate::config::{LocalizationStrategy, PhantomConfig, REFERENCE_ID};
+use crate::config::{LocalizationStrategy, PhantomConfig, QueryFirstOctave, REFERENCE_ID};
 use crate::error::{io_err, Error, Result};
 use crate::features::matching::{match_descriptors, match_pairs, DescriptorMatrix, MatchOptions};
 use crate::features::retrieval::{Index, Vocabulary};
@@ -347,7 +347,7 @@ fn run_stages(
 ) -> Result<LocalizeSummary> {
     config.video_source(&req.query_id)?;
     // This query's [sift] overrides, if any (detection only: compatible with the reference).
-    let config = &*config.for_video(&req.query_id);
+    let mut config = config.for_video(&req.query_id).into_owned();
     let reference = SfmPaths {
         dir: ws.reference_dir(),
     };
@@ -368,6 +368,10 @@ fn run_stages(
             ));
         }
     }
+    if let Some(octave) = auto_first_octave(&config, &req.query_id, &reference.database())? {
+        config.sift.first_octave = octave;
+    }
+    let config = &config;
     let ref_set = FrameSet::load(&ws.frames_dir(REFERENCE_ID))?;
     let (set, _) = frames::run(config, ws, &req.query_id, false, &mut |d, t| {
         progress.update("frames", d, t)
@@ -427,6 +431,57 @@ fn run_stages(
 /// Stage 1.2: the query's SIFT into a copy of the reference database (reference camera),
 /// pairs query↔query (temporal window + retrieval) and query↔reference (retrieval), Rust
 /// matching, verification. Returns its record and whether it ran.
+/// The first octave `[sift] query_first_octave = "auto"` gives this query (`None` when the
+/// query's is fixed): 0 when the reference's frames keep enough keypoints at the scales
+/// octave 0 detects, else the reference's own.
+fn auto_first_octave(
+    config: &PhantomConfig,
+    query_id: &str,
+    reference_db: &Path,
+) -> Result<Option<i32>> {
+    let own = config
+        .query
+        .iter()
+        .find(|q| q.id == query_id)
+        .and_then(|q| q.sift.as_ref())
+        .and_then(|s| s.first_octave);
+    if !config.sift.query_first_octave.is_auto() || own.is_some() {
+        return Ok(None);
+    }
+    let per_frame = octave0_keypoints_per_frame(&Database::open(reference_db)?)?;
+    let octave = match per_frame {
+        Some(n) if n >= QueryFirstOctave::AUTO_MIN_KEYPOINTS => 0.max(config.sift.first_octave),
+        _ => config.sift.first_octave,
+    };
+    tracing::info!(
+        query = query_id,
+        reference_keypoints_at_octave0_scales = per_frame,
+        first_octave = octave,
+        "query_first_octave = \"auto\""
+    );
+    Ok(Some(octave))
+}
+
+/// Mean keypoints per frame at scales octave 0 detects (`None` for keypoints without scale).
+pub fn octave0_keypoints_per_frame(db: &Database) -> Result<Option<f64>> {
+    let mut counts = Vec::new();
+    for image in db.images()? {
+        let Some(k) = db.read_keypoints(image.image_id)? else {
+            continue;
+        };
+        let mut n = 0usize;
+        for i in 0..k.len() {
+            match k.scale(i) {
+                Some(s) if s >= QueryFirstOctave::OCTAVE0_MIN_SCALE_PX => n += 1,
+                Some(_) => {}
+                None => return Ok(None),
+            }
+        }
+        counts.push(n as f64);
+    }
+    Ok((!counts.is_empty()).then(|| counts.iter().sum::<f64>() / counts.len() as f64))
+}
+
 fn match_query(ctx: &Ctx, out: &QueryPaths, force: bool) -> Result<(Matched, bool)> {
     let (config, ws, colmap, progress) = (ctx.config, ctx.ws, ctx.colmap, ctx.progress);
     let dir = out.matched_dir();
