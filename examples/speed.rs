@@ -235,9 +235,9 @@ fn run() -> raul::Result<()> {
         rows.push((q.clone(), sum, wall, calls));
     }
     let growth = stage_growth(&rows[..queries.len()]);
-    println!("growth of each stage's time from the shortest to the longest cut (time ratio / length ratio; 1 = linear):");
-    for (stage, g) in &growth {
-        println!("  {stage}: {g:.2}");
+    println!("growth of each stage's time with the query's length (slope of log time on log frames over the cuts; 1 = linear; share of the longest cut's time):");
+    for (stage, g, share) in &growth {
+        println!("  {stage}: {g:.2} ({:.0}%)", 100.0 * share);
     }
 
     // ---- accuracy where the cut lies inside an EM-tracked query ----
@@ -297,8 +297,8 @@ fn run() -> raul::Result<()> {
         })
     };
     println!(
-        "| configuration | frames | localized | s / frame | wall (s) | coverage and RMSE against EM |\n|---|---:|---:|---:|---:|---|\n| default (queries at first_octave {}) | {} | {:.1}% | {:.3} | {:.1} | {} |\n| earlier default (first_octave -1) | {} | {:.1}% | {:.3} | {:.1} | {} |",
-        config.for_video(&pq.id).sift.first_octave,
+        "| configuration | frames | localized | s / frame | wall (s) | coverage and RMSE against EM |\n|---|---:|---:|---:|---:|---|\n| default (query_first_octave = auto: {}) | {} | {:.1}% | {:.3} | {:.1} | {} |\n| earlier default (first_octave -1) | {} | {:.1}% | {:.3} | {:.1} | {} |",
+        psum.sift_first_octave.map_or("?".to_string(), |o| o.to_string()),
         psum.frames, psum.coverage_pct, psum.seconds_per_frame, pwall, acc(&pq.id),
         bsum.frames, bsum.coverage_pct, bsum.seconds_per_frame, bwall, acc(&bq.id),
     );
@@ -314,7 +314,16 @@ fn run() -> raul::Result<()> {
     } else {
         *pwall
     };
-    let worst_growth = growth.iter().map(|(_, g)| *g).fold(0.0, f64::max);
+    // Judged on the stages that take at least 5% of the longest cut (the others are fixed
+    // costs and noise of a few seconds; all are printed above).
+    let (worst_stage, worst_growth) = growth
+        .iter()
+        .filter(|(name, _, share)| name != "whole" && *share >= 0.05)
+        .map(|(name, g, _)| (name.clone(), *g))
+        .fold(
+            ("none".to_string(), 0.0),
+            |a, b| if b.1 > a.1 { b } else { a },
+        );
     println!("## targets (issue #19)");
     println!("| target | measured | met |\n|---|---|---|");
     println!(
@@ -328,8 +337,8 @@ fn run() -> raul::Result<()> {
         yes(recorded_600 <= STRETCH_600_S * psum.frames as f64 / 600.0)
     );
     println!(
-        "| no stage faster than linear in the frames | worst stage growth {worst_growth:.2} (1 = linear) | {} |",
-        yes(worst_growth <= 1.25)
+        "| no stage faster than linear in the frames (stages ≥ 5% of the time) | steepest: {worst_stage}, slope {worst_growth:.2} (1 = linear) | {} |",
+        yes(worst_growth <= 1.1)
     );
     println!(
         "| faster than the paper's hour per query | ratio {:.4} ({recorded_600:.0} s vs {PAPER_SECONDS_PER_QUERY:.0} s) | {} |",
@@ -399,14 +408,12 @@ fn print_calls(calls: &BTreeMap<String, CallTime>) {
     );
 }
 
-/// Per stage: (time of the longest cut / time of the shortest) / (its frames / the shortest's).
+/// Per stage: the least-squares slope of log(time) against log(frames) over the cuts (1 =
+/// linear, 2 = quadratic), and the stage's share of the longest cut's time (a stage of a few
+/// percent is dominated by fixed costs and noise).
 fn stage_growth(
     rows: &[(CutQuery, LocalizeSummary, f64, BTreeMap<String, CallTime>)],
-) -> Vec<(String, f64)> {
-    let (Some(a), Some(b)) = (rows.first(), rows.last()) else {
-        return Vec::new();
-    };
-    let len = b.1.frames as f64 / a.1.frames.max(1) as f64;
+) -> Vec<(String, f64, f64)> {
     let stages = |s: &LocalizeSummary| {
         let x = &s.seconds;
         [
@@ -419,10 +426,32 @@ fn stage_growth(
             ("whole", s.seconds_per_frame * s.frames as f64),
         ]
     };
-    stages(&a.1)
-        .iter()
-        .zip(stages(&b.1))
-        .map(|(&(name, ta), (_, tb))| (name.to_string(), tb / ta.max(1e-9) / len))
+    let Some(last) = rows.last() else {
+        return Vec::new();
+    };
+    let last_total = last.1.seconds_per_frame * last.1.frames as f64;
+    (0..7)
+        .map(|k| {
+            let pts: Vec<(f64, f64)> = rows
+                .iter()
+                .map(|r| {
+                    (
+                        (r.1.frames.max(1) as f64).ln(),
+                        stages(&r.1)[k].1.max(1e-6).ln(),
+                    )
+                })
+                .collect();
+            let n = pts.len() as f64;
+            let (mx, my) = (
+                pts.iter().map(|p| p.0).sum::<f64>() / n,
+                pts.iter().map(|p| p.1).sum::<f64>() / n,
+            );
+            let sxy: f64 = pts.iter().map(|p| (p.0 - mx) * (p.1 - my)).sum();
+            let sxx: f64 = pts.iter().map(|p| (p.0 - mx).powi(2)).sum();
+            let slope = if sxx > 0.0 { sxy / sxx } else { f64::NAN };
+            let share = stages(&last.1)[k].1 / last_total.max(1e-9);
+            (stages(&last.1)[k].0.to_string(), slope, share)
+        })
         .collect()
 }
 

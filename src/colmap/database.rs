@@ -377,6 +377,27 @@ impl Database {
             .map_err(self.err())
     }
 
+    /// Mean keypoints per image with a scale of at least `min_scale` px, over the images
+    /// with keypoints; `None` without images or when the keypoints have no scale.
+    pub fn mean_keypoints_at_scale(&self, min_scale: f32) -> Result<Option<f64>> {
+        let mut counts = Vec::new();
+        for image in self.images()? {
+            let Some(k) = self.read_keypoints(image.image_id)? else {
+                continue;
+            };
+            let mut n = 0usize;
+            for i in 0..k.len() {
+                match k.scale(i) {
+                    Some(s) if s >= min_scale => n += 1,
+                    Some(_) => {}
+                    None => return Ok(None),
+                }
+            }
+            counts.push(n as f64);
+        }
+        Ok((!counts.is_empty()).then(|| counts.iter().sum::<f64>() / counts.len() as f64))
+    }
+
     pub fn write_keypoints(&self, image_id: ImageId, k: &Keypoints) -> Result<()> {
         self.conn
             .execute(
@@ -972,6 +993,38 @@ mod tests {
         assert!(db
             .renumber_images_in_order(&names[..2].iter().rev().cloned().collect::<Vec<_>>())
             .is_err());
+    }
+
+    #[test]
+    fn keypoints_counted_by_scale() {
+        let d = tempfile::tempdir().unwrap();
+        let mut db = Database::open(&schema_db(d.path())).unwrap();
+        let cam = Camera::new(CameraModel::Pinhole, 100, 100, vec![80.0, 80.0, 50.0, 50.0]);
+        assert_eq!(db.mean_keypoints_at_scale(1.8).unwrap(), None, "no images");
+        // Affine shapes of scale 1 and 2 (rotated by 30°: the determinant is what counts),
+        // and a 4-column keypoint of scale 3.
+        let (c30, s30) = (30f32.to_radians().cos(), 30f32.to_radians().sin());
+        let affine = |s: f32| [1.0, 1.0, s * c30, -s * s30, s * s30, s * c30];
+        db.transaction(|db| {
+            let c = db.add_camera(&cam, true)?;
+            let a = db.add_image("a.png", c)?;
+            let rows: Vec<f32> = [affine(1.0), affine(2.0), affine(2.0)].concat();
+            db.write_keypoints(a, &Keypoints::new(6, rows).unwrap())?;
+            let b = db.add_image("b.png", c)?;
+            db.write_keypoints(b, &Keypoints::new(4, vec![5.0, 5.0, 3.0, 0.1]).unwrap())?;
+            db.add_image("no_keypoints.png", c)?;
+            Ok(())
+        })
+        .unwrap();
+        assert_eq!(db.mean_keypoints_at_scale(1.8).unwrap(), Some(1.5));
+        assert_eq!(db.mean_keypoints_at_scale(0.5).unwrap(), Some(2.0));
+        assert_eq!(db.mean_keypoints_at_scale(2.5).unwrap(), Some(0.5));
+        db.transaction(|db| {
+            let id = db.add_image("xy.png", 1)?;
+            db.write_keypoints(id, &Keypoints::from_xy([(1.0, 1.0)]))
+        })
+        .unwrap();
+        assert_eq!(db.mean_keypoints_at_scale(1.8).unwrap(), None, "no scale");
     }
 
     #[test]

@@ -163,6 +163,11 @@ impl Vocabulary {
         w
     }
 
+    /// The visual words of many images (in parallel; the same words on any thread count).
+    pub fn words_of_all(&self, images: &[DescriptorMatrix]) -> Vec<Vec<u32>> {
+        images.par_iter().map(|d| self.words(d)).collect()
+    }
+
     pub fn save(&self, path: &Path) -> Result<()> {
         write_atomic_with(path, |w| {
             w.write_all(MAGIC)?;

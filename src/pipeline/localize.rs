@@ -190,6 +190,9 @@ pub struct LocalizeSummary {
     pub registered_per_round: Vec<usize>,
     /// Frames that were given rotated copies.
     pub frames_with_rotated_copies: usize,
+    /// The SIFT first octave of the query's frames (`[sift] query_first_octave`, decided).
+    #[serde(default)]
+    pub sift_first_octave: Option<i32>,
     pub pairs_query_query: usize,
     pub pairs_query_reference: usize,
     pub verified_pairs: usize,
@@ -448,7 +451,8 @@ fn auto_first_octave(
     if !config.sift.query_first_octave.is_auto() || own.is_some() {
         return Ok(None);
     }
-    let per_frame = octave0_keypoints_per_frame(&Database::open(reference_db)?)?;
+    let per_frame = Database::open(reference_db)?
+        .mean_keypoints_at_scale(QueryFirstOctave::OCTAVE0_MIN_SCALE_PX)?;
     let octave = match per_frame {
         Some(n) if n >= QueryFirstOctave::AUTO_MIN_KEYPOINTS => 0.max(config.sift.first_octave),
         _ => config.sift.first_octave,
@@ -460,26 +464,6 @@ fn auto_first_octave(
         "query_first_octave = \"auto\""
     );
     Ok(Some(octave))
-}
-
-/// Mean keypoints per frame at scales octave 0 detects (`None` for keypoints without scale).
-pub fn octave0_keypoints_per_frame(db: &Database) -> Result<Option<f64>> {
-    let mut counts = Vec::new();
-    for image in db.images()? {
-        let Some(k) = db.read_keypoints(image.image_id)? else {
-            continue;
-        };
-        let mut n = 0usize;
-        for i in 0..k.len() {
-            match k.scale(i) {
-                Some(s) if s >= QueryFirstOctave::OCTAVE0_MIN_SCALE_PX => n += 1,
-                Some(_) => {}
-                None => return Ok(None),
-            }
-        }
-        counts.push(n as f64);
-    }
-    Ok((!counts.is_empty()).then(|| counts.iter().sum::<f64>() / counts.len() as f64))
 }
 
 fn match_query(ctx: &Ctx, out: &QueryPaths, force: bool) -> Result<(Matched, bool)> {
@@ -545,8 +529,8 @@ fn match_query(ctx: &Ctx, out: &QueryPaths, force: bool) -> Result<(Matched, boo
     let (ref_ids, ref_desc) = load_descriptors(&db, &ref_names)?;
     let (q_ids, q_desc) = load_descriptors(&db, &q_names)?;
     let vocabulary = Vocabulary::load(&reference.vocabulary())?;
-    let ref_words: Vec<Vec<u32>> = ref_desc.iter().map(|d| vocabulary.words(d)).collect();
-    let q_words: Vec<Vec<u32>> = q_desc.iter().map(|d| vocabulary.words(d)).collect();
+    let ref_words: Vec<Vec<u32>> = vocabulary.words_of_all(&ref_desc);
+    let q_words: Vec<Vec<u32>> = vocabulary.words_of_all(&q_desc);
     let ref_index = Index::build(vocabulary.num_words(), &ref_words);
     let q_index = Index::build(vocabulary.num_words(), &q_words);
     let r = &config.retrieval;
@@ -668,7 +652,7 @@ fn refine_query(
         tracing::info!(query = %ctx.query_id, frames = weak.len(), "rotation refinement");
         let (_, ref_desc) = load_descriptors(&db, &matched.ref_names)?;
         let vocabulary = Vocabulary::load(&ctx.reference.vocabulary())?;
-        let ref_words: Vec<Vec<u32>> = ref_desc.iter().map(|d| vocabulary.words(d)).collect();
+        let ref_words: Vec<Vec<u32>> = vocabulary.words_of_all(&ref_desc);
         let ref_index = Index::build(vocabulary.num_words(), &ref_words);
         refine_rotated(
             ctx,
@@ -937,6 +921,7 @@ fn write_trajectory(
         min_num_inliers: min_inliers as u32,
         registered_per_round,
         frames_with_rotated_copies: refined.rotated_from.len(),
+        sift_first_octave: Some(config.sift.first_octave),
         pairs_query_query: matched.pairs_query_query,
         pairs_query_reference: matched.qr.len(),
         verified_pairs,
@@ -1155,13 +1140,15 @@ fn refine_rotated(
         })?;
 
         // Match each rotated copy against the reference frames it retrieves.
+        let rotated_words = vocabulary.words_of_all(&rotated_desc);
         let jobs: Vec<(usize, usize)> = weak
             .iter()
             .enumerate()
             .flat_map(|(k, _)| {
-                let words = vocabulary.words(&rotated_desc[k]);
                 ref_index
-                    .top_k(&words, config.retrieval.top_k as usize, |_| false)
+                    .top_k(&rotated_words[k], config.retrieval.top_k as usize, |_| {
+                        false
+                    })
                     .into_iter()
                     .map(move |(j, _)| (k, j))
             })

@@ -348,7 +348,7 @@ fn match_and_verify(
     let seconds_vocabulary = t.elapsed().as_secs_f64();
 
     let t = Instant::now();
-    let words: Vec<Vec<u32>> = descriptors.iter().map(|d| vocabulary.words(d)).collect();
+    let words: Vec<Vec<u32>> = vocabulary.words_of_all(&descriptors);
     let index = Index::build(vocabulary.num_words(), &words);
     let (pairs, temporal_pairs) = frame_pairs(
         &words,
