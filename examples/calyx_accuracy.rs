@@ -323,7 +323,7 @@ fn main() {
                 let mut prev: Option<f64> = None;
                 for p in &tp {
                     let close = p.wall_mm.is_some_and(|w| w < opts.wall_threshold_mm);
-                    if close && prev.map_or(true, |t| p.t_s - t > 0.25) {
+                    if close && prev.is_none_or(|t| p.t_s - t > 0.25) {
                         // A new truth episode: found if RAUL is close within ±0.3 s of it.
                         on_raul.wall_truth += 1;
                         if close_t.iter().any(|t| (t - p.t_s).abs() <= 0.3) {

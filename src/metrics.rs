@@ -567,7 +567,7 @@ impl Butterworth {
     /// Even `order` (2–8) and `0 < cutoff_hz < fs_hz / 2`; `None` otherwise.
     pub fn new(order: u32, cutoff_hz: f64, fs_hz: f64) -> Option<Butterworth> {
         let valid = (2..=8).contains(&order)
-            && order % 2 == 0
+            && order.is_multiple_of(2)
             && cutoff_hz > 0.0
             && fs_hz.is_finite()
             && cutoff_hz < fs_hz / 2.0;
@@ -997,7 +997,7 @@ mod tests {
             "{}",
             m.smoothness.jerk_integral
         );
-        assert!(m.ldlj_t.map_or(true, |v| v < 0.0), "{:?}", m.ldlj_t);
+        assert!(m.ldlj_t.is_none_or(|v| v < 0.0), "{:?}", m.ldlj_t);
         // The same trajectory with a generous max_gap_s is differenced across and is jerky.
         let mut wide = o.clone();
         wide.max_gap_s = 5.0;

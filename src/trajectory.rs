@@ -417,7 +417,7 @@ impl Trajectory {
                         record.push(num(l.quality.reprojection_error_px));
                         record.push(num(l.quality.anchor_gap_s));
                     }
-                    None => record.extend(std::iter::repeat(String::new()).take(25)),
+                    None => record.extend(std::iter::repeat_n(String::new(), 25)),
                 }
                 w.write_record(&record).map_err(csv_err)?;
             }

@@ -98,7 +98,7 @@ fn frames_where_the_reference_never_looked_are_placed_through_the_query() {
             let inside = calyx
                 .iter()
                 .any(|(t, s)| *s == Some(skip) && (t - f.t_s).abs() < 1e-3);
-            if !inside || !row.localization.is_some_and(|l| l.inliers >= rule) {
+            if !inside || row.localization.is_none_or(|l| l.inliers < rule) {
                 continue;
             }
             let l = tf.localization.unwrap_or_else(|| {

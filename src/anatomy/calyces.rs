@@ -217,7 +217,7 @@ impl CalyxMap {
                 0.0
             };
             let d = (a + ab * t - p).norm();
-            if best.map_or(true, |b| d < b.distance_mm) {
+            if best.is_none_or(|b| d < b.distance_mm) {
                 best = Some(TreeLocation {
                     node: i,
                     offset_mm: t * len2.sqrt(),

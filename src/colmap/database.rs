@@ -41,7 +41,8 @@ pub struct Keypoints {
 
 impl Keypoints {
     pub fn new(cols: usize, data: Vec<f32>) -> Option<Self> {
-        (matches!(cols, 2 | 4 | 6) && data.len() % cols == 0).then_some(Keypoints { cols, data })
+        (matches!(cols, 2 | 4 | 6) && data.len().is_multiple_of(cols))
+            .then_some(Keypoints { cols, data })
     }
 
     /// Positions only (2 columns), in COLMAP pixel coordinates (pixel centres at +0.5).

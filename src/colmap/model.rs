@@ -273,7 +273,7 @@ impl Reconstruction {
             // The POINTS2D line follows directly and may be empty.
             let points_line = lines.next().map(|(_, l)| l.trim()).unwrap_or("");
             let vals: Vec<&str> = points_line.split(' ').filter(|s| !s.is_empty()).collect();
-            if vals.len() % 3 != 0 {
+            if !vals.len().is_multiple_of(3) {
                 return Err(bad("POINTS2D line must hold X Y POINT3D_ID triples"));
             }
             let mut points2d = Vec::with_capacity(vals.len() / 3);
@@ -304,7 +304,7 @@ impl Reconstruction {
         for (n, line) in data_lines(&text) {
             let bad = |what: &str| Error::input(&p, format!("line {n}: {what}"));
             let f: Vec<&str> = line.split(' ').filter(|s| !s.is_empty()).collect();
-            if f.len() < 8 || (f.len() - 8) % 2 != 0 {
+            if f.len() < 8 || !(f.len() - 8).is_multiple_of(2) {
                 return Err(bad(
                     "expected POINT3D_ID X Y Z R G B ERROR (IMAGE_ID POINT2D_IDX)...",
                 ));

@@ -231,7 +231,7 @@ pub fn estimate_offset(
     for k in 0..=steps {
         let o = (lo + k as f64 * opts.search_step_s).min(hi);
         if let Some((r, _)) = corr(o) {
-            if best.map_or(true, |(_, rb)| r > rb) {
+            if best.is_none_or(|(_, rb)| r > rb) {
                 best = Some((o, r));
             }
         }

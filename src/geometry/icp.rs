@@ -258,7 +258,7 @@ fn correspondences(
             let q = surface.closest_point(&t.apply(p));
             (i, q.distance_mm, q.point, q.normal)
         })
-        .filter(|c| o.max_correspondence_mm.map_or(true, |m| c.1 <= m))
+        .filter(|c| o.max_correspondence_mm.is_none_or(|m| c.1 <= m))
         .collect();
     let keep = ((o.keep_fraction * points.len() as f64).ceil() as usize).min(all.len());
     if keep < all.len() {

@@ -908,7 +908,7 @@ impl Bvh {
                 let s = node.first as usize;
                 for &prim in &self.order[s..s + node.count as usize] {
                     let d2 = dist2(prim);
-                    if best.map_or(true, |(_, b)| d2 < b) {
+                    if best.is_none_or(|(_, b)| d2 < b) {
                         best = Some((prim, d2));
                     }
                 }
