@@ -152,29 +152,38 @@ fn interrupted_run_resumes_to_the_same_trajectory() {
         m.ldlj_t, t.ldlj_t, m.path_length_norm, t.path_length_norm
     );
 
-    // Killed once the localization of p01 has started, then run again.
+    // Killed in the middle of p01's localization (its SIFT done, its matching begun: the
+    // event is the run's own log line), then run again.
     let mut child = common::raul()
-        .args(["-q", "run", cut.source.to_str().unwrap()])
+        .args(["-v", "run", cut.source.to_str().unwrap()])
         .stdout(Stdio::null())
-        .stderr(Stdio::null())
+        .stderr(Stdio::piped())
         .spawn()
         .unwrap();
-    // The localization's scratch database appears once it has started.
-    let work = cut
-        .phantom
-        .workspace
-        .join("tmp/match-queries_p01_matched/database.db");
-    let t = Instant::now();
-    while !work.exists() && t.elapsed() < Duration::from_secs(600) {
-        if let Some(status) = child.try_wait().unwrap() {
-            panic!("raul run ended ({status}) before localization started");
+    let stderr = child.stderr.take().unwrap();
+    let (tx, rx) = std::sync::mpsc::channel();
+    let reader = std::thread::spawn(move || {
+        use std::io::BufRead;
+        let mut sent = false;
+        // Read to the end, so the run never blocks on a full pipe.
+        for line in std::io::BufReader::new(stderr)
+            .lines()
+            .map_while(|l| l.ok())
+        {
+            if !sent && line.contains("localize p01: matching") {
+                let _ = tx.send(());
+                sent = true;
+            }
         }
-        std::thread::sleep(Duration::from_millis(100));
+    });
+    if rx.recv_timeout(Duration::from_secs(600)).is_err() {
+        let status = child.try_wait().unwrap();
+        panic!("p01's matching did not start (run status {status:?})");
     }
-    std::thread::sleep(Duration::from_secs(3));
     let finished_early = child.try_wait().unwrap().is_some();
     child.kill().unwrap();
     child.wait().unwrap();
+    reader.join().unwrap();
     assert!(!finished_early, "the run was still localizing when killed");
     assert!(
         !cut.phantom
