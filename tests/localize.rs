@@ -135,6 +135,26 @@ fn rotation_refinement_recovers_rolled_frames_with_upright_features() {
         "refinement localizes more frames"
     );
     assert!(with.rotation_refined > 0);
+    // One match per keypoint on both sides of every pair, also where a rotated copy's matches
+    // were merged into the frame's own (the copy sees the frame's corners again).
+    let db =
+        raul::colmap::database::Database::open(&ws.query_dir("p02").join("refined/database.db"))
+            .unwrap();
+    let pairs = db.pairs_with_matches(1).unwrap();
+    assert!(!pairs.is_empty());
+    for (a, b) in pairs {
+        let m = db.read_matches(a, b).unwrap().unwrap();
+        for side in [0, 1] {
+            let mut idx: Vec<u32> = m
+                .iter()
+                .map(|x| if side == 0 { x.0 } else { x.1 })
+                .collect();
+            let n = idx.len();
+            idx.sort_unstable();
+            idx.dedup();
+            assert_eq!(idx.len(), n, "pair ({a}, {b}): a keypoint matched twice");
+        }
+    }
     // The variant went to its own folder and left the configured run's place alone.
     assert!(ws
         .query_dir("p02")

@@ -1173,9 +1173,20 @@ fn refine_rotated(
                     continue;
                 }
                 let (qid, rid) = (q_ids[weak[k]], ref_ids[j]);
-                let shifted: Vec<(u32, u32)> =
-                    m.iter().map(|&(a, b)| (a + offsets[k], b)).collect();
                 let mut merged = db.read_matches(qid, rid)?.unwrap_or_default();
+                // One match per keypoint, as the matcher keeps it: the copy sees the frame's
+                // own corners again, so a reference keypoint the frame already matches is not
+                // matched a second time to the copy's twin of that corner (COLMAP would count
+                // one correspondence twice, or drop it as a duplicate with a warning).
+                let taken: std::collections::HashSet<u32> = merged.iter().map(|m| m.1).collect();
+                let shifted: Vec<(u32, u32)> = m
+                    .iter()
+                    .filter(|&&(_, b)| !taken.contains(&b))
+                    .map(|&(a, b)| (a + offsets[k], b))
+                    .collect();
+                if shifted.len() < min {
+                    continue;
+                }
                 merged.extend_from_slice(&shifted);
                 db.write_matches(qid, rid, &merged)?;
                 db.delete_two_view_geometry(qid, rid)?;
