@@ -39,6 +39,11 @@ fn rust_version_is_what_the_lockfile_needs() {
         .parse()
         .unwrap();
     let registries = registry_src_dirs();
+    if registries.is_empty() {
+        // Sources replaced by a vendored folder: cargo unpacked nothing to read here.
+        println!("no cargo registry sources unpacked (vendored build?): nothing to compare");
+        return;
+    }
     let (mut found, mut registry_packages) = (0, 0);
     let mut highest: Option<(Vec<u64>, String, String)> = None;
     for p in lock["package"].as_array().unwrap() {
