@@ -334,7 +334,7 @@ pub struct SiftOptions {
     pub first_octave: i32,
     /// The query videos' first octave (a query's own `sift.first_octave` overrides it):
     /// `"auto"` (default) or a number. 0 skips the doubled image: about a third of the
-    /// keypoints, 5x faster extraction and 3x faster matching; `"auto"` takes it when the
+    /// keypoints, about 3x faster extraction and matching; `"auto"` takes it when the
     /// reference's frames keep enough keypoints without it (see [`QueryFirstOctave`]).
     /// Omitted from the stage records at its default, so references built before it
     /// existed stay up to date.
