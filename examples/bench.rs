@@ -37,7 +37,7 @@ use raul::colmap::runner::{Colmap, ColmapCommand};
 use raul::config::{LocalizationStrategy, PhantomConfig};
 use raul::pipeline::localize::{self, LocalizeRequest, QueryPaths};
 use raul::pipeline::{ablation, baseline, evaluate, reference, register, Progress};
-use raul::synth::{generate, Preset, SynthOptions, SynthSummary};
+use raul::synth::Preset;
 use raul::workspace::Workspace;
 use serde_json::json;
 
@@ -49,11 +49,8 @@ const PAPER_TABLE_I: &str = "\
 | reference-assisted + rotation refinement (RAUL) | 0.5 ± 0.1 | 7.6 ± 1.6 | 86.1 ± 7.2 | 0.8 ± 0.2 | 20.0 ± 20.0 |
 ";
 
-fn arg(args: &[String], name: &str) -> Option<String> {
-    args.iter()
-        .position(|a| a == name)
-        .and_then(|i| args.get(i + 1).cloned())
-}
+mod support;
+use support::arg;
 
 fn main() {
     if let Err(e) = run() {
@@ -108,31 +105,7 @@ fn run() -> raul::Result<()> {
     let bench_t = Instant::now();
 
     // The phantoms (generated once per preset, seed and limits, kept between runs).
-    let summary_path = out.join("synth_summary.json");
-    if !summary_path.is_file() {
-        eprintln!("generating the {preset} phantom(s) in {}", out.display());
-        let t = Instant::now();
-        generate(
-            &SynthOptions {
-                preset,
-                seed,
-                out: out.clone(),
-                contact_sheet: true,
-                phantoms: max_phantoms,
-                queries: max_queries,
-                severity: None,
-                reference_skip: Vec::new(),
-                trajectories_only: false,
-                episode_scale: None,
-            },
-            &|_, _, _| {},
-        )?;
-        println!("synth: {:.1} s", secs(t));
-    }
-    let text =
-        std::fs::read_to_string(&summary_path).map_err(raul::error::io_err(&summary_path))?;
-    let synth: SynthSummary = serde_json::from_str(&text)
-        .map_err(|e| raul::Error::artifact(&summary_path, e.to_string()))?;
+    let synth = support::phantoms_once(preset, seed, &out, max_phantoms, max_queries, true)?;
 
     let mut report = json!({
         "preset": preset.to_string(), "seed": seed, "phantoms": [],
@@ -141,11 +114,7 @@ fn run() -> raul::Result<()> {
     let mut full_s = 0.0;
     let mut full_frames = 0usize;
     for phantom in &synth.phantoms {
-        // The phantom's folder under `out` (the summary's paths are relative to where it ran).
-        let dir = match phantom.dir.file_name() {
-            Some(name) if phantom.dir != synth.out => out.join(name),
-            _ => out.clone(),
-        };
+        let dir = support::phantom_dir(&synth, phantom, &out);
         let (config, ws) = bench_workspace(&dir.join("phantom.toml"), max_queries, resume)?;
         println!("# phantom {}", config.phantom.name);
         let none = Progress::none();

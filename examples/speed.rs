@@ -31,7 +31,7 @@ use raul::colmap::runner::{self, CallTime, Colmap};
 use raul::config::PhantomConfig;
 use raul::pipeline::localize::{self, LocalizeRequest, LocalizeSummary};
 use raul::pipeline::{evaluate, frames, reference, register, Progress};
-use raul::synth::{generate, Preset, SynthOptions, SynthSummary};
+use raul::synth::Preset;
 use raul::video::FrameSet;
 use raul::workspace::Workspace;
 use serde_json::json;
@@ -42,11 +42,8 @@ const PAPER_SECONDS_PER_QUERY: f64 = 3600.0;
 const TARGET_600_S: f64 = 60.0;
 const STRETCH_600_S: f64 = 30.0;
 
-fn arg(args: &[String], name: &str) -> Option<String> {
-    args.iter()
-        .position(|a| a == name)
-        .and_then(|i| args.get(i + 1).cloned())
-}
+mod support;
+use support::arg;
 
 fn main() {
     if let Err(e) = run() {
@@ -81,37 +78,13 @@ fn run() -> raul::Result<()> {
     let started = Instant::now();
 
     // ---- the phantom (generated once, kept between runs) ----
+    let synth = support::phantoms_once(preset, seed, &out, Some(which), None, false)?;
     let summary_path = out.join("synth_summary.json");
-    if !summary_path.is_file() {
-        eprintln!("generating the {preset} phantom in {}", out.display());
-        generate(
-            &SynthOptions {
-                preset,
-                seed,
-                out: out.clone(),
-                contact_sheet: false,
-                phantoms: Some(which),
-                queries: None,
-                severity: None,
-                reference_skip: Vec::new(),
-                trajectories_only: false,
-                episode_scale: None,
-            },
-            &|_, _, _| {},
-        )?;
-    }
-    let text =
-        std::fs::read_to_string(&summary_path).map_err(raul::error::io_err(&summary_path))?;
-    let synth: SynthSummary = serde_json::from_str(&text)
-        .map_err(|e| raul::Error::artifact(&summary_path, e.to_string()))?;
     let phantom = synth
         .phantoms
         .get(which - 1)
         .ok_or_else(|| raul::Error::input(&summary_path, format!("has no phantom {which}")))?;
-    let dir = match phantom.dir.file_name() {
-        Some(name) if phantom.dir != synth.out => out.join(name),
-        _ => out.clone(),
-    };
+    let dir = support::phantom_dir(&synth, phantom, &out);
     let original = PhantomConfig::load(&dir.join("phantom.toml"))?;
     let ws_dir = dir.join("speed-workspace");
     if !resume {
