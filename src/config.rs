@@ -1311,15 +1311,18 @@ impl PhantomConfig {
         std::borrow::Cow::Owned(c)
     }
 
-    /// The config for a structure from motion of one video on its own (the plain-SfM
-    /// baseline): built like the reference (`[sift]` as it is), with that query's overrides.
-    pub fn for_sfm(&self, id: &str) -> std::borrow::Cow<'_, PhantomConfig> {
-        match self
-            .query
+    /// The `[query.sift]` overrides of query `id`, if it has any.
+    pub fn query_sift(&self, id: &str) -> Option<&QuerySift> {
+        self.query
             .iter()
             .find(|q| q.id == id)
             .and_then(|q| q.sift.as_ref())
-        {
+    }
+
+    /// The config for a structure from motion of one video on its own (the plain-SfM
+    /// baseline): built like the reference (`[sift]` as it is), with that query's overrides.
+    pub fn for_sfm(&self, id: &str) -> std::borrow::Cow<'_, PhantomConfig> {
+        match self.query_sift(id) {
             Some(o) => {
                 let mut c = self.clone();
                 c.sift = o.apply(&self.sift);

@@ -442,12 +442,7 @@ fn auto_first_octave(
     query_id: &str,
     reference_db: &Path,
 ) -> Result<Option<i32>> {
-    let own = config
-        .query
-        .iter()
-        .find(|q| q.id == query_id)
-        .and_then(|q| q.sift.as_ref())
-        .and_then(|s| s.first_octave);
+    let own = config.query_sift(query_id).and_then(|s| s.first_octave);
     if !config.sift.query_first_octave.is_auto() || own.is_some() {
         return Ok(None);
     }
@@ -1173,24 +1168,13 @@ fn refine_rotated(
                     continue;
                 }
                 let (qid, rid) = (q_ids[weak[k]], ref_ids[j]);
-                let mut merged = db.read_matches(qid, rid)?.unwrap_or_default();
-                // One match per keypoint, as the matcher keeps it: the copy sees the frame's
-                // own corners again, so a reference keypoint the frame already matches is not
-                // matched a second time to the copy's twin of that corner (COLMAP would count
-                // one correspondence twice, or drop it as a duplicate with a warning).
-                let taken: std::collections::HashSet<u32> = merged.iter().map(|m| m.1).collect();
-                let shifted: Vec<(u32, u32)> = m
-                    .iter()
-                    .filter(|&&(_, b)| !taken.contains(&b))
-                    .map(|&(a, b)| (a + offsets[k], b))
-                    .collect();
-                if shifted.len() < min {
+                let own = db.read_matches(qid, rid)?.unwrap_or_default();
+                let Some((merged, added)) = merge_copy_matches(own, m, offsets[k], min) else {
                     continue;
-                }
-                merged.extend_from_slice(&shifted);
+                };
                 db.write_matches(qid, rid, &merged)?;
                 db.delete_two_view_geometry(qid, rid)?;
-                db.record_provenance(qid, rid, "rotation_refined", rot.degrees(), shifted.len())?;
+                db.record_provenance(qid, rid, "rotation_refined", rot.degrees(), added)?;
                 let ref_name = ref_names
                     .get(&rid)
                     .ok_or_else(|| Error::artifact(db.path(), format!("image {rid} missing")))?;
@@ -1205,6 +1189,32 @@ fn refine_rotated(
     write_atomic(&pairs_file, pair_lines.as_bytes())?;
     verify(colmap, db.path(), &pairs_file, config, progress)?;
     Ok(())
+}
+
+/// A frame's own matches to a reference frame with its rotated copy's (copy keypoint `a` is
+/// the frame's keypoint `a + offset`), one match per keypoint, as the matcher keeps it: the
+/// copy sees the frame's corners again, so a reference keypoint the frame already matches is
+/// not matched a second time to the copy's twin of that corner (COLMAP would count one
+/// correspondence twice, or drop it as a duplicate with a warning). `None` when the copy adds
+/// fewer than `min`; else the merged list and how many the copy added.
+fn merge_copy_matches(
+    mut own: Vec<(u32, u32)>,
+    copy: &[(u32, u32)],
+    offset: u32,
+    min: usize,
+) -> Option<(Vec<(u32, u32)>, usize)> {
+    let taken: std::collections::HashSet<u32> = own.iter().map(|m| m.1).collect();
+    let added: Vec<(u32, u32)> = copy
+        .iter()
+        .filter(|&&(_, b)| !taken.contains(&b))
+        .map(|&(a, b)| (a + offset, b))
+        .collect();
+    if added.len() < min {
+        return None;
+    }
+    let n = added.len();
+    own.extend(added);
+    Some((own, n))
 }
 
 fn localization_mapper_args(cmd: ColmapCommand, config: &PhantomConfig) -> ColmapCommand {
@@ -1456,6 +1466,20 @@ fn check_reference_unchanged(
 mod tests {
     use super::*;
     use crate::geometry::pose::WorldToCamera;
+
+    #[test]
+    fn a_copy_adds_only_reference_keypoints_the_frame_does_not_match() {
+        let own = vec![(0, 10), (1, 11)];
+        // Copy keypoint 0 sees reference keypoint 10 again; 1 and 2 are new.
+        let copy = [(0, 10), (1, 12), (2, 13)];
+        let (merged, added) = merge_copy_matches(own.clone(), &copy, 100, 2).unwrap();
+        assert_eq!(added, 2);
+        assert_eq!(merged, vec![(0, 10), (1, 11), (101, 12), (102, 13)]);
+        assert!(
+            merge_copy_matches(own, &copy, 100, 3).is_none(),
+            "too few new"
+        );
+    }
 
     fn frame(t_s: f64, stage: Option<LocalizationStage>) -> TrajectoryFrame {
         TrajectoryFrame {
