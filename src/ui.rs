@@ -71,13 +71,24 @@ pub fn init_logging(verbose: u8, quiet: bool) {
             _ => "trace",
         }
     };
-    let filter = tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| {
-        tracing_subscriber::EnvFilter::new(format!("raul={level},colmap={level},ffmpeg={level}"))
-    });
-    let _ = tracing_subscriber::fmt()
-        .with_env_filter(filter)
+    // `Targets` reads the `target=level,...` lists RUST_LOG is written with in practice
+    // (without EnvFilter's span and field directives, and the regex engine they need).
+    let filter = std::env::var("RUST_LOG")
+        .ok()
+        .and_then(|v| v.parse::<tracing_subscriber::filter::Targets>().ok())
+        .unwrap_or_else(|| {
+            format!("raul={level},colmap={level},ffmpeg={level}")
+                .parse()
+                .expect("a valid target list")
+        });
+    use tracing_subscriber::layer::SubscriberExt;
+    use tracing_subscriber::util::SubscriberInitExt;
+    let fmt = tracing_subscriber::fmt::layer()
         .with_writer(std::io::stderr)
         .with_ansi(terminal)
-        .with_target(false)
+        .with_target(false);
+    let _ = tracing_subscriber::registry()
+        .with(fmt)
+        .with(filter)
         .try_init();
 }
