@@ -127,6 +127,16 @@ impl Rotation {
     }
 }
 
+/// Write a scratch copy (read back once by COLMAP) as PNG at the fastest compression: the
+/// pixels are the same, the file larger, and writing it several times quicker than at the
+/// default level.
+pub fn save_png_fast(img: &RgbImage, path: &std::path::Path) -> image::ImageResult<()> {
+    use image::codecs::png::{CompressionType, FilterType, PngEncoder};
+    let file = std::io::BufWriter::new(std::fs::File::create(path)?);
+    let encoder = PngEncoder::new_with_quality(file, CompressionType::Fast, FilterType::Adaptive);
+    img.write_with_encoder(encoder)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -158,6 +168,17 @@ mod tests {
                 "{r:?}"
             );
         }
+    }
+
+    #[test]
+    fn a_fast_png_reads_back_the_same_pixels() {
+        let img = RgbImage::from_fn(37, 23, |x, y| {
+            image::Rgb([(x * 7) as u8, (y * 11) as u8, (x ^ y) as u8])
+        });
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("a.png");
+        save_png_fast(&img, &p).unwrap();
+        assert_eq!(image::open(&p).unwrap().to_rgb8(), img);
     }
 
     #[test]

@@ -1062,8 +1062,7 @@ fn refine_rotated(
                 .map_err(|e| Error::input(&src, format!("unreadable frame: {e}")))?
                 .to_rgb8();
             let dst = img_dir.join(&set.frames[i].name);
-            rot.apply(&img)
-                .save(&dst)
+            crate::features::rotate::save_png_fast(&rot.apply(&img), &dst)
                 .map_err(|e| Error::Internal(format!("{}: {e}", dst.display())))
         })?;
         let mask = match set.has_mask() {
@@ -1232,6 +1231,17 @@ fn localization_mapper_args(cmd: ColmapCommand, config: &PhantomConfig) -> Colma
         .opt("Mapper.num_threads", "1")
 }
 
+/// An empty folder for the `image_path` of the query's `point_triangulator` and `mapper`:
+/// COLMAP reads the images only to colour the points (which nothing of a query uses), and
+/// point_triangulator does it whatever `Mapper.extract_colors` says. Reading every frame of
+/// the reference and the query back was half of each call (bench phantom 2's 600-frame query:
+/// 10.6 s -> 5.6 s, the same poses and points); the points of a query's model are black.
+fn no_images(work: &Path) -> Result<PathBuf> {
+    let dir = work.join("no_images");
+    std::fs::create_dir_all(&dir).map_err(io_err(&dir))?;
+    Ok(dir)
+}
+
 /// `register`: rounds of `image_registrator` + `point_triangulator` until a round adds no
 /// frame. Returns the final model, its folder and, per registered query frame, its round
 /// (1-based).
@@ -1242,7 +1252,7 @@ fn register_rounds(
     reference_model: &Path,
     queries: &std::collections::HashSet<ImageId>,
 ) -> Result<(Reconstruction, PathBuf, HashMap<ImageId, usize>)> {
-    let (config, colmap, ws, progress) = (ctx.config, ctx.colmap, ctx.ws, ctx.progress);
+    let (config, colmap, progress) = (ctx.config, ctx.colmap, ctx.progress);
     let mut current = reference_model.to_path_buf();
     let mut round_of: HashMap<ImageId, usize> = HashMap::new();
     let mut model = Reconstruction::read(reference_model)?;
@@ -1300,7 +1310,7 @@ fn register_rounds(
         colmap.run(
             &ColmapCommand::new("point_triangulator")
                 .path("database_path", db_path)
-                .path("image_path", &ws.frames_root())
+                .path("image_path", &no_images(work)?)
                 .path("input_path", &registered)
                 .path("output_path", &triangulated)
                 .opt("clear_points", "0")
@@ -1335,7 +1345,7 @@ fn mapper_fixed(
     ref_model: &Reconstruction,
     to_place: usize,
 ) -> Result<Reconstruction> {
-    let (config, colmap, ws, progress) = (ctx.config, ctx.colmap, ctx.ws, ctx.progress);
+    let (config, colmap, progress) = (ctx.config, ctx.colmap, ctx.progress);
     let out = work.join("mapper");
     std::fs::create_dir_all(&out).map_err(io_err(&out))?;
     let total = to_place as u64;
@@ -1344,8 +1354,9 @@ fn mapper_fixed(
         &localization_mapper_args(
             ColmapCommand::new("mapper")
                 .path("database_path", db_path)
-                .path("image_path", &ws.frames_root())
+                .path("image_path", &no_images(work)?)
                 .path("input_path", input_model)
+                .opt("Mapper.extract_colors", "0")
                 .path("output_path", &out)
                 .opt("Mapper.fix_existing_images", "1")
                 .opt("Mapper.multiple_models", "0")
