@@ -53,8 +53,8 @@ pub enum Command {
     Evaluate(MetricsArgs),
     /// Every stage of one phantom in order, skipping what is up to date (resumes after an
     /// interruption): reference, register, centerline, localize every query, metrics,
-    /// evaluate (where EM exists).
-    Run(StageArgs),
+    /// evaluate (where EM exists). --jobs N: N queries at a time, the cores shared out.
+    Run(RunArgs),
     /// Skill study over phantoms: group statistics, Mann-Whitney U, figures, report.html.
     Study(StudyArgs),
     /// The paper's Table I: plain SfM, reference-assisted, + rotation refinement on every
@@ -181,6 +181,16 @@ pub struct StageArgs {
     /// Redo even what is up to date.
     #[arg(long)]
     pub force: bool,
+}
+
+#[derive(Debug, Args)]
+pub struct RunArgs {
+    #[command(flatten)]
+    pub stage: StageArgs,
+    /// Queries localized at a time, each with its share of the cores (COLMAP's threads and
+    /// RAUL's own); the results are the same as one at a time.
+    #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u32).range(1..=64))]
+    pub jobs: u32,
 }
 
 #[derive(Debug, Args)]

@@ -495,13 +495,15 @@ fn localize(cli_args: &cli::LocalizeArgs, ui: Ui) -> Result<u8> {
     Ok(worst)
 }
 
-fn run_all(args: &cli::StageArgs, ui: Ui) -> Result<u8> {
+fn run_all(run_args: &cli::RunArgs, ui: Ui) -> Result<u8> {
+    let args = &run_args.stage;
     let c = PhantomConfig::load(&args.config)?;
     let ws = Workspace::new(&c.phantom.workspace);
     let colmap = raul::colmap::runner::Colmap::find()?;
     let _lock = ws.lock(&command_line())?;
     let (progress, pb) = ui.progress(&c.phantom.name);
-    let s = pipeline::run::run(&c, &ws, &colmap, args.force, &progress);
+    let jobs = run_args.jobs as usize;
+    let s = pipeline::run::run(&c, &ws, &colmap, args.force, jobs, &progress);
     pb.finish_and_clear();
     let s = s?;
     let code = s.exit_code();

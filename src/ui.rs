@@ -31,15 +31,33 @@ impl Ui {
 }
 
 impl Ui {
-    /// One bar for a multi-phase stage: the message follows the phase.
-    pub fn progress(&self, title: &str) -> (crate::pipeline::Progress, ProgressBar) {
-        let pb = self.bar(title);
-        let bar = pb.clone();
+    /// One bar for a multi-phase stage: the message follows the phase. Steps that run at
+    /// the same time (`raul run --jobs`) report in lanes, and each lane has a bar.
+    pub fn progress(&self, title: &str) -> (crate::pipeline::Progress, Bars) {
+        let multi = indicatif::MultiProgress::with_draw_target(ProgressDrawTarget::stderr());
+        if self.quiet || self.json {
+            multi.set_draw_target(ProgressDrawTarget::hidden());
+        }
+        let first = multi.add(self.bar(title));
+        let bars = Bars {
+            multi: multi.clone(),
+            bars: std::sync::Arc::new(std::sync::Mutex::new(vec![first])),
+        };
+        let shared = bars.bars.clone();
+        let ui = *self;
         let title = title.to_string();
         // Without a terminal there is no bar to watch: each phase is a log line instead.
         let log_phases = !self.quiet && !std::io::stderr().is_terminal();
-        let progress = crate::pipeline::Progress::new(move |phase, done, total| {
+        let progress = crate::pipeline::Progress::with_lanes(move |lane, phase, done, total| {
             let msg = format!("{title}: {phase}");
+            let Ok(mut bars) = shared.lock() else {
+                return;
+            };
+            while bars.len() <= lane {
+                let b = multi.add(ui.bar(&title));
+                bars.push(b);
+            }
+            let bar = &bars[lane];
             if bar.message() != msg {
                 if log_phases {
                     tracing::info!("{msg}");
@@ -50,7 +68,25 @@ impl Ui {
             bar.set_length(total);
             bar.set_position(done);
         });
-        (progress, pb)
+        (progress, bars)
+    }
+}
+
+/// The bars of [`Ui::progress`].
+pub struct Bars {
+    multi: indicatif::MultiProgress,
+    bars: std::sync::Arc<std::sync::Mutex<Vec<ProgressBar>>>,
+}
+
+impl Bars {
+    /// Take every bar off the terminal.
+    pub fn finish_and_clear(&self) {
+        if let Ok(bars) = self.bars.lock() {
+            for b in bars.iter() {
+                b.finish_and_clear();
+            }
+        }
+        let _ = self.multi.clear();
     }
 }
 

@@ -195,35 +195,87 @@ fn interrupted_run_resumes_to_the_same_trajectory() {
     let (code, out, err) = common::raul_run(&["run", cut.source.to_str().unwrap()]);
     assert_eq!(code, 0, "resumed raul run: {out}\n{err}");
     let b = trajectory(&cut.phantom.workspace);
-    // The same frames localized the same way, at the same place. Poses agree closely but not
-    // bit for bit: some of COLMAP's localization still varies from run to run.
-    let ta =
-        Trajectory::read_csv(&whole.phantom.workspace.join("queries/p01/trajectory.csv")).unwrap();
-    let tb =
-        Trajectory::read_csv(&cut.phantom.workspace.join("queries/p01/trajectory.csv")).unwrap();
-    assert_eq!(ta.frames.len(), tb.frames.len(), "{a}\n---\n{b}");
+    assert_eq!(a.lines().count(), b.lines().count(), "{a}\n---\n{b}");
+    let (ta, tb) = (
+        whole.phantom.workspace.join("queries/p01/trajectory.csv"),
+        cut.phantom.workspace.join("queries/p01/trajectory.csv"),
+    );
+    assert_same_localization(&ta, &tb, "uninterrupted vs resumed");
+}
+
+/// The same frames localized the same way, at the same place. Poses agree closely but not bit
+/// for bit: some of COLMAP's localization still varies from run to run.
+fn assert_same_localization(a: &Path, b: &Path, what: &str) {
+    let ta = Trajectory::read_csv(a).unwrap();
+    let tb = Trajectory::read_csv(b).unwrap();
+    assert_eq!(ta.frames.len(), tb.frames.len(), "{what}");
     let mut worst_mm = 0.0f64;
     let mut worst_deg = 0.0f64;
     for (fa, fb) in ta.frames.iter().zip(&tb.frames) {
         assert_eq!(fa.frame, fb.frame);
-        assert_eq!(fa.localized(), fb.localized(), "frame {}", fa.frame);
+        assert_eq!(fa.localized(), fb.localized(), "{what}: frame {}", fa.frame);
         let (Some(la), Some(lb)) = (fa.localization, fb.localization) else {
             continue;
         };
-        assert_eq!(la.stage, lb.stage, "frame {}", fa.frame);
+        assert_eq!(la.stage, lb.stage, "{what}: frame {}", fa.frame);
         let (pa, pb) = (la.camera_to_ct.unwrap(), lb.camera_to_ct.unwrap());
         worst_mm = worst_mm.max((pa.center() - pb.center()).norm());
         worst_deg = worst_deg.max(pa.rotation().angle_to(&pb.rotation()).to_degrees());
     }
     println!(
-        "uninterrupted vs resumed: {} frames each, largest centre difference {worst_mm:.2e} mm, rotation {worst_deg:.2e} deg",
+        "{what}: {} frames each, largest centre difference {worst_mm:.2e} mm, rotation {worst_deg:.2e} deg",
         ta.frames.len()
     );
     // Measured over four pairs of runs: 3e-3 mm / 0.04 deg twice, 0.055 mm / 0.54 deg twice
     // (two outcomes for some frame; the EM error of this query is 0.18 mm). Any run-to-run
     // change in localization shows up here; the bound keeps one of that size from failing.
-    assert!(worst_mm < 0.1, "centres differ by {worst_mm} mm");
-    assert!(worst_deg < 1.0, "rotations differ by {worst_deg} deg");
+    assert!(worst_mm < 0.1, "{what}: centres differ by {worst_mm} mm");
+    assert!(
+        worst_deg < 1.0,
+        "{what}: rotations differ by {worst_deg} deg"
+    );
+}
+
+#[test]
+fn two_jobs_localize_every_query_as_one_at_a_time() {
+    let one = common::tiny_workspace("run_jobs_1", |t| t);
+    let two = common::tiny_workspace("run_jobs_2", |t| t);
+    assert!(
+        one.query.len() >= 2,
+        "the tiny phantom has queries to share out"
+    );
+    let (code, out1, err) = common::raul_run(&["run", one.source.to_str().unwrap()]);
+    assert_eq!(code, 0, "raul run: {out1}\n{err}");
+    let (code, out2, err) =
+        common::raul_run(&["run", two.source.to_str().unwrap(), "--jobs", "2", "-v"]);
+    assert_eq!(code, 0, "raul run --jobs 2: {out2}\n{err}");
+    println!("{out2}");
+    assert!(
+        err.contains("jobs=2") && err.contains("threads_each"),
+        "the run says how it shares the cores: {err}"
+    );
+    // Every query's step, in the config's order, as one at a time reports them.
+    let steps = |out: &str| -> Vec<String> {
+        out.lines()
+            .filter_map(|l| l.trim_start().strip_prefix("localize "))
+            .map(|l| l.split_whitespace().next().unwrap_or("").to_string())
+            .collect()
+    };
+    let ids: Vec<String> = one.query.iter().map(|q| q.id.clone()).collect();
+    assert_eq!(steps(&out1), ids, "{out1}");
+    assert_eq!(steps(&out2), ids, "{out2}");
+    assert!(!out2.contains("FAILED"), "{out2}");
+    for q in &one.query {
+        let rel = format!("queries/{}/trajectory.csv", q.id);
+        assert_same_localization(
+            &one.phantom.workspace.join(&rel),
+            &two.phantom.workspace.join(&rel),
+            &format!("{}: one at a time vs two jobs", q.id),
+        );
+    }
+    let m1 = std::fs::read_to_string(one.phantom.workspace.join("metrics.csv")).unwrap();
+    let m2 = std::fs::read_to_string(two.phantom.workspace.join("metrics.csv")).unwrap();
+    assert_eq!(m1.lines().count(), m2.lines().count(), "{m1}\n{m2}");
 }
 
 /// The pids of running `colmap` processes whose command line mentions `needle`.

@@ -124,6 +124,39 @@ impl ColmapCommand {
         }
     }
 
+    /// Every `*.num_threads` option capped at `n` (-1, COLMAP's "all cores", becomes `n`).
+    /// The option is added where the subcommand has one and it was not given (COLMAP's
+    /// default is all cores).
+    pub fn with_max_threads(&self, n: usize) -> ColmapCommand {
+        let mut c = self.clone();
+        let own = match self.subcommand.as_str() {
+            "feature_extractor" => Some("SiftExtraction.num_threads"),
+            "exhaustive_matcher" | "sequential_matcher" | "spatial_matcher"
+            | "transitive_matcher" | "vocab_tree_matcher" | "matches_importer" => {
+                Some("SiftMatching.num_threads")
+            }
+            "mapper" | "image_registrator" | "point_triangulator" | "hierarchical_mapper" => {
+                Some("Mapper.num_threads")
+            }
+            _ => None,
+        };
+        if let Some(name) = own {
+            if !c.options.iter().any(|(o, _)| o == name) {
+                c.set(name, "-1");
+            }
+        }
+        for (name, value) in &mut c.options {
+            if !name.ends_with(".num_threads") {
+                continue;
+            }
+            let asked = value.to_str().and_then(|v| v.trim().parse::<i64>().ok());
+            if asked.is_none_or(|a| a < 1 || a as usize > n) {
+                *value = n.to_string().into();
+            }
+        }
+        c
+    }
+
     /// The argument list COLMAP gets: CPU only (the GPU default aborts headless) and glog to
     /// stderr (otherwise it litters the temp dir with log files).
     pub fn args(&self) -> Vec<OsString> {
@@ -183,6 +216,9 @@ pub struct Colmap {
     pub program: PathBuf,
     pub timeout: Option<Duration>,
     pub cancel: Option<CancellationToken>,
+    /// At most this many threads per command (`raul run --jobs`: each job its share of the
+    /// cores): every `*.num_threads` option that asks for more, or for all (-1), gets this.
+    pub max_threads: Option<usize>,
 }
 
 impl Colmap {
@@ -192,11 +228,24 @@ impl Colmap {
             program: Tool::Colmap.require()?,
             timeout: None,
             cancel: None,
+            max_threads: None,
         })
     }
 
+    /// The same binary with at most `n` threads per command.
+    pub fn with_max_threads(&self, n: usize) -> Colmap {
+        Colmap {
+            max_threads: Some(n.max(1)),
+            ..self.clone()
+        }
+    }
+
     fn tool_command(&self, cmd: &ColmapCommand) -> ToolCommand {
-        let mut t = ToolCommand::new(&self.program, "colmap").args(cmd.args());
+        let args = match self.max_threads {
+            Some(n) => cmd.with_max_threads(n).args(),
+            None => cmd.args(),
+        };
+        let mut t = ToolCommand::new(&self.program, "colmap").args(args);
         // COLMAP links Qt; without a display it must not try to open one.
         t = t.env("QT_QPA_PLATFORM", "offscreen");
         t.display = format!("colmap {}", cmd.subcommand);
@@ -248,6 +297,35 @@ impl Colmap {
 
 #[cfg(test)]
 mod tests {
+    #[test]
+    fn a_thread_cap_limits_every_num_threads_option() {
+        let cmd = ColmapCommand::new("feature_extractor")
+            .opt("SiftExtraction.num_threads", "-1")
+            .opt("SiftExtraction.peak_threshold", "0.002");
+        let capped = cmd.with_max_threads(1);
+        assert!(capped
+            .options
+            .contains(&("SiftExtraction.num_threads".to_string(), "1".into())));
+        assert!(capped
+            .options
+            .contains(&("SiftExtraction.peak_threshold".to_string(), "0.002".into())));
+        // Absent: COLMAP would take every core, so the cap is added.
+        let m = ColmapCommand::new("matches_importer").with_max_threads(2);
+        assert!(m
+            .options
+            .contains(&("SiftMatching.num_threads".to_string(), "2".into())));
+        // Fewer than the cap: kept.
+        let r = ColmapCommand::new("point_triangulator")
+            .opt("Mapper.num_threads", "1")
+            .with_max_threads(4);
+        assert!(r
+            .options
+            .contains(&("Mapper.num_threads".to_string(), "1".into())));
+        // Not a threaded command: nothing added.
+        let d = ColmapCommand::new("database_creator").with_max_threads(1);
+        assert!(d.options.is_empty());
+    }
+
     use super::*;
 
     #[test]

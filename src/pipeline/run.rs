@@ -93,26 +93,30 @@ pub fn run(
     ws: &Workspace,
     colmap: &Colmap,
     force: bool,
+    jobs: usize,
     progress: &Progress,
 ) -> Result<RunSummary> {
     let started = Instant::now();
     let names = step_names(config);
     let total = names.len();
-    let mut steps: Vec<Step> = Vec::new();
     // Progress of step k: "[k/N] name: phase".
     let step_progress = |k: usize| progress.prefixed(format!("[{}/{}] {}", k + 1, total, names[k]));
-    let mut record = |name: &str, t: Instant, r: std::result::Result<StepStatus, Error>| {
+    let steps = std::cell::RefCell::new(Vec::<Step>::new());
+    let record_seconds = |name: &str, seconds: f64, r: std::result::Result<StepStatus, Error>| {
         let (status, code) = match r {
             Ok(s) => (s, 0),
             Err(e) => (StepStatus::Failed(e.to_string()), e.exit_code()),
         };
         tracing::info!("run: {name}: {status:?}");
-        steps.push(Step {
+        steps.borrow_mut().push(Step {
             name: name.to_string(),
             status,
-            seconds: t.elapsed().as_secs_f64(),
+            seconds,
             exit_code: code,
         });
+    };
+    let record = |name: &str, t: Instant, r: std::result::Result<StepStatus, Error>| {
+        record_seconds(name, t.elapsed().as_secs_f64(), r)
     };
 
     // The reference: without it nothing else can run, so its failure ends the run.
@@ -171,13 +175,13 @@ pub fn run(
     record("centerline", t, r);
     stop_if_interrupted()?;
 
-    // Every query; one failing does not stop the others.
+    // Every query, `jobs` at a time; one failing does not stop the others.
     let mut localizations = Vec::new();
-    for (i, q) in config.query.iter().enumerate() {
-        let t = Instant::now();
-        let p = step_progress(3 + i);
-        let req = LocalizeRequest::from_config(config, &q.id);
-        let r = localize::run(config, ws, colmap, &req, force, &p);
+    let done = localize_queries(config, ws, colmap, force, jobs, &|i| step_progress(3 + i));
+    for (q, outcome) in config.query.iter().zip(done) {
+        let Some((seconds, r)) = outcome else {
+            continue;
+        };
         let r = r.map(|s| {
             let st = status(s.up_to_date, || {
                 format!(
@@ -189,9 +193,9 @@ pub fn run(
             localizations.push(s);
             st
         });
-        record(&format!("localize {}", q.id), t, r);
-        stop_if_interrupted()?;
+        record_seconds(&format!("localize {}", q.id), seconds, r);
     }
+    stop_if_interrupted()?;
 
     // Metrics of every localized query (they need the trajectory in the CT frame).
     let t = Instant::now();
@@ -254,10 +258,86 @@ pub fn run(
         reference: Some(reference),
         registration_scale,
         centerline_length_mm,
-        steps,
+        steps: steps.into_inner(),
         queries,
         seconds: started.elapsed().as_secs_f64(),
     })
+}
+
+/// Localize every query of `config`, `jobs` at a time, each job with its share of the cores
+/// (COLMAP's `*.num_threads` capped, RAUL's own work in a pool of that size). In config
+/// order: the seconds each took and its outcome, `None` for a query not started because the
+/// run was interrupted. Queries write only under their own folders, so jobs share nothing
+/// they write.
+fn localize_queries(
+    config: &PhantomConfig,
+    ws: &Workspace,
+    colmap: &Colmap,
+    force: bool,
+    jobs: usize,
+    progress_of: &(dyn Fn(usize) -> Progress + Sync),
+) -> Vec<Option<(f64, Result<LocalizeSummary>)>> {
+    let n = config.query.len();
+    let jobs = jobs.clamp(1, n.max(1));
+    let cores = std::thread::available_parallelism()
+        .map(|c| c.get())
+        .unwrap_or(1);
+    let share = (cores / jobs).max(1);
+    let colmap = match jobs {
+        1 => colmap.clone(),
+        _ => colmap.with_max_threads(share),
+    };
+    if jobs > 1 {
+        tracing::info!(jobs, threads_each = share, "localizing {n} queries");
+    }
+    let next = std::sync::atomic::AtomicUsize::new(0);
+    let slots: Vec<std::sync::Mutex<Option<(f64, Result<LocalizeSummary>)>>> =
+        (0..n).map(|_| std::sync::Mutex::new(None)).collect();
+    let lane = std::sync::atomic::AtomicUsize::new(0);
+    let work = || {
+        let lane = lane.fetch_add(1, std::sync::atomic::Ordering::SeqCst);
+        let pool = (jobs > 1)
+            .then(|| {
+                rayon::ThreadPoolBuilder::new()
+                    .num_threads(share)
+                    .build()
+                    .ok()
+            })
+            .flatten();
+        loop {
+            if crate::process::interrupted().is_some() {
+                break;
+            }
+            let i = next.fetch_add(1, std::sync::atomic::Ordering::SeqCst);
+            if i >= n {
+                break;
+            }
+            let t = Instant::now();
+            let req = LocalizeRequest::from_config(config, &config.query[i].id);
+            let p = progress_of(i).in_lane(lane);
+            let one = || localize::run(config, ws, &colmap, &req, force, &p);
+            let r = match &pool {
+                Some(pool) => pool.install(one),
+                None => one(),
+            };
+            if let Ok(mut slot) = slots[i].lock() {
+                *slot = Some((t.elapsed().as_secs_f64(), r));
+            }
+        }
+    };
+    if jobs == 1 {
+        work();
+    } else {
+        std::thread::scope(|s| {
+            for _ in 0..jobs {
+                s.spawn(work);
+            }
+        });
+    }
+    slots
+        .into_iter()
+        .map(|m| m.into_inner().ok().flatten())
+        .collect()
 }
 
 /// After Ctrl-C or SIGTERM the run stops at the step that was interrupted (the others would
