@@ -264,6 +264,9 @@ pub fn run(
     })
 }
 
+/// A query's localization: the seconds it took and its outcome.
+type Localized = (f64, Result<LocalizeSummary>);
+
 /// Localize every query of `config`, `jobs` at a time, each job with its share of the cores
 /// (COLMAP's `*.num_threads` capped, RAUL's own work in a pool of that size). In config
 /// order: the seconds each took and its outcome, `None` for a query not started because the
@@ -276,7 +279,7 @@ fn localize_queries(
     force: bool,
     jobs: usize,
     progress_of: &(dyn Fn(usize) -> Progress + Sync),
-) -> Vec<Option<(f64, Result<LocalizeSummary>)>> {
+) -> Vec<Option<Localized>> {
     let n = config.query.len();
     let jobs = jobs.clamp(1, n.max(1));
     let cores = std::thread::available_parallelism()
@@ -291,7 +294,7 @@ fn localize_queries(
         tracing::info!(jobs, threads_each = share, "localizing {n} queries");
     }
     let next = std::sync::atomic::AtomicUsize::new(0);
-    let slots: Vec<std::sync::Mutex<Option<(f64, Result<LocalizeSummary>)>>> =
+    let slots: Vec<std::sync::Mutex<Option<Localized>>> =
         (0..n).map(|_| std::sync::Mutex::new(None)).collect();
     let lane = std::sync::atomic::AtomicUsize::new(0);
     let work = || {
