@@ -20,7 +20,8 @@ impl DescriptorMatrix {
     pub fn from_descriptors(d: &Descriptors) -> Self {
         let n = d.len();
         let dim = d.dim.max(1);
-        let mut rows = DMatrix::<f32>::zeros(n, dim);
+        // Row by row into a contiguous buffer, then one transpose into nalgebra's columns.
+        let mut data = Vec::with_capacity(n * dim);
         for i in 0..n {
             let r = d.row(i);
             let norm = r
@@ -29,11 +30,11 @@ impl DescriptorMatrix {
                 .sum::<f32>()
                 .sqrt()
                 .max(1e-6);
-            for (j, &v) in r.iter().enumerate() {
-                rows[(i, j)] = f32::from(v) / norm;
-            }
+            data.extend(r.iter().map(|&v| f32::from(v) / norm));
         }
-        DescriptorMatrix { rows }
+        DescriptorMatrix {
+            rows: DMatrix::<f32>::from_row_slice(n, dim, &data),
+        }
     }
 
     /// From float rows (normalised here).

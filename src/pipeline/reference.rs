@@ -6,6 +6,7 @@
 //! Each step is a stage with its own record, so a failed mapper keeps the features and
 //! matches for the next try.
 
+use rayon::prelude::*;
 use std::collections::BTreeSet;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
@@ -414,7 +415,7 @@ pub fn load_descriptors(
     names: &[String],
 ) -> Result<(Vec<ImageId>, Vec<DescriptorMatrix>)> {
     let mut ids = Vec::with_capacity(names.len());
-    let mut descriptors = Vec::with_capacity(names.len());
+    let mut raw = Vec::with_capacity(names.len());
     for n in names {
         let id = db
             .image_id(n)?
@@ -424,8 +425,13 @@ pub fn load_descriptors(
             data: Vec::new(),
         });
         ids.push(id);
-        descriptors.push(DescriptorMatrix::from_descriptors(&d));
+        raw.push(d);
     }
+    // The database reads one at a time; the conversion on every core.
+    let descriptors = raw
+        .par_iter()
+        .map(DescriptorMatrix::from_descriptors)
+        .collect();
     Ok((ids, descriptors))
 }
 
