@@ -653,8 +653,8 @@ mod tests {
 
     #[test]
     fn blocked_product_equals_small_case() {
-        // More rows than one block: the column bests must be global.
-        let (a, b, truth) = scene(2, BLOCK + 300, 500, 0.02);
+        // Several blocks of rows and a part one: the column bests must be global.
+        let (a, b, truth) = scene(2, 4 * BLOCK + 300, 500, 0.02);
         let m = match_descriptors(
             &a,
             &b,
