@@ -526,8 +526,8 @@ pub fn match_descriptors(
 }
 
 /// Match many pairs in parallel. `pairs` index into `images`; results keep the pair order.
-pub fn match_pairs(
-    images: &[DescriptorMatrix],
+pub fn match_pairs<D: std::borrow::Borrow<DescriptorMatrix> + Sync>(
+    images: &[D],
     pairs: &[(usize, usize)],
     opts: &MatchOptions,
     progress: &(dyn Fn(u64) + Sync),
@@ -536,7 +536,7 @@ pub fn match_pairs(
     pairs
         .par_iter()
         .map(|&(i, j)| {
-            let m = match_descriptors(&images[i], &images[j], opts);
+            let m = match_descriptors(images[i].borrow(), images[j].borrow(), opts);
             progress(done.fetch_add(1, std::sync::atomic::Ordering::Relaxed) + 1);
             m
         })

@@ -223,9 +223,45 @@ struct Ctx<'a> {
     reference: SfmPaths,
     ref_set: FrameSet,
     set: FrameSet,
+    /// The reference frames' descriptors and visual words, loaded once for the stages that
+    /// run in this process (Stage 1.2 and Stage 2 both match against them).
+    ref_features: std::cell::RefCell<Option<std::rc::Rc<RefFeatures>>>,
+}
+
+/// The reference frames of the model (by name), their image ids, descriptors and visual words,
+/// the vocabulary and the retrieval index over them.
+struct RefFeatures {
+    names: Vec<String>,
+    ids: Vec<ImageId>,
+    desc: Vec<DescriptorMatrix>,
+    vocabulary: Vocabulary,
+    index: Index,
 }
 
 impl Ctx<'_> {
+    /// [`RefFeatures`] of `names`, read from `db` (a copy of the reference database, so the
+    /// ids and descriptors are the reference's) the first time they are asked for.
+    fn ref_features(&self, db: &Database, names: &[String]) -> Result<std::rc::Rc<RefFeatures>> {
+        if let Some(f) = self.ref_features.borrow().as_ref() {
+            if f.names == names {
+                return Ok(f.clone());
+            }
+        }
+        let (ids, desc) = load_descriptors(db, names)?;
+        let vocabulary = Vocabulary::load(&self.reference.vocabulary())?;
+        let words = vocabulary.words_of_all(&desc);
+        let index = Index::build(vocabulary.num_words(), &words);
+        let f = std::rc::Rc::new(RefFeatures {
+            names: names.to_vec(),
+            ids,
+            desc,
+            vocabulary,
+            index,
+        });
+        *self.ref_features.borrow_mut() = Some(f.clone());
+        Ok(f)
+    }
+
     /// `p` relative to the workspace root, for stage names.
     fn rel(&self, p: &Path) -> String {
         p.strip_prefix(self.ws.root())
@@ -397,6 +433,7 @@ fn run_stages(
         reference,
         ref_set,
         set,
+        ref_features: Default::default(),
     };
     let out = QueryPaths::new(ws, config, req);
 
@@ -521,12 +558,11 @@ fn match_query(ctx: &Ctx, out: &QueryPaths, force: bool) -> Result<(Matched, boo
         .filter(|n| ref_model.image_by_name(n).is_some())
         .collect();
     let q_names: Vec<String> = set.frames.iter().map(|f| set.colmap_name(f)).collect();
-    let (ref_ids, ref_desc) = load_descriptors(&db, &ref_names)?;
+    let rf = ctx.ref_features(&db, &ref_names)?;
+    let (ref_ids, ref_desc, ref_index) = (rf.ids.clone(), &rf.desc, &rf.index);
     let (q_ids, q_desc) = load_descriptors(&db, &q_names)?;
-    let vocabulary = Vocabulary::load(&reference.vocabulary())?;
-    let ref_words: Vec<Vec<u32>> = vocabulary.words_of_all(&ref_desc);
+    let vocabulary = &rf.vocabulary;
     let q_words: Vec<Vec<u32>> = vocabulary.words_of_all(&q_desc);
-    let ref_index = Index::build(vocabulary.num_words(), &ref_words);
     let q_index = Index::build(vocabulary.num_words(), &q_words);
     let r = &config.retrieval;
     let (qq, _) = frame_pairs(
@@ -546,8 +582,7 @@ fn match_query(ctx: &Ctx, out: &QueryPaths, force: bool) -> Result<(Matched, boo
     let t = Instant::now();
     // One list of images: query frames, then reference frames.
     let nq = q_desc.len();
-    let mut all_desc = q_desc;
-    all_desc.extend(ref_desc.iter().cloned());
+    let all_desc: Vec<&DescriptorMatrix> = q_desc.iter().chain(ref_desc.iter()).collect();
     let all_ids: Vec<ImageId> = q_ids.iter().chain(&ref_ids).copied().collect();
     let all_names: Vec<&String> = q_names.iter().chain(&ref_names).collect();
     let pairs: Vec<(usize, usize)> = qq
@@ -645,10 +680,7 @@ fn refine_query(
     let mut rotated_from: HashMap<ImageId, u32> = HashMap::new();
     if !weak.is_empty() {
         tracing::info!(query = %ctx.query_id, frames = weak.len(), "rotation refinement");
-        let (_, ref_desc) = load_descriptors(&db, &matched.ref_names)?;
-        let vocabulary = Vocabulary::load(&ctx.reference.vocabulary())?;
-        let ref_words: Vec<Vec<u32>> = vocabulary.words_of_all(&ref_desc);
-        let ref_index = Index::build(vocabulary.num_words(), &ref_words);
+        let rf = ctx.ref_features(&db, &matched.ref_names)?;
         refine_rotated(
             ctx,
             &work,
@@ -656,9 +688,9 @@ fn refine_query(
             &weak,
             &matched.q_ids,
             &matched.ref_ids,
-            &ref_desc,
-            &vocabulary,
-            &ref_index,
+            &rf.desc,
+            &rf.vocabulary,
+            &rf.index,
             &mut rotated_from,
         )?;
     }
