@@ -309,10 +309,18 @@ fn run() -> raul::Result<()> {
         "| stretch: ≤ {STRETCH_600_S:.0} s | {recorded_600:.1} s | {} |",
         yes(recorded_600 <= STRETCH_600_S * psum.frames as f64 / 600.0)
     );
-    println!(
-        "| no stage faster than linear in the frames (stages ≥ 5% of the time) | steepest: {worst_stage}, slope {worst_growth:.2} (1 = linear) | {} |",
-        yes(worst_growth <= 1.1)
-    );
+    if lengths.len() < 2 {
+        // One length gives no slope (NaN above): say so rather than "none, yes".
+        println!(
+            "| no stage faster than linear in the frames (stages ≥ 5% of the time) | not measured: one length ({}) | - |",
+            lengths.first().copied().unwrap_or(0)
+        );
+    } else {
+        println!(
+            "| no stage faster than linear in the frames (stages ≥ 5% of the time) | steepest: {worst_stage}, slope {worst_growth:.2} (1 = linear) | {} |",
+            yes(worst_growth <= 1.1)
+        );
+    }
     println!(
         "| faster than the paper's hour per query | ratio {:.4} ({recorded_600:.0} s vs {PAPER_SECONDS_PER_QUERY:.0} s) | {} |",
         recorded_600 / PAPER_SECONDS_PER_QUERY,
