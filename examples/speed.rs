@@ -332,9 +332,15 @@ fn run() -> raul::Result<()> {
         r.seconds.mapping,
         r.frames
     );
+    let demo = demo_timing(Path::new("demo/demo/demo_timing.json"));
+    println!(
+        "| the demo (`scripts/demo`, fresh clone) ≤ 600 s | {} |",
+        demo.0
+    );
 
     let report = json!({
         "preset": preset.to_string(), "seed": seed, "phantom": original.phantom.name,
+        "demo_timing": demo.1,
         "reference": { "summary": r, "wall_s": ref_wall, "colmap_calls": ref_calls },
         "queries": rows.iter().map(|(q, s, w, c)| json!({
             "id": q.id, "first_octave": q.first_octave, "summary": s, "wall_s": w,
@@ -483,4 +489,49 @@ fn write_config(
     let text = toml::to_string(&doc).map_err(|e| raul::Error::Internal(e.to_string()))?;
     raul::workspace::write_atomic(&path, text.as_bytes())?;
     PhantomConfig::load(&path)
+}
+
+/// The targets-table cells for the demo, from the timing `scripts/demo` records (its last run
+/// in this checkout), and the record itself. Only a run that generated the phantom counts as a
+/// whole demo; the build is whole only from a fresh clone, which the record cannot tell.
+fn demo_timing(path: &Path) -> (String, serde_json::Value) {
+    let Ok(text) = std::fs::read_to_string(path) else {
+        return (
+            format!(
+                "not measured: no {} (run `scripts/demo` from a fresh clone) | - ",
+                path.display()
+            ),
+            serde_json::Value::Null,
+        );
+    };
+    let Ok(v) = serde_json::from_str::<serde_json::Value>(&text) else {
+        return (
+            format!("unreadable {} | - ", path.display()),
+            serde_json::Value::Null,
+        );
+    };
+    let num = |k: &str| v.get(k).and_then(|x| x.as_f64()).unwrap_or(f64::NAN);
+    let whole = v.get("synth_ran").and_then(|x| x.as_bool()) == Some(true);
+    let cell = format!(
+        "{:.0} s (build {:.0}, phantom {:.0}, run and study {:.0}; {} at {}){} | {} ",
+        num("seconds"),
+        num("build_s"),
+        num("synth_s"),
+        num("run_and_study_s"),
+        v.get("date").and_then(|x| x.as_str()).unwrap_or("?"),
+        v.get("commit").and_then(|x| x.as_str()).unwrap_or("?"),
+        if whole {
+            ""
+        } else {
+            ", a rerun that reused the phantom"
+        },
+        if !whole {
+            "-"
+        } else if num("seconds") <= 600.0 {
+            "yes"
+        } else {
+            "no"
+        }
+    );
+    (cell, v)
 }
