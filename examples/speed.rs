@@ -3,7 +3,11 @@
 //! that grows with the query's length, next to the targets of issue #19.
 //!
 //! `cargo run --release --example speed -- [--preset bench] [--seed N] [--out DIR]
-//!  [--phantom K] [--lengths 150,300,600,1200] [--resume]`
+//!  [--phantom K] [--queries N] [--lengths 150,300,600,1200] [--resume]`
+//!
+//! The phantoms are generated once into `--out` with the first N queries each (default 3:
+//! `bench`'s p01 + p02 + p03, 2017 frames, enough for every default cut; the rendered videos
+//! are the same as with all six). An `--out` generated earlier is used as it is.
 //!
 //! What it does, on phantom K (default 1) of the preset:
 //! 1. the reference (and its CT registration), timed: seconds per frame by step, mapping the
@@ -78,7 +82,11 @@ fn run() -> raul::Result<()> {
     let started = Instant::now();
 
     // ---- the phantom (generated once, kept between runs) ----
-    let synth = support::phantoms_once(preset, seed, &out, Some(which), None, false)?;
+    let queries: usize = arg(&args, "--queries")
+        .and_then(|s| s.parse().ok())
+        .unwrap_or(3)
+        .max(1);
+    let synth = support::phantoms_once(preset, seed, &out, Some(which), Some(queries), false)?;
     let summary_path = out.join("synth_summary.json");
     let phantom = synth
         .phantoms
