@@ -157,23 +157,12 @@ mod avx2 {
         start: usize,
         b: &DescriptorMatrix,
         block: &[i32],
-        sims: &mut [f32],
-        row_best: &mut [super::Best],
-        columns: &mut super::Columns,
+        bests: &mut super::Bests,
     ) {
-        super::scan_rows(
-            a,
-            start,
-            b,
-            block,
-            sims,
-            row_best,
-            columns,
-            |s, i, b, c, x| {
-                // SAFETY: inside an AVX2 function.
-                unsafe { update_columns(s, i, b, c, x) }
-            },
-        )
+        super::scan_rows(a, start, b, block, bests, |s, i, b, c, x| {
+            // SAFETY: inside an AVX2 function.
+            unsafe { update_columns(s, i, b, c, x) }
+        })
     }
 
     /// [`super::update_columns`] eight columns at a time: the same comparisons as selects
@@ -334,12 +323,24 @@ struct Columns {
     index: Vec<u32>,
 }
 
-impl Columns {
-    fn new(m: usize) -> Self {
-        Columns {
-            sim: vec![f32::NEG_INFINITY; m],
-            second: vec![f32::NEG_INFINITY; m],
-            index: vec![u32::MAX; m],
+/// What the scan of `a` against `b` keeps: per row its best, per column its bests, and one row
+/// of similarities as scratch.
+struct Bests {
+    rows: Vec<Best>,
+    columns: Columns,
+    sims: Vec<f32>,
+}
+
+impl Bests {
+    fn new(n: usize, m: usize) -> Self {
+        Bests {
+            rows: vec![NONE; n],
+            columns: Columns {
+                sim: vec![f32::NEG_INFINITY; m],
+                second: vec![f32::NEG_INFINITY; m],
+                index: vec![u32::MAX; m],
+            },
+            sims: vec![0.0; m],
         }
     }
 }
@@ -353,19 +354,17 @@ fn scan(
     start: usize,
     b: &DescriptorMatrix,
     block: &[i32],
-    sims: &mut [f32],
-    row_best: &mut [Best],
-    columns: &mut Columns,
+    bests: &mut Bests,
 ) {
     #[cfg(target_arch = "x86_64")]
     {
         if std::arch::is_x86_feature_detected!("avx2") {
             // SAFETY: the CPU has AVX2 (checked just above).
-            unsafe { avx2::scan(a, start, b, block, sims, row_best, columns) };
+            unsafe { avx2::scan(a, start, b, block, bests) };
             return;
         }
     }
-    scan_rows(a, start, b, block, sims, row_best, columns, update_columns)
+    scan_rows(a, start, b, block, bests, update_columns)
 }
 
 /// Row `i`'s similarities folded into the column bests: a better row takes the best (the old
@@ -383,20 +382,23 @@ fn update_columns(sims: &[f32], i: u32, sim: &mut [f32], second: &mut [f32], ind
     }
 }
 
+/// [`scan`] with the column update given (plain, or AVX2 from [`avx2::scan`]).
 #[inline(always)]
-#[allow(clippy::too_many_arguments)]
 fn scan_rows(
     a: &DescriptorMatrix,
     start: usize,
     b: &DescriptorMatrix,
     block: &[i32],
-    sims: &mut [f32],
-    row_best: &mut [Best],
-    columns: &mut Columns,
+    bests: &mut Bests,
     update: impl Fn(&[f32], u32, &mut [f32], &mut [f32], &mut [u32]),
 ) {
     let m = b.len();
     let inv_b = &b.inv_norms[..m];
+    let Bests {
+        rows,
+        columns,
+        sims,
+    } = bests;
     let (col_sim, col_second, col_index) = (
         &mut columns.sim[..m],
         &mut columns.second[..m],
@@ -410,7 +412,7 @@ fn scan_rows(
             sims[j] = to_similarity(line[j], inv_a, inv_b[j]);
         }
         update(sims, i as u32, col_sim, col_second, col_index);
-        row_best[i] = best_of_row(sims);
+        rows[i] = best_of_row(sims);
     }
 }
 
@@ -471,25 +473,17 @@ pub fn match_descriptors(
         return Vec::new();
     }
     let m = b.len();
-    let mut row_best = vec![NONE; a.len()];
-    let mut columns = Columns::new(m);
+    let mut bests = Bests::new(a.len(), m);
     let mut block = vec![0i32; BLOCK.min(a.len()) * m];
-    let mut sims = vec![0f32; m];
     let mut start = 0;
     while start < a.len() {
         let n = BLOCK.min(a.len() - start);
         let block = &mut block[..n * m];
         dots(a, start..start + n, b, block);
-        scan(a, start, b, block, &mut sims, &mut row_best, &mut columns);
+        scan(a, start, b, block, &mut bests);
         start += n;
     }
-    let col_best: Vec<Best> = (0..m)
-        .map(|j| Best {
-            index: columns.index[j],
-            sim: columns.sim[j],
-            second_sim: columns.second[j],
-        })
-        .collect();
+    let col_best_row = &bests.columns.index;
 
     let dist = |sim: f32| (2.0 - 2.0 * sim).max(0.0).sqrt();
     let passes = |b: &Best| {
@@ -506,12 +500,12 @@ pub fn match_descriptors(
     };
 
     let mut out: Vec<(u32, u32, f32)> = Vec::new();
-    for (i, rb) in row_best.iter().enumerate() {
+    for (i, rb) in bests.rows.iter().enumerate() {
         if !passes(rb) {
             continue;
         }
         let j = rb.index as usize;
-        if opts.mutual && col_best[j].index as usize != i {
+        if opts.mutual && col_best_row[j] as usize != i {
             continue;
         }
         out.push((i as u32, rb.index, rb.sim));
