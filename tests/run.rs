@@ -278,6 +278,54 @@ fn two_jobs_localize_every_query_as_one_at_a_time() {
     assert_eq!(m1.lines().count(), m2.lines().count(), "{m1}\n{m2}");
 }
 
+#[test]
+fn query_features_are_extracted_while_the_reference_is_mapped() {
+    // The shared reference without its model: `raul run` maps it, and meanwhile extracts
+    // p01's features (they need only the reference's database).
+    let config = common::tiny_workspace("run_features_ahead", common::only_p01);
+    let ws = config.phantom.workspace.clone();
+    for d in ["reference/model", "reference/other_models"] {
+        std::fs::remove_dir_all(ws.join(d)).unwrap();
+    }
+    for f in ["reference/summary.json", "stages/reference__model.json"] {
+        std::fs::remove_file(ws.join(f)).unwrap_or_else(|e| panic!("{f}: {e}"));
+    }
+    let (code, out, err) = common::raul_run(&["run", config.source.to_str().unwrap(), "-v"]);
+    assert_eq!(code, 0, "raul run: {out}\n{err}");
+    println!("{out}");
+    let ahead: Vec<&str> = err
+        .lines()
+        .filter(|l| l.contains("features extracted while the reference is mapped"))
+        .collect();
+    assert!(
+        ahead.len() == 1 && ahead[0].contains("p01") && ahead[0].contains("ran=true"),
+        "p01's features extracted ahead, once: {ahead:?}\n{err}"
+    );
+    // ... and not again by its localization, which used them.
+    let extracted = err.lines().filter(|l| l.contains("query features")).count();
+    assert_eq!(extracted, 1, "{err}");
+    assert!(
+        common::step_line(&out, "reference").contains("done"),
+        "{out}"
+    );
+    assert!(!out.contains("FAILED"), "{out}");
+    let s: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(ws.join("queries/p01/localization.json")).unwrap(),
+    )
+    .unwrap();
+    let coverage = s["coverage_pct"].as_f64().unwrap();
+    println!("p01 localized {coverage:.1}% after the features ahead");
+    assert!(coverage > 80.0, "{coverage}");
+    // A rerun finds everything up to date (and extracts nothing ahead: the model is current).
+    let (code, again, err) = common::raul_run(&["run", config.source.to_str().unwrap(), "-v"]);
+    assert_eq!(code, 0, "{again}\n{err}");
+    common::assert_up_to_date(&again, &["reference", "localize p01"], "");
+    assert!(
+        !err.contains("features extracted while the reference is mapped"),
+        "{err}"
+    );
+}
+
 /// The pids of running `colmap` processes whose command line mentions `needle`.
 fn colmap_children(needle: &str) -> Vec<(u32, String)> {
     let mut found = Vec::new();

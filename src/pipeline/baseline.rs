@@ -37,7 +37,7 @@ pub fn run(
         progress.update("frames", d, t)
     })?;
     let out = paths(ws, query_id);
-    let summary = reconstruct(config, ws, colmap, &set, &out, force, progress)?;
+    let summary = reconstruct(config, ws, colmap, &set, &out, force, progress, &mut || {})?;
     let model = Reconstruction::read(&out.model())?;
     let trajectory = trajectory(&set, &model);
     trajectory.write_csv(&trajectory_csv(ws, query_id))?;

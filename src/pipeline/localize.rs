@@ -22,7 +22,7 @@ use crate::error::{io_err, Error, Result};
 use crate::features::matching::{match_descriptors, match_pairs, DescriptorMatrix, MatchOptions};
 use crate::features::retrieval::{Index, Vocabulary};
 use crate::features::rotate::Rotation;
-use crate::features::sift::{self, CameraSource};
+use crate::features::sift::{self, CameraSource, ExtractionSummary};
 use crate::pipeline::reference::{
     frame_pairs, load_descriptors, mapper_intrinsics_args, verify, SfmPaths,
 };
@@ -86,6 +86,10 @@ impl QueryPaths {
             },
             query_dir: base,
         }
+    }
+    /// Stage 1.1's artifact folder (the query's features), shared by every variant.
+    pub fn features_dir(&self) -> PathBuf {
+        self.query_dir.join("features")
     }
     /// Stage 1.2's artifact folder, shared by every variant of the query.
     pub fn matched_dir(&self) -> PathBuf {
@@ -238,6 +242,32 @@ struct RefFeatures {
     index: Index,
 }
 
+impl<'a> Ctx<'a> {
+    fn new(
+        config: &'a PhantomConfig,
+        ws: &'a Workspace,
+        colmap: &'a Colmap,
+        progress: &'a Progress,
+        query_id: &'a str,
+        ref_set: FrameSet,
+        set: FrameSet,
+    ) -> Self {
+        Ctx {
+            config,
+            ws,
+            colmap,
+            progress,
+            query_id,
+            reference: SfmPaths {
+                dir: ws.reference_dir(),
+            },
+            ref_set,
+            set,
+            ref_features: Default::default(),
+        }
+    }
+}
+
 impl Ctx<'_> {
     /// [`RefFeatures`] of `names`, read from `db` (a copy of the reference database, so the
     /// ids and descriptors are the reference's) the first time they are asked for.
@@ -284,6 +314,15 @@ impl Ctx<'_> {
     }
 }
 
+/// Stage 1.1's record (`queries/<id>/features/features.json`).
+#[derive(Debug, Clone, Serialize, Deserialize)]
+struct QueryFeatures {
+    /// The SIFT first octave the frames were described at (`[sift] query_first_octave`,
+    /// decided).
+    first_octave: i32,
+    extraction: ExtractionSummary,
+}
+
 /// Stage 1.2's record (`queries/<id>/matched/matched.json`): which images the query's
 /// database holds and which pairs were matched.
 #[derive(Debug, Clone, Serialize, Deserialize)]
@@ -319,7 +358,8 @@ struct Placement {
 
 /// `raul localize` for one query, as separate stages that each skip what they have done, so
 /// an interrupted localization resumes at the stage it stopped in:
-/// 1. Stage 1.2 — query features into a copy of the reference database, pairs, matching,
+/// 1. Stage 1.1 — query features into a copy of the reference database
+///    (`queries/<id>/features/`); Stage 1.2 — pairs, matching,
 ///    verification (`queries/<id>/matched/`; shared by every variant of the query);
 /// 2. Stage 2 — rotated copies of the frames the reference barely sees
 ///    (`queries/<id>/refined/`; shared by the variants with rotation refinement);
@@ -384,60 +424,26 @@ fn run_stages(
     force: bool,
     progress: &Progress,
 ) -> Result<LocalizeSummary> {
-    config.video_source(&req.query_id)?;
-    // This query's [sift] overrides, if any (detection only: compatible with the reference).
-    let mut config = config.for_video(&req.query_id).into_owned();
     let reference = SfmPaths {
         dir: ws.reference_dir(),
     };
-    for p in [
-        reference.database(),
-        reference.vocabulary(),
-        reference.summary(),
-        reference.model().join("images.bin"),
-    ] {
-        if !p.is_file() {
-            return Err(Error::input(
-                ws.reference_dir(),
-                format!(
-                    "no finished reference reconstruction ({} is missing); run `raul reference {}` first",
-                    p.display(),
-                    config.source.display()
-                ),
-            ));
-        }
-    }
-    if let Some(octave) = auto_first_octave(&config, &req.query_id, &reference.database())? {
-        config.sift.first_octave = octave;
-    }
-    let config = &config;
-    let ref_set = FrameSet::load(&ws.frames_dir(REFERENCE_ID))?;
-    let (set, _) = frames::run(config, ws, &req.query_id, false, &mut |d, t| {
-        progress.update("frames", d, t)
-    })?;
-    if set.camera != ref_set.camera {
-        return Err(Error::input(
-            &set.source,
-            format!(
-                "query frames are {}x{} with camera {:?}, the reference's {}x{} with {:?}: a query must be filmed and extracted like the reference",
-                set.width, set.height, set.camera.params, ref_set.width, ref_set.height, ref_set.camera.params
-            ),
-        ));
-    }
-    let ctx = Ctx {
+    let (config, ref_set, set) = prepare(
         config,
         ws,
-        colmap,
+        &req.query_id,
+        &[
+            reference.database(),
+            reference.vocabulary(),
+            reference.summary(),
+            reference.model().join("images.bin"),
+        ],
         progress,
-        query_id: &req.query_id,
-        reference,
-        ref_set,
-        set,
-        ref_features: Default::default(),
-    };
-    let out = QueryPaths::new(ws, config, req);
+    )?;
+    let ctx = Ctx::new(&config, ws, colmap, progress, &req.query_id, ref_set, set);
+    let out = QueryPaths::new(ws, &config, req);
 
-    let (matched, matched_ran) = match_query(&ctx, &out, force)?;
+    let (features, features_ran) = query_features(&ctx, &out, force)?;
+    let (matched, matched_ran) = match_query(&ctx, &out, &features, force || features_ran)?;
     let (refined, refined_ran) = if req.rotation_refinement {
         refine_query(&ctx, &out, &matched, force || matched_ran)?
     } else {
@@ -468,9 +474,74 @@ fn run_stages(
     )
 }
 
-/// Stage 1.2: the query's SIFT into a copy of the reference database (reference camera),
-/// pairs query↔query (temporal window + retrieval) and query↔reference (retrieval), Rust
-/// matching, verification. Returns its record and whether it ran.
+/// Stage 1.1 of `query_id` alone: its frames and their SIFT (`queries/<id>/features/`). It
+/// needs only the reference's database, not its model, so `raul run` extracts the queries'
+/// features while the reference is still being mapped. Returns whether it ran (`false`: up
+/// to date).
+pub fn extract_features(
+    config: &PhantomConfig,
+    ws: &Workspace,
+    colmap: &Colmap,
+    query_id: &str,
+    progress: &Progress,
+) -> Result<bool> {
+    let database = SfmPaths {
+        dir: ws.reference_dir(),
+    }
+    .database();
+    let (config, ref_set, set) = prepare(config, ws, query_id, &[database], progress)?;
+    let ctx = Ctx::new(&config, ws, colmap, progress, query_id, ref_set, set);
+    let req = LocalizeRequest::from_config(&config, query_id);
+    let out = QueryPaths::new(ws, &config, &req);
+    Ok(query_features(&ctx, &out, false)?.1)
+}
+
+/// The query's config (its `[sift]` overrides, the first octave decided), the reference's
+/// frames and the query's (extracted if need be, and checked to be filmed like the
+/// reference's), once the reference artifacts in `needed` exist.
+fn prepare(
+    config: &PhantomConfig,
+    ws: &Workspace,
+    query_id: &str,
+    needed: &[PathBuf],
+    progress: &Progress,
+) -> Result<(PhantomConfig, FrameSet, FrameSet)> {
+    config.video_source(query_id)?;
+    // This query's [sift] overrides, if any (detection only: compatible with the reference).
+    let mut config = config.for_video(query_id).into_owned();
+    if let Some(p) = needed.iter().find(|p| !p.is_file()) {
+        return Err(Error::input(
+            ws.reference_dir(),
+            format!(
+                "no finished reference reconstruction ({} is missing); run `raul reference {}` first",
+                p.display(),
+                config.source.display()
+            ),
+        ));
+    }
+    let reference_db = SfmPaths {
+        dir: ws.reference_dir(),
+    }
+    .database();
+    if let Some(octave) = auto_first_octave(&config, query_id, &reference_db)? {
+        config.sift.first_octave = octave;
+    }
+    let ref_set = FrameSet::load(&ws.frames_dir(REFERENCE_ID))?;
+    let (set, _) = frames::run(&config, ws, query_id, false, &mut |d, t| {
+        progress.update("frames", d, t)
+    })?;
+    if set.camera != ref_set.camera {
+        return Err(Error::input(
+            &set.source,
+            format!(
+                "query frames are {}x{} with camera {:?}, the reference's {}x{} with {:?}: a query must be filmed and extracted like the reference",
+                set.width, set.height, set.camera.params, ref_set.width, ref_set.height, ref_set.camera.params
+            ),
+        ));
+    }
+    Ok((config, ref_set, set))
+}
+
 /// The first octave `[sift] query_first_octave = "auto"` gives this query (`None` when the
 /// query's is fixed): 0 when the reference's frames keep enough keypoints at the scales
 /// octave 0 detects, else the reference's own.
@@ -498,29 +569,28 @@ fn auto_first_octave(
     Ok(Some(octave))
 }
 
-fn match_query(ctx: &Ctx, out: &QueryPaths, force: bool) -> Result<(Matched, bool)> {
+/// Stage 1.1: the query's SIFT into a copy of the reference database, with the reference's
+/// camera (`queries/<id>/features/`). Returns its record and whether it ran.
+fn query_features(ctx: &Ctx, out: &QueryPaths, force: bool) -> Result<(QueryFeatures, bool)> {
     let (config, ws, colmap, progress) = (ctx.config, ctx.ws, ctx.colmap, ctx.progress);
-    let dir = out.matched_dir();
-    let reference = &ctx.reference;
+    let dir = out.features_dir();
+    let reference_db = ctx.reference.database();
     let frames_dir = ws.frames_dir(ctx.query_id);
     let stage = ws.stage(
-        &format!("{}/match", ctx.rel(&dir)),
-        &[&reference.database(), &reference.model(), &frames_dir],
-        &(&config.sift, &config.retrieval, &config.matching),
+        &format!("{}/extract", ctx.rel(&dir)),
+        &[&reference_db, &frames_dir],
+        &config.sift,
     )?;
     if !force && stage.is_done() {
-        if let Ok(m) = read_json::<Matched>(&dir.join("matched.json")) {
-            return Ok((m, false));
+        if let Ok(f) = read_json::<QueryFeatures>(&dir.join("features.json")) {
+            return Ok((f, false));
         }
     }
     stage.invalidate()?;
-    let work = ctx.work("match", &dir)?;
+    let work = ctx.work("features", &dir)?;
     let db_path = work.join("database.db");
-    std::fs::copy(reference.database(), &db_path).map_err(io_err(&db_path))?;
-    let mut seconds = LocalizeSeconds::default();
-    let ref_model = Reconstruction::read(&reference.model())?;
-    let (ref_set, set) = (&ctx.ref_set, &ctx.set);
-
+    std::fs::copy(&reference_db, &db_path).map_err(io_err(&db_path))?;
+    let ref_set = &ctx.ref_set;
     let ref_camera = {
         let db = Database::open(&db_path)?;
         let first = ref_set
@@ -537,16 +607,66 @@ fn match_query(ctx: &Ctx, out: &QueryPaths, force: bool) -> Result<(Matched, boo
             .map(|i| i.camera_id)
             .unwrap_or(1)
     };
-    let ex = sift::extract(
+    let extraction = sift::extract(
         colmap,
         &db_path,
         &ws.frames_root(),
-        set,
+        &ctx.set,
         &config.sift,
         CameraSource::Existing(ref_camera),
         &mut |d, t| progress.update("SIFT", d, t),
     )?;
-    seconds.extraction = ex.seconds;
+    tracing::info!(
+        query = ctx.query_id,
+        frames = extraction.images,
+        mean_keypoints = extraction.mean_keypoints,
+        seconds = extraction.seconds,
+        "query features"
+    );
+    let features = QueryFeatures {
+        first_octave: config.sift.first_octave,
+        extraction,
+    };
+    write_json_atomic(&work.join("features.json"), &features)?;
+    std::fs::create_dir_all(&out.query_dir).map_err(io_err(&out.query_dir))?;
+    replace_dir(&work, &dir)?;
+    stage.finish(&[&dir])?;
+    Ok((features, true))
+}
+
+/// Stage 1.2: pairs query↔query (temporal window + retrieval) and query↔reference
+/// (retrieval), Rust matching, verification, into a copy of Stage 1.1's database. Returns its
+/// record and whether it ran.
+fn match_query(
+    ctx: &Ctx,
+    out: &QueryPaths,
+    features: &QueryFeatures,
+    force: bool,
+) -> Result<(Matched, bool)> {
+    let (config, ws, colmap, progress) = (ctx.config, ctx.ws, ctx.colmap, ctx.progress);
+    let dir = out.matched_dir();
+    let reference = &ctx.reference;
+    let stage = ws.stage(
+        &format!("{}/match", ctx.rel(&dir)),
+        &[&out.features_dir(), &reference.model()],
+        &(&config.retrieval, &config.matching),
+    )?;
+    if !force && stage.is_done() {
+        if let Ok(m) = read_json::<Matched>(&dir.join("matched.json")) {
+            return Ok((m, false));
+        }
+    }
+    stage.invalidate()?;
+    let work = ctx.work("match", &dir)?;
+    let db_path = work.join("database.db");
+    let features_db = out.features_dir().join("database.db");
+    std::fs::copy(&features_db, &db_path).map_err(io_err(&db_path))?;
+    let mut seconds = LocalizeSeconds {
+        extraction: features.extraction.seconds,
+        ..Default::default()
+    };
+    let ref_model = Reconstruction::read(&reference.model())?;
+    let (ref_set, set) = (&ctx.ref_set, &ctx.set);
 
     let t = Instant::now();
     let mut db = Database::open(&db_path)?;

@@ -137,6 +137,20 @@ pub fn run(
     force: bool,
     progress: &Progress,
 ) -> Result<SfmSummary> {
+    run_notifying(config, ws, colmap, force, progress, &mut || {})
+}
+
+/// [`run`], calling `database_ready` once the reference database (features, matches) is
+/// final and the mapper is about to start (not at all when the model is up to date): what
+/// needs only the database may go ahead while the mapper runs.
+pub fn run_notifying(
+    config: &PhantomConfig,
+    ws: &Workspace,
+    colmap: &Colmap,
+    force: bool,
+    progress: &Progress,
+    database_ready: &mut dyn FnMut(),
+) -> Result<SfmSummary> {
     let (set, _) = frames::run(
         config,
         ws,
@@ -147,10 +161,21 @@ pub fn run(
     let paths = SfmPaths {
         dir: ws.reference_dir(),
     };
-    reconstruct(config, ws, colmap, &set, &paths, force, progress)
+    reconstruct(
+        config,
+        ws,
+        colmap,
+        &set,
+        &paths,
+        force,
+        progress,
+        database_ready,
+    )
 }
 
-/// Structure from motion of one video's frames into `paths`.
+/// Structure from motion of one video's frames into `paths`; `database_ready` is called
+/// before the mapper starts (see [`run_notifying`]).
+#[allow(clippy::too_many_arguments)]
 pub fn reconstruct(
     config: &PhantomConfig,
     ws: &Workspace,
@@ -159,6 +184,7 @@ pub fn reconstruct(
     paths: &SfmPaths,
     force: bool,
     progress: &Progress,
+    database_ready: &mut dyn FnMut(),
 ) -> Result<SfmSummary> {
     std::fs::create_dir_all(&paths.dir).map_err(io_err(&paths.dir))?;
     let stage_name = |step: &str| {
@@ -257,6 +283,7 @@ pub fn reconstruct(
         }
     }
     stage.invalidate()?;
+    database_ready();
     let started = Instant::now();
     let (model, others) = map(
         config, colmap, ws, set, paths, &features, &matching, progress,

@@ -5,6 +5,8 @@
 //! stopped. A query that fails does not stop (or undo) the others; the run reports it and
 //! ends with the worst exit code.
 
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::{Arc, Mutex, MutexGuard};
 use std::time::Instant;
 
 use serde::Serialize;
@@ -88,6 +90,11 @@ pub fn step_names(config: &PhantomConfig) -> Vec<String> {
     v
 }
 
+/// The progress prefix of step `k` of `names`: "[k+1/N] name".
+fn step_prefix(names: &[String], k: usize) -> String {
+    format!("[{}/{}] {}", k + 1, names.len(), names[k])
+}
+
 pub fn run(
     config: &PhantomConfig,
     ws: &Workspace,
@@ -100,7 +107,7 @@ pub fn run(
     let names = step_names(config);
     let total = names.len();
     // Progress of step k: "[k/N] name: phase".
-    let step_progress = |k: usize| progress.prefixed(format!("[{}/{}] {}", k + 1, total, names[k]));
+    let step_progress = |k: usize| progress.prefixed(step_prefix(&names, k));
     let steps = std::cell::RefCell::new(Vec::<Step>::new());
     let record_seconds = |name: &str, seconds: f64, r: std::result::Result<StepStatus, Error>| {
         let (status, code) = match r {
@@ -119,10 +126,13 @@ pub fn run(
         record_seconds(name, t.elapsed().as_secs_f64(), r)
     };
 
-    // The reference: without it nothing else can run, so its failure ends the run.
+    // The reference: without it nothing else can run, so its failure ends the run. While
+    // COLMAP maps it, the queries' features are extracted (see `FeaturesAhead`).
     let t = Instant::now();
-    let p = step_progress(0);
-    let reference = reference::run(config, ws, colmap, force, &p)?;
+    let ahead = FeaturesAhead::new(config.query.len());
+    let (reference, extracting) =
+        reference_and_features_ahead(config, ws, colmap, force, jobs, &ahead, &names, progress);
+    let reference = reference?;
     let st = status(reference.up_to_date, || {
         format!(
             "{:.1}% of the frames registered, {}",
@@ -177,7 +187,9 @@ pub fn run(
 
     // Every query, `jobs` at a time; one failing does not stop the others.
     let mut localizations = Vec::new();
-    let done = localize_queries(config, ws, colmap, force, jobs, &|i| step_progress(3 + i));
+    let done = localize_queries(config, ws, colmap, force, jobs, &ahead, &|i| {
+        step_progress(3 + i)
+    });
     for (q, outcome) in config.query.iter().zip(done) {
         let Some((seconds, r)) = outcome else {
             continue;
@@ -195,6 +207,8 @@ pub fn run(
         });
         record_seconds(&format!("localize {}", q.id), seconds, r);
     }
+    // The extraction ahead has stopped by now (its queries were waited for): finish it.
+    drop(extracting);
     stop_if_interrupted()?;
 
     // Metrics of every localized query (they need the trajectory in the CT frame).
@@ -264,6 +278,149 @@ pub fn run(
     })
 }
 
+/// Step 1, the reference, with the queries' features extracted ahead while it is mapped
+/// (not with `force`): its summary and the extracting thread, to be dropped (stopped and
+/// joined) once the localizations are done.
+#[allow(clippy::too_many_arguments)]
+fn reference_and_features_ahead(
+    config: &PhantomConfig,
+    ws: &Workspace,
+    colmap: &Colmap,
+    force: bool,
+    jobs: usize,
+    ahead: &Arc<FeaturesAhead>,
+    names: &[String],
+    progress: &Progress,
+) -> (Result<reference::SfmSummary>, Option<Extracting>) {
+    let (ready, wait) = std::sync::mpsc::channel::<()>();
+    // Its own progress lane, after the localizations' (`jobs` of them).
+    let extracting = (!force).then(|| {
+        let (names, progress) = (names.to_vec(), progress.clone());
+        ahead.start(config, ws, colmap, wait, move |i: usize| {
+            progress
+                .prefixed(step_prefix(&names, 3 + i))
+                .in_lane(jobs.max(1))
+        })
+    });
+    let p = progress.prefixed(step_prefix(names, 0));
+    let reference = reference::run_notifying(config, ws, colmap, force, &p, &mut || {
+        let _ = ready.send(());
+    });
+    // `ready` is dropped here: a thread still waiting learns that there is nothing to
+    // extract ahead (the model was up to date, or the reference failed).
+    drop(ready);
+    ahead.stop();
+    (reference, extracting)
+}
+
+/// The queries' Stage 1.1 (frames, SIFT), extracted ahead while COLMAP maps the reference:
+/// the mapper keeps about one of two cores busy (the demo reference: 139% CPU over its 128 s),
+/// and a query's features need only the reference's database. One thread at the lowest
+/// priority (so the mapper is not slowed; the tools it starts inherit it) takes the queries
+/// in order until stopped. A query is worked on by one thread at a time (its lock): a
+/// localization that comes to a query still being extracted waits for it, then finds its
+/// features up to date. Not with `--force` (the localization would extract them again).
+struct FeaturesAhead {
+    stop: AtomicBool,
+    locks: Vec<Mutex<()>>,
+}
+
+/// The thread of [`FeaturesAhead::start`]; stopped and joined on drop.
+struct Extracting {
+    ahead: Arc<FeaturesAhead>,
+    thread: Option<std::thread::JoinHandle<()>>,
+}
+
+impl Drop for Extracting {
+    fn drop(&mut self) {
+        self.ahead.stop();
+        if let Some(t) = self.thread.take() {
+            let _ = t.join();
+        }
+    }
+}
+
+impl FeaturesAhead {
+    fn new(queries: usize) -> Arc<FeaturesAhead> {
+        Arc::new(FeaturesAhead {
+            stop: AtomicBool::new(false),
+            locks: (0..queries).map(|_| Mutex::new(())).collect(),
+        })
+    }
+
+    fn stop(&self) {
+        self.stop.store(true, Ordering::SeqCst);
+    }
+
+    /// Query `i`, for one thread at a time.
+    fn lock(&self, i: usize) -> MutexGuard<'_, ()> {
+        self.locks[i].lock().unwrap_or_else(|e| e.into_inner())
+    }
+
+    /// A thread that waits for `ready` (the reference database is final), then extracts the
+    /// queries' features in config order until stopped.
+    fn start(
+        self: &Arc<Self>,
+        config: &PhantomConfig,
+        ws: &Workspace,
+        colmap: &Colmap,
+        ready: std::sync::mpsc::Receiver<()>,
+        progress_of: impl Fn(usize) -> Progress + Send + 'static,
+    ) -> Extracting {
+        let (ahead, config, ws, colmap) =
+            (self.clone(), config.clone(), ws.clone(), colmap.clone());
+        let thread = std::thread::Builder::new()
+            .name("features-ahead".into())
+            .spawn(move || {
+                if ready.recv().is_err() {
+                    return;
+                }
+                lowest_priority();
+                for (i, q) in config.query.iter().enumerate() {
+                    if ahead.stop.load(Ordering::SeqCst) || crate::process::interrupted().is_some()
+                    {
+                        break;
+                    }
+                    // Already being localized: the rest is the localizations' too.
+                    let Ok(_working) = ahead.locks[i].try_lock() else {
+                        break;
+                    };
+                    let t = Instant::now();
+                    match localize::extract_features(&config, &ws, &colmap, &q.id, &progress_of(i))
+                    {
+                        Ok(ran) => tracing::info!(
+                            query = %q.id,
+                            ran,
+                            seconds = t.elapsed().as_secs_f64(),
+                            "features extracted while the reference is mapped"
+                        ),
+                        // The localization meets it again and reports it.
+                        Err(e) => tracing::debug!(query = %q.id, "features ahead: {e}"),
+                    }
+                }
+            })
+            .map_err(|e| tracing::warn!("no thread to extract the queries' features ahead: {e}"))
+            .ok();
+        Extracting {
+            ahead: self.clone(),
+            thread,
+        }
+    }
+}
+
+/// This thread, and the processes it starts from now on, at the lowest CPU priority (nice 19;
+/// on Linux a thread's nice value is its own and children inherit it).
+fn lowest_priority() {
+    // SAFETY: setpriority only changes this thread's scheduling priority.
+    let r = unsafe { libc::setpriority(libc::PRIO_PROCESS, libc::gettid() as libc::id_t, 19) };
+    if r != 0 {
+        tracing::debug!(
+            "setpriority: {} (the features ahead run at normal priority)",
+            std::io::Error::last_os_error()
+        );
+    }
+}
+
 /// A query's localization: the seconds it took and its outcome.
 type Localized = (f64, Result<LocalizeSummary>);
 
@@ -278,6 +435,7 @@ fn localize_queries(
     colmap: &Colmap,
     force: bool,
     jobs: usize,
+    ahead: &FeaturesAhead,
     progress_of: &(dyn Fn(usize) -> Progress + Sync),
 ) -> Vec<Option<Localized>> {
     let n = config.query.len();
@@ -315,6 +473,7 @@ fn localize_queries(
             if i >= n {
                 break;
             }
+            let _query = ahead.lock(i);
             let t = Instant::now();
             let req = LocalizeRequest::from_config(config, &config.query[i].id);
             let p = progress_of(i).in_lane(lane);
