@@ -458,6 +458,11 @@ pub struct MappingOptions {
     pub ba_local_num_images: u32,
     /// Global bundle adjustment after the model grew by this ratio (COLMAP's 1.1).
     pub ba_global_ratio: f64,
+    /// Local bundle adjustments after each registered image: COLMAP's 2 adjusts again when
+    /// the first one filtered many observations. Measured on the demo reference (seed 1, its
+    /// database mapped alone): 1 took 0.85 of the mapping time (111.7 s vs 131.8 s), camera
+    /// centres 0.140 mm RMSE against the truth vs 0.141 mm.
+    pub ba_local_max_refinements: u32,
 }
 
 impl Default for MappingOptions {
@@ -468,6 +473,7 @@ impl Default for MappingOptions {
             min_model_size: 10,
             ba_local_num_images: 6,
             ba_global_ratio: 1.1,
+            ba_local_max_refinements: 1,
         }
     }
 }
@@ -938,6 +944,12 @@ impl PhantomConfig {
         }
         if mp.ba_local_num_images < 2 {
             return Err(self.err("mapping.ba_local_num_images", "expected at least 2 images"));
+        }
+        if mp.ba_local_max_refinements < 1 {
+            return Err(self.err(
+                "mapping.ba_local_max_refinements",
+                "expected at least 1 (adjustments after each registered image)",
+            ));
         }
         if !(mp.ba_global_ratio.is_finite() && mp.ba_global_ratio > 1.0) {
             return Err(self.err(
@@ -1519,6 +1531,36 @@ group = "expert"
         assert_eq!(c.anatomy.calyx_reach, 0.5);
         let m = message(parse(&d, &format!("{MINIMAL}\n[anatomy]\nneck = 1\n")));
         assert!(m.contains("neck"), "{m}");
+    }
+
+    #[test]
+    fn bad_mapping_options_name_the_field() {
+        let d = setup();
+        for (line, key) in [
+            (
+                "ba_local_max_refinements = 0",
+                "mapping.ba_local_max_refinements",
+            ),
+            ("ba_local_num_images = 1", "mapping.ba_local_num_images"),
+            ("ba_global_ratio = 1.0", "mapping.ba_global_ratio"),
+            (
+                "init_min_tri_angle_deg = 0.0",
+                "mapping.init_min_tri_angle_deg",
+            ),
+        ] {
+            let m = message(parse(&d, &format!("{MINIMAL}\n[mapping]\n{line}\n")));
+            assert!(m.contains(key) && m.contains("phantom.toml"), "{line}: {m}");
+        }
+        let c = parse(
+            &d,
+            &format!("{MINIMAL}\n[mapping]\nba_local_max_refinements = 2\n"),
+        )
+        .unwrap();
+        assert_eq!(c.mapping.ba_local_max_refinements, 2);
+        assert_eq!(
+            parse(&d, MINIMAL).unwrap().mapping.ba_local_max_refinements,
+            1
+        );
     }
 
     #[test]

@@ -699,6 +699,10 @@ pub fn mapper_command(
                 m.ba_local_num_images.to_string(),
             )
             .opt(
+                "Mapper.ba_local_max_refinements",
+                m.ba_local_max_refinements.to_string(),
+            )
+            .opt(
                 "Mapper.ba_global_images_ratio",
                 m.ba_global_ratio.to_string(),
             )
