@@ -127,9 +127,9 @@ pub fn run(
     };
 
     // The reference: without it nothing else can run, so its failure ends the run. While
-    // COLMAP maps it, the queries' features are extracted (see `FeaturesAhead`).
+    // COLMAP maps it, the queries' features are extracted (see `WorkOrder`).
     let t = Instant::now();
-    let ahead = FeaturesAhead::new(config.query.len());
+    let ahead = WorkOrder::new(config);
     let (reference, extracting) =
         reference_and_features_ahead(config, ws, colmap, force, jobs, &ahead, &names, progress);
     let reference = reference?;
@@ -288,7 +288,7 @@ fn reference_and_features_ahead(
     colmap: &Colmap,
     force: bool,
     jobs: usize,
-    ahead: &Arc<FeaturesAhead>,
+    ahead: &Arc<WorkOrder>,
     names: &[String],
     progress: &Progress,
 ) -> (Result<reference::SfmSummary>, Option<Extracting>) {
@@ -296,7 +296,7 @@ fn reference_and_features_ahead(
     // Its own progress lane, after the localizations' (`jobs` of them).
     let extracting = (!force).then(|| {
         let (names, progress) = (names.to_vec(), progress.clone());
-        ahead.start(config, ws, colmap, wait, move |i: usize| {
+        ahead.extract_ahead(config, ws, colmap, wait, move |i: usize| {
             progress
                 .prefixed(step_prefix(&names, 3 + i))
                 .in_lane(jobs.max(1))
@@ -313,21 +313,28 @@ fn reference_and_features_ahead(
     (reference, extracting)
 }
 
-/// The queries' Stage 1.1 (frames, SIFT), extracted ahead while COLMAP maps the reference:
-/// the mapper keeps about one of two cores busy (the demo reference: 139% CPU over its 128 s),
+/// How the queries are worked on: longest first (by their videos' seconds), so that with a
+/// few lanes the last to finish is a short one and no core waits long for it (the demo, seed
+/// 1, in config order: its longest query, 748 frames, ran alone for its last 45 s); each by
+/// one thread at a time (its lock).
+///
+/// Their Stage 1.1 (frames, SIFT) is extracted ahead while COLMAP maps the reference: the
+/// mapper keeps about one of two cores busy (the demo reference: 139% CPU over its 128 s),
 /// and a query's features need only the reference's database. One thread at the lowest
-/// priority (so the mapper is not slowed; the tools it starts inherit it) takes the queries
-/// in order until stopped. A query is worked on by one thread at a time (its lock): a
-/// localization that comes to a query still being extracted waits for it, then finds its
-/// features up to date. Not with `--force` (the localization would extract them again).
-struct FeaturesAhead {
+/// priority (so the mapper is hardly slowed; the tools it starts inherit it) takes the
+/// queries in this order until stopped; a localization that comes to a query still being
+/// extracted waits for it, then finds its features up to date. Not with `--force` (the
+/// localization would extract them again).
+struct WorkOrder {
+    /// Indices into `config.query`, longest first.
+    order: Vec<usize>,
     stop: AtomicBool,
     locks: Vec<Mutex<()>>,
 }
 
-/// The thread of [`FeaturesAhead::start`]; stopped and joined on drop.
+/// The thread of [`WorkOrder::start`]; stopped and joined on drop.
 struct Extracting {
-    ahead: Arc<FeaturesAhead>,
+    ahead: Arc<WorkOrder>,
     thread: Option<std::thread::JoinHandle<()>>,
 }
 
@@ -340,11 +347,17 @@ impl Drop for Extracting {
     }
 }
 
-impl FeaturesAhead {
-    fn new(queries: usize) -> Arc<FeaturesAhead> {
-        Arc::new(FeaturesAhead {
+impl WorkOrder {
+    fn new(config: &PhantomConfig) -> Arc<WorkOrder> {
+        let seconds: Vec<f64> = config
+            .query
+            .iter()
+            .map(|q| query_seconds(config, &q.id))
+            .collect();
+        Arc::new(WorkOrder {
+            order: longest_first(&seconds),
             stop: AtomicBool::new(false),
-            locks: (0..queries).map(|_| Mutex::new(())).collect(),
+            locks: config.query.iter().map(|_| Mutex::new(())).collect(),
         })
     }
 
@@ -359,7 +372,7 @@ impl FeaturesAhead {
 
     /// A thread that waits for `ready` (the reference database is final), then extracts the
     /// queries' features in config order until stopped.
-    fn start(
+    fn extract_ahead(
         self: &Arc<Self>,
         config: &PhantomConfig,
         ws: &Workspace,
@@ -376,7 +389,8 @@ impl FeaturesAhead {
                     return;
                 }
                 lowest_priority();
-                for (i, q) in config.query.iter().enumerate() {
+                for &i in &ahead.order {
+                    let q = &config.query[i];
                     if ahead.stop.load(Ordering::SeqCst) || crate::process::interrupted().is_some()
                     {
                         break;
@@ -408,6 +422,29 @@ impl FeaturesAhead {
     }
 }
 
+/// The seconds of a query's video (an image folder: its images over their rate); 0 when it
+/// cannot be read (its localization says why).
+fn query_seconds(config: &PhantomConfig, id: &str) -> f64 {
+    let Ok(source) = config.video_source(id) else {
+        return 0.0;
+    };
+    match crate::video::image_folder(&source.video) {
+        Some((dir, pattern)) => crate::video::list_images(&dir, pattern.as_deref())
+            .map(|l| l.images.len() as f64 / source.image_fps.unwrap_or(1.0))
+            .unwrap_or(0.0),
+        None => crate::video::probe(&source.video)
+            .map(|i| i.duration_s)
+            .unwrap_or(0.0),
+    }
+}
+
+/// Indices of `seconds`, the longest first; equal ones in their order.
+fn longest_first(seconds: &[f64]) -> Vec<usize> {
+    let mut order: Vec<usize> = (0..seconds.len()).collect();
+    order.sort_by(|&a, &b| seconds[b].total_cmp(&seconds[a]));
+    order
+}
+
 /// This thread, and the processes it starts from now on, at the lowest CPU priority (nice 19;
 /// on Linux a thread's nice value is its own and children inherit it).
 fn lowest_priority() {
@@ -435,7 +472,7 @@ fn localize_queries(
     colmap: &Colmap,
     force: bool,
     jobs: usize,
-    ahead: &FeaturesAhead,
+    ahead: &WorkOrder,
     progress_of: &(dyn Fn(usize) -> Progress + Sync),
 ) -> Vec<Option<Localized>> {
     let n = config.query.len();
@@ -469,10 +506,10 @@ fn localize_queries(
             if crate::process::interrupted().is_some() {
                 break;
             }
-            let i = next.fetch_add(1, std::sync::atomic::Ordering::SeqCst);
-            if i >= n {
+            let k = next.fetch_add(1, std::sync::atomic::Ordering::SeqCst);
+            let Some(&i) = ahead.order.get(k) else {
                 break;
-            }
+            };
             let _query = ahead.lock(i);
             let t = Instant::now();
             let req = LocalizeRequest::from_config(config, &config.query[i].id);
@@ -508,5 +545,20 @@ fn stop_if_interrupted() -> Result<()> {
     match crate::process::interrupted() {
         Some(sig) => Err(Error::Internal(format!("interrupted by signal {sig}"))),
         None => Ok(()),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_longest_query_comes_first_and_ties_keep_their_order() {
+        assert_eq!(
+            longest_first(&[34.8, 48.4, 69.8, 30.6, 41.2, 74.8]),
+            [5, 2, 1, 4, 0, 3]
+        );
+        assert_eq!(longest_first(&[10.0, 0.0, 10.0, 20.0]), [3, 0, 2, 1]);
+        assert!(longest_first(&[]).is_empty());
     }
 }
