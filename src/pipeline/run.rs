@@ -248,24 +248,7 @@ pub fn run(
     };
     record("evaluate", t, r);
 
-    let queries = config
-        .query
-        .iter()
-        .map(|q| QueryLine {
-            id: q.id.clone(),
-            participant: q.participant.clone(),
-            group: q.group.clone(),
-            localization: localizations.iter().find(|s| s.query_id == q.id).cloned(),
-            metrics: query_metrics
-                .iter()
-                .find(|m| m.query_id == q.id)
-                .map(|m| m.metrics.clone()),
-            evaluation: evaluations
-                .iter()
-                .find(|e| e.query_id == q.id)
-                .map(|e| e.evaluation.clone()),
-        })
-        .collect();
+    let queries = query_lines(config, &localizations, &query_metrics, &evaluations);
     Ok(RunSummary {
         phantom: config.phantom.name.clone(),
         workspace: ws.root().to_path_buf(),
@@ -276,6 +259,33 @@ pub fn run(
         queries,
         seconds: started.elapsed().as_secs_f64(),
     })
+}
+
+/// One line per query of the config, with what the run has of it.
+fn query_lines(
+    config: &PhantomConfig,
+    localizations: &[LocalizeSummary],
+    metrics: &[metrics::QueryMetrics],
+    evaluations: &[evaluate::QueryEvaluation],
+) -> Vec<QueryLine> {
+    config
+        .query
+        .iter()
+        .map(|q| QueryLine {
+            id: q.id.clone(),
+            participant: q.participant.clone(),
+            group: q.group.clone(),
+            localization: localizations.iter().find(|s| s.query_id == q.id).cloned(),
+            metrics: metrics
+                .iter()
+                .find(|m| m.query_id == q.id)
+                .map(|m| m.metrics.clone()),
+            evaluation: evaluations
+                .iter()
+                .find(|e| e.query_id == q.id)
+                .map(|e| e.evaluation.clone()),
+        })
+        .collect()
 }
 
 /// Step 1, the reference, with the queries' features extracted ahead while it is mapped
