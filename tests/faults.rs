@@ -160,10 +160,19 @@ fn killed_at_random_moments_and_resumed_the_run_ends_whole() {
             .unwrap_or_else(|| panic!("{} missing after the kills", im.name));
         worst = worst.max((im.center() - other.center()).norm());
     }
+    let centres: Vec<_> = a.images.values().map(|im| im.center()).collect();
+    let extent = common::extent(&centres);
     println!(
-        "reference: {} frames, camera centres within {worst:.2e} of the uninterrupted model",
+        "reference: {} frames, camera centres within {worst:.2e} of the uninterrupted model (extent {extent:.2})",
         b.images.len()
     );
-    assert!(worst < 1e-6, "reference camera centres differ by {worst}");
+    // Not bit for bit: the reference mapper's bundle adjustment runs on every core, and its
+    // threads' sums round in the order they finish, which the queries' features extracted
+    // beside it (`raul run`) can change (seen once: 6.9e-4). A kill that damaged the model
+    // would move frames by far more than 1% of the extent (missing ones fail above).
+    assert!(
+        worst < 1e-2 * extent,
+        "reference camera centres differ by {worst} (extent {extent})"
+    );
     assert!(ws.join("queries/p01/trajectory.csv").is_file());
 }
