@@ -579,6 +579,26 @@ pub struct SdfGrid {
     coarse: Option<Box<SdfGrid>>,
 }
 
+/// `len` zeros in memory the kernel is asked to back with 2 MiB pages (Linux; elsewhere plain
+/// zeros). Sphere tracing reads the grids all over (a z-slice of the fine grid is ~0.2 MB), so
+/// with 4 KiB pages most reads also miss the TLB; the values are the same either way.
+fn huge_pages_zeroed(len: usize) -> Vec<f32> {
+    let v = vec![0f32; len];
+    #[cfg(target_os = "linux")]
+    {
+        const PAGE: usize = 4096;
+        let start = v.as_ptr() as usize;
+        let end = start + len * std::mem::size_of::<f32>();
+        let (a, b) = (start.div_ceil(PAGE) * PAGE, end / PAGE * PAGE);
+        if b > a {
+            // SAFETY: advice only, on whole pages inside the vector's own allocation (not yet
+            // touched: calloc'd pages of a large allocation are mapped on first write).
+            unsafe { libc::madvise(a as *mut libc::c_void, b - a, libc::MADV_HUGEPAGE) };
+        }
+    }
+    v
+}
+
 impl SdfGrid {
     pub fn build(anatomy: &Anatomy, h: f64) -> SdfGrid {
         let (lo, hi) = anatomy.bounds(2.0 + 2.0 * h);
@@ -588,7 +608,7 @@ impl SdfGrid {
             ((hi.z - lo.z) / h).ceil() as usize + 1,
         ];
         let plane = n[0] * n[1];
-        let mut d = vec![0f32; plane * n[2]];
+        let mut d = huge_pages_zeroed(plane * n[2]);
         d.par_chunks_mut(plane).enumerate().for_each(|(z, slab)| {
             for y in 0..n[1] {
                 for x in 0..n[0] {
@@ -606,7 +626,8 @@ impl SdfGrid {
             coarse: None,
         };
         let cn = n.map(|k| k.div_ceil(2));
-        let mut cd = Vec::with_capacity(cn[0] * cn[1] * cn[2]);
+        let mut cd = huge_pages_zeroed(cn[0] * cn[1] * cn[2]);
+        let mut i = 0;
         for z in 0..cn[2] {
             for y in 0..cn[1] {
                 for x in 0..cn[0] {
@@ -615,7 +636,8 @@ impl SdfGrid {
                         (2 * y).min(n[1] - 1),
                         (2 * z).min(n[2] - 1),
                     );
-                    cd.push(grid.d[(fz * n[1] + fy) * n[0] + fx]);
+                    cd[i] = grid.d[(fz * n[1] + fy) * n[0] + fx];
+                    i += 1;
                 }
             }
         }
@@ -653,7 +675,7 @@ impl SdfGrid {
     }
 
     /// Trilinear SDF; outside the grid a positive distance (everything there is solid).
-    #[inline]
+    #[inline(always)]
     pub fn sample(&self, p: [f32; 3]) -> f32 {
         let Some((i, f)) = self.cell(p) else {
             return self.h * 4.0;

@@ -581,6 +581,11 @@ pub fn camera_rays(camera: &Camera, fov_radius: f64) -> Vec<Option<V3f>> {
         .collect()
 }
 
+/// Rays marched side by side ([`VideoRenderer::march`]).
+const PACKET: usize = 8;
+/// Rays that reach no wall within this many millimetres are black.
+const MAX_T: f32 = 60.0;
+
 struct Sample {
     rgb: [f32; 3],
     depth: f32,
@@ -672,27 +677,60 @@ impl<'a> VideoRenderer<'a> {
         }
     }
 
-    fn trace(&self, origin: [f32; 3], dir: V3f, pixel_angle: f32, fluid: Fluid) -> Sample {
-        let g = self.grid;
-        let o = V3f::from(origin);
-        let max_t = 60.0f32;
-        let mut t = 0.0f32;
-        let mut p = o;
-        // March on the coarse grid (it stays in cache; its trilinear error is ~0.01 mm), then
-        // settle on the fine grid, whose gradient also gives the shading normal.
-        let coarse = g.coarse();
-        for _ in 0..160 {
-            p = o + dir * t;
-            let s = coarse.sample([p.x, p.y, p.z]);
-            // Stop within a fraction of the pixel's footprint: finer is invisible.
-            if s > -(0.003 + 0.3 * t * pixel_angle) {
+    /// Sphere-trace a packet of up to [`PACKET`] rays from `o` on the coarse grid (it stays
+    /// in cache; its trilinear error is ~0.01 mm): where each ray's march stopped, `(t, p)`.
+    /// Each ray takes exactly the steps it would take alone; the rays of a packet are marched
+    /// side by side only so the CPU overlaps their independent chains of grid reads (a lone
+    /// ray waits on every read before the next step can start).
+    fn march(&self, o: V3f, dirs: &[V3f], pixel_angle: f32) -> [(f32, V3f); PACKET] {
+        let coarse = self.grid.coarse();
+        let n = dirs.len();
+        debug_assert!(n <= PACKET);
+        let mut out = [(0.0f32, o); PACKET];
+        // Every ray's first sample is at the camera centre itself.
+        let s0 = coarse.sample([o.x, o.y, o.z]);
+        let mut active: u32 = (1 << n) - 1;
+        for step in 0..160 {
+            if active == 0 {
                 break;
             }
-            t += (-s * 0.95).max(0.004);
-            if t > max_t {
-                break;
+            for (k, dir) in dirs.iter().enumerate() {
+                if active & (1 << k) == 0 {
+                    continue;
+                }
+                let (t, p) = &mut out[k];
+                *p = o + dir * *t;
+                let s = if step == 0 {
+                    s0
+                } else {
+                    coarse.sample([p.x, p.y, p.z])
+                };
+                // Stop within a fraction of the pixel's footprint: finer is invisible.
+                if s > -(0.003 + 0.3 * *t * pixel_angle) {
+                    active &= !(1 << k);
+                    continue;
+                }
+                *t += (-s * 0.95).max(0.004);
+                if *t > MAX_T {
+                    active &= !(1 << k);
+                }
             }
         }
+        out
+    }
+
+    /// The colour and depth of one ray whose march stopped at `(t, p)`: settle on the fine
+    /// grid, whose gradient also gives the shading normal, and shade.
+    fn shade(
+        &self,
+        o: V3f,
+        dir: V3f,
+        (mut t, mut p): (f32, V3f),
+        pixel_angle: f32,
+        fluid: Fluid,
+    ) -> Sample {
+        let g = self.grid;
+        let max_t = MAX_T;
         for _ in 0..2 {
             let s = g.sample([p.x, p.y, p.z]);
             if s.abs() < 0.003 {
@@ -746,16 +784,30 @@ impl<'a> VideoRenderer<'a> {
         let origin = [position.x as f32, position.y as f32, position.z as f32];
         let (fx, _, _, _) = self.camera.pinhole();
         let pixel_angle = (1.0 / fx) as f32;
+        let o = V3f::from(origin);
         let samples: Vec<Sample> = self
             .rays
-            .par_iter()
-            .with_min_len(256)
-            .map(|ray| match ray {
-                None => Sample {
-                    rgb: [0.0; 3],
-                    depth: 0.0,
-                },
-                Some(d) => self.trace(origin, m * d, pixel_angle, fluid),
+            .par_chunks(PACKET)
+            .with_min_len(256 / PACKET)
+            .flat_map_iter(|rays| {
+                let mut dirs = [V3f::zeros(); PACKET];
+                let mut n = 0;
+                for d in rays.iter().flatten() {
+                    dirs[n] = m * d;
+                    n += 1;
+                }
+                let stops = self.march(o, &dirs[..n], pixel_angle);
+                let mut k = 0;
+                rays.iter().map(move |ray| match ray {
+                    None => Sample {
+                        rgb: [0.0; 3],
+                        depth: 0.0,
+                    },
+                    Some(_) => {
+                        k += 1;
+                        self.shade(o, dirs[k - 1], stops[k - 1], pixel_angle, fluid)
+                    }
+                })
             })
             .collect();
         let rgb = samples.iter().map(|s| s.rgb).collect();
@@ -1082,6 +1134,7 @@ mod tests {
     use crate::colmap::camera::CameraModel;
     use crate::synth::anatomy::AnatomyParams;
     use crate::synth::path::{explore, Plan, Skill, SkillGroup};
+    use sha2::{Digest, Sha256};
 
     /// Luminance mean inside the field of view, and the texture: mean absolute difference
     /// between horizontal neighbours (both inside).
@@ -1158,8 +1211,10 @@ mod tests {
             episodes: Vec::new(),
             ..look.clone()
         };
+        let mut pixels = Sha256::new();
         for (t, what) in [(3.75, "contact"), (6.75, "bubbles"), (9.75, "glare")] {
             let a = render(&look, t);
+            pixels.update(&a);
             assert_eq!(a, render(&look, t), "{what}: same inputs, same bytes");
             let b = render(&plain, t);
             let (ma, sa) = luma_stats(&a, &rays, 96);
@@ -1185,8 +1240,17 @@ mod tests {
             }
         }
         // Outside every episode the episodes change nothing.
-        assert_eq!(render(&look, 1.0), render(&plain, 1.0));
+        let a = render(&look, 1.0);
+        assert_eq!(a, render(&plain, 1.0));
+        pixels.update(&a);
+        // The frozen bench2 preset renders through this code: a change of any pixel needs a
+        // new `BENCH2_VERSION` (and this hash, after checking that the change was meant).
+        assert_eq!(format!("{:x}", pixels.finalize()), FROZEN_PIXELS_SHA256);
     }
+
+    /// The four frames above as rendered at commit 63f0b2a (bench2-1 unchanged since issue #27).
+    const FROZEN_PIXELS_SHA256: &str =
+        "d805974b985c1a8c849e30f984140503a5f4efd0d225bb017f503fb5e53e62ee";
 
     #[test]
     fn episodes_are_seeded_apart_and_inside_the_video() {
