@@ -301,7 +301,7 @@ fn run() -> raul::Result<()> {
     let p = out.join("bench.json");
     if full_frames == 0 {
         // `--queries 0`: the reference lines only.
-        raul::workspace::write_json_atomic(&p, &report)?;
+        raul::atomic::write_json_atomic(&p, &report)?;
         println!("written {}; no query, so no Table I", p.display());
         return Ok(());
     }
@@ -327,7 +327,7 @@ fn run() -> raul::Result<()> {
     );
     println!("\nThe paper's Table I (real phantoms, for comparison):\n{PAPER_TABLE_I}");
     report["table1"] = json!(table);
-    raul::workspace::write_json_atomic(&p, &report)?;
+    raul::atomic::write_json_atomic(&p, &report)?;
     println!("written {} and {}", p.display(), table.markdown.display());
     let full = table
         .table
@@ -375,7 +375,7 @@ fn bench_workspace(
     }
     let bench_cfg = dir.join("phantom-bench.toml");
     let text = toml::to_string(&doc).map_err(|e| raul::Error::Internal(e.to_string()))?;
-    raul::workspace::write_atomic(&bench_cfg, text.as_bytes())?;
+    raul::atomic::write_atomic(&bench_cfg, text.as_bytes())?;
     let config = PhantomConfig::load(&bench_cfg)?;
     let ws = Workspace::new(&config.phantom.workspace);
     Ok((config, ws))
@@ -465,7 +465,7 @@ fn exhaustive_estimate(
         lines += &format!("{} {}\n", names[i], names[j]);
     }
     let pairs = dir.join("pairs.txt");
-    raul::workspace::write_atomic(&pairs, lines.as_bytes())?;
+    raul::atomic::write_atomic(&pairs, lines.as_bytes())?;
     let t = Instant::now();
     colmap.run_quiet(
         &ColmapCommand::new("matches_importer")

@@ -358,7 +358,7 @@ fn run() -> raul::Result<()> {
         "whole_s": started.elapsed().as_secs_f64(),
     });
     let p = out.join("speed.json");
-    raul::workspace::write_json_atomic(&p, &report)?;
+    raul::atomic::write_json_atomic(&p, &report)?;
     println!(
         "written {} ({:.0} s in all)",
         p.display(),
@@ -495,7 +495,7 @@ fn write_config(
     }
     let path = dir.join(name);
     let text = toml::to_string(&doc).map_err(|e| raul::Error::Internal(e.to_string()))?;
-    raul::workspace::write_atomic(&path, text.as_bytes())?;
+    raul::atomic::write_atomic(&path, text.as_bytes())?;
     PhantomConfig::load(&path)
 }
 

@@ -49,6 +49,25 @@ pub enum Error {
     #[error("{}: {message}", path.display())]
     Artifact { path: PathBuf, message: String },
 
+    /// An output could not be written (disk full, no permission, an encoder's error); keeps
+    /// the cause.
+    #[error("cannot write {}: {source}", path.display())]
+    Write {
+        path: PathBuf,
+        #[source]
+        source: Box<dyn std::error::Error + Send + Sync>,
+    },
+
+    /// The fixed reference model changed while a query was placed in it (a COLMAP option or
+    /// version that does not hold existing images fixed).
+    #[error("{}: {message}", path.display())]
+    ReferenceMoved { path: PathBuf, message: String },
+
+    /// Stopped by Ctrl-C or SIGTERM; what finished is kept.
+    #[error("interrupted by signal {0}")]
+    Interrupted(i32),
+
+    /// A bug: something that cannot happen did.
     #[error("internal error: {0}")]
     Internal(String),
 }
@@ -87,6 +106,18 @@ impl Error {
         }
     }
 
+    /// `save(&p).map_err(Error::write(&p))`: an output that could not be written, with its
+    /// cause.
+    pub fn write<E: Into<Box<dyn std::error::Error + Send + Sync>>>(
+        path: impl AsRef<Path>,
+    ) -> impl FnOnce(E) -> Self {
+        let path = path.as_ref().to_path_buf();
+        move |source| Error::Write {
+            path,
+            source: source.into(),
+        }
+    }
+
     pub fn db(path: impl AsRef<Path>) -> impl FnOnce(rusqlite::Error) -> Self {
         let path = path.as_ref().to_path_buf();
         move |source| Error::Database { path, source }
@@ -97,4 +128,27 @@ impl Error {
 pub fn io_err(path: impl AsRef<Path>) -> impl FnOnce(std::io::Error) -> Error {
     let path = path.as_ref().to_path_buf();
     move |source| Error::Io { path, source }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_failed_write_names_the_file_and_keeps_its_cause() {
+        let d = tempfile::tempdir().unwrap();
+        let p = d.path().join("missing-folder/frame.png");
+        let e = image::GrayImage::new(2, 2)
+            .save(&p)
+            .map_err(Error::write(&p))
+            .unwrap_err();
+        let text = e.to_string();
+        assert!(
+            text.starts_with(&format!("cannot write {}: ", p.display())),
+            "{text}"
+        );
+        assert!(!text.contains("internal error"), "{text}");
+        assert!(std::error::Error::source(&e).is_some(), "the cause is kept");
+        assert_eq!(e.exit_code(), 1);
+    }
 }

@@ -4,6 +4,7 @@
 //! [`video`] frames → [`colmap`] (runner, database, models) → [`pipeline`] stages.
 
 pub mod anatomy;
+pub mod atomic;
 pub mod colmap;
 pub mod config;
 pub mod doctor;
@@ -19,7 +20,6 @@ pub mod study;
 pub mod synth;
 pub mod tools;
 pub mod trajectory;
-pub mod ui;
 pub mod video;
 pub mod workspace;
 

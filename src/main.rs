@@ -2,6 +2,7 @@
 //! (0 ok, 2 bad input or configuration, 1 anything else).
 
 mod cli;
+mod ui;
 
 use std::process::ExitCode;
 
@@ -10,9 +11,9 @@ use serde_json::json;
 
 use cli::{Cli, Command, ConfigCommand};
 use raul::config::PhantomConfig;
-use raul::ui::{init_logging, Ui};
 use raul::workspace::Workspace;
 use raul::{doctor, pipeline, Error, Result};
+use ui::{init_logging, Ui};
 
 fn main() -> ExitCode {
     let cli = Cli::parse();
@@ -81,351 +82,371 @@ fn out(text: &str) {
 
 fn run(cli: &Cli, ui: Ui) -> Result<u8> {
     match &cli.command {
-        Command::Doctor(args) => {
-            let workspace = match &args.config {
-                Some(c) => PhantomConfig::load(c)?.phantom.workspace,
-                None => std::env::current_dir().map_err(|e| Error::Internal(e.to_string()))?,
-            };
-            let report = doctor::check(&workspace);
-            let value =
-                serde_json::to_value(&report).map_err(|e| Error::Internal(e.to_string()))?;
-            emit(ui, value, || {
-                let mut s = String::new();
-                for t in &report.tools {
-                    let status = match (&t.error, &t.warning) {
-                        (Some(_), _) if t.path.is_none() => "MISSING",
-                        (Some(_), _) => "BROKEN",
-                        (None, Some(_)) => "warning",
-                        _ => "ok",
-                    };
-                    s += &format!(
-                        "{:<8} {:<8} {}\n",
-                        t.tool.program(),
-                        status,
-                        t.error.as_deref().or(t.version.as_deref()).unwrap_or("")
-                    );
-                    if let Some(p) = &t.path {
-                        s += &format!("         at {}\n", p.display());
-                    }
-                    if let Some(w) = &t.warning {
-                        s += &format!("         {w}\n");
-                    }
-                }
-                s += &format!(
-                    "workspace {} {}\n",
-                    report.workspace.display(),
-                    if report.workspace_writable {
-                        "is writable"
-                    } else {
-                        "is NOT writable"
-                    }
-                );
-                if let Some(e) = &report.workspace_error {
-                    s += &format!("         {e}\n");
-                }
-                if let Some(cmd) = &report.install {
-                    s += &format!("\nInstall what is missing with:\n  {cmd}\n(as root, or with sudo, after apt-get update)\n");
-                }
-                if report.ok {
-                    s += "\nRAUL is ready.\n";
-                }
-                s
-            });
-            Ok(if report.ok { 0 } else { 1 })
-        }
-        Command::Synth(args) => {
-            let opts = raul::synth::SynthOptions {
-                preset: args.preset,
-                seed: args.seed,
-                out: args.out.clone(),
-                contact_sheet: args.contact_sheet,
-                phantoms: args.phantoms,
-                queries: args.queries,
-                severity: args.severity,
-                reference_skip: args.reference_skip.clone(),
-                trajectories_only: args.trajectories_only,
-                episode_scale: args.episode_scale,
-            };
-            let pb = ui.bar("synth");
-            let pb2 = pb.clone();
-            let summary = raul::synth::generate(&opts, &move |stage: &str, done, total| {
-                pb2.set_message(format!("synth: {stage}"));
-                pb2.set_length(total);
-                pb2.set_position(done);
-            });
-            pb.finish_and_clear();
-            let summary = summary?;
-            let value =
-                serde_json::to_value(&summary).map_err(|e| Error::Internal(e.to_string()))?;
-            emit(ui, json!({ "ok": true, "synth": value }), || {
-                let mut s = format!(
-                    "synthetic {} phantom (seed {}) in {} ({:.1} s)\n",
-                    summary.preset,
-                    summary.seed,
-                    summary.out.display(),
-                    summary.seconds.total_s
-                );
-                for p in &summary.phantoms {
-                    let config = match &p.config {
-                        Some(c) => format!("config {}", c.display()),
-                        None => format!("truth in {}", p.dir.join("truth").display()),
-                    };
-                    s += &format!(
-                        "  {}: {} calyces, centerline {:.1} mm, {} {}; {config}\n",
-                        p.name,
-                        p.calyces,
-                        p.centerline_length_mm,
-                        p.videos.len(),
-                        if summary.trajectories_only {
-                            "trajectories"
-                        } else {
-                            "videos"
-                        },
-                    );
-                    if let Some(c) = &p.contact_sheet {
-                        s += &format!("  contact sheet {}\n", c.display());
-                    }
-                }
-                s
-            });
-            Ok(0)
-        }
-        Command::Config(ConfigCommand::Check { file }) => {
-            let c = PhantomConfig::load(file)?;
-            // What can be known before extraction: every video's frames are the camera's size.
-            for id in c.video_ids() {
-                let source = c.video_source(id)?;
-                let (w, h) = raul::video::native_size(&source)?;
-                if (w, h) != (c.camera.width, c.camera.height) {
-                    return Err(Error::config(
-                        &c.source,
-                        "camera.width",
-                        format!(
-                            "[camera] says {}x{} but the frames of {id} ({}) are {w}x{h} pixels; camera.width, height and params describe the native video",
-                            c.camera.width,
-                            c.camera.height,
-                            source.video.display()
-                        ),
-                    ));
-                }
-            }
-            let ws = Workspace::new(&c.phantom.workspace);
-            let queries: Vec<_> = c
-                .query
-                .iter()
-                .map(|q| json!({ "id": q.id, "participant": q.participant, "group": q.group, "video": q.video, "em": q.em, "frames": ws.frames_dir(&q.id) }))
-                .collect();
-            let value = json!({
-                "ok": true,
-                "config": c.source,
-                "phantom": c.phantom.name,
-                "workspace": c.phantom.workspace,
-                "camera": c.camera()?,
-                "reference": { "video": c.reference.video, "frames": ws.frames_dir("reference") },
-                "ct_mesh": c.ct.as_ref().map(|ct| &ct.mesh),
-                "landmarks": c.ct.as_ref().map(|ct| ct.landmarks.len()).unwrap_or(0),
-                "queries": queries,
-            });
-            emit(ui, value, || {
-                let mut s = format!(
-                    "{}: valid phantom config \"{}\"\n",
-                    c.source.display(),
-                    c.phantom.name
-                );
-                s += &format!("  workspace  {}\n", c.phantom.workspace.display());
-                s += &format!(
-                    "  camera     {} {}x{} [{}]\n",
-                    c.camera.model,
-                    c.camera.width,
-                    c.camera.height,
-                    c.camera
-                        .params
-                        .iter()
-                        .map(|p| p.to_string())
-                        .collect::<Vec<_>>()
-                        .join(", ")
-                );
-                s += &format!("  reference  {}\n", c.reference.video.display());
-                if let Some(ct) = &c.ct {
-                    s += &format!(
-                        "  ct mesh    {} ({} landmarks)\n",
-                        ct.mesh.display(),
-                        ct.landmarks.len()
-                    );
-                }
-                for q in &c.query {
-                    s += &format!(
-                        "  query      {} ({}, {}) {}\n",
-                        q.id,
-                        q.participant,
-                        q.group,
-                        q.video.display()
-                    );
-                    if let Some(em) = &q.em {
-                        s += &format!(
-                            "             EM {} (offset {} s)\n",
-                            em.display(),
-                            q.em_time_offset_s
-                        );
-                    }
-                }
-                s
-            });
-            Ok(0)
-        }
-        Command::Frames(args) => {
-            let c = PhantomConfig::load(&args.config)?;
-            let ws = Workspace::new(&c.phantom.workspace);
-            let ids: Vec<String> = match &args.video {
-                Some(id) => {
-                    c.video_source(id)?;
-                    vec![id.clone()]
-                }
-                None => c.video_ids().into_iter().map(String::from).collect(),
-            };
-            let _lock = ws.lock(&command_line())?;
-            let mut results = Vec::new();
-            let mut text = String::new();
-            for id in &ids {
-                let pb = ui.bar(&format!("frames {id}"));
-                let (set, outcome) =
-                    pipeline::frames::run(&c, &ws, id, args.force, &mut |done, total| {
-                        pb.set_length(total);
-                        pb.set_position(done);
-                    })?;
-                pb.finish_and_clear();
-                let (t0, t1) = (
-                    set.frames.first().map(|f| f.t_s).unwrap_or(0.0),
-                    set.frames.last().map(|f| f.t_s).unwrap_or(0.0),
-                );
-                let of = match set.source_images {
-                    Some(n) if n != set.frames.len() => format!(" (of {n} images)"),
-                    _ => String::new(),
-                };
-                let left_out = match set.left_out.len() {
-                    0 => String::new(),
-                    k => format!(
-                        "\n  left out {k} file(s) that are not frames: {}",
-                        set.left_out.join(", ")
-                    ),
-                };
-                text += &format!(
-                    "{id}: {} frames{of} {}x{} at {} fps, t = {t0:.3}..{t1:.3} s{}, {} in {}{left_out}\n",
-                    set.frames.len(),
-                    set.width,
-                    set.height,
-                    set.fps,
-                    match (&set.fov, &set.mask) {
-                        (_, Some(m)) if m.source == "file" =>
-                            format!(", FOV mask from camera.fov.file keeps {:.1}% of the frame", m.kept_pct),
-                        (Some(f), Some(m)) => format!(
-                            ", FOV circle ({:.1}, {:.1}) r {:.1}, {:.1}% of it black and left out; the mask keeps {:.1}% of the frame",
-                            f.cx, f.cy, f.radius, m.black_in_circle_pct.unwrap_or(0.0), m.kept_pct
-                        ),
-                        (Some(f), None) =>
-                            format!(", FOV circle ({:.1}, {:.1}) r {:.1}", f.cx, f.cy, f.radius),
-                        (None, _) => ", no FOV mask".into(),
-                    },
-                    match outcome {
-                        pipeline::frames::Outcome::Computed => "written",
-                        pipeline::frames::Outcome::UpToDate => "up to date",
-                    },
-                    ws.frames_dir(id).display()
-                );
-                results.push(json!({
-                    "video": id,
-                    "outcome": outcome,
-                    "frames": set.frames.len(),
-                    "source_images": set.source_images,
-                    "left_out": set.left_out,
-                    "width": set.width,
-                    "height": set.height,
-                    "fps": set.fps,
-                    "first_t_s": t0,
-                    "last_t_s": t1,
-                    "fov": set.fov,
-                    "mask": set.mask,
-                    "dir": ws.frames_dir(id),
-                    "timestamps": ws.timestamps_csv(id),
-                }));
-            }
-            emit(ui, json!({ "ok": true, "videos": results }), || text);
-            Ok(0)
-        }
-        Command::Reference(args) => {
-            let c = PhantomConfig::load(&args.config)?;
-            let ws = Workspace::new(&c.phantom.workspace);
-            let colmap = raul::colmap::runner::Colmap::find()?;
-            let _lock = ws.lock(&command_line())?;
-            let (progress, pb) = ui.progress("reference");
-            let summary = pipeline::reference::run(&c, &ws, &colmap, args.force, &progress);
-            pb.finish_and_clear();
-            let summary = summary?;
-            report_sfm(ui, &summary, &ws.reference_dir());
-            Ok(0)
-        }
+        Command::Doctor(args) => doctor_report(args, ui),
+        Command::Synth(args) => synth(args, ui),
+        Command::Config(ConfigCommand::Check { file }) => config_check(file, ui),
+        Command::Frames(args) => frames(args, ui),
+        Command::Reference(args) => reference(args, ui),
         Command::Localize(args) => localize(args, ui),
         Command::Register(args) => register(args, ui),
         Command::Centerline(args) => centerline(args, ui),
         Command::Metrics(args) => metrics(args, ui),
         Command::Evaluate(args) => evaluate(args, ui),
         Command::Run(args) => run_all(args, ui),
-        Command::Ablation(args) => {
-            let colmap = raul::colmap::runner::Colmap::find()?;
-            let (progress, pb) = ui.progress("ablation");
-            let also: Vec<raul::config::LocalizationStrategy> =
-                args.strategies.iter().map(|&s| s.into()).collect();
-            let s = pipeline::ablation::run(
-                &args.configs,
-                &args.out,
-                &colmap,
-                &also,
-                args.force,
-                &progress,
-            );
-            pb.finish_and_clear();
-            let s = s?;
-            emit(ui, json!({ "ok": true, "ablation": s }), || {
-                format!(
-                    "{}\n{} explorations x {} configurations; {}, {}, {}\n",
-                    pipeline::ablation::markdown_table(&s.table),
-                    s.rows.len() / s.table.len().max(1),
-                    s.table.len(),
-                    s.markdown.display(),
-                    s.csv.display(),
-                    s.json.display()
-                )
-            });
-            Ok(0)
-        }
-        Command::Study(args) => {
-            let s = if args.truth.is_empty() {
-                raul::study::run(&args.configs, &args.out)?
-            } else {
-                raul::study::run_truth(&args.truth, &args.out)?
+        Command::Ablation(args) => ablation(args, ui),
+        Command::Study(args) => study(args, ui),
+        Command::Baseline(args) => baseline(args, ui),
+    }
+}
+
+/// `raul doctor`: the tools and the workspace, and what to install.
+fn doctor_report(args: &cli::DoctorArgs, ui: Ui) -> Result<u8> {
+    let workspace = match &args.config {
+        Some(c) => PhantomConfig::load(c)?.phantom.workspace,
+        None => std::env::current_dir().map_err(|e| Error::Internal(e.to_string()))?,
+    };
+    let report = doctor::check(&workspace);
+    let value = serde_json::to_value(&report).map_err(|e| Error::Internal(e.to_string()))?;
+    emit(ui, value, || {
+        let mut s = String::new();
+        for t in &report.tools {
+            let status = match (&t.error, &t.warning) {
+                (Some(_), _) if t.path.is_none() => "MISSING",
+                (Some(_), _) => "BROKEN",
+                (None, Some(_)) => "warning",
+                _ => "ok",
             };
-            let value = json!({ "ok": true, "study": s });
-            emit(ui, value, || raul::study::summary_text(&s));
-            Ok(0)
-        }
-        Command::Baseline(args) => {
-            let c = PhantomConfig::load(&args.config)?;
-            let ws = Workspace::new(&c.phantom.workspace);
-            let colmap = raul::colmap::runner::Colmap::find()?;
-            let _lock = ws.lock(&command_line())?;
-            let (progress, pb) = ui.progress(&format!("baseline {}", args.query));
-            let summary =
-                pipeline::baseline::run(&c, &ws, &colmap, &args.query, args.force, &progress);
-            pb.finish_and_clear();
-            let summary = summary?;
-            report_sfm(
-                ui,
-                &summary,
-                &pipeline::baseline::paths(&ws, &args.query).dir,
+            s += &format!(
+                "{:<8} {:<8} {}\n",
+                t.tool.program(),
+                status,
+                t.error.as_deref().or(t.version.as_deref()).unwrap_or("")
             );
-            Ok(0)
+            if let Some(p) = &t.path {
+                s += &format!("         at {}\n", p.display());
+            }
+            if let Some(w) = &t.warning {
+                s += &format!("         {w}\n");
+            }
+        }
+        s += &format!(
+            "workspace {} {}\n",
+            report.workspace.display(),
+            if report.workspace_writable {
+                "is writable"
+            } else {
+                "is NOT writable"
+            }
+        );
+        if let Some(e) = &report.workspace_error {
+            s += &format!("         {e}\n");
+        }
+        if let Some(cmd) = &report.install {
+            s += &format!("\nInstall what is missing with:\n  {cmd}\n(as root, or with sudo, after apt-get update)\n");
+        }
+        if report.ok {
+            s += "\nRAUL is ready.\n";
+        }
+        s
+    });
+    Ok(if report.ok { 0 } else { 1 })
+}
+
+/// `raul synth`: a synthetic phantom.
+fn synth(args: &cli::SynthArgs, ui: Ui) -> Result<u8> {
+    let opts = raul::synth::SynthOptions {
+        preset: args.preset,
+        seed: args.seed,
+        out: args.out.clone(),
+        contact_sheet: args.contact_sheet,
+        phantoms: args.phantoms,
+        queries: args.queries,
+        severity: args.severity,
+        reference_skip: args.reference_skip.clone(),
+        trajectories_only: args.trajectories_only,
+        episode_scale: args.episode_scale,
+    };
+    let pb = ui.bar("synth");
+    let pb2 = pb.clone();
+    let summary = raul::synth::generate(&opts, &move |stage: &str, done, total| {
+        pb2.set_message(format!("synth: {stage}"));
+        pb2.set_length(total);
+        pb2.set_position(done);
+    });
+    pb.finish_and_clear();
+    let summary = summary?;
+    let value = serde_json::to_value(&summary).map_err(|e| Error::Internal(e.to_string()))?;
+    emit(ui, json!({ "ok": true, "synth": value }), || {
+        let mut s = format!(
+            "synthetic {} phantom (seed {}) in {} ({:.1} s)\n",
+            summary.preset,
+            summary.seed,
+            summary.out.display(),
+            summary.seconds.total_s
+        );
+        for p in &summary.phantoms {
+            let config = match &p.config {
+                Some(c) => format!("config {}", c.display()),
+                None => format!("truth in {}", p.dir.join("truth").display()),
+            };
+            s += &format!(
+                "  {}: {} calyces, centerline {:.1} mm, {} {}; {config}\n",
+                p.name,
+                p.calyces,
+                p.centerline_length_mm,
+                p.videos.len(),
+                if summary.trajectories_only {
+                    "trajectories"
+                } else {
+                    "videos"
+                },
+            );
+            if let Some(c) = &p.contact_sheet {
+                s += &format!("  contact sheet {}\n", c.display());
+            }
+        }
+        s
+    });
+    Ok(0)
+}
+
+/// `raul config check`: the config resolved and validated, without running anything.
+fn config_check(file: &std::path::Path, ui: Ui) -> Result<u8> {
+    let c = PhantomConfig::load(file)?;
+    // What can be known before extraction: every video's frames are the camera's size.
+    for id in c.video_ids() {
+        let source = c.video_source(id)?;
+        let (w, h) = raul::video::native_size(&source)?;
+        if (w, h) != (c.camera.width, c.camera.height) {
+            return Err(Error::config(
+                &c.source,
+                "camera.width",
+                format!(
+                    "[camera] says {}x{} but the frames of {id} ({}) are {w}x{h} pixels; camera.width, height and params describe the native video",
+                    c.camera.width,
+                    c.camera.height,
+                    source.video.display()
+                ),
+            ));
         }
     }
+    let ws = Workspace::new(&c.phantom.workspace);
+    let queries: Vec<_> = c
+        .query
+        .iter()
+        .map(|q| json!({ "id": q.id, "participant": q.participant, "group": q.group, "video": q.video, "em": q.em, "frames": ws.frames_dir(&q.id) }))
+        .collect();
+    let value = json!({
+        "ok": true,
+        "config": c.source,
+        "phantom": c.phantom.name,
+        "workspace": c.phantom.workspace,
+        "camera": c.camera()?,
+        "reference": { "video": c.reference.video, "frames": ws.frames_dir("reference") },
+        "ct_mesh": c.ct.as_ref().map(|ct| &ct.mesh),
+        "landmarks": c.ct.as_ref().map(|ct| ct.landmarks.len()).unwrap_or(0),
+        "queries": queries,
+    });
+    emit(ui, value, || {
+        let mut s = format!(
+            "{}: valid phantom config \"{}\"\n",
+            c.source.display(),
+            c.phantom.name
+        );
+        s += &format!("  workspace  {}\n", c.phantom.workspace.display());
+        s += &format!(
+            "  camera     {} {}x{} [{}]\n",
+            c.camera.model,
+            c.camera.width,
+            c.camera.height,
+            c.camera
+                .params
+                .iter()
+                .map(|p| p.to_string())
+                .collect::<Vec<_>>()
+                .join(", ")
+        );
+        s += &format!("  reference  {}\n", c.reference.video.display());
+        if let Some(ct) = &c.ct {
+            s += &format!(
+                "  ct mesh    {} ({} landmarks)\n",
+                ct.mesh.display(),
+                ct.landmarks.len()
+            );
+        }
+        for q in &c.query {
+            s += &format!(
+                "  query      {} ({}, {}) {}\n",
+                q.id,
+                q.participant,
+                q.group,
+                q.video.display()
+            );
+            if let Some(em) = &q.em {
+                s += &format!(
+                    "             EM {} (offset {} s)\n",
+                    em.display(),
+                    q.em_time_offset_s
+                );
+            }
+        }
+        s
+    });
+    Ok(0)
+}
+
+/// `raul frames`: one video's frames into the workspace.
+fn frames(args: &cli::FramesArgs, ui: Ui) -> Result<u8> {
+    let c = PhantomConfig::load(&args.config)?;
+    let ws = Workspace::new(&c.phantom.workspace);
+    let ids: Vec<String> = match &args.video {
+        Some(id) => {
+            c.video_source(id)?;
+            vec![id.clone()]
+        }
+        None => c.video_ids().into_iter().map(String::from).collect(),
+    };
+    let _lock = ws.lock(&command_line())?;
+    let mut results = Vec::new();
+    let mut text = String::new();
+    for id in &ids {
+        let pb = ui.bar(&format!("frames {id}"));
+        let (set, outcome) = pipeline::frames::run(&c, &ws, id, args.force, &mut |done, total| {
+            pb.set_length(total);
+            pb.set_position(done);
+        })?;
+        pb.finish_and_clear();
+        let (t0, t1) = (
+            set.frames.first().map(|f| f.t_s).unwrap_or(0.0),
+            set.frames.last().map(|f| f.t_s).unwrap_or(0.0),
+        );
+        let of = match set.source_images {
+            Some(n) if n != set.frames.len() => format!(" (of {n} images)"),
+            _ => String::new(),
+        };
+        let left_out = match set.left_out.len() {
+            0 => String::new(),
+            k => format!(
+                "\n  left out {k} file(s) that are not frames: {}",
+                set.left_out.join(", ")
+            ),
+        };
+        text += &format!(
+            "{id}: {} frames{of} {}x{} at {} fps, t = {t0:.3}..{t1:.3} s{}, {} in {}{left_out}\n",
+            set.frames.len(),
+            set.width,
+            set.height,
+            set.fps,
+            match (&set.fov, &set.mask) {
+                (_, Some(m)) if m.source == "file" =>
+                    format!(", FOV mask from camera.fov.file keeps {:.1}% of the frame", m.kept_pct),
+                (Some(f), Some(m)) => format!(
+                    ", FOV circle ({:.1}, {:.1}) r {:.1}, {:.1}% of it black and left out; the mask keeps {:.1}% of the frame",
+                    f.cx, f.cy, f.radius, m.black_in_circle_pct.unwrap_or(0.0), m.kept_pct
+                ),
+                (Some(f), None) =>
+                    format!(", FOV circle ({:.1}, {:.1}) r {:.1}", f.cx, f.cy, f.radius),
+                (None, _) => ", no FOV mask".into(),
+            },
+            match outcome {
+                pipeline::frames::Outcome::Computed => "written",
+                pipeline::frames::Outcome::UpToDate => "up to date",
+            },
+            ws.frames_dir(id).display()
+        );
+        results.push(json!({
+            "video": id,
+            "outcome": outcome,
+            "frames": set.frames.len(),
+            "source_images": set.source_images,
+            "left_out": set.left_out,
+            "width": set.width,
+            "height": set.height,
+            "fps": set.fps,
+            "first_t_s": t0,
+            "last_t_s": t1,
+            "fov": set.fov,
+            "mask": set.mask,
+            "dir": ws.frames_dir(id),
+            "timestamps": ws.timestamps_csv(id),
+        }));
+    }
+    emit(ui, json!({ "ok": true, "videos": results }), || text);
+    Ok(0)
+}
+
+/// `raul reference`: the reference reconstruction.
+fn reference(args: &cli::StageArgs, ui: Ui) -> Result<u8> {
+    let c = PhantomConfig::load(&args.config)?;
+    let ws = Workspace::new(&c.phantom.workspace);
+    let colmap = raul::colmap::runner::Colmap::find()?;
+    let _lock = ws.lock(&command_line())?;
+    let (progress, pb) = ui.progress("reference");
+    let summary = pipeline::reference::run(&c, &ws, &colmap, args.force, &progress);
+    pb.finish_and_clear();
+    let summary = summary?;
+    report_sfm(ui, &summary, &ws.reference_dir());
+    Ok(0)
+}
+
+/// `raul ablation`: the paper's Table I.
+fn ablation(args: &cli::AblationArgs, ui: Ui) -> Result<u8> {
+    let colmap = raul::colmap::runner::Colmap::find()?;
+    let (progress, pb) = ui.progress("ablation");
+    let also: Vec<raul::config::LocalizationStrategy> =
+        args.strategies.iter().map(|&s| s.into()).collect();
+    let s = pipeline::ablation::run(
+        &args.configs,
+        &args.out,
+        &colmap,
+        &also,
+        args.force,
+        &progress,
+    );
+    pb.finish_and_clear();
+    let s = s?;
+    emit(ui, json!({ "ok": true, "ablation": s }), || {
+        format!(
+            "{}\n{} explorations x {} configurations; {}, {}, {}\n",
+            pipeline::ablation::markdown_table(&s.table),
+            s.rows.len() / s.table.len().max(1),
+            s.table.len(),
+            s.markdown.display(),
+            s.csv.display(),
+            s.json.display()
+        )
+    });
+    Ok(0)
+}
+
+/// `raul study`: the skill study and its report.
+fn study(args: &cli::StudyArgs, ui: Ui) -> Result<u8> {
+    let s = if args.truth.is_empty() {
+        raul::study::run(&args.configs, &args.out)?
+    } else {
+        raul::study::run_truth(&args.truth, &args.out)?
+    };
+    let value = json!({ "ok": true, "study": s });
+    emit(ui, value, || raul::study::summary_text(&s));
+    Ok(0)
+}
+
+/// `raul baseline`: plain SfM of one query.
+fn baseline(args: &cli::BaselineArgs, ui: Ui) -> Result<u8> {
+    let c = PhantomConfig::load(&args.config)?;
+    let ws = Workspace::new(&c.phantom.workspace);
+    let colmap = raul::colmap::runner::Colmap::find()?;
+    let _lock = ws.lock(&command_line())?;
+    let (progress, pb) = ui.progress(&format!("baseline {}", args.query));
+    let summary = pipeline::baseline::run(&c, &ws, &colmap, &args.query, args.force, &progress);
+    pb.finish_and_clear();
+    let summary = summary?;
+    report_sfm(
+        ui,
+        &summary,
+        &pipeline::baseline::paths(&ws, &args.query).dir,
+    );
+    Ok(0)
 }
 
 fn localize(cli_args: &cli::LocalizeArgs, ui: Ui) -> Result<u8> {

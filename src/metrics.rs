@@ -25,10 +25,10 @@ use std::path::Path;
 use nalgebra::Vector3;
 use serde::{Deserialize, Serialize};
 
+use crate::atomic::{write_atomic, write_json_atomic};
 use crate::config::MetricsOptions;
 use crate::error::{Error, Result};
 use crate::trajectory::{cumulative_rotation_vectors, resample_uniform, PoseSample, Trajectory};
-use crate::workspace::{write_atomic, write_json_atomic};
 
 /// How many consecutive frames after a jump are searched for one consistent with the past.
 pub const MAX_OUTLIER_RUN: usize = 5;
@@ -762,7 +762,7 @@ pub fn metrics_csv_fields(m: &Metrics) -> Vec<String> {
 /// `metrics.csv` of many queries (one row each, with participant and group); empty cells for
 /// metrics that could not be computed.
 pub fn write_metrics_csv(path: &Path, rows: &[MetricsRow]) -> Result<()> {
-    let csv_err = |e: csv::Error| Error::Internal(format!("metrics CSV: {e}"));
+    let csv_err = |e: csv::Error| Error::write(path)(e);
     let mut buf = Vec::new();
     {
         let mut w = csv::Writer::from_writer(&mut buf);
@@ -776,8 +776,7 @@ pub fn write_metrics_csv(path: &Path, rows: &[MetricsRow]) -> Result<()> {
             record.extend(metrics_csv_fields(r.metrics));
             w.write_record(&record).map_err(csv_err)?;
         }
-        w.flush()
-            .map_err(|e| Error::Internal(format!("metrics CSV: {e}")))?;
+        w.flush().map_err(Error::write(path))?;
     }
     write_atomic(path, &buf)
 }

@@ -16,10 +16,10 @@ use std::path::Path;
 use nalgebra::{Isometry3, Point3, Quaternion, Translation3, UnitQuaternion, Vector3};
 use serde::{Deserialize, Serialize};
 
+use crate::atomic::write_atomic_with;
 use crate::error::{io_err, Error, Result};
 use crate::geometry::pose::{CameraToWorld, WorldToCamera};
 use crate::geometry::sim3::Sim3;
-use crate::workspace::write_atomic_with;
 
 /// Which stage gave a frame its pose (DESIGN.md §1; the paper's Table I ablation).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
@@ -400,7 +400,7 @@ impl Trajectory {
         let mut buf = Vec::new();
         {
             let mut w = csv::Writer::from_writer(&mut buf);
-            let csv_err = |e: csv::Error| Error::Internal(format!("trajectory CSV: {e}"));
+            let csv_err = |e: csv::Error| Error::write(path)(e);
             w.write_record(CSV_COLUMNS).map_err(csv_err)?;
             let num = |v: Option<f64>| v.map(|x| x.to_string()).unwrap_or_default();
             for f in &self.frames {
@@ -423,7 +423,7 @@ impl Trajectory {
             }
             w.flush().map_err(io_err(path))?;
         }
-        crate::workspace::write_atomic(path, &buf)
+        crate::atomic::write_atomic(path, &buf)
     }
 
     /// Read `trajectory.csv`; any malformed row is an [`Error::Input`] with its line number

@@ -33,7 +33,7 @@ impl Ui {
 impl Ui {
     /// One bar for a multi-phase stage: the message follows the phase. Steps that run at
     /// the same time (`raul run --jobs`) report in lanes, and each lane has a bar.
-    pub fn progress(&self, title: &str) -> (crate::pipeline::Progress, Bars) {
+    pub fn progress(&self, title: &str) -> (raul::pipeline::Progress, Bars) {
         let multi = indicatif::MultiProgress::with_draw_target(ProgressDrawTarget::stderr());
         if self.quiet || self.json {
             multi.set_draw_target(ProgressDrawTarget::hidden());
@@ -48,7 +48,7 @@ impl Ui {
         let title = title.to_string();
         // Without a terminal there is no bar to watch: each phase is a log line instead.
         let log_phases = !self.quiet && !std::io::stderr().is_terminal();
-        let progress = crate::pipeline::Progress::with_lanes(move |lane, phase, done, total| {
+        let progress = raul::pipeline::Progress::with_lanes(move |lane, phase, done, total| {
             let msg = format!("{title}: {phase}");
             let Ok(mut bars) = shared.lock() else {
                 return;

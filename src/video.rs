@@ -9,12 +9,12 @@ use std::path::{Path, PathBuf};
 
 use serde::{Deserialize, Serialize};
 
+use crate::atomic::{fresh_temp_dir, replace_dir, write_atomic, write_json_atomic};
 use crate::colmap::camera::Camera;
 use crate::config::{FovMask, FovMode, VideoOptions, VideoSource};
 use crate::error::{io_err, Error, Result};
 use crate::process::{run_blocking, Stream, ToolError};
 use crate::tools::Tool;
-use crate::workspace::{fresh_temp_dir, replace_dir, write_atomic, write_json_atomic};
 
 /// What ffprobe says about a video.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -321,8 +321,7 @@ pub fn extract_frames(
     };
     if let Some(m) = &mask {
         let p = tmp.join("fov_mask.png");
-        m.save(&p)
-            .map_err(|e| Error::Internal(format!("{}: {e}", p.display())))?;
+        m.save(&p).map_err(Error::write(&p))?;
     }
 
     // An image folder's frames also name the image each came from.
@@ -698,8 +697,7 @@ fn extract_from_folder(
         }
         let name = frame_name(k);
         let p = out.join(&name);
-        img.save(&p)
-            .map_err(|e| Error::Internal(format!("{}: {e}", p.display())))?;
+        img.save(&p).map_err(Error::write(&p))?;
         frames.push(Frame {
             name,
             t_s: i as f64 / image_fps,
@@ -842,7 +840,7 @@ fn detect_fov(dir: &Path, frames: &[Frame]) -> Result<Option<(Circle, image::Gra
     for f in frames.iter().step_by(step) {
         let p = dir.join(&f.name);
         let img = image::open(&p)
-            .map_err(|e| Error::Internal(format!("{}: {e}", p.display())))?
+            .map_err(|e| Error::input(&p, format!("unreadable frame: {e}")))?
             .to_luma8();
         match &mut max_img {
             None => max_img = Some(img),

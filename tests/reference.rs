@@ -2,12 +2,13 @@
 
 mod common;
 
+use raul::atomic::read_json;
 use raul::colmap::model::Reconstruction;
 use raul::features::retrieval::{Index, Vocabulary};
 use raul::geometry::sim3::umeyama;
 use raul::pipeline::reference::{load_descriptors, SfmSummary};
 use raul::video::FrameSet;
-use raul::workspace::{read_json, Workspace};
+use raul::workspace::Workspace;
 
 #[test]
 fn reference_registers_most_frames_where_they_truly_are() {

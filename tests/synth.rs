@@ -389,8 +389,8 @@ fn reference() -> (
     let config = common::tiny_reference();
     let dir = config.phantom.workspace.join("reference");
     (
-        raul::workspace::read_json(&dir.join("features.json")).unwrap(),
-        raul::workspace::read_json(&dir.join("summary.json")).unwrap(),
+        raul::atomic::read_json(&dir.join("features.json")).unwrap(),
+        raul::atomic::read_json(&dir.join("summary.json")).unwrap(),
     )
 }
 

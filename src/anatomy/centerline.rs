@@ -39,9 +39,9 @@ use nalgebra::{Point3, Vector3};
 use serde::{Deserialize, Serialize};
 
 use super::inscribed::{inscribed_paths, EndSpec};
+use crate::atomic::write_json_atomic;
 use crate::error::{Error, Result};
 use crate::geometry::mesh::{write_polyline_ply, MeshSurface, TriMesh};
-use crate::workspace::write_json_atomic;
 
 /// Options of the skeletonization (config `[centerline]`).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]

@@ -237,7 +237,7 @@ pub fn write_seen_ply(path: &Path, surface: &MeshSurface, vertex_seen: &[bool]) 
     for t in mesh.triangles() {
         s += &format!("3 {} {} {}\n", t[0], t[1], t[2]);
     }
-    crate::workspace::write_atomic(path, s.as_bytes())
+    crate::atomic::write_atomic(path, s.as_bytes())
 }
 
 /// The vertices of a `seen.ply` this module wrote, and whether each was seen (green).

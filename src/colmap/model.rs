@@ -9,10 +9,10 @@ use std::path::Path;
 
 use nalgebra::Point3;
 
+use crate::atomic::write_atomic_with;
 use crate::colmap::camera::{Camera, CameraModel};
 use crate::error::{io_err, Error, Result};
 use crate::geometry::pose::WorldToCamera;
-use crate::workspace::write_atomic_with;
 
 /// A 2-D observation in a registered image; `point3d_id` is `None` if it has no 3-D point.
 #[derive(Debug, Clone, PartialEq)]

@@ -718,9 +718,8 @@ mod tests {
 
     #[test]
     fn reads_what_the_synthetic_phantom_writes() {
-        use crate::synth::em::{
-            rotation_from_axis, write_ndi_csv, EmPose as SynthPose, EmSample as SynthSample,
-        };
+        use crate::geometry::pose::rotation_from_axis;
+        use crate::synth::em::{write_ndi_csv, EmPose as SynthPose, EmSample as SynthSample};
         let axis = Vector3::new(0.1, 0.2, 0.9).normalize();
         let samples = vec![
             SynthSample {

@@ -288,7 +288,7 @@ pub fn evaluate_trajectory(
         .zip(&pairs)
         .map(|(r, p)| angle_deg(&(r * axis), &p.3.axis))
         .collect();
-    let camera_from_sensor = crate::synth::em::rotation_from_axis(&axis);
+    let camera_from_sensor = crate::geometry::pose::rotation_from_axis(&axis);
     let cs = camera_from_sensor.quaternion();
 
     let to_ct = se3.inverse();
@@ -362,7 +362,7 @@ pub fn write_errors_csv(path: &Path, rows: &[FrameError]) -> Result<()> {
     let mut buf = Vec::new();
     {
         let mut w = csv::Writer::from_writer(&mut buf);
-        let csv_err = |e: csv::Error| Error::Internal(format!("evaluation CSV: {e}"));
+        let csv_err = |e: csv::Error| Error::write(path)(e);
         w.write_record(ERRORS_CSV_COLUMNS).map_err(csv_err)?;
         let num = |v: Option<f64>| v.map(|x| x.to_string()).unwrap_or_default();
         for r in rows {
@@ -387,7 +387,7 @@ pub fn write_errors_csv(path: &Path, rows: &[FrameError]) -> Result<()> {
         }
         w.flush().map_err(io_err(path))?;
     }
-    crate::workspace::write_atomic(path, &buf)
+    crate::atomic::write_atomic(path, &buf)
 }
 
 #[cfg(test)]
@@ -443,7 +443,7 @@ mod tests {
             let noise = Vector3::new(gauss(), gauss(), gauss()) * sigma_mm;
             times_s.push(s);
             poses.push(EmPose {
-                rotation: crate::synth::em::rotation_from_axis(&axis),
+                rotation: crate::geometry::pose::rotation_from_axis(&axis),
                 position_mm: (iso * p).coords + noise,
                 error: None,
             });

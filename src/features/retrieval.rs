@@ -10,9 +10,9 @@ use rand::{Rng, SeedableRng};
 use rayon::prelude::*;
 use serde::Serialize;
 
+use crate::atomic::write_atomic_with;
 use crate::error::{io_err, Error, Result};
 use crate::features::matching::DescriptorMatrix;
-use crate::workspace::write_atomic_with;
 
 const MAGIC: &[u8; 8] = b"RAULVOC1";
 

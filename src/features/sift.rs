@@ -5,13 +5,13 @@ use std::path::Path;
 
 use serde::{Deserialize, Serialize};
 
+use crate::atomic::{temp_path_for, write_atomic};
 use crate::colmap::camera::Camera;
 use crate::colmap::database::{CameraId, Database};
 use crate::colmap::runner::{Colmap, ColmapCommand, ColmapProgress};
 use crate::config::SiftOptions;
 use crate::error::{Error, Result};
 use crate::video::FrameSet;
-use crate::workspace::{temp_path_for, write_atomic};
 
 #[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct ExtractionSummary {

@@ -20,8 +20,8 @@ use std::path::Path;
 
 use nalgebra::{Point3, Vector3};
 
+use crate::atomic::write_atomic_with;
 use crate::error::{io_err, Error, Result};
-use crate::workspace::write_atomic_with;
 
 /// A mesh that cannot be used, and why (wrapped into [`Error::Input`] by the readers).
 #[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]

@@ -2,7 +2,7 @@
 //! (`X_cam = R X_world + t`); trajectories want camera-to-world. Mixing them up is a compile
 //! error, not a wrong trajectory.
 
-use nalgebra::{Isometry3, Point3, Quaternion, Translation3, UnitQuaternion, Vector3};
+use nalgebra::{Isometry3, Point3, Quaternion, Translation3, Unit, UnitQuaternion, Vector3};
 use serde::{Deserialize, Serialize};
 
 /// Maps world points into the camera frame (z forward, x right, y down).
@@ -65,6 +65,15 @@ impl CameraToWorld {
     pub fn rotation(&self) -> UnitQuaternion<f64> {
         self.0.rotation
     }
+}
+
+/// The 5-DOF convention (an EM sensor measures only its axis): the shortest-arc rotation
+/// from z to `axis`.
+pub fn rotation_from_axis(axis: &Vector3<f64>) -> UnitQuaternion<f64> {
+    UnitQuaternion::rotation_between(&Vector3::z(), axis).unwrap_or_else(|| {
+        // Axis opposite to z: any half turn about a perpendicular.
+        UnitQuaternion::from_axis_angle(&Unit::new_normalize(Vector3::x()), std::f64::consts::PI)
+    })
 }
 
 #[cfg(test)]

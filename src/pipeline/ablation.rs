@@ -16,6 +16,7 @@ use std::path::{Path, PathBuf};
 
 use serde::Serialize;
 
+use crate::atomic::{write_atomic, write_json_atomic};
 use crate::colmap::runner::Colmap;
 use crate::config::{LocalizationStrategy, PhantomConfig, QueryVideo};
 use crate::error::{Error, Result};
@@ -26,7 +27,7 @@ use crate::pipeline::evaluate::{self, EvaluationOutputs, RouteErrors};
 use crate::pipeline::localize::{self, LocalizeRequest, QueryPaths};
 use crate::pipeline::{baseline, Progress};
 use crate::trajectory::Trajectory;
-use crate::workspace::{write_atomic, write_json_atomic, Workspace};
+use crate::workspace::Workspace;
 
 /// The paper's three rows; the reference-assisted ones use the configured strategy.
 pub const CONFIGURATIONS: [&str; 3] = ["sfm", "reference", "reference+rotation"];

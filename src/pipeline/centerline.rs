@@ -8,10 +8,11 @@ use nalgebra::Point3;
 use serde::{Deserialize, Serialize};
 
 use crate::anatomy::centerline::{centerline_from_file, Centerline, CenterlineOptions};
+use crate::atomic::read_json;
 use crate::config::PhantomConfig;
 use crate::error::{Error, Result};
 use crate::pipeline::Progress;
-use crate::workspace::{read_json, Workspace};
+use crate::workspace::Workspace;
 
 /// What `raul centerline` wrote.
 #[derive(Debug, Clone, Serialize, Deserialize)]

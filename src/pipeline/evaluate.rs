@@ -12,6 +12,7 @@ use std::path::{Path, PathBuf};
 use nalgebra::Vector3;
 use serde::{Deserialize, Serialize};
 
+use crate::atomic::{read_json, write_atomic_with, write_json_atomic};
 use crate::config::{PhantomConfig, QueryVideo};
 use crate::error::{Error, Result};
 use crate::evaluation::em::{read_em_export, EmLayout, EmTrack};
@@ -22,7 +23,7 @@ use crate::evaluation::{
 };
 use crate::pipeline::register::RegistrationFile;
 use crate::trajectory::Trajectory;
-use crate::workspace::{read_json, write_atomic_with, write_json_atomic, Workspace};
+use crate::workspace::Workspace;
 
 /// The per-frame error CSV of a query.
 pub fn evaluation_csv(ws: &Workspace, query_id: &str) -> PathBuf {

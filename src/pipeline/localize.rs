@@ -14,6 +14,7 @@ use std::time::Instant;
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
+use crate::atomic::{read_json, replace_dir, write_atomic, write_json_atomic};
 use crate::colmap::database::{Database, Descriptors, ImageId, Keypoints};
 use crate::colmap::model::Reconstruction;
 use crate::colmap::runner::{Colmap, ColmapCommand, ColmapProgress};
@@ -29,7 +30,7 @@ use crate::pipeline::reference::{
 use crate::pipeline::{frames, Progress};
 use crate::trajectory::{LocalizationStage, Localized, Quality, Trajectory, TrajectoryFrame};
 use crate::video::FrameSet;
-use crate::workspace::{read_json, replace_dir, write_atomic, write_json_atomic, Workspace};
+use crate::workspace::Workspace;
 
 /// What to run for one query.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -921,7 +922,8 @@ fn place_query(
             (model, round_of)
         }
     };
-    let reference_max_center_change = check_reference_unchanged(&ref_model, &model, req.strategy)?;
+    let reference_max_center_change =
+        check_reference_unchanged(&reference.model(), &ref_model, &model, req.strategy)?;
     let model_tmp = work.join("model_out");
     model.write_bin(&model_tmp)?;
     let placement = Placement {
@@ -1215,7 +1217,7 @@ fn refine_rotated(
                 .to_rgb8();
             let dst = img_dir.join(&set.frames[i].name);
             crate::features::rotate::save_png_fast(&rot.apply(&img), &dst)
-                .map_err(|e| Error::Internal(format!("{}: {e}", dst.display())))
+                .map_err(Error::write(&dst))
         })?;
         let mask = match set.has_mask() {
             true => {
@@ -1225,9 +1227,7 @@ fn refine_rotated(
                     })?
                     .to_luma8();
                 let p = root.join("fov_mask.png");
-                rot.apply_gray(&m)
-                    .save(&p)
-                    .map_err(|e| Error::Internal(format!("{}: {e}", p.display())))?;
+                rot.apply_gray(&m).save(&p).map_err(Error::write(&p))?;
                 Some(p)
             }
             false => None,
@@ -1589,15 +1589,20 @@ fn centre_extent(model: &Reconstruction) -> f64 {
 /// Every reference frame must keep its pose: all query trajectories of a phantom share the
 /// reference's frame. `register` leaves poses bit-identical; `mapper` within 1e-6 of the extent.
 fn check_reference_unchanged(
+    reference_path: &Path,
     reference: &Reconstruction,
     localized: &Reconstruction,
     strategy: LocalizationStrategy,
 ) -> Result<f64> {
+    let moved = |message: String| Error::ReferenceMoved {
+        path: reference_path.to_path_buf(),
+        message,
+    };
     let extent = centre_extent(reference).max(f64::MIN_POSITIVE);
     let mut worst = 0.0f64;
     for (id, im) in &reference.images {
         let Some(after) = localized.images.get(id) else {
-            return Err(Error::Internal(format!(
+            return Err(moved(format!(
                 "reference frame {} was dropped by localization",
                 im.name
             )));
@@ -1610,7 +1615,7 @@ fn check_reference_unchanged(
             .zip(&im.qvec)
             .all(|(a, b)| (a - b).abs() <= 4.0 * f64::EPSILON);
         if strategy == LocalizationStrategy::Register && !(same_rotation && after.tvec == im.tvec) {
-            return Err(Error::Internal(format!(
+            return Err(moved(format!(
                 "reference frame {} moved during registration; the reference must stay fixed",
                 im.name
             )));
@@ -1618,7 +1623,7 @@ fn check_reference_unchanged(
         worst = worst.max((after.center() - im.center()).norm() / extent);
     }
     if worst > 1e-6 {
-        return Err(Error::Internal(format!(
+        return Err(moved(format!(
             "reference camera centres moved by up to {worst:.2e} of the reference's extent after localization (allowed 1e-6)"
         )));
     }

@@ -11,12 +11,13 @@ use crate::anatomy::centerline::Centerline;
 use crate::anatomy::inspected::{inspected_surface, write_seen_ply, CameraView};
 use crate::anatomy::visits::FramePlace;
 use crate::anatomy::{anatomy_metrics, CalyxMap};
+use crate::atomic::read_json;
 use crate::config::PhantomConfig;
 use crate::error::{Error, Result};
 use crate::geometry::mesh::MeshSurface;
 use crate::metrics::{compute_metrics, write_metrics_csv, write_metrics_json, Metrics, MetricsRow};
 use crate::trajectory::Trajectory;
-use crate::workspace::{read_json, Workspace};
+use crate::workspace::Workspace;
 
 /// The metrics of one query.
 #[derive(Debug, Clone, Serialize, Deserialize)]
@@ -176,7 +177,7 @@ fn write_anatomy_csv(path: &Path, map: &CalyxMap, places: &[FramePlace]) -> Resu
             f(p.wall_mm)
         );
     }
-    crate::workspace::write_atomic(path, s.as_bytes())
+    crate::atomic::write_atomic(path, s.as_bytes())
 }
 
 /// The ground-truth poses of query `id` if the phantom is synthetic: `truth/<id>_poses.csv`

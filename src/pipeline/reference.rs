@@ -13,6 +13,9 @@ use std::time::Instant;
 
 use serde::{Deserialize, Serialize};
 
+use crate::atomic::{
+    fresh_temp_dir, read_json, replace_dir, temp_path_for, write_atomic, write_json_atomic,
+};
 use crate::colmap::database::{Database, Descriptors, ImageId};
 use crate::colmap::model::Reconstruction;
 use crate::colmap::runner::{Colmap, ColmapCommand, ColmapProgress};
@@ -24,10 +27,7 @@ use crate::features::sift::{self, CameraSource, ExtractionSummary};
 use crate::features::verify::{verify_pairs, VerifyOptions, VerifySummary};
 use crate::pipeline::{frames, Progress};
 use crate::video::FrameSet;
-use crate::workspace::{
-    fresh_temp_dir, read_json, replace_dir, temp_path_for, write_atomic, write_json_atomic,
-    Workspace,
-};
+use crate::workspace::Workspace;
 
 /// Where one structure-from-motion run keeps its artifacts.
 #[derive(Debug, Clone)]

@@ -25,6 +25,7 @@ use std::path::{Path, PathBuf};
 use nalgebra::Point3;
 use serde::{Deserialize, Serialize};
 
+use crate::atomic::{read_json, write_json_atomic};
 use crate::colmap::model::Reconstruction;
 use crate::config::{AnatomicalFrame, CtSection, PhantomConfig, REFERENCE_ID};
 use crate::error::{Error, Result};
@@ -33,7 +34,7 @@ use crate::geometry::mesh::{write_points_ply, MeshSurface};
 use crate::geometry::sim3::Sim3;
 use crate::pipeline::Progress;
 use crate::trajectory::{LocalizationStage, Trajectory};
-use crate::workspace::{read_json, write_json_atomic, Workspace};
+use crate::workspace::Workspace;
 
 /// A control point of a markups file, converted into the mesh's coordinate system.
 #[derive(Debug, Clone, PartialEq)]

@@ -553,7 +553,7 @@ fn localize_queries(
 /// fail one after the other); what finished is kept.
 fn stop_if_interrupted() -> Result<()> {
     match crate::process::interrupted() {
-        Some(sig) => Err(Error::Internal(format!("interrupted by signal {sig}"))),
+        Some(sig) => Err(Error::Interrupted(sig)),
         None => Ok(()),
     }
 }

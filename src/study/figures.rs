@@ -65,7 +65,7 @@ trait Figure {
 fn write_figure(dir: &Path, stem: &str, fig: &impl Figure) -> Result<()> {
     register_fonts();
     let (w, h) = fig.size();
-    let err = |what: &str, e: String| Error::Internal(format!("figure {stem}.{what}: {e}"));
+    let err = |what: &str, e: String| Error::write(dir.join(format!("{stem}.{what}")))(e);
     let mut rgb = vec![255u8; (w * h * 3) as usize];
     {
         let root = BitMapBackend::with_buffer(&mut rgb, (w, h)).into_drawing_area();
@@ -76,7 +76,7 @@ fn write_figure(dir: &Path, stem: &str, fig: &impl Figure) -> Result<()> {
         image::RgbImage::from_raw(w, h, rgb).ok_or_else(|| err("png", "buffer size".into()))?;
     let png = dir.join(format!("{stem}.png"));
     img.save_with_format(&png, image::ImageFormat::Png)
-        .map_err(|e| err("png", e.to_string()))?;
+        .map_err(Error::write(&png))?;
     let mut svg = String::new();
     {
         let root = SVGBackend::with_string(&mut svg, (w, h)).into_drawing_area();

@@ -16,12 +16,13 @@ use std::path::{Path, PathBuf};
 
 use serde::{Deserialize, Serialize};
 
+use crate::atomic::{fresh_temp_dir, read_json, replace_dir};
 use crate::config::PhantomConfig;
 use crate::error::{io_err, Error, Result};
 use crate::metrics::{Conventions, Metrics, METRICS_CSV_COLUMNS};
 use crate::stats::{self, GroupSummary, MannWhitney};
 use crate::trajectory::Trajectory;
-use crate::workspace::{fresh_temp_dir, read_json, replace_dir, Workspace};
+use crate::workspace::Workspace;
 
 /// The skill groups of the paper, in the order of its table.
 pub const GROUPS: [&str; 3] = ["expert", "high_pgy", "low_pgy"];
@@ -1153,7 +1154,7 @@ pub fn metrics_csv_columns() -> Vec<&'static str> {
 }
 
 fn write_metrics_csv(path: &Path, queries: &[StudyQuery]) -> Result<()> {
-    let csv_err = |e: csv::Error| Error::Internal(format!("study metrics CSV: {e}"));
+    let csv_err = |e: csv::Error| Error::write(path)(e);
     let mut w = csv::Writer::from_path(path).map_err(csv_err)?;
     w.write_record(metrics_csv_columns()).map_err(csv_err)?;
     for q in queries {

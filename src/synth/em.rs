@@ -11,7 +11,7 @@
 
 use std::fmt::Write as _;
 
-use nalgebra::{Unit, UnitQuaternion, Vector3};
+use nalgebra::{UnitQuaternion, Vector3};
 
 /// NDI's value for a field without data.
 pub const NDI_MISSING: f64 = -3.697314e28;
@@ -44,14 +44,6 @@ impl EmPose {
     pub fn axis(&self) -> Vector3<f64> {
         self.rotation * Vector3::z()
     }
-}
-
-/// The 5-DOF convention: the shortest-arc rotation from tracker z to `axis`.
-pub fn rotation_from_axis(axis: &Vector3<f64>) -> UnitQuaternion<f64> {
-    UnitQuaternion::rotation_between(&Vector3::z(), axis).unwrap_or_else(|| {
-        // Axis opposite to z: any half turn about a perpendicular.
-        UnitQuaternion::from_axis_angle(&Unit::new_normalize(Vector3::x()), std::f64::consts::PI)
-    })
 }
 
 /// Write one tool's samples as an NDI Track CSV export.

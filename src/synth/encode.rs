@@ -19,7 +19,7 @@ pub struct Encoder {
 
 impl Encoder {
     pub fn start(out: &Path, width: u32, height: u32, fps: f64, crf: u32) -> Result<Encoder> {
-        let tmp = super::tmp_path(out);
+        let tmp = crate::atomic::temp_path_for(out);
         let log = out.with_extension("ffmpeg.log");
         let log_file = std::fs::File::create(&log).map_err(io_err(&log))?;
         let args: Vec<String> = vec![

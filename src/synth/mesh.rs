@@ -10,7 +10,7 @@ use std::path::Path;
 use nalgebra::Vector3;
 
 use super::anatomy::Anatomy;
-use super::write_atomic;
+use crate::atomic::write_atomic;
 use crate::error::{Error, Result};
 
 type V3 = Vector3<f64>;

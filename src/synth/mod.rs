@@ -42,6 +42,7 @@ use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 use sha2::{Digest, Sha256};
 
+use crate::atomic::write_atomic;
 use crate::colmap::camera::{Camera, CameraModel};
 use crate::error::{io_err, Error, Result};
 use anatomy::{Anatomy, AnatomyParams, SdfGrid};
@@ -428,21 +429,6 @@ pub fn preset_camera(preset: Preset) -> (Camera, f64) {
         ],
     );
     (cam, (0.47 * w).round())
-}
-
-pub(crate) fn tmp_path(path: &Path) -> PathBuf {
-    let name = path
-        .file_name()
-        .map(|n| n.to_string_lossy().to_string())
-        .unwrap_or_default();
-    path.with_file_name(format!(".{name}.tmp"))
-}
-
-/// Write `bytes` to a temporary file beside `path`, then rename it into place.
-pub(crate) fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
-    let tmp = tmp_path(path);
-    std::fs::write(&tmp, bytes).map_err(io_err(&tmp))?;
-    std::fs::rename(&tmp, path).map_err(io_err(path))
 }
 
 fn mkdir(path: &Path) -> Result<()> {
@@ -1110,13 +1096,14 @@ fn write_em(path: &Path, id: &str, traj: &Trajectory, rng: &mut ChaCha8Rng) -> R
         let (p, q) = traj.at(t_video);
         let sensor_axis_ct = q * (camera_from_sensor * Vector3::z());
         let axis_tr = tracker_from_ct.rotation * sensor_axis_ct;
-        let noisy_axis =
-            UnitQuaternion::from_scaled_axis(em::rotation_from_axis(&axis_tr) * noise_r) * axis_tr;
+        let noisy_axis = UnitQuaternion::from_scaled_axis(
+            crate::geometry::pose::rotation_from_axis(&axis_tr) * noise_r,
+        ) * axis_tr;
         samples.push(EmSample {
             frame,
             time_s: None,
             pose: Some(EmPose {
-                rotation: em::rotation_from_axis(&noisy_axis),
+                rotation: crate::geometry::pose::rotation_from_axis(&noisy_axis),
                 position_mm: (tracker_from_ct * nalgebra::Point3::from(p)).coords + noise_p,
                 error: err,
             }),
@@ -1240,10 +1227,10 @@ fn write_contact_sheet(path: &Path, frames: &[(String, Vec<u8>)], w: u32, h: u32
     crate::study::figures::draw_labels(&mut rgb, (sw, sh), &labels, 13.0)?;
     let sheet = image::RgbImage::from_raw(sw, sh, rgb)
         .ok_or_else(|| Error::Internal("contact sheet buffer size".into()))?;
-    let tmp = tmp_path(path);
+    let tmp = crate::atomic::temp_path_for(path);
     sheet
         .save_with_format(&tmp, image::ImageFormat::Png)
-        .map_err(|e| Error::Internal(format!("cannot write {}: {e}", tmp.display())))?;
+        .map_err(Error::write(path))?;
     std::fs::rename(&tmp, path).map_err(io_err(path))
 }
 
