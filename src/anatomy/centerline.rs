@@ -31,13 +31,13 @@
 //!
 //! The total length is the sum of node-to-parent distances (Skeletor's convention).
 
-use std::cmp::Ordering;
 use std::collections::{BinaryHeap, HashMap};
 use std::path::Path;
 
 use nalgebra::{Point3, Vector3};
 use serde::{Deserialize, Serialize};
 
+use super::dijkstra::Queued;
 use super::inscribed::{inscribed_paths, EndSpec};
 use crate::atomic::write_json_atomic;
 use crate::error::{Error, Result};
@@ -189,24 +189,6 @@ pub fn centerline_from_file(
     let mesh = TriMesh::read(mesh_path)?;
     extract_centerline(&mesh, origin, options)
         .map_err(|e| Error::input(mesh_path, format!("centerline: {e}")))
-}
-
-/// A Dijkstra queue entry (distance, index), smallest distance first.
-#[derive(Clone, Copy, PartialEq)]
-pub(super) struct Queued(pub(super) f64, pub(super) u32);
-
-impl Eq for Queued {}
-
-impl Ord for Queued {
-    fn cmp(&self, other: &Self) -> Ordering {
-        other.0.total_cmp(&self.0).then(other.1.cmp(&self.1))
-    }
-}
-
-impl PartialOrd for Queued {
-    fn partial_cmp(&self, other: &Self) -> Option<Ordering> {
-        Some(self.cmp(other))
-    }
 }
 
 struct UnionFind(Vec<u32>);

@@ -37,7 +37,7 @@ use std::collections::BinaryHeap;
 use nalgebra::{Point3, Vector3};
 use rayon::prelude::*;
 
-use super::centerline::Queued;
+use super::dijkstra::Queued;
 use crate::geometry::mesh::{closest_point_on_triangle, MeshSurface};
 
 /// The cost exponent: an edge costs length / R^p. VMTK uses p = 1 on the Voronoi diagram,

@@ -4,6 +4,7 @@
 
 pub mod calyces;
 pub mod centerline;
+mod dijkstra;
 pub mod inscribed;
 pub mod inspected;
 pub mod visits;
