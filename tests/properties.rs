@@ -221,3 +221,24 @@ proptest! {
         prop_assert!((ra - ba).abs() < tol_r(ba), "speed x{speed}: LDLJ_a {ra} vs {ba}");
     }
 }
+
+proptest! {
+    #![proptest_config(config(2000))]
+
+    /// A float written to a JSON artifact reads back as the same float (serde_json's
+    /// `float_roundtrip`; without it a resumed run's metrics differed from a fresh run's in the
+    /// last digit: a calyx tip read back from `anatomy/calyx_tree.json` 1 ulp off).
+    #[test]
+    fn floats_read_back_from_json_artifacts_are_the_floats_written(
+        x in prop::num::f64::NORMAL | prop::num::f64::SUBNORMAL | prop::num::f64::ZERO,
+    ) {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("x.json");
+        // Seen 1 ulp off with the default parser (a calyx tip coordinate of the tiny phantom).
+        let values = vec![x, 11.691207410721843];
+        raul::atomic::write_json_atomic(&path, &values).unwrap();
+        let back: Vec<f64> = raul::atomic::read_json(&path).unwrap();
+        prop_assert_eq!(back.iter().map(|v| v.to_bits()).collect::<Vec<_>>(),
+            values.iter().map(|v| v.to_bits()).collect::<Vec<_>>());
+    }
+}

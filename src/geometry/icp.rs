@@ -431,10 +431,7 @@ pub fn percentile(values: &[f64], q: f64) -> Option<f64> {
     }
     let mut v = values.to_vec();
     v.sort_by(f64::total_cmp);
-    let pos = (q / 100.0).clamp(0.0, 1.0) * (v.len() - 1) as f64;
-    let lo = pos.floor() as usize;
-    let hi = pos.ceil() as usize;
-    Some(v[lo] + (v[hi] - v[lo]) * (pos - lo as f64))
+    Some(crate::stats::quantile_sorted(&v, q / 100.0))
 }
 
 /// Mean point error and 95% Hausdorff distances of `points_ct` (already in the CT frame).
