@@ -3,13 +3,15 @@
 //! identity, and LDLJ is invariant to what the paper says it is invariant to (rigid motion of the
 //! world and of the camera, the scale of positions, the speed of replay).
 
+mod common;
+
 use nalgebra::{Isometry3, Point3, UnitQuaternion, Vector3};
 use proptest::prelude::*;
 use raul::config::MetricsOptions;
 use raul::geometry::pose::CameraToWorld;
 use raul::geometry::sim3::{umeyama, Sim3};
 use raul::metrics::compute_metrics;
-use raul::trajectory::{LocalizationStage, Localized, Trajectory, TrajectoryFrame};
+use raul::trajectory::Trajectory;
 
 /// `cases` random cases; a failing case is printed (minimal input), not written to a file.
 fn config(cases: u32) -> ProptestConfig {
@@ -145,26 +147,12 @@ fn options() -> MetricsOptions {
 }
 
 fn trajectory(ts: &[f64], poses: &[(Point3<f64>, UnitQuaternion<f64>)]) -> Trajectory {
-    Trajectory::new(
-        ts.iter()
-            .zip(poses)
-            .enumerate()
-            .map(|(i, (&t, &(p, q)))| {
-                let c2w = CameraToWorld::from_center_rotation(p, q);
-                TrajectoryFrame {
-                    frame: format!("{i:06}.png"),
-                    t_s: t,
-                    localization: Some(Localized {
-                        stage: LocalizationStage::Initial,
-                        inliers: 100,
-                        quality: Default::default(),
-                        world_to_camera: c2w.inverse(),
-                        camera_to_ct: Some(c2w),
-                    }),
-                }
-            })
-            .collect(),
-    )
+    let poses: Vec<_> = ts
+        .iter()
+        .zip(poses)
+        .map(|(&t, &(p, q))| (t, p, q))
+        .collect();
+    common::ct_trajectory(&poses, 0..0)
 }
 
 fn ldlj(

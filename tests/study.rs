@@ -7,9 +7,7 @@ mod common;
 
 use std::path::{Path, PathBuf};
 
-use nalgebra::Point3;
-use raul::geometry::pose::CameraToWorld;
-use raul::trajectory::{LocalizationStage, Localized, Trajectory, TrajectoryFrame};
+use raul::trajectory::Trajectory;
 
 /// A config of `phantom_dir` (written next to its `phantom.toml`, so relative paths resolve)
 /// with its workspace in `workspace`, and `edit` applied to the text.
@@ -32,27 +30,7 @@ fn config_with_workspace(
 /// The truth poses of `video` as a trajectory in the CT frame (the model frame is the CT frame
 /// here), frames `gap` not localized.
 fn truth_trajectory(phantom_dir: &Path, video: &str, gap: std::ops::Range<usize>) -> Trajectory {
-    let truth = common::truth_poses(phantom_dir, video);
-    Trajectory::new(
-        truth
-            .iter()
-            .enumerate()
-            .map(|(i, (t, p, q))| TrajectoryFrame {
-                frame: format!("{i:06}.png"),
-                t_s: *t,
-                localization: (!gap.contains(&i)).then(|| {
-                    let c2w = CameraToWorld::from_center_rotation(Point3::from(p.coords), *q);
-                    Localized {
-                        stage: LocalizationStage::Initial,
-                        inliers: 100,
-                        quality: Default::default(),
-                        world_to_camera: c2w.inverse(),
-                        camera_to_ct: Some(c2w),
-                    }
-                }),
-            })
-            .collect(),
-    )
+    common::ct_trajectory(&common::truth_poses(phantom_dir, video), gap)
 }
 
 /// Trajectories from the truth, then the real `raul centerline` and `raul metrics`.

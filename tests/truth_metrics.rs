@@ -9,32 +9,12 @@ mod common;
 use std::path::Path;
 
 use nalgebra::{DMatrix, DVector, Point3, UnitQuaternion, Vector3};
-use raul::geometry::pose::CameraToWorld;
-use raul::trajectory::{LocalizationStage, Localized, Trajectory, TrajectoryFrame};
+use raul::trajectory::Trajectory;
 
 type Truth = Vec<(f64, Point3<f64>, UnitQuaternion<f64>)>;
 
 fn with_gap(truth: &Truth, gap: std::ops::Range<usize>) -> Trajectory {
-    Trajectory::new(
-        truth
-            .iter()
-            .enumerate()
-            .map(|(i, (t, p, q))| TrajectoryFrame {
-                frame: format!("{i:06}.png"),
-                t_s: *t,
-                localization: (!gap.contains(&i)).then(|| {
-                    let c2w = CameraToWorld::from_center_rotation(*p, *q);
-                    Localized {
-                        stage: LocalizationStage::Initial,
-                        inliers: 100,
-                        quality: Default::default(),
-                        world_to_camera: c2w.inverse(),
-                        camera_to_ct: Some(c2w),
-                    }
-                }),
-            })
-            .collect(),
-    )
+    common::ct_trajectory(truth, gap)
 }
 
 /// Natural cubic spline through (t, y) evaluated at `x`, from a dense solve of the knots'

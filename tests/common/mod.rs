@@ -226,6 +226,36 @@ pub fn truth_poses(
         .collect()
 }
 
+/// A trajectory in the CT frame (the model frame is the CT frame) from (t_s, centre, rotation)
+/// poses, the frames in `gap` not localized.
+pub fn ct_trajectory(
+    poses: &[(f64, nalgebra::Point3<f64>, nalgebra::UnitQuaternion<f64>)],
+    gap: std::ops::Range<usize>,
+) -> raul::trajectory::Trajectory {
+    use raul::geometry::pose::CameraToWorld;
+    use raul::trajectory::{LocalizationStage, Localized, Trajectory, TrajectoryFrame};
+    Trajectory::new(
+        poses
+            .iter()
+            .enumerate()
+            .map(|(i, (t, p, q))| TrajectoryFrame {
+                frame: format!("{i:06}.png"),
+                t_s: *t,
+                localization: (!gap.contains(&i)).then(|| {
+                    let c2w = CameraToWorld::from_center_rotation(*p, *q);
+                    Localized {
+                        stage: LocalizationStage::Initial,
+                        inliers: 100,
+                        quality: Default::default(),
+                        world_to_camera: c2w.inverse(),
+                        camera_to_ct: Some(c2w),
+                    }
+                }),
+            })
+            .collect(),
+    )
+}
+
 /// The truth pose nearest in time to `t_s`.
 pub fn truth_at(
     truth: &[(f64, nalgebra::Point3<f64>, nalgebra::UnitQuaternion<f64>)],
