@@ -742,6 +742,31 @@ impl PhantomConfig {
             ct.mesh = resolve(&ct.mesh);
             ct.landmarks_file = ct.landmarks_file.as_deref().map(resolve);
         }
+        self.check_ct()?;
+
+        self.resolve_queries(&resolve)?;
+
+        let (width, height) = (self.camera.width, self.camera.height);
+        let at = |r: std::result::Result<(), Invalid>| {
+            r.map_err(|(key, message)| self.err(&key, message))
+        };
+        at(self.video.check(width, height))?;
+        at(self.sift.check())?;
+        at(self.matching.check())?;
+        at(self.retrieval.check())?;
+        at(self.mapping.check())?;
+        at(self.localization.check())?;
+        at(self.metrics.check())?;
+        at(self.anatomy.check())?;
+        at(self.registration.check())?;
+        at(self.evaluation.check())?;
+        at(self.centerline.check())?;
+        Ok(())
+    }
+
+    /// `[ct]`: the mesh and landmarks file exist, every landmark pairs one model point with
+    /// one CT point.
+    fn check_ct(&self) -> Result<()> {
         if let Some(ct) = &self.ct {
             self.check_file("ct.mesh", &ct.mesh)?;
             if ct
@@ -803,6 +828,12 @@ impl PhantomConfig {
             }
         }
 
+        Ok(())
+    }
+
+    /// `[[query]]`: paths resolved, ids unique folder names, groups normalised, sources and EM
+    /// exports present, SIFT overrides sane.
+    fn resolve_queries(&mut self, resolve: &dyn Fn(&Path) -> PathBuf) -> Result<()> {
         let mut ids: HashMap<String, String> = HashMap::new();
         for i in 0..self.query.len() {
             let q = &mut self.query[i];
@@ -858,37 +889,6 @@ impl PhantomConfig {
             }
         }
 
-        let v = &self.video;
-        if !(v.fps.is_finite() && v.fps > 0.0) {
-            return Err(self.err(
-                "video.fps",
-                format!("expected a frame rate > 0, found {}", v.fps),
-            ));
-        }
-        if v.max_side == Some(0) {
-            return Err(self.err("video.max_side", "expected a size > 0 pixels"));
-        }
-        if let Some([x, y, w, h]) = v.crop {
-            if w == 0 || h == 0 || x + w > self.camera.width || y + h > self.camera.height {
-                return Err(self.err(
-                    "video.crop",
-                    format!(
-                        "expected [x, y, width, height] inside the {}x{} camera image, found [{x}, {y}, {w}, {h}]",
-                        self.camera.width, self.camera.height
-                    ),
-                ));
-            }
-        }
-        let s = &self.sift;
-        if s.peak_threshold.is_nan() || s.peak_threshold <= 0.0 {
-            return Err(self.err(
-                "sift.peak_threshold",
-                "expected a number > 0 (RAUL default 0.002)",
-            ));
-        }
-        if s.max_num_features == 0 {
-            return Err(self.err("sift.max_num_features", "expected a count > 0"));
-        }
         for (i, q) in self.query.iter().enumerate() {
             let Some(o) = &q.sift else { continue };
             if o.peak_threshold.is_some_and(|t| t.is_nan() || t <= 0.0) {
@@ -903,220 +903,6 @@ impl PhantomConfig {
                     "expected a count > 0",
                 ));
             }
-        }
-        let m = &self.matching;
-        if !(m.max_ratio > 0.0 && m.max_ratio <= 1.0) {
-            return Err(self.err(
-                "matching.max_ratio",
-                format!("expected a ratio in (0, 1], found {}", m.max_ratio),
-            ));
-        }
-        if !(m.min_inlier_ratio >= 0.0 && m.min_inlier_ratio <= 1.0) {
-            return Err(self.err("matching.min_inlier_ratio", "expected a ratio in [0, 1]"));
-        }
-        if m.min_num_inliers < 8 || m.min_num_inliers > m.min_num_matches {
-            return Err(self.err(
-                "matching.min_num_inliers",
-                format!(
-                    "expected 8 to matching.min_num_matches ({}) verified matches, found {}",
-                    m.min_num_matches, m.min_num_inliers
-                ),
-            ));
-        }
-        if m.verification_jobs == 0 || m.verification_jobs > 64 {
-            return Err(self.err(
-                "matching.verification_jobs",
-                format!("expected 1 to 64 processes, found {}", m.verification_jobs),
-            ));
-        }
-        if self.retrieval.top_k == 0 {
-            return Err(self.err(
-                "retrieval.top_k",
-                "expected at least 1 reference frame per query frame",
-            ));
-        }
-        let mp = &self.mapping;
-        if !(mp.init_min_tri_angle_deg.is_finite() && mp.init_min_tri_angle_deg > 0.0) {
-            return Err(self.err(
-                "mapping.init_min_tri_angle_deg",
-                "expected an angle > 0 (degrees)",
-            ));
-        }
-        if mp.ba_local_num_images < 2 {
-            return Err(self.err("mapping.ba_local_num_images", "expected at least 2 images"));
-        }
-        if mp.ba_local_max_refinements < 1 {
-            return Err(self.err(
-                "mapping.ba_local_max_refinements",
-                "expected at least 1 (adjustments after each registered image)",
-            ));
-        }
-        if !(mp.ba_global_ratio.is_finite() && mp.ba_global_ratio > 1.0) {
-            return Err(self.err(
-                "mapping.ba_global_ratio",
-                "expected a ratio > 1 (e.g. 1.05)",
-            ));
-        }
-        if mp.abs_pose_min_num_inliers < 4 {
-            return Err(self.err(
-                "mapping.abs_pose_min_num_inliers",
-                "expected at least 4 inliers",
-            ));
-        }
-        for (i, a) in self.localization.rotation_angles_deg.iter().enumerate() {
-            if ![90, 180, 270].contains(a) {
-                return Err(self.err(
-                    &format!("localization.rotation_angles_deg[{i}]"),
-                    format!("expected 90, 180 or 270, found {a}"),
-                ));
-            }
-        }
-        if self.localization.max_rounds == 0 {
-            return Err(self.err("localization.max_rounds", "expected at least 1 round"));
-        }
-        if let Some(n) = self.localization.min_num_inliers {
-            if n < 4 {
-                return Err(self.err(
-                    "localization.min_num_inliers",
-                    format!("expected at least 4 inliers (an absolute pose needs 3 and a check), found {n}"),
-                ));
-            }
-        }
-        let e = self.localization.max_reprojection_error_px;
-        if !(e.is_finite() && e > 0.0) {
-            return Err(self.err(
-                "localization.max_reprojection_error_px",
-                format!("expected a positive number of pixels, found {e}"),
-            ));
-        }
-        let mt = &self.metrics;
-        for (key, value) in [
-            ("metrics.resample_hz", mt.resample_hz),
-            ("metrics.max_gap_s", mt.max_gap_s),
-            ("metrics.max_speed_mm_s", mt.max_speed_mm_s),
-        ] {
-            if !(value.is_finite() && value > 0.0) {
-                return Err(self.err(key, format!("expected a number > 0, found {value}")));
-            }
-        }
-        if let Some(f) = mt.lowpass_hz {
-            if !(f > 0.0 && f < mt.resample_hz / 2.0) {
-                return Err(self.err(
-                    "metrics.lowpass_hz",
-                    format!(
-                        "expected a cut-off between 0 and half of resample_hz ({}), found {f}",
-                        mt.resample_hz / 2.0
-                    ),
-                ));
-            }
-        }
-        let an = &self.anatomy;
-        for (key, value) in [
-            ("anatomy.calyx_reach", an.calyx_reach),
-            ("anatomy.max_speed_mm_s", an.max_speed_mm_s),
-            ("anatomy.wall_threshold_mm", an.wall_threshold_mm),
-            (
-                "anatomy.inspect_max_distance_mm",
-                an.inspect_max_distance_mm,
-            ),
-        ] {
-            if !(value.is_finite() && value > 0.0) {
-                return Err(self.err(key, format!("expected a number > 0, found {value}")));
-            }
-        }
-        if !(an.merge_s.is_finite() && an.merge_s >= 0.0) {
-            return Err(self.err(
-                "anatomy.merge_s",
-                format!("expected seconds >= 0, found {}", an.merge_s),
-            ));
-        }
-        if !(an.inspect_angle_deg > 0.0 && an.inspect_angle_deg <= 180.0) {
-            return Err(self.err(
-                "anatomy.inspect_angle_deg",
-                format!(
-                    "expected degrees in (0, 180], found {}",
-                    an.inspect_angle_deg
-                ),
-            ));
-        }
-        if !(an.inspect_max_incidence_deg > 0.0 && an.inspect_max_incidence_deg <= 90.0) {
-            return Err(self.err(
-                "anatomy.inspect_max_incidence_deg",
-                format!(
-                    "expected degrees in (0, 90], found {}",
-                    an.inspect_max_incidence_deg
-                ),
-            ));
-        }
-        if !(an.inspect_every_s.is_finite() && an.inspect_every_s >= 0.0) {
-            return Err(self.err(
-                "anatomy.inspect_every_s",
-                format!("expected seconds >= 0, found {}", an.inspect_every_s),
-            ));
-        }
-        if !an.tip_offset_mm.is_finite() {
-            return Err(self.err(
-                "anatomy.tip_offset_mm",
-                format!("expected a number of mm, found {}", an.tip_offset_mm),
-            ));
-        }
-        let rg = &self.registration;
-        if rg.max_iterations == 0 {
-            return Err(self.err("registration.max_iterations", "expected at least 1"));
-        }
-        for (key, value) in [
-            ("registration.tolerance", rg.tolerance),
-            ("registration.max_scale_change", rg.max_scale_change),
-            (
-                "registration.max_reprojection_error_px",
-                rg.max_reprojection_error_px,
-            ),
-        ] {
-            if !(value.is_finite() && value > 0.0) {
-                return Err(self.err(key, format!("expected a number > 0, found {value}")));
-            }
-        }
-        if !(rg.keep_fraction > 0.0 && rg.keep_fraction <= 1.0) {
-            return Err(self.err(
-                "registration.keep_fraction",
-                format!("expected a fraction in (0, 1], found {}", rg.keep_fraction),
-            ));
-        }
-        if let Some(d) = rg.max_correspondence_mm {
-            if !(d.is_finite() && d > 0.0) {
-                return Err(self.err(
-                    "registration.max_correspondence_mm",
-                    format!("expected mm > 0, found {d}"),
-                ));
-            }
-        }
-        let ev = &self.evaluation;
-        for (key, value) in [
-            ("evaluation.em_rate_hz", ev.em_rate_hz),
-            ("evaluation.max_time_diff_s", ev.max_time_diff_s),
-            ("evaluation.offset_search_s", ev.offset_search_s),
-        ] {
-            if !(value.is_finite() && value > 0.0) {
-                return Err(self.err(key, format!("expected a number > 0, found {value}")));
-            }
-        }
-        let cl = &self.centerline;
-        if let Some(step) = cl.step_mm {
-            if !(step.is_finite() && step > 0.0) {
-                return Err(self.err(
-                    "centerline.step_mm",
-                    format!("expected mm > 0, found {step}"),
-                ));
-            }
-        }
-        if !(cl.min_branch_radii.is_finite() && cl.min_branch_radii >= 0.0) {
-            return Err(self.err("centerline.min_branch_radii", "expected a number >= 0"));
-        }
-        if !matches!(mt.lowpass_order, 2 | 4 | 6 | 8) {
-            return Err(self.err(
-                "metrics.lowpass_order",
-                format!("expected 2, 4, 6 or 8, found {}", mt.lowpass_order),
-            ));
         }
         Ok(())
     }
@@ -1456,6 +1242,363 @@ fn check_id(id: &str) -> std::result::Result<(), String> {
         ));
     }
     Ok(())
+}
+
+/// A bad option: its key as written in the config (`matching.max_ratio`) and what was
+/// expected; [`PhantomConfig`] adds the file.
+type Invalid = (String, String);
+
+fn invalid(key: impl Into<String>, message: impl Into<String>) -> Invalid {
+    (key.into(), message.into())
+}
+
+impl VideoOptions {
+    /// Its values, checked: the first bad one as (key, what was expected).
+    fn check(&self, width: u32, height: u32) -> std::result::Result<(), Invalid> {
+        let v = self;
+        if !(v.fps.is_finite() && v.fps > 0.0) {
+            return Err(invalid(
+                "video.fps",
+                format!("expected a frame rate > 0, found {}", v.fps),
+            ));
+        }
+        if v.max_side == Some(0) {
+            return Err(invalid("video.max_side", "expected a size > 0 pixels"));
+        }
+        if let Some([x, y, w, h]) = v.crop {
+            if w == 0 || h == 0 || x + w > width || y + h > height {
+                return Err(invalid(
+                    "video.crop",
+                    format!(
+                        "expected [x, y, width, height] inside the {}x{} camera image, found [{x}, {y}, {w}, {h}]",
+                        width, height
+                    ),
+                ));
+            }
+        }
+        Ok(())
+    }
+}
+
+impl SiftOptions {
+    /// Its values, checked: the first bad one as (key, what was expected).
+    fn check(&self) -> std::result::Result<(), Invalid> {
+        let s = self;
+        if s.peak_threshold.is_nan() || s.peak_threshold <= 0.0 {
+            return Err(invalid(
+                "sift.peak_threshold",
+                "expected a number > 0 (RAUL default 0.002)",
+            ));
+        }
+        if s.max_num_features == 0 {
+            return Err(invalid("sift.max_num_features", "expected a count > 0"));
+        }
+        Ok(())
+    }
+}
+
+impl MatchingOptions {
+    /// Its values, checked: the first bad one as (key, what was expected).
+    fn check(&self) -> std::result::Result<(), Invalid> {
+        let m = self;
+        if !(m.max_ratio > 0.0 && m.max_ratio <= 1.0) {
+            return Err(invalid(
+                "matching.max_ratio",
+                format!("expected a ratio in (0, 1], found {}", m.max_ratio),
+            ));
+        }
+        if !(m.min_inlier_ratio >= 0.0 && m.min_inlier_ratio <= 1.0) {
+            return Err(invalid(
+                "matching.min_inlier_ratio",
+                "expected a ratio in [0, 1]",
+            ));
+        }
+        if m.min_num_inliers < 8 || m.min_num_inliers > m.min_num_matches {
+            return Err(invalid(
+                "matching.min_num_inliers",
+                format!(
+                    "expected 8 to matching.min_num_matches ({}) verified matches, found {}",
+                    m.min_num_matches, m.min_num_inliers
+                ),
+            ));
+        }
+        if m.verification_jobs == 0 || m.verification_jobs > 64 {
+            return Err(invalid(
+                "matching.verification_jobs",
+                format!("expected 1 to 64 processes, found {}", m.verification_jobs),
+            ));
+        }
+        Ok(())
+    }
+}
+
+impl RetrievalOptions {
+    /// Its values, checked: the first bad one as (key, what was expected).
+    fn check(&self) -> std::result::Result<(), Invalid> {
+        if self.top_k == 0 {
+            return Err(invalid(
+                "retrieval.top_k",
+                "expected at least 1 reference frame per query frame",
+            ));
+        }
+        Ok(())
+    }
+}
+
+impl MappingOptions {
+    /// Its values, checked: the first bad one as (key, what was expected).
+    fn check(&self) -> std::result::Result<(), Invalid> {
+        let mp = self;
+        if !(mp.init_min_tri_angle_deg.is_finite() && mp.init_min_tri_angle_deg > 0.0) {
+            return Err(invalid(
+                "mapping.init_min_tri_angle_deg",
+                "expected an angle > 0 (degrees)",
+            ));
+        }
+        if mp.ba_local_num_images < 2 {
+            return Err(invalid(
+                "mapping.ba_local_num_images",
+                "expected at least 2 images",
+            ));
+        }
+        if mp.ba_local_max_refinements < 1 {
+            return Err(invalid(
+                "mapping.ba_local_max_refinements",
+                "expected at least 1 (adjustments after each registered image)",
+            ));
+        }
+        if !(mp.ba_global_ratio.is_finite() && mp.ba_global_ratio > 1.0) {
+            return Err(invalid(
+                "mapping.ba_global_ratio",
+                "expected a ratio > 1 (e.g. 1.05)",
+            ));
+        }
+        if mp.abs_pose_min_num_inliers < 4 {
+            return Err(invalid(
+                "mapping.abs_pose_min_num_inliers",
+                "expected at least 4 inliers",
+            ));
+        }
+        Ok(())
+    }
+}
+
+impl LocalizationOptions {
+    /// Its values, checked: the first bad one as (key, what was expected).
+    fn check(&self) -> std::result::Result<(), Invalid> {
+        for (i, a) in self.rotation_angles_deg.iter().enumerate() {
+            if ![90, 180, 270].contains(a) {
+                return Err(invalid(
+                    format!("localization.rotation_angles_deg[{i}]"),
+                    format!("expected 90, 180 or 270, found {a}"),
+                ));
+            }
+        }
+        if self.max_rounds == 0 {
+            return Err(invalid(
+                "localization.max_rounds",
+                "expected at least 1 round",
+            ));
+        }
+        if let Some(n) = self.min_num_inliers {
+            if n < 4 {
+                return Err(invalid(
+                    "localization.min_num_inliers",
+                    format!("expected at least 4 inliers (an absolute pose needs 3 and a check), found {n}"),
+                ));
+            }
+        }
+        let e = self.max_reprojection_error_px;
+        if !(e.is_finite() && e > 0.0) {
+            return Err(invalid(
+                "localization.max_reprojection_error_px",
+                format!("expected a positive number of pixels, found {e}"),
+            ));
+        }
+        Ok(())
+    }
+}
+
+impl MetricsOptions {
+    /// Its values, checked: the first bad one as (key, what was expected).
+    fn check(&self) -> std::result::Result<(), Invalid> {
+        let mt = self;
+        for (key, value) in [
+            ("metrics.resample_hz", mt.resample_hz),
+            ("metrics.max_gap_s", mt.max_gap_s),
+            ("metrics.max_speed_mm_s", mt.max_speed_mm_s),
+        ] {
+            if !(value.is_finite() && value > 0.0) {
+                return Err(invalid(
+                    key,
+                    format!("expected a number > 0, found {value}"),
+                ));
+            }
+        }
+        if let Some(f) = mt.lowpass_hz {
+            if !(f > 0.0 && f < mt.resample_hz / 2.0) {
+                return Err(invalid(
+                    "metrics.lowpass_hz",
+                    format!(
+                        "expected a cut-off between 0 and half of resample_hz ({}), found {f}",
+                        mt.resample_hz / 2.0
+                    ),
+                ));
+            }
+        }
+        if !matches!(mt.lowpass_order, 2 | 4 | 6 | 8) {
+            return Err(invalid(
+                "metrics.lowpass_order",
+                format!("expected 2, 4, 6 or 8, found {}", mt.lowpass_order),
+            ));
+        }
+        Ok(())
+    }
+}
+
+impl crate::anatomy::AnatomyOptions {
+    /// Its values, checked: the first bad one as (key, what was expected).
+    fn check(&self) -> std::result::Result<(), Invalid> {
+        let an = self;
+        for (key, value) in [
+            ("anatomy.calyx_reach", an.calyx_reach),
+            ("anatomy.max_speed_mm_s", an.max_speed_mm_s),
+            ("anatomy.wall_threshold_mm", an.wall_threshold_mm),
+            (
+                "anatomy.inspect_max_distance_mm",
+                an.inspect_max_distance_mm,
+            ),
+        ] {
+            if !(value.is_finite() && value > 0.0) {
+                return Err(invalid(
+                    key,
+                    format!("expected a number > 0, found {value}"),
+                ));
+            }
+        }
+        if !(an.merge_s.is_finite() && an.merge_s >= 0.0) {
+            return Err(invalid(
+                "anatomy.merge_s",
+                format!("expected seconds >= 0, found {}", an.merge_s),
+            ));
+        }
+        if !(an.inspect_angle_deg > 0.0 && an.inspect_angle_deg <= 180.0) {
+            return Err(invalid(
+                "anatomy.inspect_angle_deg",
+                format!(
+                    "expected degrees in (0, 180], found {}",
+                    an.inspect_angle_deg
+                ),
+            ));
+        }
+        if !(an.inspect_max_incidence_deg > 0.0 && an.inspect_max_incidence_deg <= 90.0) {
+            return Err(invalid(
+                "anatomy.inspect_max_incidence_deg",
+                format!(
+                    "expected degrees in (0, 90], found {}",
+                    an.inspect_max_incidence_deg
+                ),
+            ));
+        }
+        if !(an.inspect_every_s.is_finite() && an.inspect_every_s >= 0.0) {
+            return Err(invalid(
+                "anatomy.inspect_every_s",
+                format!("expected seconds >= 0, found {}", an.inspect_every_s),
+            ));
+        }
+        if !an.tip_offset_mm.is_finite() {
+            return Err(invalid(
+                "anatomy.tip_offset_mm",
+                format!("expected a number of mm, found {}", an.tip_offset_mm),
+            ));
+        }
+        Ok(())
+    }
+}
+
+impl RegistrationOptions {
+    /// Its values, checked: the first bad one as (key, what was expected).
+    fn check(&self) -> std::result::Result<(), Invalid> {
+        let rg = self;
+        if rg.max_iterations == 0 {
+            return Err(invalid(
+                "registration.max_iterations",
+                "expected at least 1",
+            ));
+        }
+        for (key, value) in [
+            ("registration.tolerance", rg.tolerance),
+            ("registration.max_scale_change", rg.max_scale_change),
+            (
+                "registration.max_reprojection_error_px",
+                rg.max_reprojection_error_px,
+            ),
+        ] {
+            if !(value.is_finite() && value > 0.0) {
+                return Err(invalid(
+                    key,
+                    format!("expected a number > 0, found {value}"),
+                ));
+            }
+        }
+        if !(rg.keep_fraction > 0.0 && rg.keep_fraction <= 1.0) {
+            return Err(invalid(
+                "registration.keep_fraction",
+                format!("expected a fraction in (0, 1], found {}", rg.keep_fraction),
+            ));
+        }
+        if let Some(d) = rg.max_correspondence_mm {
+            if !(d.is_finite() && d > 0.0) {
+                return Err(invalid(
+                    "registration.max_correspondence_mm",
+                    format!("expected mm > 0, found {d}"),
+                ));
+            }
+        }
+        Ok(())
+    }
+}
+
+impl EvaluationOptions {
+    /// Its values, checked: the first bad one as (key, what was expected).
+    fn check(&self) -> std::result::Result<(), Invalid> {
+        let ev = self;
+        for (key, value) in [
+            ("evaluation.em_rate_hz", ev.em_rate_hz),
+            ("evaluation.max_time_diff_s", ev.max_time_diff_s),
+            ("evaluation.offset_search_s", ev.offset_search_s),
+        ] {
+            if !(value.is_finite() && value > 0.0) {
+                return Err(invalid(
+                    key,
+                    format!("expected a number > 0, found {value}"),
+                ));
+            }
+        }
+        Ok(())
+    }
+}
+
+impl crate::anatomy::CenterlineOptions {
+    /// Its values, checked: the first bad one as (key, what was expected).
+    fn check(&self) -> std::result::Result<(), Invalid> {
+        let cl = self;
+        if let Some(step) = cl.step_mm {
+            if !(step.is_finite() && step > 0.0) {
+                return Err(invalid(
+                    "centerline.step_mm",
+                    format!("expected mm > 0, found {step}"),
+                ));
+            }
+        }
+        if !(cl.min_branch_radii.is_finite() && cl.min_branch_radii >= 0.0) {
+            return Err(invalid(
+                "centerline.min_branch_radii",
+                "expected a number >= 0",
+            ));
+        }
+        Ok(())
+    }
 }
 
 #[cfg(test)]
