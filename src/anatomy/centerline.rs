@@ -382,6 +382,189 @@ struct Node {
     twig: Option<(Point3<f64>, Vec<u32>)>,
 }
 
+/// The live children of every node.
+fn children(nodes: &[Node]) -> Vec<Vec<usize>> {
+    let mut c = vec![Vec::new(); nodes.len()];
+    for (i, n) in nodes.iter().enumerate() {
+        if let (true, Some(p)) = (n.alive, n.parent) {
+            c[p].push(i);
+        }
+    }
+    c
+}
+
+/// The edges around every vertex (CSR): vertex `v`'s (neighbour, edge index) pairs are
+/// `adj[offsets[v]..offsets[v + 1]]`.
+fn csr_adjacency(nv: usize, edges: &[([u32; 2], u32)]) -> (Vec<usize>, Vec<(u32, u32)>) {
+    let mut degree = vec![0usize; nv + 1];
+    for (e, _) in edges {
+        degree[e[0] as usize + 1] += 1;
+        degree[e[1] as usize + 1] += 1;
+    }
+    for i in 0..nv {
+        degree[i + 1] += degree[i];
+    }
+    let mut fill = degree.clone();
+    let mut adj = vec![(0u32, 0u32); degree[nv]];
+    for (k, (e, _)) in edges.iter().enumerate() {
+        for (a, b) in [(e[0], e[1]), (e[1], e[0])] {
+            adj[fill[a as usize]] = (b, k as u32);
+            fill[a as usize] += 1;
+        }
+    }
+    (degree, adj)
+}
+
+/// Dijkstra over the mesh edges from `sources`: every vertex's distance and predecessor
+/// (`u32::MAX` for a source or an unreached vertex), and the vertices in the order they were
+/// settled.
+fn geodesic_distance(
+    nv: usize,
+    sources: &[u32],
+    degree: &[usize],
+    adj: &[(u32, u32)],
+    lengths: &[f64],
+) -> (Vec<f64>, Vec<u32>, Vec<u32>) {
+    let mut dist = vec![f64::INFINITY; nv];
+    let mut pred = vec![u32::MAX; nv];
+    let mut order = Vec::with_capacity(nv);
+    let mut heap = BinaryHeap::new();
+    for &s in sources {
+        dist[s as usize] = 0.0;
+        heap.push(Queued(0.0, s));
+    }
+    let mut done = vec![false; nv];
+    while let Some(Queued(d, v)) = heap.pop() {
+        if done[v as usize] {
+            continue;
+        }
+        done[v as usize] = true;
+        order.push(v);
+        for &(w, e) in &adj[degree[v as usize]..degree[v as usize + 1]] {
+            let nd = d + lengths[e as usize];
+            if nd < dist[w as usize] {
+                dist[w as usize] = nd;
+                pred[w as usize] = v;
+                heap.push(Queued(nd, w));
+            }
+        }
+    }
+    (dist, pred, order)
+}
+
+/// A closed origin (no open boundary there): the tree starts at the centre of the sphere
+/// inscribed where the first chain of rings leaves the origin's cap.
+fn start_at_inscribed_centre(nodes: &mut [Node], root_pos: &Point3<f64>) {
+    let kids = children(nodes);
+    let mut chain = Vec::new();
+    let mut cur = 0;
+    while kids[cur].len() == 1 {
+        cur = kids[cur][0];
+        chain.push(cur);
+    }
+    let pts: Vec<(Point3<f64>, f64)> = chain
+        .iter()
+        .map(|&i| (nodes[i].pos, nodes[i].radius))
+        .collect();
+    if let Some((k, point, radius)) = trim_chain(&pts, root_pos) {
+        for &i in &chain[..k] {
+            nodes[i].alive = false;
+        }
+        nodes[chain[k]].parent = Some(0);
+        nodes[0].pos = point;
+        nodes[0].radius = radius;
+        nodes[0].geodesic = if k > 0 {
+            nodes[chain[k - 1]].geodesic
+        } else {
+            0.0
+        };
+    }
+}
+
+/// Remove, until none is left, every twig shorter than `min_branch_radii` times the lumen
+/// radius where it branches off.
+fn remove_spurs(nodes: &mut [Node], min_branch_radii: f64) {
+    loop {
+        let kids = children(nodes);
+        let mut removed = false;
+        for leaf in 1..nodes.len() {
+            if !nodes[leaf].alive || !kids[leaf].is_empty() {
+                continue;
+            }
+            let mut chain = vec![leaf];
+            let mut len = 0.0;
+            let mut cur = leaf;
+            let mut branch = None;
+            while let Some(p) = nodes[cur].parent {
+                len += (nodes[cur].pos - nodes[p].pos).norm();
+                let live = kids[p].iter().filter(|&&c| nodes[c].alive).count();
+                if live > 1 {
+                    branch = Some(p);
+                    break;
+                }
+                if p == 0 {
+                    break;
+                }
+                chain.push(p);
+                cur = p;
+            }
+            if let Some(b) = branch {
+                if len < min_branch_radii * nodes[b].radius {
+                    chain.iter().for_each(|&i| nodes[i].alive = false);
+                    removed = true;
+                }
+            }
+        }
+        if !removed {
+            break;
+        }
+    }
+}
+
+/// The live nodes in breadth-first order (parents first), with their twigs.
+#[allow(clippy::type_complexity)]
+fn reindex(nodes: &mut [Node]) -> (Vec<CenterlineNode>, Vec<Option<(Point3<f64>, Vec<u32>)>>) {
+    let kids = children(nodes);
+    let mut new_index = vec![usize::MAX; nodes.len()];
+    let mut out: Vec<CenterlineNode> = Vec::new();
+    let mut out_twig: Vec<Option<(Point3<f64>, Vec<u32>)>> = Vec::new();
+    let mut queue = std::collections::VecDeque::from([0usize]);
+    while let Some(i) = queue.pop_front() {
+        new_index[i] = out.len();
+        out_twig.push(nodes[i].twig.take());
+        let n = &nodes[i];
+        out.push(CenterlineNode {
+            position_mm: [n.pos.x, n.pos.y, n.pos.z],
+            radius_mm: n.radius,
+            parent: n.parent.map(|p| new_index[p]),
+            geodesic_mm: n.geodesic,
+        });
+        queue.extend(kids[i].iter().copied().filter(|&c| nodes[c].alive));
+    }
+    (out, out_twig)
+}
+
+/// Sum of node-to-parent distances.
+fn tree_length(out: &[CenterlineNode]) -> f64 {
+    out.iter()
+        .filter_map(|n| {
+            n.parent
+                .map(|p| (Point3::from(n.position_mm) - Point3::from(out[p].position_mm)).norm())
+        })
+        .sum()
+}
+
+/// The nodes without children (not the root).
+fn ends_of(out: &[CenterlineNode]) -> Vec<usize> {
+    let mut has_child = vec![false; out.len()];
+    for n in out {
+        if let Some(p) = n.parent {
+            has_child[p] = true;
+        }
+    }
+    (1..out.len()).filter(|&i| !has_child[i]).collect()
+}
+
 /// Extract the centerline tree of `mesh` from `origin` (a point on the wall at the ureter end,
 /// or on its open rim); without one, the largest open boundary, else the lowest vertex.
 pub fn extract_centerline(
@@ -399,22 +582,7 @@ pub fn extract_centerline(
         .collect();
 
     // Adjacency (CSR).
-    let mut degree = vec![0usize; nv + 1];
-    for (e, _) in &edges {
-        degree[e[0] as usize + 1] += 1;
-        degree[e[1] as usize + 1] += 1;
-    }
-    for i in 0..nv {
-        degree[i + 1] += degree[i];
-    }
-    let mut fill = degree.clone();
-    let mut adj = vec![(0u32, 0u32); degree[nv]];
-    for (k, (e, _)) in edges.iter().enumerate() {
-        for (a, b) in [(e[0], e[1]), (e[1], e[0])] {
-            adj[fill[a as usize]] = (b, k as u32);
-            fill[a as usize] += 1;
-        }
-    }
+    let (degree, adj) = csr_adjacency(nv, &edges);
 
     // Origin.
     let loops = boundary_loops(mesh, &edges);
@@ -473,30 +641,7 @@ pub fn extract_centerline(
     let source_loop = sources.len() > 1 || on_loop(sources[0]).is_some();
 
     // Geodesic distance (Dijkstra over the edges).
-    let mut dist = vec![f64::INFINITY; nv];
-    let mut pred = vec![u32::MAX; nv];
-    let mut order = Vec::with_capacity(nv);
-    let mut heap = BinaryHeap::new();
-    for &s in &sources {
-        dist[s as usize] = 0.0;
-        heap.push(Queued(0.0, s));
-    }
-    let mut done = vec![false; nv];
-    while let Some(Queued(d, v)) = heap.pop() {
-        if done[v as usize] {
-            continue;
-        }
-        done[v as usize] = true;
-        order.push(v);
-        for &(w, e) in &adj[degree[v as usize]..degree[v as usize + 1]] {
-            let nd = d + lengths[e as usize];
-            if nd < dist[w as usize] {
-                dist[w as usize] = nd;
-                pred[w as usize] = v;
-                heap.push(Queued(nd, w));
-            }
-        }
-    }
+    let (dist, pred, order) = geodesic_distance(nv, &sources, &degree, &adj, &lengths);
     let unreached = nv - order.len();
     if unreached > 0 {
         warnings.push(format!(
@@ -706,16 +851,6 @@ pub fn extract_centerline(
         nodes[1 + r].parent = Some(if parent == usize::MAX { 0 } else { parent });
     }
 
-    let children = |nodes: &[Node]| -> Vec<Vec<usize>> {
-        let mut c = vec![Vec::new(); nodes.len()];
-        for (i, n) in nodes.iter().enumerate() {
-            if let (true, Some(p)) = (n.alive, n.parent) {
-                c[p].push(i);
-            }
-        }
-        c
-    };
-
     // Ends.
     let is_boundary = {
         let mut b = vec![false; nv];
@@ -870,109 +1005,18 @@ pub fn extract_centerline(
 
     // A closed origin: start at the inscribed-sphere centre too.
     if options.trim_closed_ends && !source_loop {
-        let kids = children(&nodes);
-        let mut chain = Vec::new();
-        let mut cur = 0;
-        while kids[cur].len() == 1 {
-            cur = kids[cur][0];
-            chain.push(cur);
-        }
-        let pts: Vec<(Point3<f64>, f64)> = chain
-            .iter()
-            .map(|&i| (nodes[i].pos, nodes[i].radius))
-            .collect();
-        if let Some((k, point, radius)) = trim_chain(&pts, &root_pos) {
-            for &i in &chain[..k] {
-                nodes[i].alive = false;
-            }
-            nodes[chain[k]].parent = Some(0);
-            nodes[0].pos = point;
-            nodes[0].radius = radius;
-            nodes[0].geodesic = if k > 0 {
-                nodes[chain[k - 1]].geodesic
-            } else {
-                0.0
-            };
-        }
+        start_at_inscribed_centre(&mut nodes, &root_pos);
     }
 
     // Spurs: a twig shorter than the lumen radius where it branches off stays inside that
     // lumen (cut loci where wavefronts meet behind an opening, wall bumps), not a branch.
     if options.min_branch_radii > 0.0 {
-        loop {
-            let kids = children(&nodes);
-            let mut removed = false;
-            for leaf in 1..nodes.len() {
-                if !nodes[leaf].alive || !kids[leaf].is_empty() {
-                    continue;
-                }
-                let mut chain = vec![leaf];
-                let mut len = 0.0;
-                let mut cur = leaf;
-                let mut branch = None;
-                while let Some(p) = nodes[cur].parent {
-                    len += (nodes[cur].pos - nodes[p].pos).norm();
-                    let live = kids[p].iter().filter(|&&c| nodes[c].alive).count();
-                    if live > 1 {
-                        branch = Some(p);
-                        break;
-                    }
-                    if p == 0 {
-                        break;
-                    }
-                    chain.push(p);
-                    cur = p;
-                }
-                if let Some(b) = branch {
-                    if len < options.min_branch_radii * nodes[b].radius {
-                        chain.iter().for_each(|&i| nodes[i].alive = false);
-                        removed = true;
-                    }
-                }
-            }
-            if !removed {
-                break;
-            }
-        }
+        remove_spurs(&mut nodes, options.min_branch_radii);
     }
 
     // Re-index the live nodes, parents first.
-    let kids = children(&nodes);
-    let mut new_index = vec![usize::MAX; nodes.len()];
-    let mut out: Vec<CenterlineNode> = Vec::new();
-    let mut out_twig: Vec<Option<(Point3<f64>, Vec<u32>)>> = Vec::new();
-    let mut queue = std::collections::VecDeque::from([0usize]);
-    while let Some(i) = queue.pop_front() {
-        new_index[i] = out.len();
-        out_twig.push(nodes[i].twig.take());
-        let n = &nodes[i];
-        out.push(CenterlineNode {
-            position_mm: [n.pos.x, n.pos.y, n.pos.z],
-            radius_mm: n.radius,
-            parent: n.parent.map(|p| new_index[p]),
-            geodesic_mm: n.geodesic,
-        });
-        queue.extend(kids[i].iter().copied().filter(|&c| nodes[c].alive));
-    }
-    let length = |out: &[CenterlineNode]| -> f64 {
-        out.iter()
-            .filter_map(|n| {
-                n.parent.map(|p| {
-                    (Point3::from(n.position_mm) - Point3::from(out[p].position_mm)).norm()
-                })
-            })
-            .sum()
-    };
-    let ends_of = |out: &[CenterlineNode]| -> Vec<usize> {
-        let mut has_child = vec![false; out.len()];
-        for n in out {
-            if let Some(p) = n.parent {
-                has_child[p] = true;
-            }
-        }
-        (1..out.len()).filter(|&i| !has_child[i]).collect()
-    };
-    let wavefront_length_mm = length(&out);
+    let (mut out, out_twig) = reindex(&mut nodes);
+    let wavefront_length_mm = tree_length(&out);
     let mut end_points = ends_of(&out);
     let mut paths = CenterlinePaths::Wavefront;
     let mut voxel_mm = None;
@@ -1049,7 +1093,7 @@ pub fn extract_centerline(
             )),
         }
     }
-    let total_length_mm = length(&out);
+    let total_length_mm = tree_length(&out);
     if out.len() < 2 {
         warnings
             .push("the centerline has a single node: the mesh is too small for the step".into());
