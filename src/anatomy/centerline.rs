@@ -565,6 +565,154 @@ fn ends_of(out: &[CenterlineNode]) -> Vec<usize> {
     (1..out.len()).filter(|&i| !has_child[i]).collect()
 }
 
+/// The ends, leaf by leaf: a twig that is not a lumen (a bump, a sliver) is removed and hands
+/// its vertices to the node it hung from, which is handled as a leaf in the next round if it
+/// has become one; then every leaf gets its end node (an open end at its boundary's centroid,
+/// a closed end at the centre of the sphere inscribed in its cup, or at its farthest vertex
+/// without `trim_closed_ends`).
+#[allow(clippy::too_many_arguments)]
+fn place_ends(
+    nodes: &mut Vec<Node>,
+    owned: &mut Vec<Vec<u32>>,
+    is_boundary: &[bool],
+    source_set: &std::collections::HashSet<u32>,
+    surface: &MeshSurface,
+    verts: &[Point3<f64>],
+    dist: &[f64],
+    options: &CenterlineOptions,
+) {
+    let mut done = vec![false; nodes.len()];
+    loop {
+        let kids = children(nodes);
+        let leaves: Vec<usize> = (1..nodes.len())
+            .filter(|&i| nodes[i].alive && !done[i] && kids[i].is_empty())
+            .collect();
+        if leaves.is_empty() {
+            break;
+        }
+        // First what is not a lumen goes; an end is placed only once no twig is left to
+        // remove, so that its chain reaches the branch it really hangs from (a spur removed
+        // later would have cut the chain short, and with it the end's search for the
+        // deepest ring).
+        let mut removed = false;
+        for &leaf in &leaves {
+            let open = owned[leaf]
+                .iter()
+                .any(|&v| is_boundary[v as usize] && !source_set.contains(&v));
+            if open {
+                continue;
+            }
+            if owned[leaf].is_empty() {
+                // A ring with no vertex beyond it: a sliver of the wavefront inside a few
+                // triangles, not an end.
+                nodes[leaf].alive = false;
+                removed = true;
+                continue;
+            }
+            let (chain, _, Some(stop)) = twig(leaf, &kids, nodes, surface) else {
+                continue;
+            };
+            // Rings that never leave the wall (a bump or a dimple of the wall, the cut locus
+            // where wavefronts meet on it), or that stay inside the sphere inscribed where
+            // they branch off (a split of the wavefront on an end cap): not a lumen.
+            for &i in &chain {
+                nodes[i].alive = false;
+                let moved = std::mem::take(&mut owned[i]);
+                owned[stop].extend(moved);
+            }
+            removed = true;
+        }
+        if removed {
+            continue;
+        }
+        let push_end =
+            |nodes: &mut Vec<Node>, done: &mut Vec<bool>, owned: &mut Vec<Vec<u32>>, n: Node| {
+                nodes.push(n);
+                done.push(true);
+                owned.push(Vec::new());
+            };
+        for leaf in leaves {
+            done[leaf] = true;
+            let open: Vec<u32> = owned[leaf]
+                .iter()
+                .copied()
+                .filter(|v| is_boundary[*v as usize] && !source_set.contains(v))
+                .collect();
+            if !open.is_empty() {
+                let c = open
+                    .iter()
+                    .fold(Vector3::zeros(), |a, &v| a + verts[v as usize].coords)
+                    / open.len() as f64;
+                let c = Point3::from(c);
+                let radius = open
+                    .iter()
+                    .map(|&v| (verts[v as usize] - c).norm())
+                    .sum::<f64>()
+                    / open.len() as f64;
+                let geodesic = open.iter().map(|&v| dist[v as usize]).fold(0.0, f64::max);
+                if (c - nodes[leaf].pos).norm() > 1e-9 {
+                    let n = Node {
+                        pos: c,
+                        radius,
+                        parent: Some(leaf),
+                        geodesic,
+                        alive: true,
+                        twig: None,
+                    };
+                    push_end(nodes, &mut done, owned, n);
+                }
+                continue;
+            }
+            let Some(&tip) = owned[leaf]
+                .iter()
+                .max_by(|&&a, &&b| dist[a as usize].total_cmp(&dist[b as usize]))
+            else {
+                // A ring with no vertex beyond it: a sliver of the wavefront inside a few
+                // triangles, not an end.
+                nodes[leaf].alive = false;
+                continue;
+            };
+            let tip_pos = verts[tip as usize];
+            let (chain, depth, _) = twig(leaf, &kids, nodes, surface);
+            if !options.trim_closed_ends {
+                let n = Node {
+                    pos: tip_pos,
+                    radius: 0.0,
+                    parent: Some(leaf),
+                    geodesic: dist[tip as usize],
+                    alive: true,
+                    twig: None,
+                };
+                push_end(nodes, &mut done, owned, n);
+                continue;
+            }
+            let (k, point, radius) = inscribed_end(&chain, &depth, nodes);
+            for &i in &chain[..k] {
+                nodes[i].alive = false;
+            }
+            let keep = chain[k];
+            // The twig's wall, for the inscribed paths' end search.
+            let wall: Vec<u32> = if options.paths == CenterlinePaths::Inscribed {
+                chain
+                    .iter()
+                    .flat_map(|&i| owned[i].iter().copied())
+                    .collect()
+            } else {
+                Vec::new()
+            };
+            let n = Node {
+                pos: point,
+                radius,
+                parent: Some(keep),
+                geodesic: nodes[keep].geodesic,
+                alive: true,
+                twig: Some((tip_pos, wall)),
+            };
+            push_end(nodes, &mut done, owned, n);
+        }
+    }
+}
+
 /// Extract the centerline tree of `mesh` from `origin` (a point on the wall at the ureter end,
 /// or on its open rim); without one, the largest open boundary, else the lowest vertex.
 pub fn extract_centerline(
@@ -870,138 +1018,16 @@ pub fn extract_centerline(
         }
     }
     let surface = MeshSurface::new(mesh.clone());
-    // Ends, leaf by leaf; a twig removed as a bump hands its vertices to the node it hung
-    // from, which is handled as a leaf in the next round if it has become one.
-    let mut done = vec![false; nodes.len()];
-    loop {
-        let kids = children(&nodes);
-        let leaves: Vec<usize> = (1..nodes.len())
-            .filter(|&i| nodes[i].alive && !done[i] && kids[i].is_empty())
-            .collect();
-        if leaves.is_empty() {
-            break;
-        }
-        // First what is not a lumen goes; an end is placed only once no twig is left to
-        // remove, so that its chain reaches the branch it really hangs from (a spur removed
-        // later would have cut the chain short, and with it the end's search for the
-        // deepest ring).
-        let mut removed = false;
-        for &leaf in &leaves {
-            let open = owned[leaf]
-                .iter()
-                .any(|&v| is_boundary[v as usize] && !source_set.contains(&v));
-            if open {
-                continue;
-            }
-            if owned[leaf].is_empty() {
-                // A ring with no vertex beyond it: a sliver of the wavefront inside a few
-                // triangles, not an end.
-                nodes[leaf].alive = false;
-                removed = true;
-                continue;
-            }
-            let (chain, _, Some(stop)) = twig(leaf, &kids, &nodes, &surface) else {
-                continue;
-            };
-            // Rings that never leave the wall (a bump or a dimple of the wall, the cut locus
-            // where wavefronts meet on it), or that stay inside the sphere inscribed where
-            // they branch off (a split of the wavefront on an end cap): not a lumen.
-            for &i in &chain {
-                nodes[i].alive = false;
-                let moved = std::mem::take(&mut owned[i]);
-                owned[stop].extend(moved);
-            }
-            removed = true;
-        }
-        if removed {
-            continue;
-        }
-        let push_end =
-            |nodes: &mut Vec<Node>, done: &mut Vec<bool>, owned: &mut Vec<Vec<u32>>, n: Node| {
-                nodes.push(n);
-                done.push(true);
-                owned.push(Vec::new());
-            };
-        for leaf in leaves {
-            done[leaf] = true;
-            let open: Vec<u32> = owned[leaf]
-                .iter()
-                .copied()
-                .filter(|v| is_boundary[*v as usize] && !source_set.contains(v))
-                .collect();
-            if !open.is_empty() {
-                let c = open
-                    .iter()
-                    .fold(Vector3::zeros(), |a, &v| a + verts[v as usize].coords)
-                    / open.len() as f64;
-                let c = Point3::from(c);
-                let radius = open
-                    .iter()
-                    .map(|&v| (verts[v as usize] - c).norm())
-                    .sum::<f64>()
-                    / open.len() as f64;
-                let geodesic = open.iter().map(|&v| dist[v as usize]).fold(0.0, f64::max);
-                if (c - nodes[leaf].pos).norm() > 1e-9 {
-                    let n = Node {
-                        pos: c,
-                        radius,
-                        parent: Some(leaf),
-                        geodesic,
-                        alive: true,
-                        twig: None,
-                    };
-                    push_end(&mut nodes, &mut done, &mut owned, n);
-                }
-                continue;
-            }
-            let Some(&tip) = owned[leaf]
-                .iter()
-                .max_by(|&&a, &&b| dist[a as usize].total_cmp(&dist[b as usize]))
-            else {
-                // A ring with no vertex beyond it: a sliver of the wavefront inside a few
-                // triangles, not an end.
-                nodes[leaf].alive = false;
-                continue;
-            };
-            let tip_pos = verts[tip as usize];
-            let (chain, depth, _) = twig(leaf, &kids, &nodes, &surface);
-            if !options.trim_closed_ends {
-                let n = Node {
-                    pos: tip_pos,
-                    radius: 0.0,
-                    parent: Some(leaf),
-                    geodesic: dist[tip as usize],
-                    alive: true,
-                    twig: None,
-                };
-                push_end(&mut nodes, &mut done, &mut owned, n);
-                continue;
-            }
-            let (k, point, radius) = inscribed_end(&chain, &depth, &nodes);
-            for &i in &chain[..k] {
-                nodes[i].alive = false;
-            }
-            let keep = chain[k];
-            // The twig's wall, for the inscribed paths' end search.
-            let wall: Vec<u32> = if options.paths == CenterlinePaths::Inscribed {
-                chain
-                    .iter()
-                    .flat_map(|&i| owned[i].iter().copied())
-                    .collect()
-            } else {
-                Vec::new()
-            };
-            let n = Node {
-                pos: point,
-                radius,
-                parent: Some(keep),
-                geodesic: nodes[keep].geodesic,
-                alive: true,
-                twig: Some((tip_pos, wall)),
-            };
-            push_end(&mut nodes, &mut done, &mut owned, n);
-        }
-    }
+    place_ends(
+        &mut nodes,
+        &mut owned,
+        &is_boundary,
+        &source_set,
+        &surface,
+        verts,
+        &dist,
+        options,
+    );
 
     // A closed origin: start at the inscribed-sphere centre too.
     if options.trim_closed_ends && !source_loop {
