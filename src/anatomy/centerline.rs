@@ -713,33 +713,95 @@ fn place_ends(
     }
 }
 
-/// Extract the centerline tree of `mesh` from `origin` (a point on the wall at the ureter end,
-/// or on its open rim); without one, the largest open boundary, else the lowest vertex.
-pub fn extract_centerline(
-    mesh: &TriMesh,
-    origin: Option<Point3<f64>>,
-    options: &CenterlineOptions,
-) -> std::result::Result<Centerline, CenterlineError> {
-    let verts = mesh.vertices();
-    let nv = verts.len();
-    let edges = mesh.edges();
-    let mut warnings = Vec::new();
-    let lengths: Vec<f64> = edges
-        .iter()
-        .map(|(e, _)| (verts[e[1] as usize] - verts[e[0] as usize]).norm())
+/// One node per ring at its length-weighted centroid, radius the mean ring-to-centroid
+/// distance, after the root (node 0).
+fn ring_nodes(
+    element_pos: &[Point3<f64>],
+    element_level: &[i64],
+    ring_of_element: &[usize],
+    n_rings: usize,
+    segments: &[(u32, Point3<f64>, f64)],
+    (root_pos, root_radius): (Point3<f64>, f64),
+    step: f64,
+) -> Vec<Node> {
+    let mut w_sum = vec![0.0; n_rings];
+    let mut w_pos = vec![Vector3::zeros(); n_rings];
+    let mut p_sum = vec![Vector3::zeros(); n_rings];
+    let mut p_cnt = vec![0usize; n_rings];
+    let mut ring_level = vec![0i64; n_rings];
+    for (x, p) in element_pos.iter().enumerate() {
+        let r = ring_of_element[x];
+        p_sum[r] += p.coords;
+        p_cnt[r] += 1;
+        ring_level[r] = element_level[x];
+    }
+    for (x, mid, len) in segments {
+        let r = ring_of_element[*x as usize];
+        w_sum[r] += len;
+        w_pos[r] += mid.coords * *len;
+    }
+    let centre: Vec<Point3<f64>> = (0..n_rings)
+        .map(|r| {
+            if w_sum[r] > 0.0 {
+                Point3::from(w_pos[r] / w_sum[r])
+            } else {
+                Point3::from(p_sum[r] / p_cnt[r] as f64)
+            }
+        })
         .collect();
+    let mut r_sum = vec![0.0; n_rings];
+    for (x, mid, len) in segments {
+        let r = ring_of_element[*x as usize];
+        r_sum[r] += (mid - centre[r]).norm() * len;
+    }
+    let mut p_rad = vec![0.0; n_rings];
+    for (x, p) in element_pos.iter().enumerate() {
+        let r = ring_of_element[x];
+        p_rad[r] += (p - centre[r]).norm();
+    }
 
-    // Adjacency (CSR).
-    let (degree, adj) = csr_adjacency(nv, &edges);
+    // Nodes: 0 = root, 1 + r = ring r.
+    let mut nodes: Vec<Node> = Vec::with_capacity(n_rings + 1);
+    nodes.push(Node {
+        pos: root_pos,
+        radius: root_radius,
+        parent: None,
+        geodesic: 0.0,
+        alive: true,
+        twig: None,
+    });
+    for r in 0..n_rings {
+        nodes.push(Node {
+            pos: centre[r],
+            radius: if w_sum[r] > 0.0 {
+                r_sum[r] / w_sum[r]
+            } else {
+                p_rad[r] / p_cnt[r] as f64
+            },
+            parent: None,
+            geodesic: ring_level[r] as f64 * step,
+            alive: true,
+            twig: None,
+        });
+    }
+    nodes
+}
 
-    // Origin.
-    let loops = boundary_loops(mesh, &edges);
+/// Where the tree starts: the open boundary nearest `origin` (or the nearest vertex when it
+/// is on no boundary); without one, the largest open boundary, else the lowest vertex. Returns
+/// the kind, the source vertices, the root's position and radius.
+fn find_origin(
+    verts: &[Point3<f64>],
+    loops: &[Loop],
+    origin: Option<Point3<f64>>,
+) -> std::result::Result<(OriginKind, Vec<u32>, Point3<f64>, f64), CenterlineError> {
+    let nv = verts.len();
     let on_loop = |v: u32| {
         loops
             .iter()
             .position(|l| l.vertices.binary_search(&v).is_ok())
     };
-    let (kind, sources, root_pos, root_radius) = match origin {
+    let found = match origin {
         Some(p) => {
             if !p.iter().all(|v| v.is_finite()) {
                 return Err(CenterlineError::NonFiniteOrigin);
@@ -786,7 +848,53 @@ pub fn extract_centerline(
             }
         },
     };
-    let source_loop = sources.len() > 1 || on_loop(sources[0]).is_some();
+    Ok(found)
+}
+
+/// How the tree was made, in words (written into `centerline.json`).
+fn convention(paths: CenterlinePaths) -> &'static str {
+    match paths {
+        CenterlinePaths::Wavefront => {
+            "wavefront skeletonization: exact geodesic level sets (Dijkstra over mesh \
+             edges) every step_mm, one node per ring at its length-weighted centroid, \
+             radius = mean ring-to-centroid distance; closed ends end at the inscribed \
+             sphere centre (trim_closed_ends), open ends at their boundary centroid; \
+             total length = sum of node-to-parent distances"
+        }
+        CenterlinePaths::Inscribed => {
+            "ends from wavefront skeletonization (exact geodesic level sets every step_mm; \
+             closed ends at the inscribed sphere centre, open ends at their boundary \
+             centroid); branches = minimal paths from the origin to each end through the \
+             lumen voxels, cost length / R^2 (R = distance to the wall), merged into a \
+             tree and smoothed; radius = R; total length = sum of node-to-parent distances"
+        }
+    }
+}
+
+/// Extract the centerline tree of `mesh` from `origin` (a point on the wall at the ureter end,
+/// or on its open rim); without one, the largest open boundary, else the lowest vertex.
+pub fn extract_centerline(
+    mesh: &TriMesh,
+    origin: Option<Point3<f64>>,
+    options: &CenterlineOptions,
+) -> std::result::Result<Centerline, CenterlineError> {
+    let verts = mesh.vertices();
+    let nv = verts.len();
+    let edges = mesh.edges();
+    let mut warnings = Vec::new();
+    let lengths: Vec<f64> = edges
+        .iter()
+        .map(|(e, _)| (verts[e[1] as usize] - verts[e[0] as usize]).norm())
+        .collect();
+
+    // Adjacency (CSR).
+    let (degree, adj) = csr_adjacency(nv, &edges);
+
+    // Origin.
+    let loops = boundary_loops(mesh, &edges);
+    let (kind, sources, root_pos, root_radius) = find_origin(verts, &loops, origin)?;
+    let on_loop = |v: u32| loops.iter().any(|l| l.vertices.binary_search(&v).is_ok());
+    let source_loop = sources.len() > 1 || on_loop(sources[0]);
 
     // Geodesic distance (Dijkstra over the edges).
     let (dist, pred, order) = geodesic_distance(nv, &sources, &degree, &adj, &lengths);
@@ -888,67 +996,17 @@ pub fn extract_centerline(
         ring_of_element[x as usize] = *ring_of_root.entry(r).or_insert(next);
     }
     let n_rings = ring_of_root.len();
-    // Ring centroids and radii (length-weighted over the ring's segments).
-    let mut w_sum = vec![0.0; n_rings];
-    let mut w_pos = vec![Vector3::zeros(); n_rings];
-    let mut p_sum = vec![Vector3::zeros(); n_rings];
-    let mut p_cnt = vec![0usize; n_rings];
-    let mut ring_level = vec![0i64; n_rings];
-    for (x, p) in element_pos.iter().enumerate() {
-        let r = ring_of_element[x];
-        p_sum[r] += p.coords;
-        p_cnt[r] += 1;
-        ring_level[r] = element_level[x];
-    }
-    for (x, mid, len) in &segments {
-        let r = ring_of_element[*x as usize];
-        w_sum[r] += len;
-        w_pos[r] += mid.coords * *len;
-    }
-    let centre: Vec<Point3<f64>> = (0..n_rings)
-        .map(|r| {
-            if w_sum[r] > 0.0 {
-                Point3::from(w_pos[r] / w_sum[r])
-            } else {
-                Point3::from(p_sum[r] / p_cnt[r] as f64)
-            }
-        })
-        .collect();
-    let mut r_sum = vec![0.0; n_rings];
-    for (x, mid, len) in &segments {
-        let r = ring_of_element[*x as usize];
-        r_sum[r] += (mid - centre[r]).norm() * len;
-    }
-    let mut p_rad = vec![0.0; n_rings];
-    for (x, p) in element_pos.iter().enumerate() {
-        let r = ring_of_element[x];
-        p_rad[r] += (p - centre[r]).norm();
-    }
-
-    // Nodes: 0 = root, 1 + r = ring r.
-    let mut nodes: Vec<Node> = Vec::with_capacity(n_rings + 1);
-    nodes.push(Node {
-        pos: root_pos,
-        radius: root_radius,
-        parent: None,
-        geodesic: 0.0,
-        alive: true,
-        twig: None,
-    });
-    for r in 0..n_rings {
-        nodes.push(Node {
-            pos: centre[r],
-            radius: if w_sum[r] > 0.0 {
-                r_sum[r] / w_sum[r]
-            } else {
-                p_rad[r] / p_cnt[r] as f64
-            },
-            parent: None,
-            geodesic: ring_level[r] as f64 * step,
-            alive: true,
-            twig: None,
-        });
-    }
+    // Ring centroids and radii (length-weighted over the ring's segments); node 0 = the root,
+    // node 1 + r = ring r.
+    let mut nodes = ring_nodes(
+        &element_pos,
+        &element_level,
+        &ring_of_element,
+        n_rings,
+        &segments,
+        (root_pos, root_radius),
+        step,
+    );
     // Owner of every vertex: the ring just below it (node index), found down the shortest-path
     // tree in the order Dijkstra settled the vertices.
     let mut owner = vec![usize::MAX; nv];
@@ -1141,23 +1199,7 @@ pub fn extract_centerline(
         end_points,
         num_mesh_vertices: nv,
         unreached_vertices: unreached,
-        convention: match paths {
-            CenterlinePaths::Wavefront => {
-                "wavefront skeletonization: exact geodesic level sets (Dijkstra over mesh \
-                 edges) every step_mm, one node per ring at its length-weighted centroid, \
-                 radius = mean ring-to-centroid distance; closed ends end at the inscribed \
-                 sphere centre (trim_closed_ends), open ends at their boundary centroid; \
-                 total length = sum of node-to-parent distances"
-            }
-            CenterlinePaths::Inscribed => {
-                "ends from wavefront skeletonization (exact geodesic level sets every step_mm; \
-                 closed ends at the inscribed sphere centre, open ends at their boundary \
-                 centroid); branches = minimal paths from the origin to each end through the \
-                 lumen voxels, cost length / R^2 (R = distance to the wall), merged into a \
-                 tree and smoothed; radius = R; total length = sum of node-to-parent distances"
-            }
-        }
-        .into(),
+        convention: convention(paths).into(),
         warnings,
     })
 }
