@@ -871,6 +871,108 @@ fn convention(paths: CenterlinePaths) -> &'static str {
     }
 }
 
+/// The level (ring index) of vertex `v`: its geodesic distance in steps; -1 if unreached.
+fn level_of(dist: &[f64], step: f64, v: u32) -> i64 {
+    let d = dist[v as usize];
+    if d.is_finite() {
+        (d / step).floor() as i64
+    } else {
+        -1
+    }
+}
+
+/// The index of edge `a`–`b` in the sorted edge list (`u32::MAX` if there is none).
+fn edge_index(edges: &[([u32; 2], u32)], a: u32, b: u32) -> u32 {
+    let key = [a.min(b), a.max(b)];
+    edges
+        .binary_search_by(|(e, _)| e.cmp(&key))
+        .map_or(u32::MAX, |k| k as u32)
+}
+
+/// Where each level set (every `step` of geodesic distance) crosses each edge: the element
+/// of every (edge, level), and the elements' positions and levels.
+#[allow(clippy::type_complexity)]
+fn level_crossings(
+    verts: &[Point3<f64>],
+    edges: &[([u32; 2], u32)],
+    dist: &[f64],
+    step: f64,
+) -> (HashMap<(u32, i64), u32>, Vec<Point3<f64>>, Vec<i64>) {
+    let level = |v: u32| level_of(dist, step, v);
+    let mut element_of: HashMap<(u32, i64), u32> = HashMap::new();
+    let mut element_pos: Vec<Point3<f64>> = Vec::new();
+    let mut element_level: Vec<i64> = Vec::new();
+    for (k, (e, _)) in edges.iter().enumerate() {
+        let (mut a, mut b) = (e[0], e[1]);
+        if !(dist[a as usize].is_finite() && dist[b as usize].is_finite()) {
+            continue;
+        }
+        if dist[a as usize] > dist[b as usize] {
+            std::mem::swap(&mut a, &mut b);
+        }
+        let (da, db) = (dist[a as usize], dist[b as usize]);
+        for j in level(a) + 1..=level(b) {
+            let t = ((j as f64 * step - da) / (db - da)).clamp(0.0, 1.0);
+            let (pa, pb) = (verts[a as usize], verts[b as usize]);
+            element_of.insert((k as u32, j), element_pos.len() as u32);
+            element_pos.push(pa + (pb - pa) * t);
+            element_level.push(j);
+        }
+    }
+    (element_of, element_pos, element_level)
+}
+
+/// The crossing points of one level joined through the triangles into rings: every
+/// element's ring, the number of rings, and the ring segments (element, midpoint, length).
+#[allow(clippy::type_complexity)]
+fn level_rings(
+    mesh: &TriMesh,
+    edges: &[([u32; 2], u32)],
+    dist: &[f64],
+    step: f64,
+    element_of: &HashMap<(u32, i64), u32>,
+    element_pos: &[Point3<f64>],
+) -> (Vec<usize>, usize, Vec<(u32, Point3<f64>, f64)>) {
+    let level = |v: u32| level_of(dist, step, v);
+    let edge_id = |a: u32, b: u32| edge_index(edges, a, b);
+    let mut uf = UnionFind::new(element_pos.len());
+    let mut segments: Vec<(u32, Point3<f64>, f64)> = Vec::new();
+    for tri in mesh.triangles() {
+        if tri.iter().any(|&v| !dist[v as usize].is_finite()) {
+            continue;
+        }
+        let mut s = *tri;
+        s.sort_by(|&a, &b| dist[a as usize].total_cmp(&dist[b as usize]));
+        let (l0, l1, l2) = (level(s[0]), level(s[1]), level(s[2]));
+        let e02 = edge_id(s[0], s[2]);
+        let e01 = edge_id(s[0], s[1]);
+        let e12 = edge_id(s[1], s[2]);
+        for j in l0 + 1..=l2 {
+            let other = if j <= l1 { e01 } else { e12 };
+            let (Some(&x), Some(&y)) = (element_of.get(&(e02, j)), element_of.get(&(other, j)))
+            else {
+                continue;
+            };
+            uf.union(x, y);
+            let (px, py) = (element_pos[x as usize], element_pos[y as usize]);
+            segments.push((
+                x,
+                Point3::from((px.coords + py.coords) * 0.5),
+                (py - px).norm(),
+            ));
+        }
+    }
+    let mut ring_of_root: HashMap<u32, usize> = HashMap::new();
+    let mut ring_of_element = vec![0usize; element_pos.len()];
+    for x in 0..element_pos.len() as u32 {
+        let r = uf.find(x);
+        let next = ring_of_root.len();
+        ring_of_element[x as usize] = *ring_of_root.entry(r).or_insert(next);
+    }
+    let n_rings = ring_of_root.len();
+    (ring_of_element, n_rings, segments)
+}
+
 /// Extract the centerline tree of `mesh` from `origin` (a point on the wall at the ureter end,
 /// or on its open rim); without one, the largest open boundary, else the lowest vertex.
 pub fn extract_centerline(
@@ -924,78 +1026,14 @@ pub fn extract_centerline(
     } else {
         step
     };
-    let level = |v: u32| -> i64 {
-        let d = dist[v as usize];
-        if d.is_finite() {
-            (d / step).floor() as i64
-        } else {
-            -1
-        }
-    };
-    let edge_id = |a: u32, b: u32| -> u32 {
-        let key = [a.min(b), a.max(b)];
-        edges
-            .binary_search_by(|(e, _)| e.cmp(&key))
-            .map_or(u32::MAX, |k| k as u32)
-    };
+    let level = |v: u32| level_of(&dist, step, v);
+    let edge_id = |a: u32, b: u32| edge_index(&edges, a, b);
 
-    // Crossing points: (edge, level) → element.
-    let mut element_of: HashMap<(u32, i64), u32> = HashMap::new();
-    let mut element_pos: Vec<Point3<f64>> = Vec::new();
-    let mut element_level: Vec<i64> = Vec::new();
-    for (k, (e, _)) in edges.iter().enumerate() {
-        let (mut a, mut b) = (e[0], e[1]);
-        if !(dist[a as usize].is_finite() && dist[b as usize].is_finite()) {
-            continue;
-        }
-        if dist[a as usize] > dist[b as usize] {
-            std::mem::swap(&mut a, &mut b);
-        }
-        let (da, db) = (dist[a as usize], dist[b as usize]);
-        for j in level(a) + 1..=level(b) {
-            let t = ((j as f64 * step - da) / (db - da)).clamp(0.0, 1.0);
-            let (pa, pb) = (verts[a as usize], verts[b as usize]);
-            element_of.insert((k as u32, j), element_pos.len() as u32);
-            element_pos.push(pa + (pb - pa) * t);
-            element_level.push(j);
-        }
-    }
-    // Rings: crossing points joined through triangles.
-    let mut uf = UnionFind::new(element_pos.len());
-    let mut segments: Vec<(u32, Point3<f64>, f64)> = Vec::new();
-    for tri in mesh.triangles() {
-        if tri.iter().any(|&v| !dist[v as usize].is_finite()) {
-            continue;
-        }
-        let mut s = *tri;
-        s.sort_by(|&a, &b| dist[a as usize].total_cmp(&dist[b as usize]));
-        let (l0, l1, l2) = (level(s[0]), level(s[1]), level(s[2]));
-        let e02 = edge_id(s[0], s[2]);
-        let e01 = edge_id(s[0], s[1]);
-        let e12 = edge_id(s[1], s[2]);
-        for j in l0 + 1..=l2 {
-            let other = if j <= l1 { e01 } else { e12 };
-            let (Some(&x), Some(&y)) = (element_of.get(&(e02, j)), element_of.get(&(other, j)))
-            else {
-                continue;
-            };
-            uf.union(x, y);
-            let (px, py) = (element_pos[x as usize], element_pos[y as usize]);
-            segments.push((
-                x,
-                Point3::from((px.coords + py.coords) * 0.5),
-                (py - px).norm(),
-            ));
-        }
-    }
-    let mut ring_of_root: HashMap<u32, usize> = HashMap::new();
-    let mut ring_of_element = vec![0usize; element_pos.len()];
-    for x in 0..element_pos.len() as u32 {
-        let r = uf.find(x);
-        let next = ring_of_root.len();
-        ring_of_element[x as usize] = *ring_of_root.entry(r).or_insert(next);
-    }
-    let n_rings = ring_of_root.len();
+    // Crossing points of the level sets with the edges, (edge, level) → element, joined
+    // through the triangles into rings.
+    let (element_of, element_pos, element_level) = level_crossings(verts, &edges, &dist, step);
+    let (ring_of_element, n_rings, segments) =
+        level_rings(mesh, &edges, &dist, step, &element_of, &element_pos);
     // Ring centroids and radii (length-weighted over the ring's segments); node 0 = the root,
     // node 1 + r = ring r.
     let mut nodes = ring_nodes(
