@@ -973,6 +973,89 @@ fn level_rings(
     (ring_of_element, n_rings, segments)
 }
 
+/// The branches as minimal paths through the lumen voxels from the root to each end of the
+/// wavefront tree `out` (ends `end_points`, twigs `out_twig`): the tree's nodes, its ends and
+/// the voxel pitch; `None` (with a warning) when no path was found.
+#[allow(clippy::too_many_arguments)]
+fn inscribed_branches(
+    surface: &MeshSurface,
+    loops: &[Loop],
+    edges: &[([u32; 2], u32)],
+    lengths: &[f64],
+    out: &[CenterlineNode],
+    out_twig: &[Option<(Point3<f64>, Vec<u32>)>],
+    end_points: &[usize],
+    warnings: &mut Vec<String>,
+) -> Option<(Vec<CenterlineNode>, Vec<usize>, f64)> {
+    // Voxels fine enough for the narrowest lumens: a quarter of the 20th-percentile ring
+    // radius, at most the median edge length.
+    let mut radii: Vec<f64> = out
+        .iter()
+        .map(|n| n.radius_mm)
+        .filter(|&r| r > 0.0)
+        .collect();
+    radii.sort_by(f64::total_cmp);
+    let mut l = lengths.to_vec();
+    l.sort_by(f64::total_cmp);
+    let median_edge = l[l.len() / 2];
+    let pitch = radii
+        .get(radii.len() / 5)
+        .map_or(median_edge, |r| (r / 4.0).min(median_edge));
+    let caps: Vec<(Point3<f64>, Vec<[u32; 2]>)> = loops
+        .iter()
+        .map(|lp| {
+            let e = edges
+                .iter()
+                .filter(|(e, n)| {
+                    *n == 1
+                        && lp.vertices.binary_search(&e[0]).is_ok()
+                        && lp.vertices.binary_search(&e[1]).is_ok()
+                })
+                .map(|(e, _)| *e)
+                .collect();
+            (lp.centroid, e)
+        })
+        .collect();
+    let root = Point3::from(out[0].position_mm);
+    let ends: Vec<EndSpec> = end_points
+        .iter()
+        .map(|&i| match &out_twig[i] {
+            Some((tip, wall)) => EndSpec {
+                point: *tip,
+                twig: wall.clone(),
+            },
+            None => EndSpec {
+                point: Point3::from(out[i].position_mm),
+                twig: Vec::new(),
+            },
+        })
+        .collect();
+    let Some(tree) = inscribed_paths(surface, &caps, root, &ends, pitch) else {
+        warnings.push(format!(
+            "no inscribed path through the lumen at a voxel pitch of {pitch:.3} mm: the \
+             branches are the wavefront's"
+        ));
+        return None;
+    };
+    if tree.max_snap_mm > 2.0 * tree.pitch_mm {
+        warnings.push(format!(
+            "an end of the centerline lies {:.2} mm from the lumen voxels (pitch {:.2} mm)",
+            tree.max_snap_mm, tree.pitch_mm
+        ));
+    }
+    let nodes = tree
+        .nodes
+        .iter()
+        .map(|n| CenterlineNode {
+            position_mm: [n.pos.x, n.pos.y, n.pos.z],
+            radius_mm: n.radius,
+            parent: n.parent,
+            geodesic_mm: n.arc_mm,
+        })
+        .collect();
+    Some((nodes, tree.end_nodes, tree.pitch_mm))
+}
+
 /// Extract the centerline tree of `mesh` from `origin` (a point on the wall at the ureter end,
 /// or on its open rim); without one, the largest open boundary, else the lowest vertex.
 pub fn extract_centerline(
@@ -1143,76 +1226,20 @@ pub fn extract_centerline(
     let mut paths = CenterlinePaths::Wavefront;
     let mut voxel_mm = None;
     if options.paths == CenterlinePaths::Inscribed && !end_points.is_empty() {
-        // Voxels fine enough for the narrowest lumens: a quarter of the 20th-percentile ring
-        // radius, at most the median edge length.
-        let mut radii: Vec<f64> = out
-            .iter()
-            .map(|n| n.radius_mm)
-            .filter(|&r| r > 0.0)
-            .collect();
-        radii.sort_by(f64::total_cmp);
-        let mut l = lengths.clone();
-        l.sort_by(f64::total_cmp);
-        let median_edge = l[l.len() / 2];
-        let pitch = radii
-            .get(radii.len() / 5)
-            .map_or(median_edge, |r| (r / 4.0).min(median_edge));
-        let caps: Vec<(Point3<f64>, Vec<[u32; 2]>)> = loops
-            .iter()
-            .map(|lp| {
-                let e = edges
-                    .iter()
-                    .filter(|(e, n)| {
-                        *n == 1
-                            && lp.vertices.binary_search(&e[0]).is_ok()
-                            && lp.vertices.binary_search(&e[1]).is_ok()
-                    })
-                    .map(|(e, _)| *e)
-                    .collect();
-                (lp.centroid, e)
-            })
-            .collect();
-        let root = Point3::from(out[0].position_mm);
-        let ends: Vec<EndSpec> = end_points
-            .iter()
-            .map(|&i| match &out_twig[i] {
-                Some((tip, wall)) => EndSpec {
-                    point: *tip,
-                    twig: wall.clone(),
-                },
-                None => EndSpec {
-                    point: Point3::from(out[i].position_mm),
-                    twig: Vec::new(),
-                },
-            })
-            .collect();
-        match inscribed_paths(&surface, &caps, root, &ends, pitch) {
-            Some(tree) => {
-                if tree.max_snap_mm > 2.0 * tree.pitch_mm {
-                    warnings.push(format!(
-                        "an end of the centerline lies {:.2} mm from the lumen voxels (pitch \
-                         {:.2} mm)",
-                        tree.max_snap_mm, tree.pitch_mm
-                    ));
-                }
-                out = tree
-                    .nodes
-                    .iter()
-                    .map(|n| CenterlineNode {
-                        position_mm: [n.pos.x, n.pos.y, n.pos.z],
-                        radius_mm: n.radius,
-                        parent: n.parent,
-                        geodesic_mm: n.arc_mm,
-                    })
-                    .collect();
-                end_points = tree.end_nodes;
-                paths = CenterlinePaths::Inscribed;
-                voxel_mm = Some(tree.pitch_mm);
-            }
-            None => warnings.push(format!(
-                "no inscribed path through the lumen at a voxel pitch of {pitch:.3} mm: the \
-                 branches are the wavefront's"
-            )),
+        if let Some((nodes, ends, pitch)) = inscribed_branches(
+            &surface,
+            &loops,
+            &edges,
+            &lengths,
+            &out,
+            &out_twig,
+            &end_points,
+            &mut warnings,
+        ) {
+            out = nodes;
+            end_points = ends;
+            paths = CenterlinePaths::Inscribed;
+            voxel_mm = Some(pitch);
         }
     }
     let total_length_mm = tree_length(&out);
