@@ -1056,6 +1056,54 @@ fn inscribed_branches(
     Some((nodes, tree.end_nodes, tree.pitch_mm))
 }
 
+/// Every ring's parent node: the ring one level down along the edge its first element lies on,
+/// else the owner of that edge's lower vertex (the root at level 1).
+fn link_parents(
+    nodes: &mut [Node],
+    edges: &[([u32; 2], u32)],
+    dist: &[f64],
+    step: f64,
+    (element_of, element_level): (&HashMap<(u32, i64), u32>, &[i64]),
+    ring_of_element: &[usize],
+    owner: &[usize],
+) {
+    let level = |v: u32| level_of(dist, step, v);
+    let n_rings = nodes.len() - 1;
+    let mut ring_element = vec![u32::MAX; n_rings];
+    for (x, &r) in ring_of_element.iter().enumerate() {
+        if ring_element[r] == u32::MAX {
+            ring_element[r] = x as u32;
+        }
+    }
+    let element_edge: Vec<u32> = {
+        let mut ee = vec![0u32; element_level.len()];
+        for (&(e, _), &x) in element_of {
+            ee[x as usize] = e;
+        }
+        ee
+    };
+    for r in 0..n_rings {
+        let x = ring_element[r] as usize;
+        let j = element_level[x];
+        let e = edges[element_edge[x] as usize].0;
+        let lo = if dist[e[0] as usize] <= dist[e[1] as usize] {
+            e[0]
+        } else {
+            e[1]
+        };
+        let parent = if j - 1 > level(lo) {
+            element_of
+                .get(&(element_edge[x], j - 1))
+                .map_or(0, |&y| 1 + ring_of_element[y as usize])
+        } else if j - 1 == 0 {
+            0
+        } else {
+            owner[lo as usize]
+        };
+        nodes[1 + r].parent = Some(if parent == usize::MAX { 0 } else { parent });
+    }
+}
+
 /// Extract the centerline tree of `mesh` from `origin` (a point on the wall at the ureter end,
 /// or on its open rim); without one, the largest open boundary, else the lowest vertex.
 pub fn extract_centerline(
@@ -1143,40 +1191,17 @@ pub fn extract_centerline(
             owner[p as usize]
         };
     }
-    // Parents.
-    let mut ring_element = vec![u32::MAX; n_rings];
-    for (x, &r) in ring_of_element.iter().enumerate() {
-        if ring_element[r] == u32::MAX {
-            ring_element[r] = x as u32;
-        }
-    }
-    let element_edge: Vec<u32> = {
-        let mut ee = vec![0u32; element_pos.len()];
-        for (&(e, _), &x) in &element_of {
-            ee[x as usize] = e;
-        }
-        ee
-    };
-    for r in 0..n_rings {
-        let x = ring_element[r] as usize;
-        let j = element_level[x];
-        let e = edges[element_edge[x] as usize].0;
-        let lo = if dist[e[0] as usize] <= dist[e[1] as usize] {
-            e[0]
-        } else {
-            e[1]
-        };
-        let parent = if j - 1 > level(lo) {
-            element_of
-                .get(&(element_edge[x], j - 1))
-                .map_or(0, |&y| 1 + ring_of_element[y as usize])
-        } else if j - 1 == 0 {
-            0
-        } else {
-            owner[lo as usize]
-        };
-        nodes[1 + r].parent = Some(if parent == usize::MAX { 0 } else { parent });
-    }
+    // Parents: the ring one level down along the edge a ring's first element lies on, else
+    // the owner of that edge's lower vertex.
+    link_parents(
+        &mut nodes,
+        &edges,
+        &dist,
+        step,
+        (&element_of, &element_level),
+        &ring_of_element,
+        &owner,
+    );
 
     // Ends.
     let is_boundary = {
