@@ -1252,20 +1252,30 @@ fn invalid(key: impl Into<String>, message: impl Into<String>) -> Invalid {
     (key.into(), message.into())
 }
 
+/// Every `(key, value)` a finite number > 0.
+fn all_positive(values: &[(&str, f64)]) -> std::result::Result<(), Invalid> {
+    match values.iter().find(|(_, v)| !(v.is_finite() && *v > 0.0)) {
+        Some((key, value)) => Err(invalid(
+            *key,
+            format!("expected a number > 0, found {value}"),
+        )),
+        None => Ok(()),
+    }
+}
+
 impl VideoOptions {
     /// Its values, checked: the first bad one as (key, what was expected).
     fn check(&self, width: u32, height: u32) -> std::result::Result<(), Invalid> {
-        let v = self;
-        if !(v.fps.is_finite() && v.fps > 0.0) {
+        if !(self.fps.is_finite() && self.fps > 0.0) {
             return Err(invalid(
                 "video.fps",
-                format!("expected a frame rate > 0, found {}", v.fps),
+                format!("expected a frame rate > 0, found {}", self.fps),
             ));
         }
-        if v.max_side == Some(0) {
+        if self.max_side == Some(0) {
             return Err(invalid("video.max_side", "expected a size > 0 pixels"));
         }
-        if let Some([x, y, w, h]) = v.crop {
+        if let Some([x, y, w, h]) = self.crop {
             if w == 0 || h == 0 || x + w > width || y + h > height {
                 return Err(invalid(
                     "video.crop",
@@ -1283,14 +1293,13 @@ impl VideoOptions {
 impl SiftOptions {
     /// Its values, checked: the first bad one as (key, what was expected).
     fn check(&self) -> std::result::Result<(), Invalid> {
-        let s = self;
-        if s.peak_threshold.is_nan() || s.peak_threshold <= 0.0 {
+        if self.peak_threshold.is_nan() || self.peak_threshold <= 0.0 {
             return Err(invalid(
                 "sift.peak_threshold",
                 "expected a number > 0 (RAUL default 0.002)",
             ));
         }
-        if s.max_num_features == 0 {
+        if self.max_num_features == 0 {
             return Err(invalid("sift.max_num_features", "expected a count > 0"));
         }
         Ok(())
@@ -1300,32 +1309,34 @@ impl SiftOptions {
 impl MatchingOptions {
     /// Its values, checked: the first bad one as (key, what was expected).
     fn check(&self) -> std::result::Result<(), Invalid> {
-        let m = self;
-        if !(m.max_ratio > 0.0 && m.max_ratio <= 1.0) {
+        if !(self.max_ratio > 0.0 && self.max_ratio <= 1.0) {
             return Err(invalid(
                 "matching.max_ratio",
-                format!("expected a ratio in (0, 1], found {}", m.max_ratio),
+                format!("expected a ratio in (0, 1], found {}", self.max_ratio),
             ));
         }
-        if !(m.min_inlier_ratio >= 0.0 && m.min_inlier_ratio <= 1.0) {
+        if !(self.min_inlier_ratio >= 0.0 && self.min_inlier_ratio <= 1.0) {
             return Err(invalid(
                 "matching.min_inlier_ratio",
                 "expected a ratio in [0, 1]",
             ));
         }
-        if m.min_num_inliers < 8 || m.min_num_inliers > m.min_num_matches {
+        if self.min_num_inliers < 8 || self.min_num_inliers > self.min_num_matches {
             return Err(invalid(
                 "matching.min_num_inliers",
                 format!(
                     "expected 8 to matching.min_num_matches ({}) verified matches, found {}",
-                    m.min_num_matches, m.min_num_inliers
+                    self.min_num_matches, self.min_num_inliers
                 ),
             ));
         }
-        if m.verification_jobs == 0 || m.verification_jobs > 64 {
+        if self.verification_jobs == 0 || self.verification_jobs > 64 {
             return Err(invalid(
                 "matching.verification_jobs",
-                format!("expected 1 to 64 processes, found {}", m.verification_jobs),
+                format!(
+                    "expected 1 to 64 processes, found {}",
+                    self.verification_jobs
+                ),
             ));
         }
         Ok(())
@@ -1348,32 +1359,31 @@ impl RetrievalOptions {
 impl MappingOptions {
     /// Its values, checked: the first bad one as (key, what was expected).
     fn check(&self) -> std::result::Result<(), Invalid> {
-        let mp = self;
-        if !(mp.init_min_tri_angle_deg.is_finite() && mp.init_min_tri_angle_deg > 0.0) {
+        if !(self.init_min_tri_angle_deg.is_finite() && self.init_min_tri_angle_deg > 0.0) {
             return Err(invalid(
                 "mapping.init_min_tri_angle_deg",
                 "expected an angle > 0 (degrees)",
             ));
         }
-        if mp.ba_local_num_images < 2 {
+        if self.ba_local_num_images < 2 {
             return Err(invalid(
                 "mapping.ba_local_num_images",
                 "expected at least 2 images",
             ));
         }
-        if mp.ba_local_max_refinements < 1 {
+        if self.ba_local_max_refinements < 1 {
             return Err(invalid(
                 "mapping.ba_local_max_refinements",
                 "expected at least 1 (adjustments after each registered image)",
             ));
         }
-        if !(mp.ba_global_ratio.is_finite() && mp.ba_global_ratio > 1.0) {
+        if !(self.ba_global_ratio.is_finite() && self.ba_global_ratio > 1.0) {
             return Err(invalid(
                 "mapping.ba_global_ratio",
                 "expected a ratio > 1 (e.g. 1.05)",
             ));
         }
-        if mp.abs_pose_min_num_inliers < 4 {
+        if self.abs_pose_min_num_inliers < 4 {
             return Err(invalid(
                 "mapping.abs_pose_min_num_inliers",
                 "expected at least 4 inliers",
@@ -1422,34 +1432,26 @@ impl LocalizationOptions {
 impl MetricsOptions {
     /// Its values, checked: the first bad one as (key, what was expected).
     fn check(&self) -> std::result::Result<(), Invalid> {
-        let mt = self;
-        for (key, value) in [
-            ("metrics.resample_hz", mt.resample_hz),
-            ("metrics.max_gap_s", mt.max_gap_s),
-            ("metrics.max_speed_mm_s", mt.max_speed_mm_s),
-        ] {
-            if !(value.is_finite() && value > 0.0) {
-                return Err(invalid(
-                    key,
-                    format!("expected a number > 0, found {value}"),
-                ));
-            }
-        }
-        if let Some(f) = mt.lowpass_hz {
-            if !(f > 0.0 && f < mt.resample_hz / 2.0) {
+        all_positive(&[
+            ("metrics.resample_hz", self.resample_hz),
+            ("metrics.max_gap_s", self.max_gap_s),
+            ("metrics.max_speed_mm_s", self.max_speed_mm_s),
+        ])?;
+        if let Some(f) = self.lowpass_hz {
+            if !(f > 0.0 && f < self.resample_hz / 2.0) {
                 return Err(invalid(
                     "metrics.lowpass_hz",
                     format!(
                         "expected a cut-off between 0 and half of resample_hz ({}), found {f}",
-                        mt.resample_hz / 2.0
+                        self.resample_hz / 2.0
                     ),
                 ));
             }
         }
-        if !matches!(mt.lowpass_order, 2 | 4 | 6 | 8) {
+        if !matches!(self.lowpass_order, 2 | 4 | 6 | 8) {
             return Err(invalid(
                 "metrics.lowpass_order",
-                format!("expected 2, 4, 6 or 8, found {}", mt.lowpass_order),
+                format!("expected 2, 4, 6 or 8, found {}", self.lowpass_order),
             ));
         }
         Ok(())
@@ -1459,57 +1461,49 @@ impl MetricsOptions {
 impl crate::anatomy::AnatomyOptions {
     /// Its values, checked: the first bad one as (key, what was expected).
     fn check(&self) -> std::result::Result<(), Invalid> {
-        let an = self;
-        for (key, value) in [
-            ("anatomy.calyx_reach", an.calyx_reach),
-            ("anatomy.max_speed_mm_s", an.max_speed_mm_s),
-            ("anatomy.wall_threshold_mm", an.wall_threshold_mm),
+        all_positive(&[
+            ("anatomy.calyx_reach", self.calyx_reach),
+            ("anatomy.max_speed_mm_s", self.max_speed_mm_s),
+            ("anatomy.wall_threshold_mm", self.wall_threshold_mm),
             (
                 "anatomy.inspect_max_distance_mm",
-                an.inspect_max_distance_mm,
+                self.inspect_max_distance_mm,
             ),
-        ] {
-            if !(value.is_finite() && value > 0.0) {
-                return Err(invalid(
-                    key,
-                    format!("expected a number > 0, found {value}"),
-                ));
-            }
-        }
-        if !(an.merge_s.is_finite() && an.merge_s >= 0.0) {
+        ])?;
+        if !(self.merge_s.is_finite() && self.merge_s >= 0.0) {
             return Err(invalid(
                 "anatomy.merge_s",
-                format!("expected seconds >= 0, found {}", an.merge_s),
+                format!("expected seconds >= 0, found {}", self.merge_s),
             ));
         }
-        if !(an.inspect_angle_deg > 0.0 && an.inspect_angle_deg <= 180.0) {
+        if !(self.inspect_angle_deg > 0.0 && self.inspect_angle_deg <= 180.0) {
             return Err(invalid(
                 "anatomy.inspect_angle_deg",
                 format!(
                     "expected degrees in (0, 180], found {}",
-                    an.inspect_angle_deg
+                    self.inspect_angle_deg
                 ),
             ));
         }
-        if !(an.inspect_max_incidence_deg > 0.0 && an.inspect_max_incidence_deg <= 90.0) {
+        if !(self.inspect_max_incidence_deg > 0.0 && self.inspect_max_incidence_deg <= 90.0) {
             return Err(invalid(
                 "anatomy.inspect_max_incidence_deg",
                 format!(
                     "expected degrees in (0, 90], found {}",
-                    an.inspect_max_incidence_deg
+                    self.inspect_max_incidence_deg
                 ),
             ));
         }
-        if !(an.inspect_every_s.is_finite() && an.inspect_every_s >= 0.0) {
+        if !(self.inspect_every_s.is_finite() && self.inspect_every_s >= 0.0) {
             return Err(invalid(
                 "anatomy.inspect_every_s",
-                format!("expected seconds >= 0, found {}", an.inspect_every_s),
+                format!("expected seconds >= 0, found {}", self.inspect_every_s),
             ));
         }
-        if !an.tip_offset_mm.is_finite() {
+        if !self.tip_offset_mm.is_finite() {
             return Err(invalid(
                 "anatomy.tip_offset_mm",
-                format!("expected a number of mm, found {}", an.tip_offset_mm),
+                format!("expected a number of mm, found {}", self.tip_offset_mm),
             ));
         }
         Ok(())
@@ -1519,35 +1513,30 @@ impl crate::anatomy::AnatomyOptions {
 impl RegistrationOptions {
     /// Its values, checked: the first bad one as (key, what was expected).
     fn check(&self) -> std::result::Result<(), Invalid> {
-        let rg = self;
-        if rg.max_iterations == 0 {
+        if self.max_iterations == 0 {
             return Err(invalid(
                 "registration.max_iterations",
                 "expected at least 1",
             ));
         }
-        for (key, value) in [
-            ("registration.tolerance", rg.tolerance),
-            ("registration.max_scale_change", rg.max_scale_change),
+        all_positive(&[
+            ("registration.tolerance", self.tolerance),
+            ("registration.max_scale_change", self.max_scale_change),
             (
                 "registration.max_reprojection_error_px",
-                rg.max_reprojection_error_px,
+                self.max_reprojection_error_px,
             ),
-        ] {
-            if !(value.is_finite() && value > 0.0) {
-                return Err(invalid(
-                    key,
-                    format!("expected a number > 0, found {value}"),
-                ));
-            }
-        }
-        if !(rg.keep_fraction > 0.0 && rg.keep_fraction <= 1.0) {
+        ])?;
+        if !(self.keep_fraction > 0.0 && self.keep_fraction <= 1.0) {
             return Err(invalid(
                 "registration.keep_fraction",
-                format!("expected a fraction in (0, 1], found {}", rg.keep_fraction),
+                format!(
+                    "expected a fraction in (0, 1], found {}",
+                    self.keep_fraction
+                ),
             ));
         }
-        if let Some(d) = rg.max_correspondence_mm {
+        if let Some(d) = self.max_correspondence_mm {
             if !(d.is_finite() && d > 0.0) {
                 return Err(invalid(
                     "registration.max_correspondence_mm",
@@ -1562,19 +1551,11 @@ impl RegistrationOptions {
 impl EvaluationOptions {
     /// Its values, checked: the first bad one as (key, what was expected).
     fn check(&self) -> std::result::Result<(), Invalid> {
-        let ev = self;
-        for (key, value) in [
-            ("evaluation.em_rate_hz", ev.em_rate_hz),
-            ("evaluation.max_time_diff_s", ev.max_time_diff_s),
-            ("evaluation.offset_search_s", ev.offset_search_s),
-        ] {
-            if !(value.is_finite() && value > 0.0) {
-                return Err(invalid(
-                    key,
-                    format!("expected a number > 0, found {value}"),
-                ));
-            }
-        }
+        all_positive(&[
+            ("evaluation.em_rate_hz", self.em_rate_hz),
+            ("evaluation.max_time_diff_s", self.max_time_diff_s),
+            ("evaluation.offset_search_s", self.offset_search_s),
+        ])?;
         Ok(())
     }
 }
@@ -1582,8 +1563,7 @@ impl EvaluationOptions {
 impl crate::anatomy::CenterlineOptions {
     /// Its values, checked: the first bad one as (key, what was expected).
     fn check(&self) -> std::result::Result<(), Invalid> {
-        let cl = self;
-        if let Some(step) = cl.step_mm {
+        if let Some(step) = self.step_mm {
             if !(step.is_finite() && step > 0.0) {
                 return Err(invalid(
                     "centerline.step_mm",
@@ -1591,7 +1571,7 @@ impl crate::anatomy::CenterlineOptions {
                 ));
             }
         }
-        if !(cl.min_branch_radii.is_finite() && cl.min_branch_radii >= 0.0) {
+        if !(self.min_branch_radii.is_finite() && self.min_branch_radii >= 0.0) {
             return Err(invalid(
                 "centerline.min_branch_radii",
                 "expected a number >= 0",
