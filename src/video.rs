@@ -324,19 +324,10 @@ pub fn extract_frames(
         m.save(&p).map_err(Error::write(&p))?;
     }
 
-    // An image folder's frames also name the image each came from.
-    let mut csv = String::from(if listing.is_some() {
-        "frame,t_s,source\n"
-    } else {
-        "frame,t_s\n"
-    });
-    for f in &frames {
-        match &f.source {
-            Some(source) => csv.push_str(&format!("{},{:.6},{source}\n", f.name, f.t_s)),
-            None => csv.push_str(&format!("{},{:.6}\n", f.name, f.t_s)),
-        }
-    }
-    write_atomic(&tmp.join("timestamps.csv"), csv.as_bytes())?;
+    write_atomic(
+        &tmp.join("timestamps.csv"),
+        timestamps_csv(&frames, listing.is_some()).as_bytes(),
+    )?;
     let set = FrameSet {
         video_id: req.video_id.to_string(),
         source: src.clone(),
@@ -359,6 +350,23 @@ pub fn extract_frames(
     write_json_atomic(&tmp.join("frames.json"), &stored)?;
     replace_dir(&tmp, out_dir)?;
     Ok(set)
+}
+
+/// `timestamps.csv`: every frame's name and time; an image folder's frames also name the
+/// image each came from.
+fn timestamps_csv(frames: &[Frame], from_images: bool) -> String {
+    let mut csv = String::from(if from_images {
+        "frame,t_s,source\n"
+    } else {
+        "frame,t_s\n"
+    });
+    for f in frames {
+        match &f.source {
+            Some(source) => csv.push_str(&format!("{},{:.6},{source}\n", f.name, f.t_s)),
+            None => csv.push_str(&format!("{},{:.6}\n", f.name, f.t_s)),
+        }
+    }
+    csv
 }
 
 /// Size after scaling the longest side down to `max_side` (never up).
