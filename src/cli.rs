@@ -57,6 +57,9 @@ pub enum Command {
     Run(RunArgs),
     /// Skill study over phantoms: group statistics, Mann-Whitney U, figures, report.html.
     Study(StudyArgs),
+    /// State of a study submitted to Slurm: per phantom and query done / pending / running /
+    /// failed, with the log of what did not finish.
+    Status(StatusArgs),
     /// The paper's Table I: plain SfM, reference-assisted, + rotation refinement on every
     /// EM-tracked query, evaluated against EM.
     Ablation(AblationArgs),
@@ -88,9 +91,51 @@ pub struct StudyArgs {
     /// ground-truth trajectories (works with `raul synth --trajectories-only`).
     #[arg(long, value_name = "SYNTH_DIR", num_args = 1..)]
     pub truth: Vec<PathBuf>,
-    /// Output folder (replaced whole; created if missing).
+    /// Output folder (replaced whole but for its `slurm/`; created if missing).
     #[arg(long)]
     pub out: PathBuf,
+    /// Where the work runs: here (the phantoms' queries must have metrics), or as Slurm jobs
+    /// (per phantom a reference job, then an array of one task per query, then the study job;
+    /// scripts, job ids and logs in OUT/slurm/). Submitting again submits only what is not done.
+    #[arg(long, value_enum, default_value = "local", conflicts_with = "truth")]
+    pub scheduler: SchedulerArg,
+    #[command(flatten)]
+    pub slurm: SlurmArgs,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum SchedulerArg {
+    Local,
+    Slurm,
+}
+
+/// What the Slurm jobs ask for (each only when given; the cluster's defaults otherwise).
+#[derive(Debug, Args)]
+pub struct SlurmArgs {
+    /// Slurm partition of every job.
+    #[arg(long)]
+    pub partition: Option<String>,
+    /// Slurm account of every job.
+    #[arg(long)]
+    pub account: Option<String>,
+    /// Time limit of each job (Slurm's forms: MM, HH:MM:SS, D-HH).
+    #[arg(long)]
+    pub time: Option<String>,
+    /// CPUs of each job (--cpus-per-task); RAUL's and COLMAP's threads keep to them.
+    #[arg(long, value_parser = clap::value_parser!(u32).range(1..=1024))]
+    pub cpus: Option<u32>,
+    /// Memory of each job (--mem, e.g. 8G).
+    #[arg(long)]
+    pub mem: Option<String>,
+    /// Write the sbatch scripts into OUT/slurm/ without submitting them.
+    #[arg(long)]
+    pub dry_run: bool,
+}
+
+#[derive(Debug, Args)]
+pub struct StatusArgs {
+    /// A study folder submitted with `raul study ... --scheduler slurm`.
+    pub dir: PathBuf,
 }
 
 #[derive(Debug, Args)]
@@ -191,6 +236,15 @@ pub struct RunArgs {
     /// RAUL's own); the results are the same as one at a time.
     #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u32).range(1..=64))]
     pub jobs: u32,
+    /// Only the phantom's own steps: reference, CT registration, centerline (a cluster's
+    /// first job; the queries are left to `--query` runs).
+    #[arg(long, conflicts_with = "query")]
+    pub reference_only: bool,
+    /// Only this query's steps (localize, metrics, evaluate), against a reference that is
+    /// done: takes only the query's lock, so runs of different queries go at once (one
+    /// cluster array task each). The phantom's metrics.csv is left to a whole run or study.
+    #[arg(long, value_name = "ID")]
+    pub query: Option<String>,
 }
 
 #[derive(Debug, Args)]

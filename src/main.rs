@@ -23,6 +23,12 @@ fn main() -> ExitCode {
         json: cli.json,
     };
     raul::process::handle_interrupts(std::time::Duration::from_secs(5), INTERRUPTED);
+    // Under a batch scheduler, RAUL's own threads keep to the job's CPUs.
+    if let Some(n) = raul::process::allotted_cpus() {
+        let _ = rayon::ThreadPoolBuilder::new()
+            .num_threads(n)
+            .build_global();
+    }
     match run(&cli, ui) {
         Ok(code) => ExitCode::from(code),
         Err(_) if raul::process::interrupted().is_some() => {
@@ -95,6 +101,7 @@ fn run(cli: &Cli, ui: Ui) -> Result<u8> {
         Command::Run(args) => run_all(args, ui),
         Command::Ablation(args) => ablation(args, ui),
         Command::Study(args) => study(args, ui),
+        Command::Status(args) => status(args, ui),
         Command::Baseline(args) => baseline(args, ui),
     }
 }
@@ -421,6 +428,9 @@ fn ablation(args: &cli::AblationArgs, ui: Ui) -> Result<u8> {
 
 /// `raul study`: the skill study and its report.
 fn study(args: &cli::StudyArgs, ui: Ui) -> Result<u8> {
+    if args.scheduler == cli::SchedulerArg::Slurm {
+        return study_on_slurm(args, ui);
+    }
     let s = if args.truth.is_empty() {
         raul::study::run(&args.configs, &args.out)?
     } else {
@@ -428,6 +438,76 @@ fn study(args: &cli::StudyArgs, ui: Ui) -> Result<u8> {
     };
     let value = json!({ "ok": true, "study": s });
     emit(ui, value, || raul::study::summary_text(&s));
+    Ok(0)
+}
+
+/// `raul study --scheduler slurm`: write the jobs' scripts and submit them.
+fn study_on_slurm(args: &cli::StudyArgs, ui: Ui) -> Result<u8> {
+    use raul::study::slurm::{self, JobKind, SlurmOptions};
+    let a = &args.slurm;
+    let options = SlurmOptions {
+        partition: a.partition.clone(),
+        account: a.account.clone(),
+        time: a.time.clone(),
+        cpus: a.cpus,
+        mem: a.mem.clone(),
+        dry_run: a.dry_run,
+    };
+    let s = slurm::submit(&args.configs, &args.out, &options)?;
+    emit(ui, json!({ "ok": true, "submission": s }), || {
+        let mut out = String::new();
+        for j in &s.jobs {
+            let what = match j.kind {
+                JobKind::Reference => {
+                    format!("reference of {}", j.phantom.as_deref().unwrap_or(""))
+                }
+                JobKind::Queries => format!(
+                    "{} quer{} of {} ({})",
+                    j.tasks.len(),
+                    if j.tasks.len() == 1 { "y" } else { "ies" },
+                    j.phantom.as_deref().unwrap_or(""),
+                    j.tasks
+                        .iter()
+                        .map(|(_, id)| id.as_str())
+                        .collect::<Vec<_>>()
+                        .join(", ")
+                ),
+                JobKind::Study => "study and report".to_string(),
+            };
+            let after = if j.after.is_empty() {
+                String::new()
+            } else {
+                format!(", after {}", j.after.join(", "))
+            };
+            out += &match &j.job_id {
+                Some(id) => format!("submitted job {id}: {what}{after}\n"),
+                None => format!(
+                    "not submitted (--dry-run): {what}  {}\n",
+                    j.script.display()
+                ),
+            };
+        }
+        for (phantom, done) in &s.already_done {
+            if !done.is_empty() {
+                out += &format!("{phantom}: already done: {}\n", done.join(", "));
+            }
+        }
+        out += &format!(
+            "scripts in {}; check on it with `raul status {}`\n",
+            slurm::slurm_dir(&s.out).display(),
+            s.out.display()
+        );
+        out
+    });
+    Ok(0)
+}
+
+/// `raul status DIR`: a Slurm study's state.
+fn status(args: &cli::StatusArgs, ui: Ui) -> Result<u8> {
+    let s = raul::study::slurm::status(&args.dir)?;
+    emit(ui, json!({ "ok": true, "status": s }), || {
+        raul::study::slurm::status_text(&s)
+    });
     Ok(0)
 }
 
@@ -521,11 +601,23 @@ fn run_all(run_args: &cli::RunArgs, ui: Ui) -> Result<u8> {
     let c = PhantomConfig::load(&args.config)?;
     let ws = Workspace::new(&c.phantom.workspace);
     let colmap = raul::colmap::runner::Colmap::find()?;
-    let _lock = ws.lock(&command_line())?;
+    use pipeline::run::Scope;
+    let scope = match (&run_args.query, run_args.reference_only) {
+        (Some(id), _) => Scope::Query(&c.query_by_id(id)?.id),
+        (None, true) => Scope::Reference,
+        (None, false) => Scope::All,
+    };
+    let _lock = match scope {
+        Scope::Query(id) => ws.lock_query(id, &command_line())?,
+        _ => ws.lock(&command_line())?,
+    };
     let (progress, pb) = ui.progress(&c.phantom.name);
     let jobs = run_args.jobs as usize;
-    let s = pipeline::run::run(&c, &ws, &colmap, args.force, jobs, &progress);
+    let s = pipeline::run::run(&c, &ws, &colmap, args.force, jobs, scope, &progress);
     pb.finish_and_clear();
+    if let Scope::Query(id) = scope {
+        record_query_task(&ws, id, &s);
+    }
     let s = s?;
     let code = s.exit_code();
     emit(ui, json!({ "ok": code == 0, "run": s }), || {
@@ -562,6 +654,9 @@ fn run_all(run_args: &cli::RunArgs, ui: Ui) -> Result<u8> {
         if let Some(l) = s.centerline_length_mm {
             out += &format!("centerline: {l:.1} mm\n");
         }
+        if s.queries.is_empty() {
+            return out;
+        }
         out += &format!(
             "{:<10} {:<10} {:>9} {:>8} {:>8} {:>7} {:>10} {:>11}\n",
             "query", "group", "coverage", "LDLJ_t", "LDLJ_a", "L_norm", "T_adj s/mm", "EM RMSE mm"
@@ -587,6 +682,33 @@ fn run_all(run_args: &cli::RunArgs, ui: Ui) -> Result<u8> {
         out
     });
     Ok(code as u8)
+}
+
+/// `queries/<id>/task.json` after `raul run --query`: what `raul status` and a resubmission
+/// read (a task killed before this line leaves no record, and counts as not done).
+fn record_query_task(ws: &Workspace, id: &str, s: &Result<pipeline::run::RunSummary>) {
+    use pipeline::run::StepStatus;
+    let (exit_code, error) = match s {
+        Ok(s) => (
+            s.exit_code(),
+            s.steps.iter().find_map(|st| match &st.status {
+                StepStatus::Failed(e) => Some(format!("{}: {e}", st.name)),
+                _ => None,
+            }),
+        ),
+        Err(e) => (e.exit_code(), Some(e.to_string())),
+    };
+    let task = raul::study::slurm::QueryTask {
+        query_id: id.to_string(),
+        ok: exit_code == 0,
+        exit_code,
+        error,
+        finished_unix_s: raul::workspace::now_unix_s(),
+        slurm_job: raul::workspace::slurm_job(),
+    };
+    if let Err(e) = raul::study::slurm::write_task(ws, &task) {
+        tracing::warn!("{e}");
+    }
 }
 
 fn register(args: &cli::StageArgs, ui: Ui) -> Result<u8> {

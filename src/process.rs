@@ -320,6 +320,24 @@ pub fn interrupted() -> Option<i32> {
     }
 }
 
+/// The CPUs a batch scheduler gave this process (`SLURM_CPUS_PER_TASK`), if any: RAUL's
+/// threads and COLMAP's keep to them (a node's other CPUs belong to other jobs).
+pub fn allotted_cpus() -> Option<usize> {
+    std::env::var("SLURM_CPUS_PER_TASK")
+        .ok()
+        .and_then(|v| v.trim().parse::<usize>().ok())
+        .filter(|&n| n > 0)
+}
+
+/// The CPUs this process may use: [`allotted_cpus`], else the machine's.
+pub fn cpus() -> usize {
+    allotted_cpus().unwrap_or_else(|| {
+        std::thread::available_parallelism()
+            .map(|c| c.get())
+            .unwrap_or(1)
+    })
+}
+
 /// A workspace lock file this process holds (removed by an interrupt that cannot wait).
 pub fn hold_lock(path: &std::path::Path) {
     if let Ok(mut l) = HELD_LOCKS.lock() {

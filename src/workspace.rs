@@ -22,16 +22,27 @@ impl Workspace {
         Workspace { root: root.into() }
     }
 
-    /// Create the workspace if needed and take its lock for the lifetime of the guard.
+    /// Create the workspace if needed and take its lock for the lifetime of the guard: the
+    /// whole workspace, for a command that may write anywhere in it. Refused while a query
+    /// task ([`Workspace::lock_query`]) holds a query of it.
     pub fn lock(&self, command: &str) -> Result<WorkspaceLock> {
         fs::create_dir_all(&self.root).map_err(|e| self.unwritable(e))?;
-        let lock =
-            WorkspaceLock::acquire(&self.root.join(".raul.lock"), command).map_err(
-                |e| match e {
-                    Error::Io { source, .. } if not_writable(&source) => self.unwritable(source),
-                    e => e,
-                },
-            )?;
+        let lock = WorkspaceLock::acquire(&self.workspace_lock_path(), command)
+            .map_err(|e| self.lock_error(e))?;
+        // Taken first, then looked for the other kind: of two that race, at most one wins.
+        if let Some((path, holder)) = self.live_query_locks().into_iter().next() {
+            drop(lock);
+            return Err(Error::Locked {
+                message: format!(
+                    "{} is in use by a query task: {} (`{}`). Wait for it to finish; if that process is gone, delete {}.",
+                    path.parent().unwrap_or(&path).display(),
+                    holder.describe(),
+                    holder.command,
+                    path.display()
+                ),
+                path,
+            });
+        }
         let (n, bytes) = self.remove_leftovers();
         if n > 0 {
             tracing::info!(
@@ -41,6 +52,100 @@ impl Workspace {
             );
         }
         Ok(lock)
+    }
+
+    /// The lock of one query (`queries/<id>/.raul.lock`), for a command that writes only in
+    /// that query's folder and its stage records (`raul run --query`, one task of a cluster
+    /// array): tasks of different queries run at once, a second task of the same query and
+    /// any whole-workspace run ([`Workspace::lock`]) are refused while it is held. What a dead
+    /// task of this query left is removed, nothing of the others'.
+    pub fn lock_query(&self, query_id: &str, command: &str) -> Result<WorkspaceLock> {
+        let dir = self.query_dir(query_id);
+        fs::create_dir_all(&dir).map_err(|e| self.unwritable(e))?;
+        let lock = WorkspaceLock::acquire(&dir.join(LOCK_FILE), command)
+            .map_err(|e| self.lock_error(e))?;
+        let whole = self.workspace_lock_path();
+        if let Some(holder) = live_holder(&whole) {
+            drop(lock);
+            return Err(Error::Locked {
+                message: format!(
+                    "{} is in use by a run of the whole phantom: {} (`{}`); a query runs after it (a cluster's query tasks wait for the reference job). If that process is gone, delete {}.",
+                    self.root.display(),
+                    holder.describe(),
+                    holder.command,
+                    whole.display()
+                ),
+                path: whole,
+            });
+        }
+        let (n, _) = self.remove_query_leftovers(query_id);
+        if n > 0 {
+            tracing::info!(
+                query = query_id,
+                entries = n,
+                "removed what an interrupted run of this query left"
+            );
+        }
+        Ok(lock)
+    }
+
+    fn workspace_lock_path(&self) -> PathBuf {
+        self.root.join(LOCK_FILE)
+    }
+
+    fn lock_error(&self, e: Error) -> Error {
+        match e {
+            Error::Io { source, .. } if not_writable(&source) => self.unwritable(source),
+            e => e,
+        }
+    }
+
+    /// The query locks held by a live process (or by one on another host, which cannot be
+    /// checked from here).
+    fn live_query_locks(&self) -> Vec<(PathBuf, LockInfo)> {
+        let Ok(entries) = fs::read_dir(self.root.join("queries")) else {
+            return Vec::new();
+        };
+        let mut held: Vec<(PathBuf, LockInfo)> = entries
+            .flatten()
+            .map(|e| e.path().join(LOCK_FILE))
+            .filter_map(|p| live_holder(&p).map(|h| (p, h)))
+            .collect();
+        held.sort_by(|a, b| a.0.cmp(&b.0));
+        held
+    }
+
+    /// Who holds the lock of query `id` now, if a live process does.
+    pub fn query_lock_holder(&self, query_id: &str) -> Option<LockHolder> {
+        live_holder(&self.query_dir(query_id).join(LOCK_FILE)).map(LockHolder::from)
+    }
+
+    /// Who holds the whole workspace now, if a live process does.
+    pub fn lock_holder(&self) -> Option<LockHolder> {
+        live_holder(&self.workspace_lock_path()).map(LockHolder::from)
+    }
+
+    /// [`Workspace::remove_leftovers`] for one query: dead temporaries under its folder, its
+    /// stage records' and its scratch folders in `tmp/` (named after `queries/<id>/…`).
+    fn remove_query_leftovers(&self, query_id: &str) -> (usize, u64) {
+        let mut found = Vec::new();
+        walk_dead_temps(&self.query_dir(query_id), 5, &mut found);
+        let record_prefix = format!(".queries__{query_id}__");
+        if let Ok(entries) = fs::read_dir(self.stages_dir()) {
+            found.extend(entries.flatten().filter_map(|e| {
+                let name = e.file_name().to_string_lossy().into_owned();
+                (name.starts_with(&record_prefix) && is_dead_temp(&name)).then(|| e.path())
+            }));
+        }
+        let scratch = format!("-queries_{query_id}_");
+        let scratch_end = format!("-queries_{query_id}");
+        if let Ok(entries) = fs::read_dir(self.tmp_dir()) {
+            found.extend(entries.flatten().filter_map(|e| {
+                let name = e.file_name().to_string_lossy().into_owned();
+                (name.contains(&scratch) || name.ends_with(&scratch_end)).then(|| e.path())
+            }));
+        }
+        remove_all(found)
     }
 
     /// Whether the finished stage `name` was computed from `input` as it is now: `Some(true)`
@@ -71,48 +176,12 @@ impl Workspace {
     /// `.NAME.old-PID`) whose process is gone, and the stages' scratch folders in `tmp/`.
     /// Called with the lock held, so no other run is using them. Returns (entries, bytes).
     pub fn remove_leftovers(&self) -> (usize, u64) {
-        fn size(p: &Path) -> u64 {
-            if p.is_dir() {
-                fs::read_dir(p)
-                    .map(|r| r.flatten().map(|e| size(&e.path())).sum())
-                    .unwrap_or(0)
-            } else {
-                fs::metadata(p).map(|m| m.len()).unwrap_or(0)
-            }
-        }
-        fn walk(dir: &Path, depth: usize, found: &mut Vec<PathBuf>) {
-            let Ok(entries) = fs::read_dir(dir) else {
-                return;
-            };
-            for e in entries.flatten() {
-                let name = e.file_name().to_string_lossy().into_owned();
-                let is_dir = e.file_type().map(|t| t.is_dir()).unwrap_or(false);
-                if is_dead_temp(&name) {
-                    found.push(e.path());
-                } else if is_dir && depth > 0 {
-                    walk(&e.path(), depth - 1, found);
-                }
-            }
-        }
         let mut found = Vec::new();
-        walk(&self.root, 5, &mut found);
+        walk_dead_temps(&self.root, 5, &mut found);
         if let Ok(entries) = fs::read_dir(self.tmp_dir()) {
             found.extend(entries.flatten().map(|e| e.path()));
         }
-        let (mut n, mut bytes) = (0, 0);
-        for p in found {
-            let b = size(&p);
-            let gone = if p.is_dir() {
-                fs::remove_dir_all(&p)
-            } else {
-                fs::remove_file(&p)
-            };
-            if gone.is_ok() {
-                n += 1;
-                bytes += b;
-            }
-        }
-        (n, bytes)
+        remove_all(found)
     }
 
     /// A workspace RAUL may not write to is an input error that says what to do.
@@ -430,6 +499,49 @@ pub fn is_dead_temp(name: &str) -> bool {
     })
 }
 
+/// The dead temporaries ([`is_dead_temp`]) under `dir`, `depth` folders down.
+fn walk_dead_temps(dir: &Path, depth: usize, found: &mut Vec<PathBuf>) {
+    let Ok(entries) = fs::read_dir(dir) else {
+        return;
+    };
+    for e in entries.flatten() {
+        let name = e.file_name().to_string_lossy().into_owned();
+        let is_dir = e.file_type().map(|t| t.is_dir()).unwrap_or(false);
+        if is_dead_temp(&name) {
+            found.push(e.path());
+        } else if is_dir && depth > 0 {
+            walk_dead_temps(&e.path(), depth - 1, found);
+        }
+    }
+}
+
+/// Remove files and folders; (how many went, their bytes).
+fn remove_all(paths: Vec<PathBuf>) -> (usize, u64) {
+    fn size(p: &Path) -> u64 {
+        if p.is_dir() {
+            fs::read_dir(p)
+                .map(|r| r.flatten().map(|e| size(&e.path())).sum())
+                .unwrap_or(0)
+        } else {
+            fs::metadata(p).map(|m| m.len()).unwrap_or(0)
+        }
+    }
+    let (mut n, mut bytes) = (0, 0);
+    for p in paths {
+        let b = size(&p);
+        let gone = if p.is_dir() {
+            fs::remove_dir_all(&p)
+        } else {
+            fs::remove_file(&p)
+        };
+        if gone.is_ok() {
+            n += 1;
+            bytes += b;
+        }
+    }
+    (n, bytes)
+}
+
 /// `path` made absolute against the current folder and lexically normalised (`.` dropped,
 /// `a/..` folded; symbolic links are not followed).
 pub fn absolute(path: &Path) -> PathBuf {
@@ -486,15 +598,75 @@ pub fn resolve_from(base: &Path, stored: &Path) -> PathBuf {
     }
 }
 
-#[derive(Debug, Serialize, Deserialize)]
+/// The name of a lock file: the workspace's (at its root) and each query's (in its folder).
+pub const LOCK_FILE: &str = ".raul.lock";
+
+#[derive(Debug, Clone, Serialize, Deserialize)]
 struct LockInfo {
     pid: u32,
     host: String,
     command: String,
     started_unix_s: u64,
+    /// The Slurm job (`SLURM_JOB_ID`, with `_TASK` for an array task) the holder runs in.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    slurm_job: Option<String>,
 }
 
-/// Held while a run writes a workspace; removed on drop.
+impl LockInfo {
+    fn describe(&self) -> String {
+        let host = if self.host.is_empty() {
+            "this machine"
+        } else {
+            &self.host
+        };
+        match &self.slurm_job {
+            Some(j) => format!("process {} on {host}, Slurm job {j}", self.pid),
+            None => format!("process {} on {host}", self.pid),
+        }
+    }
+}
+
+/// Who holds a lock (for `raul status`).
+#[derive(Debug, Clone, Serialize)]
+pub struct LockHolder {
+    pub pid: u32,
+    pub host: String,
+    pub command: String,
+    pub started_unix_s: u64,
+    pub slurm_job: Option<String>,
+}
+
+impl From<LockInfo> for LockHolder {
+    fn from(i: LockInfo) -> Self {
+        LockHolder {
+            pid: i.pid,
+            host: i.host,
+            command: i.command,
+            started_unix_s: i.started_unix_s,
+            slurm_job: i.slurm_job,
+        }
+    }
+}
+
+/// The holder of the lock file `path` if it is alive: a process of this host that exists, or
+/// any process of another host (which cannot be checked from here). `None` for no lock, a
+/// dead holder's or an unreadable one.
+fn live_holder(path: &Path) -> Option<LockInfo> {
+    let info: LockInfo = serde_json::from_str(&fs::read_to_string(path).ok()?).ok()?;
+    let alive = info.host != hostname() || Path::new(&format!("/proc/{}", info.pid)).exists();
+    alive.then_some(info)
+}
+
+/// The Slurm job this process runs in, if any (`JOB`, or `ARRAYJOB_TASK` for an array task).
+pub fn slurm_job() -> Option<String> {
+    let var = |k: &str| std::env::var(k).ok().filter(|v| !v.is_empty());
+    match (var("SLURM_ARRAY_JOB_ID"), var("SLURM_ARRAY_TASK_ID")) {
+        (Some(j), Some(t)) => Some(format!("{j}_{t}")),
+        _ => var("SLURM_JOB_ID"),
+    }
+}
+
+/// Held while a run writes a workspace (or one query of it); removed on drop.
 #[derive(Debug)]
 pub struct WorkspaceLock {
     path: PathBuf,
@@ -516,57 +688,60 @@ impl WorkspaceLock {
                 .duration_since(std::time::UNIX_EPOCH)
                 .map(|d| d.as_secs())
                 .unwrap_or(0),
+            slurm_job: slurm_job(),
         };
+        // Written whole beside it, then linked into place: the lock file never exists
+        // without its content (a hard link fails if the name exists, also on NFS).
+        let tmp = crate::atomic::temp_path_for(path);
+        let text = serde_json::to_string(&info).unwrap_or_default();
+        fs::write(&tmp, text.as_bytes()).map_err(io_err(&tmp))?;
+        let taken = Self::link(&tmp, path, &text);
+        let _ = fs::remove_file(&tmp);
+        taken
+    }
+
+    fn link(tmp: &Path, path: &Path, text: &str) -> Result<WorkspaceLock> {
         for _ in 0..2 {
-            match fs::OpenOptions::new()
-                .write(true)
-                .create_new(true)
-                .open(path)
-            {
-                Ok(mut f) => {
-                    let text = serde_json::to_string(&info).unwrap_or_default();
-                    f.write_all(text.as_bytes()).map_err(io_err(path))?;
-                    f.sync_all().map_err(io_err(path))?;
+            let linked = match fs::hard_link(tmp, path) {
+                // A filesystem without hard links: created exclusively, then written.
+                Err(e) if e.kind() != std::io::ErrorKind::AlreadyExists => fs::OpenOptions::new()
+                    .write(true)
+                    .create_new(true)
+                    .open(path)
+                    .and_then(|mut f| f.write_all(text.as_bytes())),
+                r => r,
+            };
+            match linked {
+                Ok(()) => {
                     crate::process::hold_lock(path);
                     return Ok(WorkspaceLock {
                         path: path.to_path_buf(),
                     });
                 }
                 Err(e) if e.kind() == std::io::ErrorKind::AlreadyExists => {
-                    let other: Option<LockInfo> = fs::read_to_string(path)
-                        .ok()
-                        .and_then(|t| serde_json::from_str(&t).ok());
-                    match other {
-                        Some(o)
-                            if o.host != info.host
-                                || Path::new(&format!("/proc/{}", o.pid)).exists() =>
-                        {
-                            return Err(Error::Locked {
-                                path: path.to_path_buf(),
-                                message: format!(
-                                    "{} is in use by another run: process {} on {} (`{}`). Wait for it to finish; if that process is gone, delete {}.",
-                                    path.parent().unwrap_or(path).display(),
-                                    o.pid,
-                                    if o.host.is_empty() { "this machine" } else { &o.host },
-                                    o.command,
-                                    path.display()
-                                ),
-                            });
-                        }
-                        _ => {
-                            // The process that held it is gone (or the file is unreadable
-                            // half-written garbage): take it over.
-                            tracing::warn!(lock = %path.display(), "removing a stale workspace lock");
-                            fs::remove_file(path).map_err(io_err(path))?;
-                        }
+                    if let Some(o) = live_holder(path) {
+                        return Err(Error::Locked {
+                            path: path.to_path_buf(),
+                            message: format!(
+                                "{} is in use by another run: {} (`{}`). Wait for it to finish; if that process is gone, delete {}.",
+                                path.parent().unwrap_or(path).display(),
+                                o.describe(),
+                                o.command,
+                                path.display()
+                            ),
+                        });
                     }
+                    // The process that held it is gone (or the file is unreadable
+                    // half-written garbage): take it over.
+                    tracing::warn!(lock = %path.display(), "removing a stale lock");
+                    fs::remove_file(path).map_err(io_err(path))?;
                 }
                 Err(e) => return Err(io_err(path)(e)),
             }
         }
         Err(Error::Locked {
             path: path.to_path_buf(),
-            message: format!("could not take the workspace lock {}", path.display()),
+            message: format!("could not take the lock {}", path.display()),
         })
     }
 }
@@ -822,6 +997,41 @@ mod tests {
     }
 
     #[test]
+    fn query_locks_let_queries_run_together_but_not_beside_a_whole_run() {
+        let d = tempfile::tempdir().unwrap();
+        let ws = Workspace::new(d.path());
+        let p01 = ws.lock_query("p01", "raul run a.toml --query p01").unwrap();
+        let p02 = ws.lock_query("p02", "raul run a.toml --query p02").unwrap();
+        // The same query twice, or the whole workspace, is refused while they hold.
+        let e = ws.lock_query("p01", "again").unwrap_err().to_string();
+        assert!(e.contains("--query p01"), "{e}");
+        let e = ws.lock("raul run a.toml").unwrap_err().to_string();
+        assert!(e.contains("query task") && e.contains("--query p01"), "{e}");
+        // The refused whole-workspace lock left no lock of its own behind.
+        assert!(!ws.root().join(LOCK_FILE).exists());
+        // A dead task's scratch and temporaries of its own query are removed when the query
+        // is taken again; the other query's are left alone.
+        let mine = ws.tmp_dir().join("match-queries_p03_matched");
+        let theirs = ws.tmp_dir().join("match-queries_p02_matched");
+        let dead = ws.query_dir("p03").join(".trajectory.csv.tmp-4000000000");
+        for p in [&mine, &theirs] {
+            fs::create_dir_all(p).unwrap();
+        }
+        fs::create_dir_all(dead.parent().unwrap()).unwrap();
+        fs::write(&dead, "x").unwrap();
+        let p03 = ws.lock_query("p03", "raul run a.toml --query p03").unwrap();
+        assert!(!mine.exists() && !dead.exists());
+        assert!(theirs.exists(), "p02's scratch is p02's");
+        drop((p01, p02, p03));
+        let whole = ws.lock("raul run a.toml").unwrap();
+        let e = ws.lock_query("p01", "x").unwrap_err().to_string();
+        assert!(e.contains("run of the whole phantom"), "{e}");
+        assert!(!ws.query_dir("p01").join(LOCK_FILE).exists());
+        drop(whole);
+        assert!(ws.lock_query("p01", "x").is_ok());
+    }
+
+    #[test]
     fn second_lock_names_the_holder_and_stale_locks_are_taken_over() {
         let d = tempfile::tempdir().unwrap();
         let ws = Workspace::new(d.path());
@@ -837,6 +1047,7 @@ mod tests {
         drop(_again);
         // A lock left by a process that no longer exists.
         let stale = LockInfo {
+            slurm_job: None,
             pid: u32::MAX - 1,
             host: hostname(),
             command: "gone".into(),

@@ -228,7 +228,8 @@ impl Colmap {
             program: Tool::Colmap.require()?,
             timeout: None,
             cancel: None,
-            max_threads: None,
+            // Under a batch scheduler, the CPUs the job was given.
+            max_threads: crate::process::allotted_cpus(),
         })
     }
 

@@ -100,11 +100,7 @@ pub fn run(
         )
     })?;
     let json = ws.centerline_json();
-    let stage = ws.stage(
-        "centerline",
-        &[&ct.mesh],
-        &(ct.ureter_origin_mm, &config.centerline),
-    )?;
+    let stage = stage(config, ws, ct)?;
     if !force && stage.is_done() {
         if let Ok(c) = read_json::<Centerline>(&json) {
             return Ok(CenterlineSummary::of(&c, &ct.mesh, json, true));
@@ -117,6 +113,26 @@ pub fn run(
     stage.finish(&[&summary.json, &summary.ply])?;
     progress.update("centerline", 1, 1);
     Ok(summary)
+}
+
+fn stage(
+    config: &PhantomConfig,
+    ws: &Workspace,
+    ct: &crate::config::CtSection,
+) -> Result<crate::workspace::Stage> {
+    ws.stage(
+        "centerline",
+        &[&ct.mesh],
+        &(ct.ureter_origin_mm, &config.centerline),
+    )
+}
+
+/// Whether the phantom's centerline is computed and current (true without a `[ct]`).
+pub fn current(config: &PhantomConfig, ws: &Workspace) -> Result<bool> {
+    match &config.ct {
+        None => Ok(true),
+        Some(ct) => Ok(stage(config, ws, ct)?.is_done() && ws.centerline_json().is_file()),
+    }
 }
 
 /// `--origin X,Y,Z` (mm).

@@ -17,7 +17,7 @@ use crate::error::{Error, Result};
 use crate::geometry::mesh::MeshSurface;
 use crate::metrics::{compute_metrics, write_metrics_csv, write_metrics_json, Metrics, MetricsRow};
 use crate::trajectory::Trajectory;
-use crate::workspace::Workspace;
+use crate::workspace::{Stage, Workspace};
 
 /// The metrics of one query.
 #[derive(Debug, Clone, Serialize, Deserialize)]
@@ -137,10 +137,9 @@ fn calyx_tree(
     if centerline.paths == crate::anatomy::CenterlinePaths::Inscribed {
         return Ok(centerline);
     }
-    let mut options = config.centerline.clone();
-    options.paths = crate::anatomy::CenterlinePaths::Inscribed;
+    let options = calyx_tree_options(config);
     let path = calyx_tree_json(ws);
-    let stage = ws.stage("calyx_tree", &[&ct.mesh], &(ct.ureter_origin_mm, &options))?;
+    let stage = calyx_tree_stage(config, ws, &ct.mesh)?;
     if stage.is_done() {
         if let Ok(c) = read_json::<Centerline>(&path) {
             return Ok(c);
@@ -152,6 +151,36 @@ fn calyx_tree(
     tree.write_json(&path)?;
     stage.finish(&[&path])?;
     Ok(tree)
+}
+
+fn calyx_tree_options(config: &PhantomConfig) -> crate::anatomy::CenterlineOptions {
+    let mut options = config.centerline.clone();
+    options.paths = crate::anatomy::CenterlinePaths::Inscribed;
+    options
+}
+
+fn calyx_tree_stage(config: &PhantomConfig, ws: &Workspace, mesh: &Path) -> Result<Stage> {
+    let origin = config.ct.as_ref().and_then(|ct| ct.ureter_origin_mm);
+    ws.stage(
+        "calyx_tree",
+        &[mesh],
+        &(origin, &calyx_tree_options(config)),
+    )
+}
+
+/// Whether the calyx tree the queries' anatomy metrics read is computed and current (true
+/// when the phantom needs none: no readable CT mesh, or an inscribed centerline).
+pub fn calyx_tree_current(config: &PhantomConfig, ws: &Workspace) -> Result<bool> {
+    let Some(ct) = config.ct.as_ref().filter(|ct| ct.mesh.is_file()) else {
+        return Ok(true);
+    };
+    let Ok(c) = read_json::<Centerline>(&ws.centerline_json()) else {
+        return Ok(true);
+    };
+    if c.paths == crate::anatomy::CenterlinePaths::Inscribed {
+        return Ok(true);
+    }
+    Ok(calyx_tree_stage(config, ws, &ct.mesh)?.is_done() && calyx_tree_json(ws).is_file())
 }
 
 /// `queries/<id>/anatomy.csv`: where each localized frame was (calyx, depth, pelvis, wall).
@@ -263,6 +292,29 @@ pub fn run(
     query: Option<&str>,
     force: bool,
 ) -> Result<MetricsSummary> {
+    let mut s = compute(config, ws, query, force)?;
+    s.csv = write_phantom_csv(config, ws, &s.queries)?;
+    Ok(s)
+}
+
+/// [`run`] for one query without the phantom's `metrics.csv` (which holds every query): what
+/// a query task of a cluster writes, its own files only. The study job writes the CSV.
+pub fn run_query_only(
+    config: &PhantomConfig,
+    ws: &Workspace,
+    query: &str,
+    force: bool,
+) -> Result<MetricsSummary> {
+    compute(config, ws, Some(query), force)
+}
+
+/// The metrics of `query` (or every localized query), computed where not up to date.
+fn compute(
+    config: &PhantomConfig,
+    ws: &Workspace,
+    query: Option<&str>,
+    force: bool,
+) -> Result<MetricsSummary> {
     let ids: Vec<&str> = match query {
         Some(id) => vec![config.query_by_id(id)?.id.as_str()],
         None => config.query.iter().map(|q| q.id.as_str()).collect(),
@@ -334,12 +386,11 @@ pub fn run(
         ));
     }
 
-    let csv = write_phantom_csv(config, ws, &queries)?;
     Ok(MetricsSummary {
         centerline_length_mm: centerline,
         queries,
         not_localized,
-        csv,
+        csv: metrics_csv(ws),
         warnings,
     })
 }

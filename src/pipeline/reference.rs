@@ -265,15 +265,7 @@ pub fn reconstruct(
     seconds.verification = matching.seconds_verification;
 
     // --- mapping ---
-    let stage = ws.stage(
-        &stage_name("model"),
-        &[&paths.database()],
-        &(
-            config.camera.calibrated,
-            config.matching.min_num_inliers,
-            &config.mapping,
-        ),
-    )?;
+    let stage = model_stage(config, ws, &stage_name("model"), paths)?;
     if !force && stage.is_done() {
         if let Ok(s) = read_json::<SfmSummary>(&paths.summary()) {
             return Ok(SfmSummary {
@@ -322,6 +314,35 @@ pub fn reconstruct(
     write_json_atomic(&paths.summary(), &summary)?;
     stage.finish(&[&paths.model(), &paths.other_models(), &paths.summary()])?;
     Ok(summary)
+}
+
+fn model_stage(
+    config: &PhantomConfig,
+    ws: &Workspace,
+    name: &str,
+    paths: &SfmPaths,
+) -> Result<crate::workspace::Stage> {
+    ws.stage(
+        name,
+        &[&paths.database()],
+        &(
+            config.camera.calibrated,
+            config.matching.min_num_inliers,
+            &config.mapping,
+        ),
+    )
+}
+
+/// Whether the reference model is mapped and current (its database as recorded, the
+/// config's mapping options; the features and matches before it are not re-checked) with its
+/// summary: what queries are localized against.
+pub fn current(config: &PhantomConfig, ws: &Workspace) -> Result<bool> {
+    let paths = SfmPaths {
+        dir: ws.reference_dir(),
+    };
+    Ok(paths.database().is_file()
+        && paths.summary().is_file()
+        && model_stage(config, ws, "reference/model", &paths)?.is_done())
 }
 
 /// Frame pairs: each frame with the next `window` frames, plus its `top_k` most similar frames

@@ -385,15 +385,7 @@ pub fn run(
     }
     let json_path = ws.model_to_ct_json();
     let ply_path = json_path.with_file_name("model_points_ct.ply");
-    let mut inputs: Vec<&Path> = vec![&model_dir, &ct.mesh];
-    if let Some(f) = &ct.landmarks_file {
-        inputs.push(f);
-    }
-    let stage = ws.stage(
-        "registration",
-        &inputs,
-        &(&ct.landmarks, ct.mesh_coordinates, &config.registration),
-    )?;
+    let stage = stage(config, ws, ct)?;
     if !force && stage.is_done() {
         if let (Ok(file), Some(sim)) = (RegistrationFile::read(&json_path), load_model_to_ct(ws)?) {
             let updated = update_trajectories(ws, &sim)?;
@@ -466,6 +458,34 @@ pub fn run(
         file,
         trajectories_updated: updated,
     })
+}
+
+fn stage(
+    config: &PhantomConfig,
+    ws: &Workspace,
+    ct: &crate::config::CtSection,
+) -> Result<crate::workspace::Stage> {
+    let model_dir = ws.reference_model();
+    let mut inputs: Vec<&Path> = vec![&model_dir, &ct.mesh];
+    if let Some(f) = &ct.landmarks_file {
+        inputs.push(f);
+    }
+    ws.stage(
+        "registration",
+        &inputs,
+        &(&ct.landmarks, ct.mesh_coordinates, &config.registration),
+    )
+}
+
+/// Whether the reference's registration to the CT is computed and current (true when the
+/// phantom is not registered: no `[ct]` or no landmarks; its queries get no mm then).
+pub fn current(config: &PhantomConfig, ws: &Workspace) -> Result<bool> {
+    match &config.ct {
+        Some(ct) if !(ct.landmarks.is_empty() && ct.landmarks_file.is_none()) => {
+            Ok(stage(config, ws, ct)?.is_done() && ws.model_to_ct_json().is_file())
+        }
+        _ => Ok(true),
+    }
 }
 
 /// Rewrite the CT columns of every trajectory localized against the reference

@@ -95,16 +95,39 @@ fn step_prefix(names: &[String], k: usize) -> String {
     format!("[{}/{}] {}", k + 1, names.len(), names[k])
 }
 
+/// Which steps `raul run` takes.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Scope<'a> {
+    /// Every step of the phantom.
+    All,
+    /// Only the phantom's own steps (reference, CT registration, centerline and the calyx
+    /// tree the anatomy metrics read): a cluster's first job, before the query tasks.
+    Reference,
+    /// Only this query's steps (localize, metrics, evaluate), against a reference whose steps
+    /// are done and current (else an error that says so): one task of a cluster's array.
+    /// Writes nothing outside the query's folder and its stage records.
+    Query(&'a str),
+}
+
 pub fn run(
     config: &PhantomConfig,
     ws: &Workspace,
     colmap: &Colmap,
     force: bool,
     jobs: usize,
+    scope: Scope<'_>,
     progress: &Progress,
 ) -> Result<RunSummary> {
+    if let Scope::Query(id) = scope {
+        return run_query(config, ws, colmap, id, force, progress);
+    }
+    let reference_only = scope == Scope::Reference;
     let started = Instant::now();
-    let names = step_names(config);
+    let names = if reference_only {
+        step_names(config)[..3].to_vec()
+    } else {
+        step_names(config)
+    };
     let total = names.len();
     // Progress of step k: "[k/N] name: phase".
     let step_progress = |k: usize| progress.prefixed(step_prefix(&names, k));
@@ -130,8 +153,18 @@ pub fn run(
     // COLMAP maps it, the queries' features are extracted (see `WorkOrder`).
     let t = Instant::now();
     let ahead = WorkOrder::new(config);
-    let (reference, extracting) =
-        reference_and_features_ahead(config, ws, colmap, force, jobs, &ahead, &names, progress);
+    let (reference, extracting) = reference_and_features_ahead(
+        config,
+        ws,
+        colmap,
+        force,
+        // The queries' features are theirs to extract when only the reference runs.
+        !reference_only,
+        jobs,
+        &ahead,
+        &names,
+        progress,
+    );
     let reference = reference?;
     let st = status(reference.up_to_date, || {
         format!(
@@ -184,6 +217,22 @@ pub fn run(
     };
     record("centerline", t, r);
     stop_if_interrupted()?;
+    if reference_only {
+        // The calyx tree the query tasks' anatomy metrics read (they only read it).
+        if centerline_length_mm.is_some() {
+            metrics::anatomy_inputs(config, ws)?;
+        }
+        return Ok(RunSummary {
+            phantom: config.phantom.name.clone(),
+            workspace: ws.root().to_path_buf(),
+            reference: Some(reference),
+            registration_scale,
+            centerline_length_mm,
+            steps: steps.into_inner(),
+            queries: Vec::new(),
+            seconds: started.elapsed().as_secs_f64(),
+        });
+    }
 
     // Every query, `jobs` at a time; one failing does not stop the others.
     let mut localizations = Vec::new();
@@ -261,6 +310,158 @@ pub fn run(
     })
 }
 
+/// The phantom's own steps are done and current, so its queries can be localized against
+/// them without writing anything of the phantom's: else an error naming what is missing and
+/// the command that makes it.
+pub fn check_reference_ready(config: &PhantomConfig, ws: &Workspace) -> Result<()> {
+    let missing = |what: &str, path: std::path::PathBuf| {
+        Err(Error::input(
+            path,
+            format!(
+                "{what}: the phantom's reference steps must be done first (`raul run {} --reference-only`; on a cluster, the phantom's reference job)",
+                config.source.display()
+            ),
+        ))
+    };
+    if !reference::current(config, ws)? {
+        return missing(
+            "the reference model is missing or not current",
+            ws.reference_model(),
+        );
+    }
+    if !register::current(config, ws)? {
+        return missing(
+            "the CT registration is missing or not current",
+            ws.model_to_ct_json(),
+        );
+    }
+    if !centerline::current(config, ws)? {
+        return missing(
+            "the centerline is missing or not current",
+            ws.centerline_json(),
+        );
+    }
+    if !metrics::calyx_tree_current(config, ws)? {
+        return missing(
+            "the calyx tree is missing or not current",
+            metrics::calyx_tree_json(ws),
+        );
+    }
+    Ok(())
+}
+
+/// [`Scope::Query`]: localize, metrics and evaluate of one query. A step that fails is
+/// recorded and the ones after it that need it are skipped.
+fn run_query(
+    config: &PhantomConfig,
+    ws: &Workspace,
+    colmap: &Colmap,
+    id: &str,
+    force: bool,
+    progress: &Progress,
+) -> Result<RunSummary> {
+    let started = Instant::now();
+    let q = config.query_by_id(id)?;
+    check_reference_ready(config, ws)?;
+    let paths = reference::SfmPaths {
+        dir: ws.reference_dir(),
+    };
+    let reference: Option<reference::SfmSummary> = crate::atomic::read_json(&paths.summary()).ok();
+    let registered = crate::pipeline::register::load_model_to_ct(ws)?;
+    let centerline_length_mm =
+        crate::atomic::read_json::<crate::anatomy::centerline::Centerline>(&ws.centerline_json())
+            .ok()
+            .map(|c| c.total_length_mm);
+    let mut steps = Vec::new();
+    let mut record = |name: String, t: Instant, r: std::result::Result<StepStatus, Error>| {
+        let (status, exit_code) = match r {
+            Ok(s) => (s, 0),
+            Err(e) => (StepStatus::Failed(e.to_string()), e.exit_code()),
+        };
+        tracing::info!("run: {name}: {status:?}");
+        steps.push(Step {
+            name,
+            status,
+            seconds: t.elapsed().as_secs_f64(),
+            exit_code,
+        });
+    };
+    let names = ["localize", "metrics", "evaluate"].map(|s| format!("{s} {id}"));
+    let prefixed = |k: usize| progress.prefixed(format!("[{}/3] {}", k + 1, names[k]));
+
+    let t = Instant::now();
+    let req = LocalizeRequest::from_config(config, id);
+    let localized = localize::run(config, ws, colmap, &req, force, &prefixed(0));
+    let localization = localized.as_ref().ok().cloned();
+    record(
+        names[0].clone(),
+        t,
+        localized.map(|s| {
+            status(s.up_to_date, || {
+                format!(
+                    "localized {:.1}%, {}",
+                    s.coverage_pct,
+                    computed_ago(s.computed_unix_s)
+                )
+            })
+        }),
+    );
+    stop_if_interrupted()?;
+
+    let t = Instant::now();
+    let mut query_metrics = Vec::new();
+    let r = if localization.is_none() {
+        Ok(StepStatus::Skipped("the localization failed".into()))
+    } else if registered.is_none() {
+        Ok(StepStatus::Skipped(
+            "the reference is not registered to a CT, so there is no trajectory in mm".into(),
+        ))
+    } else {
+        prefixed(1).update("metrics", 0, 1);
+        metrics::run_query_only(config, ws, id, force).map(|s| {
+            let current = s.queries.iter().all(|q| q.up_to_date);
+            query_metrics = s.queries;
+            status(current, || "computed earlier".into())
+        })
+    };
+    record(names[1].clone(), t, r);
+    stop_if_interrupted()?;
+
+    let t = Instant::now();
+    let mut evaluations = Vec::new();
+    let r = if q.em.is_none() {
+        Ok(StepStatus::Skipped(
+            "the query has no EM export (query.em)".into(),
+        ))
+    } else if localization.is_none() || registered.is_none() {
+        Ok(StepStatus::Skipped(
+            "no trajectory in mm (see the steps above)".into(),
+        ))
+    } else {
+        prefixed(2).update("evaluate", 0, 1);
+        evaluate::run(config, ws, Some(id), force).map(|s| {
+            let current = s.queries.iter().all(|q| q.up_to_date);
+            evaluations = s.queries;
+            status(current, || "computed earlier".into())
+        })
+    };
+    record(names[2].clone(), t, r);
+
+    let localizations: Vec<LocalizeSummary> = localization.into_iter().collect();
+    let mut queries = query_lines(config, &localizations, &query_metrics, &evaluations);
+    queries.retain(|l| l.id == id);
+    Ok(RunSummary {
+        phantom: config.phantom.name.clone(),
+        workspace: ws.root().to_path_buf(),
+        reference,
+        registration_scale: registered.map(|s| s.scale),
+        centerline_length_mm,
+        steps,
+        queries,
+        seconds: started.elapsed().as_secs_f64(),
+    })
+}
+
 /// One line per query of the config, with what the run has of it.
 fn query_lines(
     config: &PhantomConfig,
@@ -289,7 +490,7 @@ fn query_lines(
 }
 
 /// Step 1, the reference, with the queries' features extracted ahead while it is mapped
-/// (not with `force`): its summary and the extracting thread, to be dropped (stopped and
+/// (not with `force`, nor without `extract_ahead`): its summary and the extracting thread, to be dropped (stopped and
 /// joined) once the localizations are done.
 #[allow(clippy::too_many_arguments)]
 fn reference_and_features_ahead(
@@ -297,6 +498,7 @@ fn reference_and_features_ahead(
     ws: &Workspace,
     colmap: &Colmap,
     force: bool,
+    extract_ahead: bool,
     jobs: usize,
     ahead: &Arc<WorkOrder>,
     names: &[String],
@@ -304,7 +506,7 @@ fn reference_and_features_ahead(
 ) -> (Result<reference::SfmSummary>, Option<Extracting>) {
     let (ready, wait) = std::sync::mpsc::channel::<()>();
     // Its own progress lane, after the localizations' (`jobs` of them).
-    let extracting = (!force).then(|| {
+    let extracting = (!force && extract_ahead).then(|| {
         let (names, progress) = (names.to_vec(), progress.clone());
         ahead.extract_ahead(config, ws, colmap, wait, move |i: usize| {
             progress
@@ -487,9 +689,7 @@ fn localize_queries(
 ) -> Vec<Option<Localized>> {
     let n = config.query.len();
     let jobs = jobs.clamp(1, n.max(1));
-    let cores = std::thread::available_parallelism()
-        .map(|c| c.get())
-        .unwrap_or(1);
+    let cores = crate::process::cpus();
     let share = (cores / jobs).max(1);
     let colmap = match jobs {
         1 => colmap.clone(),

@@ -10,6 +10,7 @@
 
 pub mod figures;
 pub mod report;
+pub mod slurm;
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
@@ -799,7 +800,8 @@ fn check_out(out: &Path) -> Result<()> {
     if entries.is_empty() {
         return Ok(());
     }
-    if !out.join("study.json").is_file() {
+    let only_slurm = entries.iter().all(|e| e.file_name() == "slurm");
+    if !out.join("study.json").is_file() && !only_slurm {
         return Err(Error::input(
             out,
             "exists and is not a RAUL study folder (no study.json): it would be replaced; choose \
@@ -810,6 +812,10 @@ fn check_out(out: &Path) -> Result<()> {
     for e in entries {
         let name = e.file_name().to_string_lossy().into_owned();
         let path = e.path();
+        // A cluster submission's scripts, job ids and logs: kept across studies.
+        if name == "slurm" && path.is_dir() {
+            continue;
+        }
         if name == "figures" && path.is_dir() {
             for f in std::fs::read_dir(&path).map_err(io_err(&path))?.flatten() {
                 let fname = f.file_name().to_string_lossy().into_owned();
@@ -1106,7 +1112,19 @@ fn write_study(
     })();
     match result {
         Ok(study) => {
-            replace_dir(&tmp, out)?;
+            // The cluster submission's folder moves into the new study whole (its logs
+            // still open by a running job follow it: the files are the same).
+            let slurm = slurm::slurm_dir(out);
+            let keep = slurm.is_dir();
+            if keep {
+                std::fs::rename(&slurm, slurm::slurm_dir(&tmp)).map_err(io_err(&slurm))?;
+            }
+            if let Err(e) = replace_dir(&tmp, out) {
+                if keep {
+                    let _ = std::fs::rename(slurm::slurm_dir(&tmp), &slurm);
+                }
+                return Err(e);
+            }
             Ok(study)
         }
         Err(e) => {

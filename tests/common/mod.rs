@@ -414,3 +414,36 @@ pub fn assert_up_to_date(summary: &str, steps: &[&str], context: &str) {
         assert!(line.contains("up to date"), "{context}{step}: {line}");
     }
 }
+
+/// The same frames localized the same way, at the same place. Poses agree closely but not bit
+/// for bit: some of COLMAP's localization still varies from run to run.
+pub fn assert_same_localization(a: &Path, b: &Path, what: &str) {
+    let ta = raul::trajectory::Trajectory::read_csv(a).unwrap();
+    let tb = raul::trajectory::Trajectory::read_csv(b).unwrap();
+    assert_eq!(ta.frames.len(), tb.frames.len(), "{what}");
+    let mut worst_mm = 0.0f64;
+    let mut worst_deg = 0.0f64;
+    for (fa, fb) in ta.frames.iter().zip(&tb.frames) {
+        assert_eq!(fa.frame, fb.frame);
+        assert_eq!(fa.localized(), fb.localized(), "{what}: frame {}", fa.frame);
+        let (Some(la), Some(lb)) = (fa.localization, fb.localization) else {
+            continue;
+        };
+        assert_eq!(la.stage, lb.stage, "{what}: frame {}", fa.frame);
+        let (pa, pb) = (la.camera_to_ct.unwrap(), lb.camera_to_ct.unwrap());
+        worst_mm = worst_mm.max((pa.center() - pb.center()).norm());
+        worst_deg = worst_deg.max(pa.rotation().angle_to(&pb.rotation()).to_degrees());
+    }
+    println!(
+        "{what}: {} frames each, largest centre difference {worst_mm:.2e} mm, rotation {worst_deg:.2e} deg",
+        ta.frames.len()
+    );
+    // Measured over four pairs of runs: 3e-3 mm / 0.04 deg twice, 0.055 mm / 0.54 deg twice
+    // (two outcomes for some frame; the EM error of this query is 0.18 mm). Any run-to-run
+    // change in localization shows up here; the bound keeps one of that size from failing.
+    assert!(worst_mm < 0.1, "{what}: centres differ by {worst_mm} mm");
+    assert!(
+        worst_deg < 1.0,
+        "{what}: rotations differ by {worst_deg} deg"
+    );
+}
