@@ -15,6 +15,7 @@ pub mod geometry;
 pub mod metrics;
 pub mod pipeline;
 pub mod process;
+pub mod slicer;
 pub mod stats;
 pub mod study;
 pub mod synth;

@@ -214,6 +214,34 @@ fn register_centerline_localize_metrics_on_the_tiny_phantom() {
     assert!(truth_seen.seen_pct >= seen.seen_pct - 5.0);
     assert!(q.json.with_file_name("seen.ply").is_file());
     assert!(q.json.with_file_name("anatomy.csv").is_file());
+    // The trajectory for 3D Slicer: read back by RAUL's own markups reader (in the other
+    // coordinate system too), one control point per localized frame at its CT position.
+    let traj = raul::trajectory::Trajectory::read_csv(&ws.trajectory_csv("p01")).unwrap();
+    let centres: Vec<nalgebra::Point3<f64>> = traj
+        .frames
+        .iter()
+        .filter_map(|f| {
+            f.localization
+                .and_then(|l| l.camera_to_ct)
+                .map(|p| p.center())
+        })
+        .collect();
+    let frame = config.ct.as_ref().unwrap().mesh_coordinates;
+    let curve = metrics::markups_curve(&ws, "p01");
+    let points = raul::slicer::read_markups(&curve, frame).unwrap();
+    assert_eq!(points.len(), centres.len());
+    for (p, c) in points.iter().zip(&centres) {
+        assert!((p.position_mm - c).norm() < 1e-9, "{p:?} vs {c}");
+    }
+    assert!(points[0].label.ends_with(" s"), "{:?}", points[0]);
+    let other = match frame {
+        raul::config::AnatomicalFrame::Ras => raul::config::AnatomicalFrame::Lps,
+        raul::config::AnatomicalFrame::Lps => raul::config::AnatomicalFrame::Ras,
+    };
+    let flipped = raul::slicer::read_markups(&curve, other).unwrap();
+    assert!((flipped[0].position_mm.x + centres[0].x).abs() < 1e-9);
+    assert!(metrics::path_ply(&ws, "p01").is_file());
+    assert!(register::reference_path_ply(&ws).is_file());
     assert!(bad.is_empty(), "not finite: {bad:?}");
     assert!(q.metrics.path_length_mm > 0.0 && q.metrics.duration_s > 0.0);
     assert!(q.json.is_file());

@@ -234,7 +234,7 @@ fn fuzz_markups() {
     let seeds = vec![read(fixtures().join("fuzz/landmarks.mrk.json"))];
     fuzz("mrk.json", &seeds, &|b| {
         let p = as_file(&dir, "l.mrk.json", b);
-        raul::pipeline::register::read_markups(&p, AnatomicalFrame::Ras).is_ok()
+        raul::slicer::read_markups(&p, AnatomicalFrame::Ras).is_ok()
     });
 }
 

@@ -435,7 +435,8 @@ fn query_metrics(
     let stage = ws.stage(
         &format!("queries/{id}/metrics"),
         &inputs,
-        &(&config.metrics, centerline, &config.anatomy),
+        // The last element: what the stage writes (2: with the Slicer curve and path PLY).
+        &(&config.metrics, centerline, &config.anatomy, 2),
     )?;
     if !force && stage.is_done() {
         if let Ok(metrics) = read_json::<Metrics>(&json) {
@@ -471,6 +472,9 @@ fn query_metrics(
             outputs.push(ply);
         }
     }
+    if let Some(ct) = &config.ct {
+        outputs.extend(write_path_views(ws, id, &trajectory, ct.mesh_coordinates)?);
+    }
     write_metrics_json(&json, &metrics)?;
     let outputs: Vec<&Path> = outputs.iter().map(|p| p.as_path()).collect();
     stage.finish(&outputs)?;
@@ -483,6 +487,62 @@ fn query_metrics(
         json,
         metrics,
     })
+}
+
+/// `queries/<id>/trajectory.mrk.json`: the localized camera path as a 3D Slicer markups curve.
+pub fn markups_curve(ws: &Workspace, id: &str) -> PathBuf {
+    ws.query_dir(id).join("trajectory.mrk.json")
+}
+
+/// `queries/<id>/trajectory_ct.ply`: the localized camera path as a PLY polyline.
+pub fn path_ply(ws: &Workspace, id: &str) -> PathBuf {
+    ws.query_dir(id).join("trajectory_ct.ply")
+}
+
+/// Unlocalized stretches longer than this (s) break the PLY polyline.
+const PATH_BREAK_S: f64 = 0.5;
+
+/// The trajectory in the CT frame for viewers: a Slicer markups curve (one control point per
+/// localized frame, labelled with its time, the camera's axes as its orientation; in the mesh's
+/// coordinate system) and a PLY polyline broken where frames were not localized for more
+/// than [`PATH_BREAK_S`]. Nothing is written for a trajectory without CT poses.
+fn write_path_views(
+    ws: &Workspace,
+    id: &str,
+    trajectory: &Path,
+    frame: crate::config::AnatomicalFrame,
+) -> Result<Vec<PathBuf>> {
+    let t = Trajectory::read_csv(trajectory)?;
+    let mut points = Vec::new();
+    let mut curve = Vec::new();
+    let mut edges = Vec::new();
+    let mut last_t: Option<f64> = None;
+    for f in &t.frames {
+        let Some(pose) = f.localization.and_then(|l| l.camera_to_ct.map(|p| (l, p))) else {
+            continue;
+        };
+        let (l, p) = pose;
+        if let Some(prev) = last_t {
+            if f.t_s - prev <= PATH_BREAK_S + 1e-9 {
+                edges.push([points.len() as u32 - 1, points.len() as u32]);
+            }
+        }
+        last_t = Some(f.t_s);
+        points.push(p.center());
+        curve.push(crate::slicer::CurvePoint {
+            label: format!("{:.2} s", f.t_s),
+            description: format!("frame {}, {}", f.frame, l.stage.as_str()),
+            position_mm: p.center(),
+            orientation: p.rotation().to_rotation_matrix().into_inner(),
+        });
+    }
+    if points.is_empty() {
+        return Ok(Vec::new());
+    }
+    let (mrk, ply) = (markups_curve(ws, id), path_ply(ws, id));
+    crate::slicer::write_markups_curve(&mrk, &format!("{id} trajectory"), frame, &curve)?;
+    crate::geometry::mesh::write_polyline_ply(&ply, &points, &edges)?;
+    Ok(vec![mrk, ply])
 }
 
 /// `metrics.csv`: every query of the config that has metrics, in config order (those not

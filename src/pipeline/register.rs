@@ -36,94 +36,7 @@ use crate::pipeline::Progress;
 use crate::trajectory::{LocalizationStage, Trajectory};
 use crate::workspace::Workspace;
 
-/// A control point of a markups file, converted into the mesh's coordinate system.
-#[derive(Debug, Clone, PartialEq)]
-pub struct MarkupPoint {
-    pub label: String,
-    pub position_mm: Point3<f64>,
-    /// The file's coordinate system.
-    pub from: AnatomicalFrame,
-}
-
-fn convert(p: Point3<f64>, from: AnatomicalFrame, to: AnatomicalFrame) -> Point3<f64> {
-    if from == to {
-        p
-    } else {
-        Point3::new(-p.x, -p.y, p.z)
-    }
-}
-
-/// The defined control points of a 3D Slicer markups file (`.mrk.json`), every markup node
-/// of it, in `target` coordinates. Errors name the file and the JSON path.
-pub fn read_markups(path: &Path, target: AnatomicalFrame) -> Result<Vec<MarkupPoint>> {
-    let bytes = std::fs::read(path)
-        .map_err(|e| Error::input(path, format!("cannot read the markups file: {e}")))?;
-    let root: serde_json::Value =
-        serde_json::from_slice(&bytes).map_err(|e| Error::input(path, format!("not JSON: {e}")))?;
-    let bad = |m: String| Error::input(path, m);
-    let markups = root
-        .get("markups")
-        .and_then(|m| m.as_array())
-        .ok_or_else(|| {
-            bad("not a 3D Slicer markups file: no \"markups\" list (expected a .mrk.json)".into())
-        })?;
-    let mut out = Vec::new();
-    for (i, m) in markups.iter().enumerate() {
-        let at = format!("markups[{i}]");
-        let from = match m.get("coordinateSystem").and_then(|c| c.as_str()) {
-            None | Some("") | Some("LPS") => AnatomicalFrame::Lps,
-            Some("RAS") => AnatomicalFrame::Ras,
-            Some(other) => {
-                return Err(bad(format!(
-                    "{at}.coordinateSystem: \"{other}\", expected \"LPS\" or \"RAS\""
-                )))
-            }
-        };
-        if let Some(u) = m.get("coordinateUnits") {
-            if u.as_str() != Some("mm") {
-                return Err(bad(format!(
-                    "{at}.coordinateUnits: {u}, expected \"mm\" (convert the markups to millimetres)"
-                )));
-            }
-        }
-        let Some(points) = m.get("controlPoints") else {
-            continue;
-        };
-        let points = points
-            .as_array()
-            .ok_or_else(|| bad(format!("{at}.controlPoints: expected a list")))?;
-        for (j, p) in points.iter().enumerate() {
-            let at = format!("{at}.controlPoints[{j}]");
-            let label = p
-                .get("label")
-                .and_then(|l| l.as_str())
-                .ok_or_else(|| bad(format!("{at}.label: expected a string")))?
-                .to_string();
-            let status = p.get("positionStatus").and_then(|s| s.as_str());
-            if matches!(status, Some("undefined") | Some("missing")) {
-                continue;
-            }
-            let xyz: Option<Vec<f64>> = p.get("position").and_then(|v| {
-                v.as_array()
-                    .map(|a| a.iter().filter_map(|x| x.as_f64()).collect())
-            });
-            let xyz = match xyz {
-                Some(v) if v.len() == 3 && v.iter().all(|x| x.is_finite()) => v,
-                _ => {
-                    return Err(bad(format!(
-                        "{at}.position (\"{label}\"): expected three finite numbers"
-                    )))
-                }
-            };
-            out.push(MarkupPoint {
-                label,
-                position_mm: convert(Point3::new(xyz[0], xyz[1], xyz[2]), from, target),
-                from,
-            });
-        }
-    }
-    Ok(out)
-}
+use crate::slicer::{read_markups, MarkupPoint};
 
 /// One landmark pair as used, with its residual after the final registration.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -445,8 +358,10 @@ pub fn run(
     };
     let registered: Vec<Point3<f64>> = points.iter().map(|p| sim.apply(p)).collect();
     write_points_ply(&ply_path, &registered)?;
+    let path_ply = reference_path_ply(ws);
+    write_reference_path(&path_ply, &model, &sim)?;
     file.write(&json_path)?;
-    stage.finish(&[&json_path, &ply_path])?;
+    stage.finish(&[&json_path, &ply_path, &path_ply])?;
     progress.update("ICP", 3, 3);
     // The similarity as every later reader sees it (a JSON round trip may move the last bit of
     // a number), so trajectories written now and later agree exactly.
@@ -458,6 +373,31 @@ pub fn run(
         file,
         trajectories_updated: updated,
     })
+}
+
+/// `registration/reference_path_ct.ply`: the reference's camera centres in the CT frame.
+pub fn reference_path_ply(ws: &Workspace) -> PathBuf {
+    ws.model_to_ct_json()
+        .with_file_name("reference_path_ct.ply")
+}
+
+/// The registered reference frames' camera centres in frame order, as a PLY polyline (an
+/// edge between frames that follow each other in the video).
+fn write_reference_path(path: &Path, model: &Reconstruction, sim: &Sim3) -> Result<()> {
+    let mut images: Vec<&crate::colmap::model::Image> = model.images.values().collect();
+    images.sort_by(|a, b| a.name.cmp(&b.name));
+    let index = |name: &str| name.split('.').next().and_then(|n| n.parse::<u64>().ok());
+    let centres: Vec<Point3<f64>> = images.iter().map(|im| sim.apply(&im.center())).collect();
+    let edges: Vec<[u32; 2]> = (1..images.len())
+        .filter(
+            |&k| match (index(&images[k - 1].name), index(&images[k].name)) {
+                (Some(a), Some(b)) => b == a + 1,
+                _ => true,
+            },
+        )
+        .map(|k| [k as u32 - 1, k as u32])
+        .collect();
+    crate::geometry::mesh::write_polyline_ply(path, &centres, &edges)
 }
 
 fn stage(
@@ -473,7 +413,8 @@ fn stage(
     ws.stage(
         "registration",
         &inputs,
-        &(&ct.landmarks, ct.mesh_coordinates, &config.registration),
+        // The last element: what the stage writes (2: with the reference's camera path).
+        &(&ct.landmarks, ct.mesh_coordinates, &config.registration, 2),
     )
 }
 
