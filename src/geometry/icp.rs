@@ -98,6 +98,20 @@ pub enum RegistrationError {
     },
     #[error("the ICP update is degenerate (the points constrain no similarity)")]
     Degenerate,
+    #[error(
+        "without landmarks the registration is ambiguous: the best fit leaves {best_mm:.2} mm \
+         (trimmed RMSE) with {inside_pct:.0}% of the reference's camera centres inside the \
+         mesh, {} — add [[ct.landmarks]] (at least 3)",
+        match second_mm {
+            Some(s) => format!("a different fit {s:.2} mm"),
+            None => "no different fit to compare with".to_string(),
+        }
+    )]
+    Ambiguous {
+        best_mm: f64,
+        second_mm: Option<f64>,
+        inside_pct: f64,
+    },
 }
 
 impl RegistrationError {
@@ -502,6 +516,9 @@ pub struct Registration {
     pub icp: IcpSummary,
     pub accuracy: SurfaceAccuracy,
     pub options: IcpOptions,
+    /// The landmark-free search, when it was run (without landmarks, or as their check).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub global: Option<super::global::GlobalResult>,
 }
 
 impl Registration {
@@ -520,6 +537,54 @@ pub fn register_model_to_ct(
     options: &IcpOptions,
 ) -> Result<Registration, RegistrationError> {
     let (initial, landmark_rmse) = similarity_from_landmarks(landmarks)?;
+    refine(
+        surface,
+        model_points,
+        &initial,
+        landmarks.len(),
+        landmark_rmse,
+        options,
+    )
+}
+
+/// Register without landmarks: the landmark-free search ([`super::global`]) from the model's
+/// points and its camera centres (inside the lumen), then the configured ICP from its best
+/// candidate. Ambiguous searches are refused ([`RegistrationError::Ambiguous`]).
+pub fn register_model_to_ct_global(
+    surface: &MeshSurface,
+    model_points: &[Point3<f64>],
+    camera_centres: &[Point3<f64>],
+    options: &IcpOptions,
+) -> Result<Registration, RegistrationError> {
+    let g = super::global::global_similarity(
+        surface,
+        model_points,
+        camera_centres,
+        options,
+        &super::global::GlobalOptions::default(),
+    )?;
+    if g.ambiguous {
+        return Err(RegistrationError::Ambiguous {
+            best_mm: g.best.rmse_mm,
+            second_mm: g.second.as_ref().map(|s| s.rmse_mm),
+            inside_pct: 100.0 * g.best.inside,
+        });
+    }
+    let mut r = refine(surface, model_points, &g.best.transform(), 0, 0.0, options)?;
+    r.global = Some(g);
+    Ok(r)
+}
+
+/// ICP from `initial`, and the registration it gives.
+fn refine(
+    surface: &MeshSurface,
+    model_points: &[Point3<f64>],
+    initial: &Sim3,
+    landmark_count: usize,
+    landmark_rmse: f64,
+    options: &IcpOptions,
+) -> Result<Registration, RegistrationError> {
+    let initial = *initial;
     let icp = scaled_icp(model_points, surface, &initial, options)?;
     let registered: Vec<Point3<f64>> = model_points
         .iter()
@@ -533,7 +598,7 @@ pub fn register_model_to_ct(
     Ok(Registration {
         model_to_ct: SimilarityJson::from(&icp.transform),
         landmarks: LandmarkFit {
-            count: landmarks.len(),
+            count: landmark_count,
             rmse_mm: landmark_rmse,
             model_to_ct: SimilarityJson::from(&initial),
         },
@@ -547,6 +612,7 @@ pub fn register_model_to_ct(
         },
         accuracy,
         options: options.clone(),
+        global: None,
     })
 }
 

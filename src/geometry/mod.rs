@@ -1,6 +1,7 @@
 //! Geometry with frames in the types: poses, similarities.
 
 pub mod epipolar;
+pub mod global;
 pub mod icp;
 pub mod mesh;
 pub mod pose;
