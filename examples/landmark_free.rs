@@ -108,7 +108,7 @@ fn main() {
             Ok(g) => (
                 Some(g.best.rmse_mm),
                 g.second.as_ref().map(|s| s.rmse_mm),
-                Some(g.residual_ratio),
+                g.residual_ratio,
                 Some(g.best.inside),
             ),
             Err(_) => (None, None, None, None),

@@ -739,14 +739,37 @@ fn register(args: &cli::StageArgs, ui: Ui) -> Result<u8> {
             r.accuracy.hd95_points_to_surface_mm,
             r.accuracy.hd95_surface_to_points_mm
         );
-        out += &format!(
-            "  {} landmarks: RMSE {:.3} mm from Umeyama, {:.3} mm after ICP; {} of {} model points used\n",
-            f.landmark_pairs.len(),
-            r.landmarks.rmse_mm,
-            f.landmark_rmse_after_icp_mm,
-            f.model_points_used,
-            f.model_points_total
-        );
+        match (f.landmark_rmse_after_icp_mm, &r.global) {
+            (Some(after), _) => {
+                out += &format!(
+                    "  {} landmarks: RMSE {:.3} mm from Umeyama, {after:.3} mm after ICP; {} of {} model points used\n",
+                    f.landmark_pairs.len(),
+                    r.landmarks.rmse_mm,
+                    f.model_points_used,
+                    f.model_points_total
+                );
+                if let Some(c) = &f.landmark_check {
+                    out += &format!("  check: {}\n", c.note);
+                }
+            }
+            (None, Some(g)) => {
+                out += &format!(
+                    "  without landmarks: {} starts, best fit {:.3} mm, the best different fit {} ({}); {} of {} model points used\n",
+                    g.starts,
+                    g.best.rmse_mm,
+                    g.second
+                        .as_ref()
+                        .map_or("none".to_string(), |s| format!("{:.3} mm", s.rmse_mm)),
+                    match g.residual_ratio {
+                        Some(r) => format!("{r:.1}× worse"),
+                        None => "unambiguous".to_string(),
+                    },
+                    f.model_points_used,
+                    f.model_points_total
+                );
+            }
+            (None, None) => {}
+        }
         out += &format!(
             "  {}\n  {}\n",
             s.json.display(),

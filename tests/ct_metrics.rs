@@ -56,7 +56,7 @@ fn check_registration(config: &PhantomConfig, r: &register::RegisterSummary) {
         reg.accuracy.hd95_mm,
         reg.accuracy.hd95_points_to_surface_mm,
         reg.landmarks.rmse_mm,
-        r.file.landmark_rmse_after_icp_mm,
+        r.file.landmark_rmse_after_icp_mm.unwrap_or(f64::NAN),
         r.file.model_points_used,
         r.file.model_points_total
     );
@@ -445,4 +445,123 @@ fn assert_calyx_nulls_are_unvisited(m: &raul::metrics::Metrics) {
         assert_eq!(c.first_entry_s.is_none(), c.entries == 0, "{c:?}");
         assert!(c.min_wall_mm.is_none() || c.entries > 0, "{c:?}");
     }
+}
+
+/// The `[[ct.landmarks]]` entries of a phantom config's text, and the text without them.
+fn split_landmarks(text: &str) -> (Vec<String>, String) {
+    let mut blocks = Vec::new();
+    let mut rest = String::new();
+    let mut lines = text.lines().peekable();
+    while let Some(l) = lines.next() {
+        if l.trim() == "[[ct.landmarks]]" {
+            let mut b = format!("{l}\n");
+            while let Some(n) = lines.peek() {
+                if n.starts_with('[') || n.trim().is_empty() {
+                    break;
+                }
+                b += &format!("{}\n", lines.next().unwrap());
+            }
+            blocks.push(b);
+        } else {
+            rest += &format!("{l}\n");
+        }
+    }
+    (blocks, rest)
+}
+
+#[test]
+fn without_landmarks_the_tiny_reference_lands_where_the_landmarks_put_it() {
+    let with = common::tiny_workspace("register_with_landmarks", |t| t);
+    let without = common::tiny_workspace("register_without_landmarks", |t| {
+        let (blocks, rest) = split_landmarks(&t);
+        assert!(blocks.len() >= 3, "{t}");
+        rest
+    });
+    assert!(without.ct.as_ref().unwrap().landmarks.is_empty());
+    let a = register::run(
+        &with,
+        &Workspace::new(&with.phantom.workspace),
+        false,
+        &Progress::none(),
+    )
+    .unwrap();
+    let check = a
+        .file
+        .landmark_check
+        .as_ref()
+        .expect("the landmarks are checked");
+    println!("with landmarks: {}", check.note);
+    assert_eq!(check.agrees, Some(true), "{check:?}");
+    let (code, out, err) = common::raul_run(&["register", without.source.to_str().unwrap()]);
+    assert_eq!(code, 0, "{out}\n{err}");
+    println!("{out}");
+    assert!(out.contains("without landmarks"), "{out}");
+    let b = register::RegistrationFile::read(
+        &Workspace::new(&without.phantom.workspace).model_to_ct_json(),
+    )
+    .unwrap();
+    let g = b
+        .registration
+        .global
+        .as_ref()
+        .expect("the search is recorded");
+    assert!(!g.ambiguous && b.landmark_pairs.is_empty() && b.landmark_rmse_after_icp_mm.is_none());
+    // Mean distance between where the two put the reference's reliable points.
+    let ws = Workspace::new(&with.phantom.workspace);
+    let model = raul::colmap::model::Reconstruction::read(&ws.reference_model()).unwrap();
+    let rg = &with.registration;
+    let points =
+        register::reliable_points(&model, rg.min_track_length, rg.max_reprojection_error_px);
+    let (sa, sb) = (
+        a.file.registration.model_to_ct(),
+        b.registration.model_to_ct(),
+    );
+    let d = points
+        .iter()
+        .map(|p| (sa.apply(p) - sb.apply(p)).norm())
+        .sum::<f64>()
+        / points.len() as f64;
+    println!(
+        "without vs with landmarks: {d:.4} mm mean over {} points",
+        points.len()
+    );
+    assert!(d < 1.0, "{d} mm");
+    // And the truth agrees with both.
+    let truth = common::model_to_ct_truth(&with);
+    let dt = points
+        .iter()
+        .map(|p| (truth.apply(p) - sb.apply(p)).norm())
+        .sum::<f64>()
+        / points.len() as f64;
+    assert!(dt < 1.0, "{dt} mm from the truth");
+}
+
+#[test]
+fn swapped_landmarks_are_caught_by_the_landmark_free_check() {
+    let config = common::tiny_workspace("register_swapped_landmarks", |t| {
+        let (blocks, _) = split_landmarks(&t);
+        let ct = |b: &str| {
+            b.lines()
+                .find(|l| l.starts_with("ct_mm"))
+                .unwrap()
+                .to_string()
+        };
+        let (first, fourth) = (ct(&blocks[0]), ct(&blocks[3]));
+        let swapped0 = blocks[0].replace(&first, &fourth);
+        let swapped3 = blocks[3].replace(&fourth, &first);
+        t.replace(&blocks[0], &swapped0)
+            .replace(&blocks[3], &swapped3)
+    });
+    let (code, out, err) = common::raul_run(&["register", config.source.to_str().unwrap()]);
+    assert_eq!(code, 2, "{out}\n{err}");
+    assert!(
+        err.contains("ct.landmarks") && err.contains("disagree") && err.contains("probably wrong"),
+        "{err}"
+    );
+    assert!(
+        !Workspace::new(&config.phantom.workspace)
+            .model_to_ct_json()
+            .exists(),
+        "no registration is written from wrong landmarks"
+    );
 }

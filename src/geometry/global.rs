@@ -21,7 +21,9 @@ pub struct GlobalOptions {
     pub scales: Vec<f64>,
     /// Iterations of each start's ICP.
     pub iterations: u32,
-    /// Model points used by the search (an even subsample).
+    /// Model points of the rigid search from every start (an even subsample).
+    pub coarse_points: usize,
+    /// Model points of the refinement and the scores (an even subsample).
     pub max_points: usize,
     /// The best starts (after their rigid ICP) refined with the scale free.
     pub refine: usize,
@@ -38,7 +40,8 @@ impl Default for GlobalOptions {
     fn default() -> Self {
         GlobalOptions {
             scales: vec![0.6, 0.75, 0.9, 1.1, 1.3, 1.6],
-            iterations: 25,
+            iterations: 20,
+            coarse_points: 300,
             max_points: 800,
             refine: 8,
             same_mm: 2.0,
@@ -73,8 +76,8 @@ pub struct GlobalResult {
     /// Starts tried, and how many ICP refused (scale run away, too few pairs).
     pub starts: usize,
     pub failed_starts: usize,
-    /// The second's residual over the best's (∞ without a second).
-    pub residual_ratio: f64,
+    /// The second's residual over the best's (none without a second).
+    pub residual_ratio: Option<f64>,
     pub ambiguous: bool,
     /// Every refined start, best first (for measurements; not written).
     #[serde(skip)]
@@ -206,6 +209,7 @@ pub fn global_similarity(
         });
     }
     let sample = subsample(&points, options.max_points);
+    let coarse_sample = subsample(&points, options.coarse_points);
     let centres = subsample(camera_centres, 200);
     let (model_axes, model_mean, model_radius) = principal_frame(&sample);
     let mesh_points = subsample(surface.mesh().vertices(), 20_000);
@@ -232,10 +236,10 @@ pub fn global_similarity(
     use rayon::prelude::*;
     // 1. Each start by rigid ICP at its own scale: a free scale shrinks the model into the
     //    lumen's wall from most starts (trimmed point-to-point pairs favour it).
-    let score = |t: &Sim3, k: usize| Candidate {
+    let score = |t: &Sim3, k: usize, pts: &[Point3<f64>]| Candidate {
         start: k,
         model_to_ct: super::icp::SimilarityJson::from(t),
-        rmse_mm: trimmed_rmse(&sample, t, surface, icp.keep_fraction),
+        rmse_mm: trimmed_rmse(pts, t, surface, icp.keep_fraction),
         inside: centres
             .iter()
             .filter(|c| inside(surface, &t.apply(c), flip, reach))
@@ -247,13 +251,13 @@ pub fn global_similarity(
         .enumerate()
         .map(|(k, start)| {
             let t = rigid_icp(
-                &sample,
+                &coarse_sample,
                 surface,
                 start,
                 options.iterations,
                 icp.keep_fraction,
             );
-            score(&t, k)
+            score(&t, k, &coarse_sample)
         })
         .collect();
     rank(&mut rigid, options.min_inside);
@@ -286,7 +290,7 @@ pub fn global_similarity(
                 Err(RegistrationError::NotConverged { .. }) => c.transform(),
                 Err(e) => return Err(e.to_string()),
             };
-            Ok(score(&t, c.start))
+            Ok(score(&t, c.start, &sample))
         })
         .collect();
     let failures: Vec<String> = refined
@@ -309,11 +313,10 @@ pub fn global_similarity(
                 && disagreement(&bt, &c.transform(), &sample) > options.same_mm
         })
         .cloned();
-    let residual_ratio = second
-        .as_ref()
-        .map_or(f64::INFINITY, |s| s.rmse_mm / best.rmse_mm.max(1e-9));
+    let residual_ratio = second.as_ref().map(|s| s.rmse_mm / best.rmse_mm.max(1e-9));
     Ok(GlobalResult {
-        ambiguous: best.inside < options.min_inside || residual_ratio < options.ambiguity_ratio,
+        ambiguous: best.inside < options.min_inside
+            || residual_ratio.is_some_and(|r| r < options.ambiguity_ratio),
         best,
         second,
         starts: starts.len(),

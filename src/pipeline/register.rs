@@ -29,7 +29,10 @@ use crate::atomic::{read_json, write_json_atomic};
 use crate::colmap::model::Reconstruction;
 use crate::config::{AnatomicalFrame, CtSection, PhantomConfig, REFERENCE_ID};
 use crate::error::{Error, Result};
-use crate::geometry::icp::{register_model_to_ct, Registration, RegistrationError, SimilarityJson};
+use crate::geometry::icp::{
+    register_model_to_ct, register_model_to_ct_global, Registration, RegistrationError,
+    SimilarityJson,
+};
 use crate::geometry::mesh::{write_points_ply, MeshSurface};
 use crate::geometry::sim3::Sim3;
 use crate::pipeline::Progress;
@@ -37,6 +40,27 @@ use crate::trajectory::{LocalizationStage, Trajectory};
 use crate::workspace::Workspace;
 
 use crate::slicer::{read_markups, MarkupPoint};
+
+/// The landmark-based registration against the landmark-free one of the same points.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct LandmarkCheck {
+    /// Mean distance between where the two put the reliable model points (mm); none when the
+    /// landmark-free search gave no answer.
+    pub disagreement_mm: Option<f64>,
+    /// The landmark-free result's ICP residual (mm).
+    pub landmark_free_rmse_mm: Option<f64>,
+    /// Within [`AGREE_MM`].
+    pub agrees: Option<bool>,
+    /// What the check says, for people.
+    pub note: String,
+}
+
+/// Two registrations agree when they put the model points within this of each other (mean).
+pub const AGREE_MM: f64 = 1.0;
+
+/// The landmark-free result is preferred (and the landmarks called wrong) when the
+/// landmarks' ICP residual is this many times its own.
+const WRONG_LANDMARKS_RATIO: f64 = 1.5;
 
 /// One landmark pair as used, with its residual after the final registration.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -189,8 +213,11 @@ pub struct RegistrationFile {
     pub mesh: PathBuf,
     pub mesh_coordinates: AnatomicalFrame,
     pub landmark_pairs: Vec<LandmarkPair>,
-    /// RMSE of the landmark residuals after ICP (mm).
-    pub landmark_rmse_after_icp_mm: f64,
+    /// RMSE of the landmark residuals after ICP (mm); none without landmarks.
+    pub landmark_rmse_after_icp_mm: Option<f64>,
+    /// With landmarks: the landmark-free registration as their check.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub landmark_check: Option<LandmarkCheck>,
     pub model_points_total: usize,
     pub model_points_used: usize,
     pub min_track_length: u32,
@@ -262,6 +289,64 @@ fn landmark_error(config: &PhantomConfig, e: RegistrationError) -> Error {
     }
 }
 
+/// The landmark registration `r` checked by the landmark-free one: an error (exit 2, naming
+/// `ct.landmarks`) when they disagree and the landmark-free one fits clearly better — the
+/// landmarks are then wrong —, else what was found (a disagreement with a worse or ambiguous
+/// landmark-free fit is only reported: the landmarks are the person's word).
+fn check_landmarks(
+    config: &PhantomConfig,
+    surface: &MeshSurface,
+    points: &[Point3<f64>],
+    centres: &[Point3<f64>],
+    r: &Registration,
+) -> Result<LandmarkCheck> {
+    let rg = &config.registration;
+    let free = match register_model_to_ct_global(surface, points, centres, &rg.icp()) {
+        Ok(f) => f,
+        Err(e) => {
+            return Ok(LandmarkCheck {
+                disagreement_mm: None,
+                landmark_free_rmse_mm: None,
+                agrees: None,
+                note: format!("no landmark-free result to check the landmarks with: {e}"),
+            })
+        }
+    };
+    let (a, b) = (r.model_to_ct(), free.model_to_ct());
+    let d = points
+        .iter()
+        .map(|p| (a.apply(p) - b.apply(p)).norm())
+        .sum::<f64>()
+        / points.len().max(1) as f64;
+    let (mine, theirs) = (r.icp.inlier_rmse_mm, free.icp.inlier_rmse_mm);
+    let agrees = d <= AGREE_MM;
+    if !agrees && mine > WRONG_LANDMARKS_RATIO * theirs {
+        return Err(Error::config(
+            &config.source,
+            "ct.landmarks",
+            format!(
+                "the landmarks and the landmark-free registration disagree by {d:.1} mm (mean over the model points), and the landmark-free one fits the CT surface better (ICP residual {theirs:.3} mm against {mine:.3} mm from the landmarks): a landmark is probably wrong (a swapped or mistyped point, or a frame name off by some frames). Check them, or remove [[ct.landmarks]] to register without"
+            ),
+        ));
+    }
+    let note = if agrees {
+        format!("the landmark-free registration agrees ({d:.2} mm)")
+    } else {
+        format!(
+            "the landmark-free registration disagrees by {d:.1} mm but fits no better (ICP residual {theirs:.3} mm against {mine:.3} mm): the landmarks' result is kept"
+        )
+    };
+    if !agrees {
+        tracing::warn!("CT registration: {note}");
+    }
+    Ok(LandmarkCheck {
+        disagreement_mm: Some(d),
+        landmark_free_rmse_mm: Some(theirs),
+        agrees: Some(agrees),
+        note,
+    })
+}
+
 /// `raul register CONFIG`.
 pub fn run(
     config: &PhantomConfig,
@@ -273,7 +358,7 @@ pub fn run(
         Error::config(
             &config.source,
             "ct",
-            "no [ct] section: CT registration needs ct.mesh and at least 3 [[ct.landmarks]]",
+            "no [ct] section: CT registration needs ct.mesh (and, if wanted, at least 3 [[ct.landmarks]])",
         )
     })?;
     let model_dir = ws.reference_model();
@@ -286,7 +371,8 @@ pub fn run(
             ),
         ));
     }
-    if ct.landmarks.len() < 3 {
+    let landmark_free = ct.landmarks.is_empty() && ct.landmarks_file.is_none();
+    if !landmark_free && ct.landmarks.len() < 3 {
         return Err(Error::config(
             &config.source,
             "ct.landmarks",
@@ -314,16 +400,11 @@ pub fn run(
 
     progress.update("reading", 0, 3);
     let model = Reconstruction::read(&model_dir)?;
-    let mut pairs = resolve_landmarks(config, ct, &model, &ws.frames_dir(REFERENCE_ID))?;
     let rg = &config.registration;
     let points = reliable_points(&model, rg.min_track_length, rg.max_reprojection_error_px);
     progress.update("reading the CT mesh", 1, 3);
     let surface = MeshSurface::read(&ct.mesh)?;
     progress.update("ICP", 2, 3);
-    let landmarks: Vec<(Point3<f64>, Point3<f64>)> = pairs
-        .iter()
-        .map(|p| (Point3::from(p.model), Point3::from(p.ct_mm)))
-        .collect();
     if points.len() < 3 {
         return Err(Error::input(
             &model_dir,
@@ -336,8 +417,25 @@ pub fn run(
             ),
         ));
     }
-    let registration = register_model_to_ct(&surface, &points, &landmarks, &rg.icp())
-        .map_err(|e| landmark_error(config, e))?;
+    // The reference's camera centres: inside the lumen, what the landmark-free search keeps.
+    let centres: Vec<Point3<f64>> = model.images.values().map(|im| im.center()).collect();
+    let (mut pairs, registration, landmark_check) = if landmark_free {
+        progress.update("landmark-free search", 2, 3);
+        let r = register_model_to_ct_global(&surface, &points, &centres, &rg.icp())
+            .map_err(|e| e.into_input_error(&config.source))?;
+        (Vec::new(), r, None)
+    } else {
+        let pairs = resolve_landmarks(config, ct, &model, &ws.frames_dir(REFERENCE_ID))?;
+        let landmarks: Vec<(Point3<f64>, Point3<f64>)> = pairs
+            .iter()
+            .map(|p| (Point3::from(p.model), Point3::from(p.ct_mm)))
+            .collect();
+        let r = register_model_to_ct(&surface, &points, &landmarks, &rg.icp())
+            .map_err(|e| landmark_error(config, e))?;
+        progress.update("landmark-free check", 2, 3);
+        let check = check_landmarks(config, &surface, &points, &centres, &r)?;
+        (pairs, r, Some(check))
+    };
     let sim = registration.model_to_ct();
     let mut sq = 0.0;
     for p in &mut pairs {
@@ -345,7 +443,8 @@ pub fn run(
         sq += p.residual_mm * p.residual_mm;
     }
     let file = RegistrationFile {
-        landmark_rmse_after_icp_mm: (sq / pairs.len() as f64).sqrt(),
+        landmark_rmse_after_icp_mm: (!pairs.is_empty()).then(|| (sq / pairs.len() as f64).sqrt()),
+        landmark_check,
         registration,
         mesh: ct.mesh.clone(),
         mesh_coordinates: ct.mesh_coordinates,
@@ -413,19 +512,18 @@ fn stage(
     ws.stage(
         "registration",
         &inputs,
-        // The last element: what the stage writes (2: with the reference's camera path).
-        &(&ct.landmarks, ct.mesh_coordinates, &config.registration, 2),
+        // The last element: what the stage does (3: the reference's camera path, and the
+        // landmark-free search, alone or as the landmarks' check).
+        &(&ct.landmarks, ct.mesh_coordinates, &config.registration, 3),
     )
 }
 
-/// Whether the reference's registration to the CT is computed and current (true when the
-/// phantom is not registered: no `[ct]` or no landmarks; its queries get no mm then).
+/// Whether the reference's registration to the CT is computed and current (true without a
+/// `[ct]`: its queries get no mm then).
 pub fn current(config: &PhantomConfig, ws: &Workspace) -> Result<bool> {
     match &config.ct {
-        Some(ct) if !(ct.landmarks.is_empty() && ct.landmarks_file.is_none()) => {
-            Ok(stage(config, ws, ct)?.is_done() && ws.model_to_ct_json().is_file())
-        }
-        _ => Ok(true),
+        Some(ct) => Ok(stage(config, ws, ct)?.is_done() && ws.model_to_ct_json().is_file()),
+        None => Ok(true),
     }
 }
 

@@ -181,9 +181,7 @@ pub fn run(
     let t = Instant::now();
     let r = match &config.ct {
         None => Ok(StepStatus::Skipped("no [ct] section in the config".into())),
-        Some(ct) if ct.landmarks.is_empty() && ct.landmarks_file.is_none() => Ok(
-            StepStatus::Skipped("no CT landmarks (ct.landmarks or ct.landmarks_file)".into()),
-        ),
+        // With landmarks, or without (the landmark-free search).
         Some(_) => {
             let p = step_progress(1);
             register::run(config, ws, force, &p).map(|s| {

@@ -254,7 +254,8 @@ pub struct RouteAccuracy {
 pub struct RegistrationCheck {
     pub mean_point_error_mm: f64,
     pub hd95_mm: f64,
-    pub landmark_rmse_after_icp_mm: f64,
+    /// None for a registration without landmarks.
+    pub landmark_rmse_after_icp_mm: Option<f64>,
 }
 
 /// One phantom of the study.
