@@ -92,8 +92,18 @@ fn main() {
                 });
         let truth = truth_similarity(&config, &model);
         let t = Instant::now();
-        let search =
-            global_similarity(&surface, &points, &centres, &icp, &GlobalOptions::default());
+        let mut go = GlobalOptions::default();
+        let env = |k: &str| std::env::var(k).ok();
+        if let Some(v) = env("REFINE") {
+            go.refine = v.parse().unwrap();
+        }
+        if let Some(v) = env("ITER") {
+            go.iterations = v.parse().unwrap();
+        }
+        if let Some(v) = env("COARSE") {
+            go.coarse_points = v.parse().unwrap();
+        }
+        let search = global_similarity(&surface, &points, &centres, &icp, &go);
         let free: Result<Registration, _> =
             register_model_to_ct_global(&surface, &points, &centres, &icp);
         let seconds = t.elapsed().as_secs_f64() / 2.0;

@@ -40,8 +40,10 @@ impl Default for GlobalOptions {
     fn default() -> Self {
         GlobalOptions {
             scales: vec![0.6, 0.75, 0.9, 1.1, 1.3, 1.6],
-            iterations: 20,
-            coarse_points: 300,
+            // Measured on the synthetic phantoms: 20 iterations on 300 or 800 points missed
+            // tiny seed 2's basin, 30 on 500 and 40 on 500 or 800 found it (README).
+            iterations: 40,
+            coarse_points: 500,
             max_points: 800,
             refine: 8,
             same_mm: 2.0,
