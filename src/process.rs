@@ -320,6 +320,40 @@ pub fn interrupted() -> Option<i32> {
     }
 }
 
+/// Whether a Slurm job state is one of a job not yet ended.
+pub fn slurm_state_active(state: &str) -> bool {
+    matches!(
+        state,
+        "PENDING"
+            | "RUNNING"
+            | "CONFIGURING"
+            | "COMPLETING"
+            | "SUSPENDED"
+            | "REQUEUED"
+            | "RESIZING"
+            | "SIGNALING"
+            | "STAGE_OUT"
+            | "REQUEUE_HOLD"
+            | "REQUEUE_FED"
+    )
+}
+
+/// Whether Slurm job `job` (`JOB` or `ARRAYJOB_TASK`) is still queued or running, by
+/// `squeue`: `None` when squeue cannot tell (not installed, no controller).
+pub fn slurm_job_active(job: &str) -> Option<bool> {
+    let out = std::process::Command::new("squeue")
+        .args(["-h", "-t", "all", "-o", "%T", "-j", job])
+        .output()
+        .ok()?;
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    if !out.status.success() {
+        // A job Slurm has forgotten has ended.
+        let stderr = String::from_utf8_lossy(&out.stderr);
+        return stderr.contains("Invalid job id").then_some(false);
+    }
+    Some(stdout.lines().any(|l| slurm_state_active(l.trim())))
+}
+
 /// The CPUs a batch scheduler gave this process (`SLURM_CPUS_PER_TASK`), if any: RAUL's
 /// threads and COLMAP's keep to them (a node's other CPUs belong to other jobs).
 pub fn allotted_cpus() -> Option<usize> {

@@ -649,11 +649,20 @@ impl From<LockInfo> for LockHolder {
 }
 
 /// The holder of the lock file `path` if it is alive: a process of this host that exists, or
-/// any process of another host (which cannot be checked from here). `None` for no lock, a
-/// dead holder's or an unreadable one.
+/// a process of another host (which cannot be checked from here) unless squeue says the Slurm
+/// job it ran in has ended. `None` for no lock, a dead holder's or an unreadable one.
 fn live_holder(path: &Path) -> Option<LockInfo> {
     let info: LockInfo = serde_json::from_str(&fs::read_to_string(path).ok()?).ok()?;
-    let alive = info.host != hostname() || Path::new(&format!("/proc/{}", info.pid)).exists();
+    let alive = if info.host == hostname() {
+        Path::new(&format!("/proc/{}", info.pid)).exists()
+    } else {
+        // Another node's process: alive unless it ran in a Slurm job that has ended (a task
+        // killed outright leaves its lock on the shared disk).
+        match &info.slurm_job {
+            Some(job) => crate::process::slurm_job_active(job) != Some(false),
+            None => true,
+        }
+    };
     alive.then_some(info)
 }
 

@@ -185,8 +185,36 @@ fn a_study_on_slurm_gives_the_local_results_and_resumes_after_a_killed_task() {
         "the tasks overlap in time: {a:?} {b:?}"
     );
 
-    // --- 2. one array task killed, then the study submitted again ---
+    // A lock left on the shared disk by a task of another node that was killed outright: its
+    // Slurm job has ended, so the lock is stale and taken over.
     let ws = &cluster.phantom.workspace;
+    let first_task = s["phantoms"][0]["queries"][0][1]["job"]
+        .as_str()
+        .unwrap()
+        .to_string();
+    let stale = ws
+        .join("queries")
+        .join(&cluster.query[0].id)
+        .join(".raul.lock");
+    std::fs::write(
+        &stale,
+        serde_json::json!({
+            "pid": 1, "host": "another-node", "command": "raul run --query",
+            "started_unix_s": 0, "slurm_job": first_task
+        })
+        .to_string(),
+    )
+    .unwrap();
+    let (code, out, err) = common::raul_run(&[
+        "run",
+        cluster.source.to_str().unwrap(),
+        "--query",
+        &cluster.query[0].id,
+    ]);
+    assert_eq!(code, 0, "a dead node's lock is taken over: {out}\n{err}");
+    assert!(!stale.exists());
+
+    // --- 2. one array task killed, then the study submitted again ---
     for q in &cluster.query {
         std::fs::remove_dir_all(ws.join("queries").join(&q.id)).unwrap();
     }

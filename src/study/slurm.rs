@@ -496,20 +496,7 @@ fn parse_squeue(text: &str) -> Vec<JobState> {
 
 /// Whether a Slurm state is one of a job not yet ended.
 pub fn is_active(state: &str) -> bool {
-    matches!(
-        state,
-        "PENDING"
-            | "RUNNING"
-            | "CONFIGURING"
-            | "COMPLETING"
-            | "SUSPENDED"
-            | "REQUEUED"
-            | "RESIZING"
-            | "SIGNALING"
-            | "STAGE_OUT"
-            | "REQUEUE_HOLD"
-            | "REQUEUE_FED"
-    )
+    crate::process::slurm_state_active(state)
 }
 
 /// The jobs of the latest submission that Slurm still has queued or running.
