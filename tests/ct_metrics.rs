@@ -554,8 +554,11 @@ fn swapped_landmarks_are_caught_by_the_landmark_free_check() {
     });
     let (code, out, err) = common::raul_run(&["register", config.source.to_str().unwrap()]);
     assert_eq!(code, 2, "{out}\n{err}");
+    // Either ICP from them converges elsewhere and the two disagree, or it fails: both say so.
     assert!(
-        err.contains("ct.landmarks") && err.contains("disagree") && err.contains("probably wrong"),
+        err.contains("ct.landmarks")
+            && err.contains("landmark-free registration")
+            && err.contains("probably wrong"),
         "{err}"
     );
     assert!(

@@ -347,6 +347,36 @@ fn check_landmarks(
     })
 }
 
+/// ICP from the landmarks failed: when the landmark-free registration succeeds, the landmarks
+/// are named as probably wrong (a config error of `ct.landmarks`), else the ICP error as it is.
+fn failed_from_landmarks(
+    config: &PhantomConfig,
+    surface: &MeshSurface,
+    points: &[Point3<f64>],
+    centres: &[Point3<f64>],
+    e: RegistrationError,
+) -> Error {
+    let icp_failed = matches!(
+        e,
+        RegistrationError::NotConverged { .. } | RegistrationError::ScaleRunaway { .. }
+    );
+    if icp_failed {
+        if let Ok(free) =
+            register_model_to_ct_global(surface, points, centres, &config.registration.icp())
+        {
+            return Error::config(
+                &config.source,
+                "ct.landmarks",
+                format!(
+                    "ICP from the landmarks failed ({e}), while the landmark-free registration fits the CT surface (ICP residual {:.3} mm): a landmark is probably wrong (a swapped or mistyped point, or a frame name off by some frames). Check them, or remove [[ct.landmarks]] to register without",
+                    free.icp.inlier_rmse_mm
+                ),
+            );
+        }
+    }
+    landmark_error(config, e)
+}
+
 /// `raul register CONFIG`.
 pub fn run(
     config: &PhantomConfig,
@@ -430,8 +460,14 @@ pub fn run(
             .iter()
             .map(|p| (Point3::from(p.model), Point3::from(p.ct_mm)))
             .collect();
-        let r = register_model_to_ct(&surface, &points, &landmarks, &rg.icp())
-            .map_err(|e| landmark_error(config, e))?;
+        let r = match register_model_to_ct(&surface, &points, &landmarks, &rg.icp()) {
+            Ok(r) => r,
+            Err(e) => {
+                return Err(failed_from_landmarks(
+                    config, &surface, &points, &centres, e,
+                ))
+            }
+        };
         progress.update("landmark-free check", 2, 3);
         let check = check_landmarks(config, &surface, &points, &centres, &r)?;
         (pairs, r, Some(check))
@@ -794,7 +830,11 @@ mod tests {
         assert_eq!(e.exit_code(), 2);
         let m = e.to_string();
         assert!(m.contains("ct.landmarks") && m.contains("one line"), "{m}");
-        // Fewer than 3: refused before anything is read.
+        // One or two (none is a registration without landmarks): refused before anything
+        // is read.
+        let two = "[[ct.landmarks]]\nframe = \"000000.png\"\nct_mm = [1.0, 2.0, 3.0]\n\n\
+                   [[ct.landmarks]]\nframe = \"000001.png\"\nct_mm = [2.0, 2.0, 3.0]\n";
+        let c = config_with(d.path(), two, "").unwrap();
         let ws = Workspace::new(d.path().join("ws"));
         let model_dir = ws.reference_model();
         std::fs::create_dir_all(&model_dir).unwrap();
