@@ -13,19 +13,11 @@ use std::time::Instant;
 use nalgebra::Point3;
 use raul::colmap::model::Reconstruction;
 use raul::config::PhantomConfig;
-use raul::geometry::global::{global_similarity, GlobalOptions};
+use raul::geometry::global::{global_similarity, mean_distance_mm, GlobalOptions};
 use raul::geometry::icp::{register_model_to_ct, register_model_to_ct_global, Registration};
 use raul::geometry::mesh::MeshSurface;
 use raul::geometry::sim3::{umeyama, Sim3};
 use raul::workspace::Workspace;
-
-fn mean_distance(a: &Sim3, b: &Sim3, points: &[Point3<f64>]) -> f64 {
-    points
-        .iter()
-        .map(|p| (a.apply(p) - b.apply(p)).norm())
-        .sum::<f64>()
-        / points.len().max(1) as f64
-}
 
 /// The true model → CT similarity of a synthetic phantom (`truth/reference_poses.csv`).
 fn truth_similarity(config: &PhantomConfig, model: &Reconstruction) -> Option<Sim3> {
@@ -111,7 +103,7 @@ fn main() {
         let lt = landmark.as_ref().map(|r| r.model_to_ct());
         let ft = free.as_ref().ok().map(|r| r.model_to_ct());
         let d = |a: Option<Sim3>, b: Option<Sim3>| match (a, b) {
-            (Some(a), Some(b)) => Some(mean_distance(&a, &b, &points)),
+            (Some(a), Some(b)) => Some(mean_distance_mm(&a, &b, &points)),
             _ => None,
         };
         let (best, second, ratio, inside) = match &search {

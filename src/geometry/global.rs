@@ -387,10 +387,14 @@ fn trimmed_rmse(points: &[Point3<f64>], t: &Sim3, surface: &MeshSurface, keep: f
     (d[..k].iter().map(|x| x * x).sum::<f64>() / k as f64).sqrt()
 }
 
-/// RMS distance between where two similarities put `points` (mm): how far two
-/// registrations disagree.
-pub fn registrations_disagree_mm(a: &Sim3, b: &Sim3, points: &[Point3<f64>]) -> f64 {
-    disagreement(a, b, points)
+/// Mean distance between where two similarities put `points` (mm): how far two
+/// registrations disagree (the measure of `register`'s landmark check and the README's table).
+pub fn mean_distance_mm(a: &Sim3, b: &Sim3, points: &[Point3<f64>]) -> f64 {
+    points
+        .iter()
+        .map(|p| (a.apply(p) - b.apply(p)).norm())
+        .sum::<f64>()
+        / points.len().max(1) as f64
 }
 
 #[cfg(test)]

@@ -313,11 +313,7 @@ fn check_landmarks(
         }
     };
     let (a, b) = (r.model_to_ct(), free.model_to_ct());
-    let d = points
-        .iter()
-        .map(|p| (a.apply(p) - b.apply(p)).norm())
-        .sum::<f64>()
-        / points.len().max(1) as f64;
+    let d = crate::geometry::global::mean_distance_mm(&a, &b, points);
     let (mine, theirs) = (r.icp.inlier_rmse_mm, free.icp.inlier_rmse_mm);
     let agrees = d <= AGREE_MM;
     if !agrees && mine > WRONG_LANDMARKS_RATIO * theirs {

@@ -312,38 +312,36 @@ pub fn run(
 /// them without writing anything of the phantom's: else an error naming what is missing and
 /// the command that makes it.
 pub fn check_reference_ready(config: &PhantomConfig, ws: &Workspace) -> Result<()> {
-    let missing = |what: &str, path: std::path::PathBuf| {
-        Err(Error::input(
+    let steps = [
+        (
+            reference::current(config, ws)?,
+            "the reference model",
+            ws.reference_model(),
+        ),
+        (
+            register::current(config, ws)?,
+            "the CT registration",
+            ws.model_to_ct_json(),
+        ),
+        (
+            centerline::current(config, ws)?,
+            "the centerline",
+            ws.centerline_json(),
+        ),
+        (
+            metrics::calyx_tree_current(config, ws)?,
+            "the calyx tree",
+            metrics::calyx_tree_json(ws),
+        ),
+    ];
+    if let Some((_, what, path)) = steps.into_iter().find(|(current, _, _)| !current) {
+        return Err(Error::input(
             path,
             format!(
-                "{what}: the phantom's reference steps must be done first (`raul run {} --reference-only`; on a cluster, the phantom's reference job)",
+                "{what} is missing or not current: the phantom's reference steps must be done first (`raul run {} --reference-only`; on a cluster, the phantom's reference job)",
                 config.source.display()
             ),
-        ))
-    };
-    if !reference::current(config, ws)? {
-        return missing(
-            "the reference model is missing or not current",
-            ws.reference_model(),
-        );
-    }
-    if !register::current(config, ws)? {
-        return missing(
-            "the CT registration is missing or not current",
-            ws.model_to_ct_json(),
-        );
-    }
-    if !centerline::current(config, ws)? {
-        return missing(
-            "the centerline is missing or not current",
-            ws.centerline_json(),
-        );
-    }
-    if !metrics::calyx_tree_current(config, ws)? {
-        return missing(
-            "the calyx tree is missing or not current",
-            metrics::calyx_tree_json(ws),
-        );
+        ));
     }
     Ok(())
 }
