@@ -3,6 +3,8 @@
 pub mod epipolar;
 pub mod global;
 pub mod icp;
+pub mod isosurface;
+pub mod labelmap;
 pub mod mesh;
 pub mod pose;
 pub mod sim3;

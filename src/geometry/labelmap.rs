@@ -1,0 +1,819 @@
+//! CT labelmaps and 3D Slicer segmentations: NRRD (`.nrrd`, `.seg.nrrd`, `.nhdr` with its
+//! data file) and NIfTI-1 (`.nii`, `.nii.gz`, through the `nifti` crate), read into one voxel
+//! grid of integer labels with its voxel-to-patient geometry (spacing, direction, origin).
+//!
+//! Geometry: `ijk_to_mm` maps a voxel index (i fastest in `values`) to the voxel centre in mm,
+//! always returned in RAS (3D Slicer's frame) whatever the file's own frame: NRRD's `space`
+//! (LPS, RAS or any of the other six `left/right-anterior/posterior-superior/inferior`
+//! combinations; a file without `space` is taken as LPS, as ITK and Slicer do), NIfTI's sform
+//! (if its code is set) else qform else the bare voxel sizes — all in RAS by NIfTI's definition.
+//! Segments: Slicer's `Segment<N>_Name / _LabelValue / _Layer` header fields; a 4-D `.seg.nrrd`
+//! (one labelmap layer per segment layer, the list axis first) keeps every layer.
+
+use std::collections::BTreeMap;
+use std::io::Read;
+use std::path::{Path, PathBuf};
+
+use nalgebra::{Matrix3, Point3, Vector3};
+
+use crate::config::AnatomicalFrame;
+use crate::error::{Error, Result};
+
+/// A named segment of a Slicer segmentation (`.seg.nrrd`).
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Segment {
+    pub name: String,
+    /// Its value in its layer.
+    pub label: i64,
+    /// Its layer (0 for a 3-D file).
+    pub layer: usize,
+}
+
+/// A labelmap: `layers` grids of `size` voxels (i fastest), voxel centres at
+/// `direction * (i, j, k) + origin` (mm, RAS).
+#[derive(Debug, Clone)]
+pub struct Labelmap {
+    pub path: PathBuf,
+    /// `NRRD` or `NIfTI-1`.
+    pub format: &'static str,
+    /// The file's own anatomical frame (RAUL's geometry is RAS either way).
+    pub file_frame: String,
+    pub size: [usize; 3],
+    /// Columns: the mm step (RAS) along i, j and k.
+    pub direction: Matrix3<f64>,
+    /// The centre of voxel (0, 0, 0), mm (RAS).
+    pub origin: Vector3<f64>,
+    /// One grid per layer (`size` product values each).
+    pub layers: Vec<Vec<i32>>,
+    pub segments: Vec<Segment>,
+}
+
+impl Labelmap {
+    /// Read `.nrrd` / `.seg.nrrd` / `.nhdr` or `.nii` / `.nii.gz` by the file name. Every
+    /// problem is an [`Error::Input`] naming the file and what was expected.
+    pub fn read(path: &Path) -> Result<Labelmap> {
+        let name = path
+            .file_name()
+            .map(|n| n.to_string_lossy().to_ascii_lowercase())
+            .unwrap_or_default();
+        let m = if name.ends_with(".nrrd") || name.ends_with(".nhdr") {
+            read_nrrd(path)
+        } else if name.ends_with(".nii") || name.ends_with(".nii.gz") {
+            read_nifti(path)
+        } else {
+            Err(
+                "unknown labelmap format: expected a .nrrd, .seg.nrrd, .nhdr, .nii or .nii.gz file"
+                    .to_string(),
+            )
+        }
+        .map_err(|m| Error::input(path, m))?;
+        m.check().map_err(|e| Error::input(path, e))?;
+        Ok(m)
+    }
+
+    fn check(&self) -> std::result::Result<(), String> {
+        let n: usize = self.size.iter().product();
+        if n == 0 {
+            return Err(format!("empty labelmap (size {:?})", self.size));
+        }
+        if self.layers.iter().any(|l| l.len() != n) {
+            return Err("the voxel data does not match the sizes in the header".into());
+        }
+        let det = self.direction.determinant();
+        if !det.is_finite() || det.abs() < 1e-12 {
+            return Err(format!(
+                "the voxel geometry is degenerate (direction matrix {:?})",
+                self.direction.as_slice()
+            ));
+        }
+        Ok(())
+    }
+
+    /// Voxel centre of index (i, j, k), mm, in `frame`.
+    pub fn voxel_mm(&self, i: f64, j: f64, k: f64, frame: AnatomicalFrame) -> Point3<f64> {
+        let p = self.direction * Vector3::new(i, j, k) + self.origin;
+        match frame {
+            AnatomicalFrame::Ras => Point3::from(p),
+            AnatomicalFrame::Lps => Point3::new(-p.x, -p.y, p.z),
+        }
+    }
+
+    /// The voxel volume, mm³.
+    pub fn voxel_volume_mm3(&self) -> f64 {
+        self.direction.determinant().abs()
+    }
+
+    /// The distinct non-zero values of each layer, with their voxel counts.
+    pub fn label_counts(&self) -> Vec<BTreeMap<i32, usize>> {
+        self.layers
+            .iter()
+            .map(|l| {
+                let mut c = BTreeMap::new();
+                for &v in l.iter().filter(|&&v| v != 0) {
+                    *c.entry(v).or_insert(0) += 1;
+                }
+                c
+            })
+            .collect()
+    }
+
+    /// The (layer, value) of the structure to mesh: a segment by `name`, a `label` value, or —
+    /// when neither is given — the only segment or the only non-zero value. An error lists
+    /// what the file holds.
+    pub fn select(
+        &self,
+        label: Option<i64>,
+        segment: Option<&str>,
+    ) -> std::result::Result<(usize, i32), String> {
+        let counts = self.label_counts();
+        let held = || {
+            let segs: Vec<String> = self
+                .segments
+                .iter()
+                .map(|s| format!("\"{}\" (label {}, layer {})", s.name, s.label, s.layer))
+                .collect();
+            let values: Vec<String> = counts
+                .iter()
+                .enumerate()
+                .map(|(l, c)| {
+                    let v: Vec<String> =
+                        c.iter().map(|(v, n)| format!("{v} ({n} voxels)")).collect();
+                    if counts.len() > 1 {
+                        format!("layer {l}: {}", v.join(", "))
+                    } else {
+                        v.join(", ")
+                    }
+                })
+                .collect();
+            if segs.is_empty() {
+                format!("the labelmap holds the values {}", values.join("; "))
+            } else {
+                format!(
+                    "the segmentation holds the segments {} (values {})",
+                    segs.join(", "),
+                    values.join("; ")
+                )
+            }
+        };
+        let present = |layer: usize, v: i64| -> std::result::Result<(usize, i32), String> {
+            let v32 = i32::try_from(v).map_err(|_| format!("label {v} is out of range"))?;
+            match counts.get(layer).and_then(|c| c.get(&v32)) {
+                Some(_) => Ok((layer, v32)),
+                None => Err(format!("no voxel has the value {v} ({})", held())),
+            }
+        };
+        match (label, segment) {
+            (Some(_), Some(_)) => Err("give ct.label or ct.segment, not both".into()),
+            (None, Some(name)) => {
+                let s = self
+                    .segments
+                    .iter()
+                    .find(|s| s.name == name)
+                    .or_else(|| {
+                        self.segments
+                            .iter()
+                            .find(|s| s.name.eq_ignore_ascii_case(name))
+                    })
+                    .ok_or_else(|| format!("no segment named \"{name}\": {}", held()))?;
+                present(s.layer, s.label)
+            }
+            (Some(v), None) => {
+                let layers: Vec<usize> = (0..counts.len())
+                    .filter(|&l| i32::try_from(v).is_ok_and(|v| counts[l].contains_key(&v)))
+                    .collect();
+                match layers.as_slice() {
+                    [l] => present(*l, v),
+                    [] => Err(format!("no voxel has the value {v} ({})", held())),
+                    _ => Err(format!(
+                        "the value {v} is in several layers; name the segment with ct.segment ({})",
+                        held()
+                    )),
+                }
+            }
+            (None, None) => {
+                if self.segments.len() == 1 {
+                    let s = &self.segments[0];
+                    return present(s.layer, s.label);
+                }
+                let all: Vec<(usize, i32)> = counts
+                    .iter()
+                    .enumerate()
+                    .flat_map(|(l, c)| c.keys().map(move |&v| (l, v)))
+                    .collect();
+                match all.as_slice() {
+                    [one] if self.segments.len() <= 1 => Ok(*one),
+                    [] => Err("the labelmap is empty (every voxel is 0)".into()),
+                    _ => Err(format!(
+                        "which structure is the collecting system? Set ct.segment = \"name\" or ct.label = value: {}",
+                        held()
+                    )),
+                }
+            }
+        }
+    }
+
+    /// A mask of `layer`'s voxels equal to `value`.
+    pub fn mask(&self, layer: usize, value: i32) -> Vec<bool> {
+        self.layers[layer].iter().map(|&v| v == value).collect()
+    }
+}
+
+// ---------------------------------------------------------------------------------------------
+// NRRD
+
+/// The sign of each RAS axis in a NRRD `space` (e.g. LPS: x and y flipped).
+fn nrrd_space(space: &str) -> std::result::Result<([f64; 3], String), String> {
+    let s = space.trim().to_ascii_lowercase();
+    let short = match s.as_str() {
+        "ras" | "lps" | "las" | "rps" | "rai" | "lpi" | "lai" | "rpi" => s.clone(),
+        _ => {
+            let parts: Vec<&str> = s.split('-').collect();
+            if parts.len() != 3 {
+                return Err(format!(
+                    "space \"{space}\": expected an anatomical space such as \
+                     left-posterior-superior (LPS) or right-anterior-superior (RAS)"
+                ));
+            }
+            parts
+                .iter()
+                .map(|p| p.chars().next().unwrap_or('?'))
+                .collect()
+        }
+    };
+    let c: Vec<char> = short.chars().collect();
+    let sign = |ch: char, plus: char, minus: char| match ch {
+        x if x == plus => Ok(1.0),
+        x if x == minus => Ok(-1.0),
+        _ => Err(format!(
+            "space \"{space}\": expected an anatomical space such as left-posterior-superior"
+        )),
+    };
+    Ok((
+        [
+            sign(c[0], 'r', 'l')?,
+            sign(c[1], 'a', 'p')?,
+            sign(c[2], 's', 'i')?,
+        ],
+        short.to_ascii_uppercase(),
+    ))
+}
+
+fn parse_vector(text: &str) -> std::result::Result<Option<Vector3<f64>>, String> {
+    let t = text.trim();
+    if t == "none" {
+        return Ok(None);
+    }
+    let inner = t
+        .strip_prefix('(')
+        .and_then(|t| t.strip_suffix(')'))
+        .ok_or_else(|| format!("expected a vector (x,y,z), found \"{t}\""))?;
+    let v: Vec<f64> = inner
+        .split(',')
+        .map(|s| s.trim().parse::<f64>())
+        .collect::<std::result::Result<_, _>>()
+        .map_err(|_| format!("expected a vector of numbers (x,y,z), found \"{t}\""))?;
+    match v.as_slice() {
+        [x, y, z] if v.iter().all(|c| c.is_finite()) => Ok(Some(Vector3::new(*x, *y, *z))),
+        _ => Err(format!("expected a 3-D vector (x,y,z), found \"{t}\"")),
+    }
+}
+
+/// `space directions: (..) (..) (..)` or `none (..) (..) (..)`.
+fn parse_vectors(text: &str) -> std::result::Result<Vec<Option<Vector3<f64>>>, String> {
+    let mut out = Vec::new();
+    let mut rest = text.trim();
+    while !rest.is_empty() {
+        if let Some(r) = rest.strip_prefix("none") {
+            out.push(None);
+            rest = r.trim_start();
+        } else {
+            let end = rest.find(')').ok_or_else(|| {
+                format!("space directions: expected (x,y,z) vectors, found \"{text}\"")
+            })?;
+            out.push(parse_vector(&rest[..=end])?);
+            rest = rest[end + 1..].trim_start();
+        }
+    }
+    Ok(out)
+}
+
+#[derive(Clone, Copy)]
+enum Scalar {
+    I8,
+    U8,
+    I16,
+    U16,
+    I32,
+    U32,
+    I64,
+    U64,
+    F32,
+    F64,
+}
+
+impl Scalar {
+    fn nrrd(t: &str) -> Option<Scalar> {
+        Some(match t.trim() {
+            "signed char" | "int8" | "int8_t" => Scalar::I8,
+            "uchar" | "unsigned char" | "uint8" | "uint8_t" => Scalar::U8,
+            "short" | "short int" | "signed short" | "signed short int" | "int16" | "int16_t" => {
+                Scalar::I16
+            }
+            "ushort" | "unsigned short" | "unsigned short int" | "uint16" | "uint16_t" => {
+                Scalar::U16
+            }
+            "int" | "signed int" | "int32" | "int32_t" => Scalar::I32,
+            "uint" | "unsigned int" | "uint32" | "uint32_t" => Scalar::U32,
+            "longlong"
+            | "long long"
+            | "long long int"
+            | "signed long long"
+            | "signed long long int"
+            | "int64"
+            | "int64_t" => Scalar::I64,
+            "ulonglong"
+            | "unsigned long long"
+            | "unsigned long long int"
+            | "uint64"
+            | "uint64_t" => Scalar::U64,
+            "float" => Scalar::F32,
+            "double" => Scalar::F64,
+            _ => return None,
+        })
+    }
+
+    fn size(self) -> usize {
+        match self {
+            Scalar::I8 | Scalar::U8 => 1,
+            Scalar::I16 | Scalar::U16 => 2,
+            Scalar::I32 | Scalar::U32 | Scalar::F32 => 4,
+            Scalar::I64 | Scalar::U64 | Scalar::F64 => 8,
+        }
+    }
+
+    /// Decode `n` values (rounded to the nearest integer label).
+    fn decode(self, bytes: &[u8], big: bool) -> Vec<i32> {
+        let s = self.size();
+        bytes
+            .chunks_exact(s)
+            .map(|c| {
+                let mut b = [0u8; 8];
+                b[..s].copy_from_slice(c);
+                if big {
+                    b[..s].reverse();
+                }
+                let v: f64 = match self {
+                    Scalar::I8 => b[0] as i8 as f64,
+                    Scalar::U8 => b[0] as f64,
+                    Scalar::I16 => i16::from_le_bytes([b[0], b[1]]) as f64,
+                    Scalar::U16 => u16::from_le_bytes([b[0], b[1]]) as f64,
+                    Scalar::I32 => i32::from_le_bytes([b[0], b[1], b[2], b[3]]) as f64,
+                    Scalar::U32 => u32::from_le_bytes([b[0], b[1], b[2], b[3]]) as f64,
+                    Scalar::I64 => i64::from_le_bytes(b) as f64,
+                    Scalar::U64 => u64::from_le_bytes(b) as f64,
+                    Scalar::F32 => f32::from_le_bytes([b[0], b[1], b[2], b[3]]) as f64,
+                    Scalar::F64 => f64::from_le_bytes(b),
+                };
+                v.round().clamp(i32::MIN as f64, i32::MAX as f64) as i32
+            })
+            .collect()
+    }
+}
+
+fn read_nrrd(path: &Path) -> std::result::Result<Labelmap, String> {
+    let bytes = std::fs::read(path).map_err(|e| format!("cannot read: {e}"))?;
+    if !bytes.starts_with(b"NRRD000") {
+        return Err("not a NRRD file (it does not start with NRRD000x)".into());
+    }
+    // The header ends at the first empty line (attached data follows it).
+    let mut fields: BTreeMap<String, String> = BTreeMap::new();
+    let mut keys: BTreeMap<String, String> = BTreeMap::new();
+    let mut pos = 0;
+    let mut first = true;
+    let body_start = loop {
+        let end = match bytes[pos..].iter().position(|&b| b == b'\n') {
+            Some(e) => pos + e,
+            None if path.extension().is_some_and(|e| e == "nhdr") => bytes.len(),
+            None => return Err("the header does not end (no empty line before the data)".into()),
+        };
+        let line = String::from_utf8_lossy(&bytes[pos..end]);
+        let line = line.trim_end_matches('\r');
+        let next = (end + 1).min(bytes.len());
+        if first {
+            first = false;
+        } else if line.is_empty() {
+            break next;
+        } else if !line.starts_with('#') {
+            if let Some((k, v)) = line.split_once(":=") {
+                keys.insert(k.trim().to_string(), v.trim().to_string());
+            } else if let Some((k, v)) = line.split_once(": ") {
+                fields.insert(k.trim().to_ascii_lowercase(), v.trim().to_string());
+            } else {
+                return Err(format!("header line \"{line}\": expected \"field: value\""));
+            }
+        }
+        if next >= bytes.len() {
+            break bytes.len();
+        }
+        pos = next;
+    };
+    let field = |k: &str| -> std::result::Result<&String, String> {
+        fields
+            .get(k)
+            .ok_or_else(|| format!("the header has no \"{k}\" field"))
+    };
+    let ty = field("type")?;
+    let scalar = Scalar::nrrd(ty)
+        .ok_or_else(|| format!("type \"{ty}\": expected an integer or float type"))?;
+    let dimension: usize = field("dimension")?
+        .parse()
+        .map_err(|_| "dimension: expected a number".to_string())?;
+    let sizes: Vec<usize> = field("sizes")?
+        .split_whitespace()
+        .map(|s| s.parse::<usize>())
+        .collect::<std::result::Result<_, _>>()
+        .map_err(|_| "sizes: expected whole numbers".to_string())?;
+    if sizes.len() != dimension {
+        return Err(format!(
+            "sizes: {} numbers for dimension {dimension}",
+            sizes.len()
+        ));
+    }
+    // Spatial axes: the ones with a space direction (or, without space directions, the last
+    // three; a 4-D segmentation's list axis comes first).
+    let (signs, file_frame) = match fields.get("space") {
+        Some(s) => nrrd_space(s)?,
+        None => (
+            [-1.0, -1.0, 1.0],
+            "LPS (no space field; taken as LPS)".to_string(),
+        ),
+    };
+    let (axes, dirs): (Vec<usize>, Vec<Vector3<f64>>) = match fields.get("space directions") {
+        Some(t) => {
+            let v = parse_vectors(t)?;
+            if v.len() != dimension {
+                return Err(format!(
+                    "space directions: {} entries for dimension {dimension}",
+                    v.len()
+                ));
+            }
+            v.iter()
+                .enumerate()
+                .filter_map(|(i, d)| d.map(|d| (i, d)))
+                .unzip()
+        }
+        None => {
+            let sp: Vec<f64> = match fields.get("spacings") {
+                Some(t) => t
+                    .split_whitespace()
+                    .map(|s| if s == "nan" { Ok(f64::NAN) } else { s.parse::<f64>() })
+                    .collect::<std::result::Result<_, _>>()
+                    .map_err(|_| "spacings: expected numbers".to_string())?,
+                None => return Err("the header has neither \"space directions\" nor \"spacings\": the voxel size is unknown".into()),
+            };
+            let axes: Vec<usize> = (0..dimension)
+                .filter(|&i| sp.get(i).is_some_and(|s| s.is_finite()))
+                .collect();
+            let dirs = axes
+                .iter()
+                .enumerate()
+                .map(|(n, &i)| {
+                    let mut d = Vector3::zeros();
+                    if n < 3 {
+                        d[n] = sp[i];
+                    }
+                    d
+                })
+                .collect();
+            (axes, dirs)
+        }
+    };
+    if axes.len() != 3 {
+        return Err(format!(
+            "expected three spatial axes, found {} (a 2-D image or a time series is not a labelmap)",
+            axes.len()
+        ));
+    }
+    let list_axes: Vec<usize> = (0..dimension).filter(|i| !axes.contains(i)).collect();
+    let layers = match list_axes.as_slice() {
+        [] => 1,
+        [0] => sizes[0],
+        _ => {
+            return Err(
+                "expected the non-spatial (layer) axis first, as in a Slicer .seg.nrrd".into(),
+            )
+        }
+    };
+    if axes != [dimension - 3, dimension - 2, dimension - 1] {
+        return Err("expected the spatial axes last".into());
+    }
+    let to_ras = Matrix3::from_diagonal(&Vector3::from(signs));
+    let direction = to_ras * Matrix3::from_columns(&dirs);
+    let origin = match fields.get("space origin") {
+        Some(t) => parse_vector(t)?.ok_or("space origin: expected a vector")?,
+        None => Vector3::zeros(),
+    };
+    let origin = to_ras * origin;
+    let size = [sizes[axes[0]], sizes[axes[1]], sizes[axes[2]]];
+    // The data: attached after the header, or in `data file` next to a .nhdr.
+    let raw: Vec<u8> = match fields.get("data file").or_else(|| fields.get("datafile")) {
+        Some(f) if f != "LIST" && !f.contains('%') => {
+            let p = path.parent().unwrap_or(Path::new(".")).join(f);
+            std::fs::read(&p).map_err(|e| format!("data file {}: {e}", p.display()))?
+        }
+        Some(_) => return Err("data file: lists of data files are not supported".into()),
+        None => bytes[body_start..].to_vec(),
+    };
+    let skip: usize = fields
+        .get("byte skip")
+        .map(|s| s.parse::<i64>().unwrap_or(0).max(0) as usize)
+        .unwrap_or(0);
+    let encoding = fields
+        .get("encoding")
+        .map(|s| s.to_ascii_lowercase())
+        .unwrap_or_default();
+    let n: usize = sizes.iter().product();
+    let data: Vec<u8> = match encoding.as_str() {
+        "raw" => raw.get(skip..).unwrap_or_default().to_vec(),
+        "gzip" | "gz" => {
+            let mut out = Vec::new();
+            flate2::read::MultiGzDecoder::new(&raw[..])
+                .read_to_end(&mut out)
+                .map_err(|e| format!("gzip data: {e}"))?;
+            out.get(skip..).unwrap_or_default().to_vec()
+        }
+        "ascii" | "text" | "txt" => {
+            let text = String::from_utf8_lossy(&raw);
+            let v: Vec<i32> = text
+                .split_whitespace()
+                .map(|s| s.parse::<f64>().map(|v| v.round() as i32))
+                .collect::<std::result::Result<_, _>>()
+                .map_err(|_| "ascii data: expected numbers".to_string())?;
+            return finish_nrrd(
+                path, file_frame, size, direction, origin, layers, v, &keys, n,
+            );
+        }
+        other => {
+            return Err(format!(
+                "encoding \"{other}\": expected raw, gzip or ascii (bzip2 is not supported)"
+            ))
+        }
+    };
+    let need = n * scalar.size();
+    // Raw data is at the end of the file (NRRD's byte skip -1 convention for raw too).
+    let data = if data.len() > need
+        && encoding == "raw"
+        && fields.get("byte skip").is_some_and(|s| s == "-1")
+    {
+        data[data.len() - need..].to_vec()
+    } else {
+        data
+    };
+    if data.len() < need {
+        return Err(format!(
+            "the data holds {} bytes, the header's sizes and type need {need}",
+            data.len()
+        ));
+    }
+    let big = fields.get("endian").is_some_and(|e| e == "big") && scalar.size() > 1;
+    let values = scalar.decode(&data[..need], big);
+    finish_nrrd(
+        path, file_frame, size, direction, origin, layers, values, &keys, n,
+    )
+}
+
+#[allow(clippy::too_many_arguments)]
+fn finish_nrrd(
+    path: &Path,
+    file_frame: String,
+    size: [usize; 3],
+    direction: Matrix3<f64>,
+    origin: Vector3<f64>,
+    layers: usize,
+    values: Vec<i32>,
+    keys: &BTreeMap<String, String>,
+    n: usize,
+) -> std::result::Result<Labelmap, String> {
+    if values.len() != n {
+        return Err(format!("{} values for {n} voxels", values.len()));
+    }
+    let per = n / layers;
+    let grids: Vec<Vec<i32>> = if layers == 1 {
+        vec![values]
+    } else {
+        // The list axis is the fastest: voxel v of layer l is values[v * layers + l].
+        (0..layers)
+            .map(|l| (0..per).map(|v| values[v * layers + l]).collect())
+            .collect()
+    };
+    let mut segments = Vec::new();
+    for i in 0.. {
+        let Some(name) = keys.get(&format!("Segment{i}_Name")) else {
+            break;
+        };
+        let label = keys
+            .get(&format!("Segment{i}_LabelValue"))
+            .and_then(|v| v.trim().parse::<i64>().ok())
+            .unwrap_or(i as i64 + 1);
+        let layer = keys
+            .get(&format!("Segment{i}_Layer"))
+            .and_then(|v| v.trim().parse::<usize>().ok())
+            .unwrap_or(0);
+        if layer >= layers {
+            return Err(format!(
+                "Segment{i}_Layer: {layer}, but the file has {layers} layer(s)"
+            ));
+        }
+        segments.push(Segment {
+            name: name.clone(),
+            label,
+            layer,
+        });
+    }
+    Ok(Labelmap {
+        path: path.to_path_buf(),
+        format: "NRRD",
+        file_frame,
+        size,
+        direction,
+        origin,
+        layers: grids,
+        segments,
+    })
+}
+
+// ---------------------------------------------------------------------------------------------
+// NIfTI
+
+/// The voxel-to-RAS affine of a NIfTI-1 header: sform when its code is set, else qform, else
+/// the voxel sizes alone (NIfTI's "method 1").
+fn nifti_affine(h: &nifti::NiftiHeader) -> (Matrix3<f64>, Vector3<f64>, &'static str) {
+    if h.sform_code > 0 {
+        let r = |row: [f32; 4]| row.map(f64::from);
+        let (x, y, z) = (r(h.srow_x), r(h.srow_y), r(h.srow_z));
+        let m = Matrix3::new(x[0], x[1], x[2], y[0], y[1], y[2], z[0], z[1], z[2]);
+        return (m, Vector3::new(x[3], y[3], z[3]), "sform");
+    }
+    let pix = h.pixdim.map(f64::from);
+    if h.qform_code > 0 {
+        let (b, c, d) = (h.quatern_b as f64, h.quatern_c as f64, h.quatern_d as f64);
+        let a = (1.0 - (b * b + c * c + d * d)).max(0.0).sqrt();
+        let r = Matrix3::new(
+            a * a + b * b - c * c - d * d,
+            2.0 * (b * c - a * d),
+            2.0 * (b * d + a * c),
+            2.0 * (b * c + a * d),
+            a * a + c * c - b * b - d * d,
+            2.0 * (c * d - a * b),
+            2.0 * (b * d - a * c),
+            2.0 * (c * d + a * b),
+            a * a + d * d - c * c - b * b,
+        );
+        let qfac = if pix[0] < 0.0 { -1.0 } else { 1.0 };
+        let s = Matrix3::from_diagonal(&Vector3::new(pix[1], pix[2], qfac * pix[3]));
+        let o = Vector3::new(h.quatern_x as f64, h.quatern_y as f64, h.quatern_z as f64);
+        return (r * s, o, "qform");
+    }
+    (
+        Matrix3::from_diagonal(&Vector3::new(pix[1], pix[2], pix[3])),
+        Vector3::zeros(),
+        "voxel sizes (no sform or qform)",
+    )
+}
+
+/// The header's length unit in mm (xyzt_units; unknown is taken as mm).
+fn nifti_unit_mm(h: &nifti::NiftiHeader) -> std::result::Result<f64, String> {
+    match h.xyzt_units & 0x07 {
+        0 | 2 => Ok(1.0),
+        1 => Ok(1000.0),
+        3 => Ok(0.001),
+        u => Err(format!("xyzt_units: unknown length unit {u}")),
+    }
+}
+
+fn read_nifti(path: &Path) -> std::result::Result<Labelmap, String> {
+    use nifti::NiftiObject as _;
+    let obj = nifti::ReaderOptions::new()
+        .read_file(path)
+        .map_err(|e| format!("not a readable NIfTI-1 file: {e}"))?;
+    let h = obj.header().clone();
+    let dim = h.dim;
+    let nd = dim[0] as usize;
+    if !(3..=7).contains(&nd) || dim[4..=nd].iter().any(|&d| d > 1) {
+        return Err(format!(
+            "expected a 3-D labelmap, found {nd} dimensions {:?}",
+            &dim[1..=nd.min(7)]
+        ));
+    }
+    let size = [dim[1] as usize, dim[2] as usize, dim[3] as usize];
+    let (m, o, _source) = nifti_affine(&h);
+    let unit = nifti_unit_mm(&h)?;
+    let volume = obj.into_volume();
+    let bad = |e: nifti::NiftiError| format!("voxel data: {e}");
+    use nifti::{NiftiType as T, NiftiVolume as _};
+    let mut values: Vec<f64> = match volume.data_type() {
+        T::Uint8 => volume
+            .into_nifti_typed_data::<u8>()
+            .map_err(bad)?
+            .into_iter()
+            .map(f64::from)
+            .collect(),
+        T::Int8 => volume
+            .into_nifti_typed_data::<i8>()
+            .map_err(bad)?
+            .into_iter()
+            .map(f64::from)
+            .collect(),
+        T::Uint16 => volume
+            .into_nifti_typed_data::<u16>()
+            .map_err(bad)?
+            .into_iter()
+            .map(f64::from)
+            .collect(),
+        T::Int16 => volume
+            .into_nifti_typed_data::<i16>()
+            .map_err(bad)?
+            .into_iter()
+            .map(f64::from)
+            .collect(),
+        T::Uint32 => volume
+            .into_nifti_typed_data::<u32>()
+            .map_err(bad)?
+            .into_iter()
+            .map(f64::from)
+            .collect(),
+        T::Int32 => volume
+            .into_nifti_typed_data::<i32>()
+            .map_err(bad)?
+            .into_iter()
+            .map(f64::from)
+            .collect(),
+        T::Uint64 => volume
+            .into_nifti_typed_data::<u64>()
+            .map_err(bad)?
+            .into_iter()
+            .map(|v| v as f64)
+            .collect(),
+        T::Int64 => volume
+            .into_nifti_typed_data::<i64>()
+            .map_err(bad)?
+            .into_iter()
+            .map(|v| v as f64)
+            .collect(),
+        T::Float32 => volume
+            .into_nifti_typed_data::<f32>()
+            .map_err(bad)?
+            .into_iter()
+            .map(f64::from)
+            .collect(),
+        T::Float64 => volume.into_nifti_typed_data::<f64>().map_err(bad)?,
+        other => {
+            return Err(format!(
+                "voxel type {other:?}: expected integer or float labels"
+            ))
+        }
+    };
+    // NIfTI's value scaling (a slope of 0 means none).
+    let (slope, inter) = (h.scl_slope as f64, h.scl_inter as f64);
+    if slope != 0.0 && (slope != 1.0 || inter != 0.0) {
+        values.iter_mut().for_each(|v| *v = *v * slope + inter);
+    }
+    Ok(Labelmap {
+        path: path.to_path_buf(),
+        format: "NIfTI-1",
+        file_frame: "RAS".into(),
+        size,
+        direction: m * unit,
+        origin: o * unit,
+        layers: vec![values.iter().map(|v| v.round() as i32).collect()],
+        segments: Vec::new(),
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn nrrd_spaces_give_the_signs_to_ras() {
+        assert_eq!(
+            nrrd_space("left-posterior-superior").unwrap().0,
+            [-1.0, -1.0, 1.0]
+        );
+        assert_eq!(nrrd_space("RAS").unwrap().0, [1.0, 1.0, 1.0]);
+        assert_eq!(
+            nrrd_space("right-posterior-inferior").unwrap().0,
+            [1.0, -1.0, -1.0]
+        );
+        assert!(nrrd_space("scanner-xyz").is_err());
+    }
+
+    #[test]
+    fn space_directions_parse_with_a_list_axis() {
+        let v = parse_vectors("none (0.5,0,0) (0,0.6,0) (0,0,0.7)").unwrap();
+        assert_eq!(v.len(), 4);
+        assert!(v[0].is_none());
+        assert_eq!(v[3], Some(Vector3::new(0.0, 0.0, 0.7)));
+        assert!(parse_vectors("(1,2)").is_err());
+    }
+}
