@@ -133,8 +133,19 @@ pub struct VideoSource {
 #[derive(Debug, Clone, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct CtSection {
-    /// CT surface mesh in millimetres (STL, PLY or OBJ).
+    /// CT surface mesh in millimetres (STL, PLY or OBJ); or, instead, `segmentation`. With a
+    /// segmentation this is (after loading) the surface RAUL makes from it in the workspace
+    /// (`anatomy/surface.ply`).
+    #[serde(default)]
     pub mesh: PathBuf,
+    /// A labelmap or 3D Slicer segmentation of the collecting system (`.nrrd`, `.seg.nrrd`,
+    /// `.nhdr`, `.nii`, `.nii.gz`) instead of `mesh`: RAUL meshes it (marching tetrahedra,
+    /// smoothing that keeps the volume) in the workspace, in `mesh_coordinates`.
+    pub segmentation: Option<PathBuf>,
+    /// Which structure of `segmentation` is the collecting system: its labelmap value...
+    pub label: Option<i64>,
+    /// ... or its segment name in a Slicer `.seg.nrrd`. Neither: the file's only structure.
+    pub segment: Option<String>,
     #[serde(default)]
     pub landmarks: Vec<Landmark>,
     /// A point on the wall at the ureter end (or on its open rim), where the centerline starts;
@@ -738,8 +749,41 @@ impl PhantomConfig {
         let reference = self.reference.clone();
         self.check_source("reference", &reference)?;
 
+        let workspace = self.phantom.workspace.clone();
+        let source = self.source.clone();
         if let Some(ct) = &mut self.ct {
-            ct.mesh = resolve(&ct.mesh);
+            let err = |key: &str, message: &str| Error::config(&source, key, message);
+            match (&ct.segmentation, ct.mesh.as_os_str().is_empty()) {
+                (Some(_), false) => {
+                    return Err(err(
+                        "ct.segmentation",
+                        "give either ct.mesh (a surface) or ct.segmentation (a labelmap RAUL meshes), not both",
+                    ))
+                }
+                (None, true) => {
+                    return Err(err(
+                        "ct.mesh",
+                        "expected the CT surface mesh (STL, PLY or OBJ, mm) or ct.segmentation (a labelmap: .nrrd, .seg.nrrd, .nii, .nii.gz)",
+                    ))
+                }
+                (Some(seg), true) => {
+                    ct.segmentation = Some(resolve(seg));
+                    ct.mesh = crate::workspace::Workspace::new(&workspace).ct_surface_ply();
+                }
+                (None, false) => {
+                    if ct.label.is_some() || ct.segment.is_some() {
+                        let key = if ct.label.is_some() { "ct.label" } else { "ct.segment" };
+                        return Err(err(key, "only for ct.segmentation (a mesh has no labels)"));
+                    }
+                    ct.mesh = resolve(&ct.mesh);
+                }
+            }
+            if ct.label.is_some() && ct.segment.is_some() {
+                return Err(err(
+                    "ct.segment",
+                    "give ct.label (a labelmap value) or ct.segment (a segment name), not both",
+                ));
+            }
             ct.landmarks_file = ct.landmarks_file.as_deref().map(resolve);
         }
         self.check_ct()?;
@@ -768,7 +812,10 @@ impl PhantomConfig {
     /// one CT point.
     fn check_ct(&self) -> Result<()> {
         if let Some(ct) = &self.ct {
-            self.check_file("ct.mesh", &ct.mesh)?;
+            match &ct.segmentation {
+                Some(seg) => self.check_file("ct.segmentation", seg)?,
+                None => self.check_file("ct.mesh", &ct.mesh)?,
+            }
             if ct
                 .ureter_origin_mm
                 .is_some_and(|o| o.iter().any(|v| !v.is_finite()))

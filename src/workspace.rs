@@ -232,6 +232,13 @@ impl Workspace {
     pub fn model_to_ct_json(&self) -> PathBuf {
         self.root.join("registration").join("model_to_ct.json")
     }
+    /// The CT surface RAUL made from `ct.segmentation`, and its record.
+    pub fn ct_surface_ply(&self) -> PathBuf {
+        self.root.join("anatomy").join("surface.ply")
+    }
+    pub fn ct_surface_json(&self) -> PathBuf {
+        self.root.join("anatomy").join("surface.json")
+    }
     pub fn centerline_json(&self) -> PathBuf {
         self.root.join("anatomy").join("centerline.json")
     }

@@ -642,6 +642,49 @@ fn finish_nrrd(
     })
 }
 
+/// Write a one-layer `u8` labelmap as a gzip-compressed 3D Slicer segmentation (`.seg.nrrd`)
+/// in LPS, with one `Segment<N>_*` entry per `(name, value)` of `segments`. `direction`'s
+/// columns and `origin` are in RAS mm (as [`Labelmap`] holds them); `values` i fastest.
+pub fn write_seg_nrrd(
+    path: &Path,
+    size: [usize; 3],
+    direction: &Matrix3<f64>,
+    origin: &Vector3<f64>,
+    values: &[u8],
+    segments: &[(&str, u8)],
+) -> Result<()> {
+    use std::fmt::Write as _;
+    use std::io::Write as _;
+    let lps = Matrix3::from_diagonal(&Vector3::new(-1.0, -1.0, 1.0));
+    let (d, o) = (lps * direction, lps * origin);
+    let v = |c: Vector3<f64>| format!("({:?},{:?},{:?})", c.x, c.y, c.z);
+    let mut h = String::from("NRRD0004\n# written by RAUL\ntype: unsigned char\ndimension: 3\n");
+    let _ = writeln!(h, "space: left-posterior-superior");
+    let _ = writeln!(h, "sizes: {} {} {}", size[0], size[1], size[2]);
+    let _ = writeln!(
+        h,
+        "space directions: {} {} {}",
+        v(d.column(0).into()),
+        v(d.column(1).into()),
+        v(d.column(2).into())
+    );
+    let _ = writeln!(h, "kinds: domain domain domain\nencoding: gzip\nspace origin: {}", v(o));
+    for (i, (name, value)) in segments.iter().enumerate() {
+        let _ = writeln!(
+            h,
+            "Segment{i}_ID:=Segment_{value}\nSegment{i}_Name:={name}\nSegment{i}_LabelValue:={value}\nSegment{i}_Layer:=0"
+        );
+    }
+    h.push('\n');
+    crate::atomic::write_atomic_with(path, |w| {
+        w.write_all(h.as_bytes())?;
+        let mut gz = flate2::write::GzEncoder::new(w, flate2::Compression::new(6));
+        gz.write_all(values)?;
+        gz.finish()?;
+        Ok(())
+    })
+}
+
 // ---------------------------------------------------------------------------------------------
 // NIfTI
 

@@ -215,10 +215,20 @@ impl TriMesh {
 
     /// Binary little-endian PLY (float32 coordinates) for viewing.
     pub fn write_ply(&self, path: &Path) -> Result<()> {
+        self.write_ply_comment(path, "")
+    }
+
+    /// [`TriMesh::write_ply`] with the anatomical coordinate system (`RAS` or `LPS`) in a
+    /// `SPACE=` comment, which 3D Slicer reads when it loads the model.
+    pub fn write_ply_in(&self, path: &Path, space: &str) -> Result<()> {
+        self.write_ply_comment(path, &format!("comment SPACE={space}\n"))
+    }
+
+    fn write_ply_comment(&self, path: &Path, extra: &str) -> Result<()> {
         write_atomic_with(path, |w| {
             write!(
                 w,
-                "ply\nformat binary_little_endian 1.0\ncomment RAUL mesh (mm)\n\
+                "ply\nformat binary_little_endian 1.0\ncomment RAUL mesh (mm)\n{extra}\
                  element vertex {}\nproperty float x\nproperty float y\nproperty float z\n\
                  element face {}\nproperty list uchar int vertex_indices\nend_header\n",
                 self.vertices.len(),

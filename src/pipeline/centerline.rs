@@ -99,6 +99,7 @@ pub fn run(
             "no [ct] section: the centerline needs ct.mesh (the collecting system's surface, mm)",
         )
     })?;
+    crate::pipeline::surface::ensure(config, ws, progress)?;
     let json = ws.centerline_json();
     let stage = stage(config, ws, ct)?;
     if !force && stage.is_done() {
@@ -131,6 +132,7 @@ fn stage(
 pub fn current(config: &PhantomConfig, ws: &Workspace) -> Result<bool> {
     match &config.ct {
         None => Ok(true),
+        Some(ct) if !ct.mesh.is_file() => Ok(false),
         Some(ct) => Ok(stage(config, ws, ct)?.is_done() && ws.centerline_json().is_file()),
     }
 }

@@ -292,6 +292,7 @@ pub fn run(
     query: Option<&str>,
     force: bool,
 ) -> Result<MetricsSummary> {
+    crate::pipeline::surface::ensure(config, ws, &crate::pipeline::Progress::none())?;
     let mut s = compute(config, ws, query, force)?;
     s.csv = write_phantom_csv(config, ws, &s.queries)?;
     Ok(s)

@@ -11,6 +11,7 @@ pub mod metrics;
 pub mod reference;
 pub mod register;
 pub mod run;
+pub mod surface;
 
 type ReportFn = dyn Fn(usize, &str, u64, u64) + Send + Sync;
 

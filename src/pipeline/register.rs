@@ -387,6 +387,7 @@ pub fn run(
             "no [ct] section: CT registration needs ct.mesh (and, if wanted, at least 3 [[ct.landmarks]])",
         )
     })?;
+    crate::pipeline::surface::ensure(config, ws, progress)?;
     let model_dir = ws.reference_model();
     if !model_dir.join("images.bin").is_file() && !model_dir.join("images.txt").is_file() {
         return Err(Error::input(
@@ -554,6 +555,7 @@ fn stage(
 /// `[ct]`: its queries get no mm then).
 pub fn current(config: &PhantomConfig, ws: &Workspace) -> Result<bool> {
     match &config.ct {
+        Some(ct) if !ct.mesh.is_file() => Ok(false),
         Some(ct) => Ok(stage(config, ws, ct)?.is_done() && ws.model_to_ct_json().is_file()),
         None => Ok(true),
     }

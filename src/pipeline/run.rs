@@ -314,6 +314,11 @@ pub fn run(
 pub fn check_reference_ready(config: &PhantomConfig, ws: &Workspace) -> Result<()> {
     let steps = [
         (
+            crate::pipeline::surface::current(config, ws)?,
+            "the CT surface from ct.segmentation",
+            ws.ct_surface_ply(),
+        ),
+        (
             reference::current(config, ws)?,
             "the reference model",
             ws.reference_model(),

@@ -6,6 +6,8 @@
 //! DIR/phantom.toml                 the phantom config (src/config.rs schema)
 //! DIR/videos/<id>.mp4              reference and query explorations (H.264)
 //! DIR/ct/surface.stl, surface.ply  CT surface, mm, closed (marching tetrahedra of the SDF)
+//! DIR/ct/segmentation.seg.nrrd     the same anatomy as a Slicer segmentation (LPS voxels)
+//! DIR/phantom-segmentation.toml    a config with only that segmentation (no mesh, landmarks)
 //! DIR/truth/centerline.json        centerline tree: nodes, segments with radii, total length
 //! DIR/truth/<id>_poses.csv         camera-to-CT pose of every video frame
 //! DIR/truth/em_truth.json          tracker-to-CT transform, time offset, sensor, dropped frames
@@ -653,6 +655,7 @@ fn generate_phantom(
     let ply = dir.join("ct/surface.ply");
     mesh.write_stl(&stl)?;
     mesh.write_ply(&ply)?;
+    write_segmentation(&anatomy, spec.mesh_h_mm, &dir.join(SEGMENTATION))?;
     timings.mesh_s += t.elapsed().as_secs_f64();
 
     // Plans: the reference, then the queries.
@@ -870,6 +873,18 @@ fn generate_phantom(
         name, &camera, fov_radius, spec, &landmarks, &videos, &em_truths,
     );
     write_atomic(&config_path, config.as_bytes())?;
+    // The same phantom as a lab would hand it over from 3D Slicer: the segmentation instead of
+    // the mesh, and no landmarks.
+    let seg_config = phantom_toml(name, &camera, fov_radius, spec, &[], &videos, &em_truths)
+        .replace(
+            "workspace = \"workspace\"",
+            "workspace = \"workspace-segmentation\"",
+        )
+        .replace(
+            "mesh = \"ct/surface.stl\"",
+            &format!("segmentation = \"{SEGMENTATION}\"\nsegment = \"collecting system\""),
+        );
+    write_atomic(&dir.join("phantom-segmentation.toml"), seg_config.as_bytes())?;
 
     let contact_sheet = if opts.contact_sheet {
         let t = Instant::now();
@@ -895,6 +910,39 @@ fn generate_phantom(
         mesh_triangles: mesh.triangles.len(),
         videos,
     })
+}
+
+/// The phantom's collecting system as a 3D Slicer segmentation, relative to its folder.
+pub const SEGMENTATION: &str = "ct/segmentation.seg.nrrd";
+
+/// The anatomy as a labelmap (segment "collecting system", value 1) on a grid of `h` mm:
+/// a voxel is inside when its centre is (the SDF is negative there). Written in LPS, as
+/// Slicer writes segmentations.
+fn write_segmentation(anatomy: &anatomy::Anatomy, h: f64, path: &Path) -> Result<()> {
+    use rayon::prelude::*;
+    let (lo, hi) = anatomy.bounds(2.0 * h + 1.0);
+    let size = [0, 1, 2].map(|a| ((hi[a] - lo[a]) / h).ceil() as usize + 1);
+    let plane = size[0] * size[1];
+    let mut values = vec![0u8; plane * size[2]];
+    values
+        .par_chunks_mut(plane)
+        .enumerate()
+        .for_each(|(z, slab)| {
+            for y in 0..size[1] {
+                for x in 0..size[0] {
+                    let p = lo + Vector3::new(x as f64, y as f64, z as f64) * h;
+                    slab[y * size[0] + x] = u8::from(anatomy.sdf(&p) < 0.0);
+                }
+            }
+        });
+    crate::geometry::labelmap::write_seg_nrrd(
+        path,
+        size,
+        &nalgebra::Matrix3::from_diagonal_element(h),
+        &lo,
+        &values,
+        &[("collecting system", 1)],
+    )
 }
 
 /// One row of `truth/<id>_poses.csv`.
