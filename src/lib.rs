@@ -22,6 +22,7 @@ pub mod synth;
 pub mod tools;
 pub mod trajectory;
 pub mod video;
+pub mod view3d;
 pub mod workspace;
 
 pub use error::{Error, Result};

@@ -668,7 +668,11 @@ pub fn write_seg_nrrd(
         v(d.column(1).into()),
         v(d.column(2).into())
     );
-    let _ = writeln!(h, "kinds: domain domain domain\nencoding: gzip\nspace origin: {}", v(o));
+    let _ = writeln!(
+        h,
+        "kinds: domain domain domain\nencoding: gzip\nspace origin: {}",
+        v(o)
+    );
     for (i, (name, value)) in segments.iter().enumerate() {
         let _ = writeln!(
             h,

@@ -40,6 +40,9 @@ pub struct MetricsSummary {
     pub not_localized: Vec<String>,
     /// `metrics.csv` of the phantom.
     pub csv: PathBuf,
+    /// `report.html` of the phantom (not written by a query task).
+    #[serde(default)]
+    pub report: Option<PathBuf>,
     pub warnings: Vec<String>,
 }
 
@@ -295,6 +298,31 @@ pub fn run(
     crate::pipeline::surface::ensure(config, ws, &crate::pipeline::Progress::none())?;
     let mut s = compute(config, ws, query, force)?;
     s.csv = write_phantom_csv(config, ws, &s.queries)?;
+    // The report shows every query with metrics, not only the ones computed now.
+    let all: Vec<QueryMetrics> = config
+        .query
+        .iter()
+        .filter_map(|q| {
+            s.queries
+                .iter()
+                .find(|m| m.query_id == q.id)
+                .cloned()
+                .or_else(|| {
+                    read_json::<Metrics>(&ws.metrics_json(&q.id))
+                        .ok()
+                        .map(|metrics| QueryMetrics {
+                            query_id: q.id.clone(),
+                            participant: q.participant.clone(),
+                            group: q.group.clone(),
+                            up_to_date: true,
+                            trajectory: ws.trajectory_csv(&q.id),
+                            json: ws.metrics_json(&q.id),
+                            metrics,
+                        })
+                })
+        })
+        .collect();
+    s.report = Some(crate::pipeline::report::write(config, ws, &all)?);
     Ok(s)
 }
 
@@ -392,6 +420,7 @@ fn compute(
         queries,
         not_localized,
         csv: metrics_csv(ws),
+        report: None,
         warnings,
     })
 }

@@ -10,6 +10,7 @@ pub mod localize;
 pub mod metrics;
 pub mod reference;
 pub mod register;
+pub mod report;
 pub mod run;
 pub mod surface;
 

@@ -111,9 +111,13 @@ pub fn ensure(
     progress.update("surface from the segmentation", 0, 1);
     let ct = config.ct.as_ref().expect("a stage only with [ct]");
     let map = Labelmap::read(&seg)?;
-    let (layer, label) = map
-        .select(ct.label, ct.segment.as_deref())
-        .map_err(|m| Error::config(&config.source, "ct.segmentation", format!("{}: {m}", seg.display())))?;
+    let (layer, label) = map.select(ct.label, ct.segment.as_deref()).map_err(|m| {
+        Error::config(
+            &config.source,
+            "ct.segmentation",
+            format!("{}: {m}", seg.display()),
+        )
+    })?;
     let segment = map
         .segments
         .iter()
@@ -122,7 +126,10 @@ pub fn ensure(
     let o = options();
     let lps = ct.mesh_coordinates == AnatomicalFrame::Lps;
     let (mesh, report) = labelmap_surface(&map, layer, label, lps, &o).ok_or_else(|| {
-        Error::input(&seg, format!("no voxel of layer {layer} has the value {label}"))
+        Error::input(
+            &seg,
+            format!("no voxel of layer {layer} has the value {label}"),
+        )
     })?;
     tracing::info!(
         "surface: {} voxels of label {label} → {} triangles, volume {:.1} mm³ (voxels {:.1})",

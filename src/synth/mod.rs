@@ -884,7 +884,10 @@ fn generate_phantom(
             "mesh = \"ct/surface.stl\"",
             &format!("segmentation = \"{SEGMENTATION}\"\nsegment = \"collecting system\""),
         );
-    write_atomic(&dir.join("phantom-segmentation.toml"), seg_config.as_bytes())?;
+    write_atomic(
+        &dir.join("phantom-segmentation.toml"),
+        seg_config.as_bytes(),
+    )?;
 
     let contact_sheet = if opts.contact_sheet {
         let t = Instant::now();

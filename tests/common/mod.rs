@@ -447,3 +447,84 @@ pub fn assert_same_localization(a: &Path, b: &Path, what: &str) {
         "{what}: rotations differ by {worst_deg} deg"
     );
 }
+
+// ---- a real browser ----
+
+/// What headless Chromium made of a page: the DOM after its scripts ran, every console
+/// message it printed (RAUL's pages print none), and the screenshot's path.
+pub struct BrowserRun {
+    pub dom: String,
+    pub console: Vec<String>,
+    pub screenshot: PathBuf,
+}
+
+/// Debian's `chromium` (or `chromium-browser`, `google-chrome`); the tests that need it fail
+/// with this message when none is installed.
+fn chromium_binary() -> String {
+    for b in ["chromium", "chromium-browser", "google-chrome"] {
+        if Command::new("sh")
+            .args(["-c", &format!("command -v {b}")])
+            .output()
+            .is_ok_and(|o| o.status.success())
+        {
+            return b.to_string();
+        }
+    }
+    panic!("headless Chromium is needed to test report.html (scripts/install-deps --browser installs Debian's chromium)")
+}
+
+/// Load `page` in headless Chromium twice: once for the DOM and the console, once for a
+/// screenshot (`screenshot`, 1000 × `height` px).
+pub fn chromium(page: &Path, screenshot: &Path, height: u32) -> BrowserRun {
+    let bin = chromium_binary();
+    let url = format!("file://{}", page.canonicalize().unwrap().display());
+    let profile = tempfile::tempdir().unwrap();
+    let common = [
+        "--headless".to_string(),
+        "--no-sandbox".into(),
+        "--disable-gpu".into(),
+        "--no-first-run".into(),
+        format!("--user-data-dir={}", profile.path().display()),
+        "--virtual-time-budget=5000".into(),
+    ];
+    let out = Command::new(&bin)
+        .args(&common)
+        .args(["--enable-logging=stderr", "--v=0", "--dump-dom"])
+        .arg(&url)
+        .output()
+        .expect("chromium runs");
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    let console = stderr
+        .lines()
+        .filter(|l| l.contains(":CONSOLE"))
+        .map(str::to_string)
+        .collect();
+    let _ = std::fs::remove_file(screenshot);
+    let shot = Command::new(&bin)
+        .args(&common)
+        .arg(format!("--window-size=1000,{height}"))
+        .arg(format!("--screenshot={}", screenshot.display()))
+        .arg(&url)
+        .output()
+        .expect("chromium runs");
+    assert!(
+        screenshot.is_file(),
+        "no screenshot: {}",
+        String::from_utf8_lossy(&shot.stderr)
+    );
+    BrowserRun {
+        dom: String::from_utf8_lossy(&out.stdout).into_owned(),
+        console,
+        screenshot: screenshot.to_path_buf(),
+    }
+}
+
+/// The `data-drawn` (or `data-error`) attribute of the 3-D view `id` in a dumped DOM.
+pub fn view_attribute(dom: &str, id: &str, attribute: &str) -> Option<String> {
+    let start = dom.find(&format!("id=\"{id}\""))?;
+    let tag_start = dom[..start].rfind('<')?;
+    let tag = &dom[tag_start..tag_start + dom[tag_start..].find('>')?];
+    let key = format!("{attribute}=\"");
+    let i = tag.find(&key)? + key.len();
+    Some(tag[i..i + tag[i..].find('"')?].to_string())
+}
