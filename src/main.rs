@@ -657,6 +657,10 @@ fn run_all(run_args: &cli::RunArgs, ui: Ui) -> Result<u8> {
         if s.queries.is_empty() {
             return out;
         }
+        let report = s
+            .report
+            .as_ref()
+            .map(|r| format!("report: {}\n", r.display()));
         out += &format!(
             "{:<10} {:<10} {:>9} {:>8} {:>8} {:>7} {:>10} {:>11}\n",
             "query", "group", "coverage", "LDLJ_t", "LDLJ_a", "L_norm", "T_adj s/mm", "EM RMSE mm"
@@ -679,7 +683,7 @@ fn run_all(run_args: &cli::RunArgs, ui: Ui) -> Result<u8> {
                 f(q.evaluation.as_ref().map(|e| e.translation_rmse_mm), 3),
             );
         }
-        out
+        out + report.as_deref().unwrap_or("")
     });
     Ok(code as u8)
 }
@@ -864,6 +868,9 @@ fn metrics(args: &cli::MetricsArgs, ui: Ui) -> Result<u8> {
             out += &format!("not localized yet: {}\n", s.not_localized.join(", "));
         }
         out += &format!("{}\n", s.csv.display());
+        if let Some(r) = &s.report {
+            out += &format!("{}\n", r.display());
+        }
         out
     });
     Ok(0)

@@ -14,7 +14,7 @@
   function View(root) {
     var data = JSON.parse(root.querySelector('script[type="application/json"]').textContent);
     var canvas = root.querySelector("canvas"), ctx = canvas.getContext("2d");
-    var select = root.querySelector("select"), info = root.querySelector(".info");
+    var select = root.querySelector("select"), summary = root.querySelector(".summary");
     var V = data.v, F = data.f, nv = V.length / 3, nf = F.length / 3;
     var lo = [Infinity, Infinity, Infinity], hi = [-Infinity, -Infinity, -Infinity];
     for (var i = 0; i < nv; i++) {
@@ -136,7 +136,7 @@
       });
       legend(t0, t1, q);
       var reached = (q.calyces || []).filter(function (c) { return c.status === "visited"; }).length;
-      info.textContent = localized + " of " + q.t.length + " frames localized" +
+      summary.textContent = localized + " of " + q.t.length + " frames localized" +
         (gaps ? ", " + gaps + " gap(s) dashed" : "") +
         (q.calyces && q.calyces.length ? ", " + reached + " of " + q.calyces.length + " calyces reached" : "");
       return ", " + localized + " points, " + gaps + " gaps, " + (q.calyces || []).length + " calyces";

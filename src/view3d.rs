@@ -153,7 +153,7 @@ pub fn fragment(dom_id: &str, mesh: &TriMesh, frame: &str, queries: &[ViewQuery]
         s,
         "<div class=\"view3d\" id=\"{dom_id}\">\
          <div class=\"bar\">3-D view ({frame} mm): drag to turn, wheel to zoom, double-click to reset.\
-         <label> Query <select></select></label> <span class=\"info\"></span></div>\
+         <label> Query <select></select></label> <span class=\"summary\"></span></div>\
          <canvas width=\"800\" height=\"560\"></canvas>\
          <script type=\"application/json\">{json}</script></div>"
     );

@@ -2,6 +2,8 @@
 //! scripts/make-labelmap-fixtures) become surfaces whose volume, centerline and position match
 //! the shapes they were drawn from.
 
+mod common;
+
 use std::path::{Path, PathBuf};
 
 use nalgebra::{Point3, Vector3};
@@ -169,4 +171,96 @@ fn a_file_that_is_not_a_labelmap_is_refused_with_its_name() {
     std::fs::write(&p, "x").unwrap();
     let e = Labelmap::read(&p).unwrap_err().to_string();
     assert!(e.contains(".nii.gz"), "{e}");
+}
+
+#[test]
+fn a_phantom_with_only_a_segmentation_runs_to_a_report_with_the_3d_view() {
+    // The tiny phantom as a lab hands it over: its Slicer segmentation, videos, no mesh and no
+    // landmarks (phantom-segmentation.toml, written by raul synth); the shared reference is
+    // reused, everything after it is computed.
+    let shared = common::tiny_reference();
+    let phantom = common::tiny_phantom();
+    let ws_dir = common::scratch("segmentation_run");
+    for sub in ["frames", "reference", "stages"] {
+        common::copy_dir(&shared.phantom.workspace.join(sub), &ws_dir.join(sub));
+    }
+    let text = std::fs::read_to_string(phantom.join("phantom-segmentation.toml")).unwrap();
+    assert!(
+        !text.contains("[[ct.landmarks]]") && !text.contains("mesh ="),
+        "{text}"
+    );
+    let text = common::only_p01(text.replace(
+        "workspace = \"workspace-segmentation\"",
+        &format!("workspace = \"{}\"", ws_dir.display()),
+    ));
+    let cfg = phantom.join("phantom-segmentation-run.toml");
+    std::fs::write(&cfg, text).unwrap();
+    let (code, out, err) = common::raul_run(&["run", cfg.to_str().unwrap()]);
+    println!("{out}");
+    assert_eq!(code, 0, "{out}\n{err}");
+    assert!(out.contains("report.html"), "{out}");
+    let config = raul::config::PhantomConfig::load(&cfg).unwrap();
+    let ws = raul::workspace::Workspace::new(&config.phantom.workspace);
+
+    // The surface: made from the segmentation, in RAS, with the synthetic mesh's volume.
+    let surface: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(ws.ct_surface_json()).unwrap()).unwrap();
+    assert_eq!(surface["coordinates"], "RAS");
+    assert_eq!(surface["segment"], "collecting system");
+    assert_eq!(config.ct.as_ref().unwrap().mesh, ws.ct_surface_ply());
+    let volume = |m: &raul::geometry::mesh::TriMesh| {
+        raul::geometry::isosurface::enclosed_volume(m.vertices(), m.triangles())
+    };
+    let ours = volume(&raul::geometry::mesh::TriMesh::read(&ws.ct_surface_ply()).unwrap());
+    let synth =
+        volume(&raul::geometry::mesh::TriMesh::read(&phantom.join("ct/surface.stl")).unwrap());
+    println!("volume from the segmentation {ours:.1} mm³, synthetic mesh {synth:.1} mm³");
+    assert!(pct(ours, synth) < 2.0, "{ours} vs {synth}");
+
+    // Registered without landmarks where the truth puts the reference.
+    let reg = raul::pipeline::register::RegistrationFile::read(&ws.model_to_ct_json()).unwrap();
+    assert!(reg.landmark_pairs.is_empty());
+    assert!(!reg.registration.global.as_ref().unwrap().ambiguous);
+    let model = raul::colmap::model::Reconstruction::read(&ws.reference_model()).unwrap();
+    let rg = &config.registration;
+    let points = raul::pipeline::register::reliable_points(
+        &model,
+        rg.min_track_length,
+        rg.max_reprojection_error_px,
+    );
+    let (truth, est) = (
+        common::model_to_ct_truth(&config),
+        reg.registration.model_to_ct(),
+    );
+    let d = points
+        .iter()
+        .map(|p| (truth.apply(p) - est.apply(p)).norm())
+        .sum::<f64>()
+        / points.len() as f64;
+    println!(
+        "registration vs truth: {d:.3} mm mean over {} points",
+        points.len()
+    );
+    assert!(d < 1.0, "{d} mm");
+
+    // The report's 3-D view in a real browser: no console message, the path and the calyces.
+    let report = ws.root().join("report.html");
+    let run = common::chromium(&report, &ws_dir.join("report.png"), 1300);
+    println!("screenshot: {}", run.screenshot.display());
+    assert!(run.console.is_empty(), "console: {:?}", run.console);
+    let drawn = common::view_attribute(&run.dom, "view-phantom", "data-drawn")
+        .unwrap_or_else(|| panic!("the view did not draw"));
+    println!("drawn: {drawn}");
+    let traj = raul::trajectory::Trajectory::read_csv(&ws.trajectory_csv("p01")).unwrap();
+    let points_drawn: usize = drawn
+        .split(", ")
+        .find_map(|s| s.strip_suffix(" points"))
+        .and_then(|n| n.parse().ok())
+        .unwrap();
+    assert_eq!(points_drawn, traj.num_localized(), "{drawn}");
+    assert!(points_drawn > 0);
+    let metrics: raul::metrics::Metrics = raul::atomic::read_json(&ws.metrics_json("p01")).unwrap();
+    let calyces = metrics.anatomy.as_ref().map_or(0, |a| a.calyces_total);
+    assert!(calyces > 0);
+    assert!(drawn.ends_with(&format!(" {calyces} calyces")), "{drawn}");
 }

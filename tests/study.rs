@@ -137,14 +137,29 @@ fn study_of_two_tiny_phantoms_writes_every_file() {
         figures.len() / 2,
         "every PNG embedded"
     );
-    // No NaN or infinity in the text (the base64 images left out).
-    let text: String = html
+    // No NaN or infinity in the text (the base64 images and the 3-D view's script and data
+    // left out).
+    let without_scripts: String = html
+        .split("<script")
+        .map(|part| part.split_once("</script>").map_or(part, |(_, rest)| rest))
+        .collect();
+    let text: String = without_scripts
         .split("base64,")
         .map(|part| part.split_once('"').map_or(part, |(_, rest)| rest))
         .collect();
     assert!(!text.contains("NaN") && !text.contains("inf"), "{text}");
     for h in ["Table II", "Conventions", "Coverage", "Mann-Whitney"] {
         assert!(html.contains(h), "{h}");
+    }
+    // One 3-D view per phantom, each drawing its two queries' trajectories in a real browser.
+    assert_eq!(html.matches("<div class=\"view3d\"").count(), 2);
+    let browser = common::chromium(&out.join("report.html"), &scratch.join("report.png"), 1400);
+    assert!(browser.console.is_empty(), "console: {:?}", browser.console);
+    for id in ["view-0", "view-1"] {
+        let drawn = common::view_attribute(&browser.dom, id, "data-drawn")
+            .unwrap_or_else(|| panic!("{id} did not draw"));
+        println!("{id}: {drawn}");
+        assert!(!drawn.contains(" 0 points"), "{id}: {drawn}");
     }
     // Whether to trust it: the accuracy section, when and with what it was made.
     assert!(

@@ -20,7 +20,22 @@ pub fn report_html(ws: &Workspace) -> PathBuf {
 /// The 3-D view's data of one query: its trajectory's CT positions (none when the reference
 /// is not registered) and its calyces from `metrics.json`.
 pub fn view_query(ws: &Workspace, q: &QueryMetrics) -> Option<ViewQuery> {
-    let traj = Trajectory::read_csv(&ws.trajectory_csv(&q.query_id)).ok()?;
+    view_query_of(
+        &q.query_id,
+        &q.group,
+        &ws.trajectory_csv(&q.query_id),
+        &q.metrics,
+    )
+}
+
+/// [`view_query`] from a `trajectory.csv` and the query's metrics.
+pub fn view_query_of(
+    id: &str,
+    group: &str,
+    trajectory_csv: &std::path::Path,
+    metrics: &crate::metrics::Metrics,
+) -> Option<ViewQuery> {
+    let traj = Trajectory::read_csv(trajectory_csv).ok()?;
     let position_mm: Vec<Option<[f64; 3]>> = traj
         .frames
         .iter()
@@ -34,8 +49,7 @@ pub fn view_query(ws: &Workspace, q: &QueryMetrics) -> Option<ViewQuery> {
     if position_mm.iter().all(Option::is_none) {
         return None;
     }
-    let calyces = q
-        .metrics
+    let calyces = metrics
         .anatomy
         .as_ref()
         .map(|a| {
@@ -50,8 +64,8 @@ pub fn view_query(ws: &Workspace, q: &QueryMetrics) -> Option<ViewQuery> {
         })
         .unwrap_or_default();
     Some(ViewQuery {
-        id: q.query_id.clone(),
-        group: q.group.clone(),
+        id: id.to_string(),
+        group: group.to_string(),
         t_s: traj.frames.iter().map(|f| f.t_s).collect(),
         position_mm,
         calyces,

@@ -69,6 +69,8 @@ pub struct RunSummary {
     pub centerline_length_mm: Option<f64>,
     pub steps: Vec<Step>,
     pub queries: Vec<QueryLine>,
+    /// The phantom's `report.html` (with the 3-D view), when the metrics step wrote it.
+    pub report: Option<std::path::PathBuf>,
     pub seconds: f64,
 }
 
@@ -228,6 +230,7 @@ pub fn run(
             centerline_length_mm,
             steps: steps.into_inner(),
             queries: Vec::new(),
+            report: None,
             seconds: started.elapsed().as_secs_f64(),
         });
     }
@@ -262,11 +265,13 @@ pub fn run(
     let t = Instant::now();
     progress.update(&format!("[{}/{total}] metrics", total - 1), 0, 1);
     let mut query_metrics = Vec::new();
+    let mut report = None;
     let r = if registration_scale.is_none() {
         Ok(StepStatus::Skipped(unregistered.into()))
     } else {
         metrics::run(config, ws, None, force).map(|s| {
             let current = s.queries.iter().all(|q| q.up_to_date);
+            report = s.report;
             query_metrics = s.queries;
             status(current, || format!("{} queries", query_metrics.len()))
         })
@@ -304,6 +309,7 @@ pub fn run(
         centerline_length_mm,
         steps: steps.into_inner(),
         queries,
+        report,
         seconds: started.elapsed().as_secs_f64(),
     })
 }
@@ -459,6 +465,8 @@ fn run_query(
         centerline_length_mm,
         steps,
         queries,
+        // A query task writes only its own files; the study job writes the phantom's.
+        report: None,
         seconds: started.elapsed().as_secs_f64(),
     })
 }

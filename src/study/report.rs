@@ -472,6 +472,47 @@ fn trust_html(s: &Study) -> String {
 }
 
 /// The report page; `dir` holds the figures (the study folder being written).
+/// One interactive 3-D view per phantom with a CT surface: its localized queries' trajectories
+/// and calyces (`view3d`), and the viewer's script once.
+fn views_html(s: &Study) -> String {
+    let mut h = String::new();
+    for (i, p) in s.phantoms.iter().enumerate() {
+        let Some(mesh) = &p.ct_mesh else { continue };
+        let queries: Vec<crate::view3d::ViewQuery> = s
+            .queries
+            .iter()
+            .filter(|q| q.phantom == p.name && q.source == super::TrajectorySource::Localized)
+            .filter_map(|q| {
+                crate::pipeline::report::view_query_of(
+                    &q.query,
+                    &q.group,
+                    &q.trajectory_csv,
+                    &q.metrics,
+                )
+            })
+            .collect();
+        if queries.is_empty() {
+            continue;
+        }
+        let frame = crate::config::PhantomConfig::load(&p.config)
+            .map(|c| crate::pipeline::report::frame_name(&c))
+            .unwrap_or("RAS");
+        if let Some(v) =
+            crate::view3d::fragment_for_mesh(&format!("view-{i}"), mesh, frame, &queries)
+        {
+            h += &format!("<h3 class=\"phantom-view\">{}</h3>\n{v}\n", esc(&p.name));
+        }
+    }
+    if h.is_empty() {
+        return h;
+    }
+    format!(
+        "<h2>Trajectories in 3-D</h2>\n<style>{}</style>\n{h}{}\n",
+        crate::view3d::STYLE,
+        crate::view3d::script()
+    )
+}
+
 pub fn html(s: &Study, dir: &Path) -> Result<String> {
     let mut h = String::from(
         "<!DOCTYPE html>\n<html lang=\"en\"><head><meta charset=\"utf-8\">\
@@ -676,6 +717,8 @@ pub fn html(s: &Study, dir: &Path) -> Result<String> {
             );
         }
     }
+
+    h += &views_html(s);
 
     // Conventions.
     let c = &s.conventions;
