@@ -251,6 +251,7 @@ fn config_check(file: &std::path::Path, ui: Ui) -> Result<u8> {
         "camera": c.camera()?,
         "reference": { "video": c.reference.video, "frames": ws.frames_dir("reference") },
         "ct_mesh": c.ct.as_ref().map(|ct| &ct.mesh),
+        "ct_segmentation": c.ct.as_ref().and_then(|ct| ct.segmentation.as_ref()),
         "landmarks": c.ct.as_ref().map(|ct| ct.landmarks.len()).unwrap_or(0),
         "queries": queries,
     });
@@ -275,11 +276,20 @@ fn config_check(file: &std::path::Path, ui: Ui) -> Result<u8> {
         );
         s += &format!("  reference  {}\n", c.reference.video.display());
         if let Some(ct) = &c.ct {
-            s += &format!(
-                "  ct mesh    {} ({} landmarks)\n",
-                ct.mesh.display(),
-                ct.landmarks.len()
-            );
+            let landmarks = match ct.landmarks.len() {
+                0 => "no landmarks: registered by the landmark-free search".to_string(),
+                n => format!("{n} landmarks"),
+            };
+            match &ct.segmentation {
+                Some(seg) => {
+                    s += &format!(
+                        "  ct         segmentation {} → surface {} ({landmarks})\n",
+                        seg.display(),
+                        ct.mesh.display()
+                    )
+                }
+                None => s += &format!("  ct mesh    {} ({landmarks})\n", ct.mesh.display()),
+            }
         }
         for q in &c.query {
             s += &format!(

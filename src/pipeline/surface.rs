@@ -112,11 +112,12 @@ pub fn ensure(
     let ct = config.ct.as_ref().expect("a stage only with [ct]");
     let map = Labelmap::read(&seg)?;
     let (layer, label) = map.select(ct.label, ct.segment.as_deref()).map_err(|m| {
-        Error::config(
-            &config.source,
-            "ct.segmentation",
-            format!("{}: {m}", seg.display()),
-        )
+        let key = match (&ct.segment, ct.label) {
+            (Some(_), _) => "ct.segment",
+            (None, Some(_)) => "ct.label",
+            (None, None) => "ct.segmentation",
+        };
+        Error::config(&config.source, key, format!("{}: {m}", seg.display()))
     })?;
     let segment = map
         .segments
