@@ -229,6 +229,20 @@ fn fuzz_mesh_readers() {
 }
 
 #[test]
+fn fuzz_labelmap_readers() {
+    let dir = common::scratch("fuzz_labelmap");
+    let raw = b"NRRD0004\ntype: uchar\ndimension: 3\nspace: left-posterior-superior\nsizes: 3 2 2\n\
+space directions: (0.5,0,0) (0,0.5,0) (0,0,1)\nspace origin: (1,2,3)\nencoding: raw\n\
+Segment0_Name:=collecting system\nSegment0_LabelValue:=1\n\n\x00\x01\x01\x00\x01\x00\x00\x01\x01\x00\x01\x00"
+        .to_vec();
+    let seeds = vec![raw, read(fixtures().join("labelmaps/t-junction.seg.nrrd"))];
+    fuzz("labelmap.nrrd", &seeds, &|b| {
+        let p = as_file(&dir, "l.nrrd", b);
+        raul::geometry::labelmap::Labelmap::read(&p).is_ok()
+    });
+}
+
+#[test]
 fn fuzz_markups() {
     let dir = common::scratch("fuzz_markups");
     let seeds = vec![read(fixtures().join("fuzz/landmarks.mrk.json"))];

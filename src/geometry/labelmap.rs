@@ -221,6 +221,9 @@ impl Labelmap {
 // ---------------------------------------------------------------------------------------------
 // NRRD
 
+/// The largest voxel data RAUL reads (4 GiB: a 512 × 512 × 2048 CT of 32-bit labels).
+const MAX_BYTES: usize = 1 << 32;
+
 /// The sign of each RAS axis in a NRRD `space` (e.g. LPS: x and y flipped).
 fn nrrd_space(space: &str) -> std::result::Result<([f64; 3], String), String> {
     let s = space.trim().to_ascii_lowercase();
@@ -532,12 +535,18 @@ fn read_nrrd(path: &Path) -> std::result::Result<Labelmap, String> {
         .get("encoding")
         .map(|s| s.to_ascii_lowercase())
         .unwrap_or_default();
-    let n: usize = sizes.iter().product();
+    let n: usize = sizes
+        .iter()
+        .try_fold(1usize, |a, &b| a.checked_mul(b))
+        .filter(|&n| n.checked_mul(scalar.size()).is_some_and(|b| b <= MAX_BYTES))
+        .ok_or_else(|| format!("sizes {sizes:?}: more than {MAX_BYTES} bytes of voxels"))?;
     let data: Vec<u8> = match encoding.as_str() {
         "raw" => raw.get(skip..).unwrap_or_default().to_vec(),
         "gzip" | "gz" => {
             let mut out = Vec::new();
+            // No more than the voxels need (a corrupt stream cannot fill the memory).
             flate2::read::MultiGzDecoder::new(&raw[..])
+                .take((skip + n * scalar.size()) as u64)
                 .read_to_end(&mut out)
                 .map_err(|e| format!("gzip data: {e}"))?;
             out.get(skip..).unwrap_or_default().to_vec()
@@ -740,6 +749,19 @@ fn nifti_unit_mm(h: &nifti::NiftiHeader) -> std::result::Result<f64, String> {
 
 fn read_nifti(path: &Path) -> std::result::Result<Labelmap, String> {
     use nifti::NiftiObject as _;
+    // The header first: a corrupt size must not make the reader allocate without bound.
+    let h0 = nifti::NiftiHeader::from_file(path)
+        .map_err(|e| format!("not a readable NIfTI-1 header: {e}"))?;
+    let voxels = h0.dim[1..=(h0.dim[0] as usize).clamp(1, 7)]
+        .iter()
+        .try_fold(1usize, |a, &d| a.checked_mul(d as usize));
+    let bytes = voxels.and_then(|v| v.checked_mul((h0.bitpix as usize).div_ceil(8).max(1)));
+    if bytes.is_none_or(|b| b > MAX_BYTES) {
+        return Err(format!(
+            "dim {:?}: more than {MAX_BYTES} bytes of voxels",
+            &h0.dim[..]
+        ));
+    }
     let obj = nifti::ReaderOptions::new()
         .read_file(path)
         .map_err(|e| format!("not a readable NIfTI-1 file: {e}"))?;
