@@ -1483,10 +1483,9 @@ pub(crate) mod test_meshes {
         (closest_point_on_segment(p, a, b) - p).norm() - r
     }
 
-    /// The zero level set of `sdf` on a grid of spacing `h` over `[lo, hi]`. Each cube is
-    /// split into six tetrahedra around its main diagonal (the same split everywhere, so
-    /// neighbours agree and the result is a manifold); vertices on shared edges are shared.
-    /// Where the inside reaches the box, the surface stays open there.
+    /// The zero level set of `sdf` sampled on a grid of spacing `h` over `[lo, hi]`, by the
+    /// production mesher (`geometry::isosurface::marching_tetrahedra`). Where the inside
+    /// reaches the box, the surface stays open there.
     pub fn marching_tetrahedra(
         sdf: impl Fn(&Point3<f64>) -> f64,
         lo: Point3<f64>,
@@ -1494,102 +1493,18 @@ pub(crate) mod test_meshes {
         h: f64,
     ) -> TriMesh {
         let n = [0, 1, 2].map(|k| ((hi[k] - lo[k]) / h).ceil() as usize + 1);
-        let node = |x: usize, y: usize, z: usize| (z * n[1] + y) * n[0] + x;
-        let pos = |x: usize, y: usize, z: usize| {
-            Point3::new(
-                lo.x + x as f64 * h,
-                lo.y + y as f64 * h,
-                lo.z + z as f64 * h,
-            )
-        };
-        let mut val = vec![0.0; n[0] * n[1] * n[2]];
+        let pos = |x: f64, y: f64, z: f64| lo + Vector3::new(x, y, z) * h;
+        let mut values = Vec::with_capacity(n[0] * n[1] * n[2]);
         for z in 0..n[2] {
             for y in 0..n[1] {
                 for x in 0..n[0] {
-                    let v = sdf(&pos(x, y, z));
-                    val[node(x, y, z)] = if v == 0.0 { 1e-12 } else { v };
+                    let v = sdf(&pos(x as f64, y as f64, z as f64)) as f32;
+                    values.push(if v == 0.0 { 1e-12 } else { v });
                 }
             }
         }
-        const TETS: [[usize; 4]; 6] = [
-            [0, 1, 3, 7],
-            [0, 1, 5, 7],
-            [0, 2, 3, 7],
-            [0, 2, 6, 7],
-            [0, 4, 5, 7],
-            [0, 4, 6, 7],
-        ];
-        let mut vertices: Vec<Point3<f64>> = Vec::new();
-        let mut on_edge: HashMap<(usize, usize), u32> = HashMap::new();
-        let mut triangles = Vec::new();
-        for z in 0..n[2] - 1 {
-            for y in 0..n[1] - 1 {
-                for x in 0..n[0] - 1 {
-                    let corner = |c: usize| (x + (c & 1), y + ((c >> 1) & 1), z + ((c >> 2) & 1));
-                    for tet in TETS {
-                        let ids = tet.map(|c| {
-                            let (a, b, d) = corner(c);
-                            node(a, b, d)
-                        });
-                        let pts = tet.map(|c| {
-                            let (a, b, d) = corner(c);
-                            pos(a, b, d)
-                        });
-                        let inside: Vec<usize> = (0..4).filter(|&k| val[ids[k]] < 0.0).collect();
-                        let outside: Vec<usize> = (0..4).filter(|&k| val[ids[k]] >= 0.0).collect();
-                        if inside.is_empty() || outside.is_empty() {
-                            continue;
-                        }
-                        let mut vert = |i: usize, o: usize| -> u32 {
-                            let key = (ids[i].min(ids[o]), ids[i].max(ids[o]));
-                            *on_edge.entry(key).or_insert_with(|| {
-                                let (vi, vo) = (val[ids[i]], val[ids[o]]);
-                                let t = vi / (vi - vo);
-                                vertices.push(pts[i] + (pts[o] - pts[i]) * t);
-                                (vertices.len() - 1) as u32
-                            })
-                        };
-                        let mut tris: Vec<[u32; 3]> = Vec::new();
-                        match inside.len() {
-                            1 => tris.push([
-                                vert(inside[0], outside[0]),
-                                vert(inside[0], outside[1]),
-                                vert(inside[0], outside[2]),
-                            ]),
-                            3 => tris.push([
-                                vert(inside[0], outside[0]),
-                                vert(inside[1], outside[0]),
-                                vert(inside[2], outside[0]),
-                            ]),
-                            _ => {
-                                let a = vert(inside[0], outside[0]);
-                                let b = vert(inside[0], outside[1]);
-                                let c = vert(inside[1], outside[1]);
-                                let d = vert(inside[1], outside[0]);
-                                tris.push([a, b, c]);
-                                tris.push([a, c, d]);
-                            }
-                        }
-                        // Orient outwards: from the inside corners towards the outside ones.
-                        let mean = |ks: &[usize]| {
-                            ks.iter()
-                                .fold(Vector3::zeros(), |acc, &k| acc + pts[k].coords)
-                                / ks.len() as f64
-                        };
-                        let out_dir = mean(&outside) - mean(&inside);
-                        for t in tris {
-                            let [a, b, c] = t.map(|i| vertices[i as usize]);
-                            let nrm = (b - a).cross(&(c - a));
-                            triangles.push(if nrm.dot(&out_dir) < 0.0 {
-                                [t[0], t[2], t[1]]
-                            } else {
-                                t
-                            });
-                        }
-                    }
-                }
-            }
-        }
+        let (vertices, triangles) =
+            crate::geometry::isosurface::marching_tetrahedra(n, &values, pos);
         TriMesh::new(vertices, triangles).expect("a surface crosses the grid")
     }
 
