@@ -383,12 +383,93 @@ impl Scalar {
     }
 }
 
+/// A NRRD header: its fields (`field: value`, names lower-case), its key/value pairs
+/// (`key:=value`, where Slicer keeps the segments) and where the attached data starts.
+struct NrrdHeader {
+    fields: BTreeMap<String, String>,
+    keys: BTreeMap<String, String>,
+    body_start: usize,
+}
+
+impl NrrdHeader {
+    fn field(&self, k: &str) -> std::result::Result<&String, String> {
+        self.fields
+            .get(k)
+            .ok_or_else(|| format!("the header has no \"{k}\" field"))
+    }
+}
+
+/// The voxel grid a NRRD header describes, in RAS.
+struct NrrdGrid {
+    size: [usize; 3],
+    direction: Matrix3<f64>,
+    origin: Vector3<f64>,
+    /// Labelmap layers (the size of a leading list axis, else 1).
+    layers: usize,
+    file_frame: String,
+}
+
+/// Read a NRRD labelmap: the header, the grid it describes, the voxel values, the segments.
 fn read_nrrd(path: &Path) -> std::result::Result<Labelmap, String> {
     let bytes = std::fs::read(path).map_err(|e| format!("cannot read: {e}"))?;
     if !bytes.starts_with(b"NRRD000") {
         return Err("not a NRRD file (it does not start with NRRD000x)".into());
     }
-    // The header ends at the first empty line (attached data follows it).
+    let nhdr = path.extension().is_some_and(|e| e == "nhdr");
+    let header = nrrd_header(&bytes, nhdr)?;
+    let ty = header.field("type")?;
+    let scalar = Scalar::nrrd(ty)
+        .ok_or_else(|| format!("type \"{ty}\": expected an integer or float type"))?;
+    let dimension: usize = header
+        .field("dimension")?
+        .parse()
+        .map_err(|_| "dimension: expected a number".to_string())?;
+    let sizes: Vec<usize> = header
+        .field("sizes")?
+        .split_whitespace()
+        .map(|s| s.parse::<usize>())
+        .collect::<std::result::Result<_, _>>()
+        .map_err(|_| "sizes: expected whole numbers".to_string())?;
+    if sizes.len() != dimension {
+        return Err(format!(
+            "sizes: {} numbers for dimension {dimension}",
+            sizes.len()
+        ));
+    }
+    if sizes.contains(&0) {
+        return Err(format!("sizes {sizes:?}: an axis without voxels"));
+    }
+    let n: usize = sizes
+        .iter()
+        .try_fold(1usize, |a, &b| a.checked_mul(b))
+        .filter(|&n| n.checked_mul(scalar.size()).is_some_and(|b| b <= MAX_BYTES))
+        .ok_or_else(|| format!("sizes {sizes:?}: more than {MAX_BYTES} bytes of voxels"))?;
+    let grid = nrrd_grid(&header, &sizes)?;
+    let values = nrrd_values(path, &bytes, &header, scalar, n)?;
+    let layers = grid.layers;
+    let grids: Vec<Vec<i32>> = if layers == 1 {
+        vec![values]
+    } else {
+        // The list axis is the fastest: voxel v of layer l is values[v * layers + l].
+        (0..layers)
+            .map(|l| (0..n / layers).map(|v| values[v * layers + l]).collect())
+            .collect()
+    };
+    Ok(Labelmap {
+        path: path.to_path_buf(),
+        format: "NRRD",
+        segments: nrrd_segments(&header.keys, layers)?,
+        file_frame: grid.file_frame,
+        size: grid.size,
+        direction: grid.direction,
+        origin: grid.origin,
+        layers: grids,
+    })
+}
+
+/// The header's lines up to the first empty one (attached data follows it; a `.nhdr` may end
+/// without one).
+fn nrrd_header(bytes: &[u8], nhdr: bool) -> std::result::Result<NrrdHeader, String> {
     let mut fields: BTreeMap<String, String> = BTreeMap::new();
     let mut keys: BTreeMap<String, String> = BTreeMap::new();
     let mut pos = 0;
@@ -396,7 +477,7 @@ fn read_nrrd(path: &Path) -> std::result::Result<Labelmap, String> {
     let body_start = loop {
         let end = match bytes[pos..].iter().position(|&b| b == b'\n') {
             Some(e) => pos + e,
-            None if path.extension().is_some_and(|e| e == "nhdr") => bytes.len(),
+            None if nhdr => bytes.len(),
             None => return Err("the header does not end (no empty line before the data)".into()),
         };
         let line = String::from_utf8_lossy(&bytes[pos..end]);
@@ -420,38 +501,26 @@ fn read_nrrd(path: &Path) -> std::result::Result<Labelmap, String> {
         }
         pos = next;
     };
-    let field = |k: &str| -> std::result::Result<&String, String> {
-        fields
-            .get(k)
-            .ok_or_else(|| format!("the header has no \"{k}\" field"))
-    };
-    let ty = field("type")?;
-    let scalar = Scalar::nrrd(ty)
-        .ok_or_else(|| format!("type \"{ty}\": expected an integer or float type"))?;
-    let dimension: usize = field("dimension")?
-        .parse()
-        .map_err(|_| "dimension: expected a number".to_string())?;
-    let sizes: Vec<usize> = field("sizes")?
-        .split_whitespace()
-        .map(|s| s.parse::<usize>())
-        .collect::<std::result::Result<_, _>>()
-        .map_err(|_| "sizes: expected whole numbers".to_string())?;
-    if sizes.len() != dimension {
-        return Err(format!(
-            "sizes: {} numbers for dimension {dimension}",
-            sizes.len()
-        ));
-    }
-    // Spatial axes: the ones with a space direction (or, without space directions, the last
-    // three; a 4-D segmentation's list axis comes first).
-    let (signs, file_frame) = match fields.get("space") {
+    Ok(NrrdHeader {
+        fields,
+        keys,
+        body_start,
+    })
+}
+
+/// The spatial axes (the ones with a space direction or, without space directions, a finite
+/// spacing; they must come last, after at most one list axis of layers), their directions and
+/// the origin, converted to RAS from the header's `space`.
+fn nrrd_grid(h: &NrrdHeader, sizes: &[usize]) -> std::result::Result<NrrdGrid, String> {
+    let dimension = sizes.len();
+    let (signs, file_frame) = match h.fields.get("space") {
         Some(s) => nrrd_space(s)?,
         None => (
             [-1.0, -1.0, 1.0],
             "LPS (no space field; taken as LPS)".to_string(),
         ),
     };
-    let (axes, dirs): (Vec<usize>, Vec<Vector3<f64>>) = match fields.get("space directions") {
+    let (axes, dirs): (Vec<usize>, Vec<Vector3<f64>>) = match h.fields.get("space directions") {
         Some(t) => {
             let v = parse_vectors(t)?;
             if v.len() != dimension {
@@ -465,31 +534,7 @@ fn read_nrrd(path: &Path) -> std::result::Result<Labelmap, String> {
                 .filter_map(|(i, d)| d.map(|d| (i, d)))
                 .unzip()
         }
-        None => {
-            let sp: Vec<f64> = match fields.get("spacings") {
-                Some(t) => t
-                    .split_whitespace()
-                    .map(|s| if s == "nan" { Ok(f64::NAN) } else { s.parse::<f64>() })
-                    .collect::<std::result::Result<_, _>>()
-                    .map_err(|_| "spacings: expected numbers".to_string())?,
-                None => return Err("the header has neither \"space directions\" nor \"spacings\": the voxel size is unknown".into()),
-            };
-            let axes: Vec<usize> = (0..dimension)
-                .filter(|&i| sp.get(i).is_some_and(|s| s.is_finite()))
-                .collect();
-            let dirs = axes
-                .iter()
-                .enumerate()
-                .map(|(n, &i)| {
-                    let mut d = Vector3::zeros();
-                    if n < 3 {
-                        d[n] = sp[i];
-                    }
-                    d
-                })
-                .collect();
-            (axes, dirs)
-        }
+        None => axes_from_spacings(h, dimension)?,
     };
     if axes.len() != 3 {
         return Err(format!(
@@ -511,56 +556,102 @@ fn read_nrrd(path: &Path) -> std::result::Result<Labelmap, String> {
         return Err("expected the spatial axes last".into());
     }
     let to_ras = Matrix3::from_diagonal(&Vector3::from(signs));
-    let direction = to_ras * Matrix3::from_columns(&dirs);
-    let origin = match fields.get("space origin") {
+    let origin = match h.fields.get("space origin") {
         Some(t) => parse_vector(t)?.ok_or("space origin: expected a vector")?,
         None => Vector3::zeros(),
     };
-    let origin = to_ras * origin;
-    let size = [sizes[axes[0]], sizes[axes[1]], sizes[axes[2]]];
-    // The data: attached after the header, or in `data file` next to a .nhdr.
-    let raw: Vec<u8> = match fields.get("data file").or_else(|| fields.get("datafile")) {
+    Ok(NrrdGrid {
+        size: [sizes[axes[0]], sizes[axes[1]], sizes[axes[2]]],
+        direction: to_ras * Matrix3::from_columns(&dirs),
+        origin: to_ras * origin,
+        layers,
+        file_frame,
+    })
+}
+
+/// Without `space directions`: the axes with a finite `spacings` entry, along x, y and z.
+fn axes_from_spacings(
+    h: &NrrdHeader,
+    dimension: usize,
+) -> std::result::Result<(Vec<usize>, Vec<Vector3<f64>>), String> {
+    let sp: Vec<f64> = match h.fields.get("spacings") {
+        Some(t) => t
+            .split_whitespace()
+            .map(|s| if s == "nan" { Ok(f64::NAN) } else { s.parse::<f64>() })
+            .collect::<std::result::Result<_, _>>()
+            .map_err(|_| "spacings: expected numbers".to_string())?,
+        None => return Err("the header has neither \"space directions\" nor \"spacings\": the voxel size is unknown".into()),
+    };
+    let axes: Vec<usize> = (0..dimension)
+        .filter(|&i| sp.get(i).is_some_and(|s| s.is_finite()))
+        .collect();
+    let dirs = axes
+        .iter()
+        .enumerate()
+        .map(|(n, &i)| {
+            let mut d = Vector3::zeros();
+            if n < 3 {
+                d[n] = sp[i];
+            }
+            d
+        })
+        .collect();
+    Ok((axes, dirs))
+}
+
+/// The `n` voxel values: attached after the header or in the `data file` next to a `.nhdr`;
+/// raw, gzip or ascii; either byte order.
+fn nrrd_values(
+    path: &Path,
+    bytes: &[u8],
+    h: &NrrdHeader,
+    scalar: Scalar,
+    n: usize,
+) -> std::result::Result<Vec<i32>, String> {
+    let raw: Vec<u8> = match h
+        .fields
+        .get("data file")
+        .or_else(|| h.fields.get("datafile"))
+    {
         Some(f) if f != "LIST" && !f.contains('%') => {
             let p = path.parent().unwrap_or(Path::new(".")).join(f);
             std::fs::read(&p).map_err(|e| format!("data file {}: {e}", p.display()))?
         }
         Some(_) => return Err("data file: lists of data files are not supported".into()),
-        None => bytes[body_start..].to_vec(),
+        None => bytes[h.body_start..].to_vec(),
     };
-    let skip: usize = fields
+    let skip: usize = h
+        .fields
         .get("byte skip")
         .map(|s| s.parse::<i64>().unwrap_or(0).max(0) as usize)
         .unwrap_or(0);
-    let encoding = fields
+    let encoding = h
+        .fields
         .get("encoding")
         .map(|s| s.to_ascii_lowercase())
         .unwrap_or_default();
-    let n: usize = sizes
-        .iter()
-        .try_fold(1usize, |a, &b| a.checked_mul(b))
-        .filter(|&n| n.checked_mul(scalar.size()).is_some_and(|b| b <= MAX_BYTES))
-        .ok_or_else(|| format!("sizes {sizes:?}: more than {MAX_BYTES} bytes of voxels"))?;
+    let need = n * scalar.size();
     let data: Vec<u8> = match encoding.as_str() {
         "raw" => raw.get(skip..).unwrap_or_default().to_vec(),
         "gzip" | "gz" => {
             let mut out = Vec::new();
             // No more than the voxels need (a corrupt stream cannot fill the memory).
             flate2::read::MultiGzDecoder::new(&raw[..])
-                .take((skip + n * scalar.size()) as u64)
+                .take((skip + need) as u64)
                 .read_to_end(&mut out)
                 .map_err(|e| format!("gzip data: {e}"))?;
             out.get(skip..).unwrap_or_default().to_vec()
         }
         "ascii" | "text" | "txt" => {
-            let text = String::from_utf8_lossy(&raw);
-            let v: Vec<i32> = text
+            let v: Vec<i32> = String::from_utf8_lossy(&raw)
                 .split_whitespace()
                 .map(|s| s.parse::<f64>().map(|v| v.round() as i32))
                 .collect::<std::result::Result<_, _>>()
                 .map_err(|_| "ascii data: expected numbers".to_string())?;
-            return finish_nrrd(
-                path, file_frame, size, direction, origin, layers, v, &keys, n,
-            );
+            if v.len() != n {
+                return Err(format!("{} values for {n} voxels", v.len()));
+            }
+            return Ok(v);
         }
         other => {
             return Err(format!(
@@ -568,11 +659,10 @@ fn read_nrrd(path: &Path) -> std::result::Result<Labelmap, String> {
             ))
         }
     };
-    let need = n * scalar.size();
-    // Raw data is at the end of the file (NRRD's byte skip -1 convention for raw too).
+    // Raw data at the end of the file (NRRD's byte skip -1).
     let data = if data.len() > need
         && encoding == "raw"
-        && fields.get("byte skip").is_some_and(|s| s == "-1")
+        && h.fields.get("byte skip").is_some_and(|s| s == "-1")
     {
         data[data.len() - need..].to_vec()
     } else {
@@ -584,37 +674,15 @@ fn read_nrrd(path: &Path) -> std::result::Result<Labelmap, String> {
             data.len()
         ));
     }
-    let big = fields.get("endian").is_some_and(|e| e == "big") && scalar.size() > 1;
-    let values = scalar.decode(&data[..need], big);
-    finish_nrrd(
-        path, file_frame, size, direction, origin, layers, values, &keys, n,
-    )
+    let big = h.fields.get("endian").is_some_and(|e| e == "big") && scalar.size() > 1;
+    Ok(scalar.decode(&data[..need], big))
 }
 
-#[allow(clippy::too_many_arguments)]
-fn finish_nrrd(
-    path: &Path,
-    file_frame: String,
-    size: [usize; 3],
-    direction: Matrix3<f64>,
-    origin: Vector3<f64>,
-    layers: usize,
-    values: Vec<i32>,
+/// Slicer's `Segment<N>_Name / _LabelValue / _Layer` entries, in order.
+fn nrrd_segments(
     keys: &BTreeMap<String, String>,
-    n: usize,
-) -> std::result::Result<Labelmap, String> {
-    if values.len() != n {
-        return Err(format!("{} values for {n} voxels", values.len()));
-    }
-    let per = n / layers;
-    let grids: Vec<Vec<i32>> = if layers == 1 {
-        vec![values]
-    } else {
-        // The list axis is the fastest: voxel v of layer l is values[v * layers + l].
-        (0..layers)
-            .map(|l| (0..per).map(|v| values[v * layers + l]).collect())
-            .collect()
-    };
+    layers: usize,
+) -> std::result::Result<Vec<Segment>, String> {
     let mut segments = Vec::new();
     for i in 0.. {
         let Some(name) = keys.get(&format!("Segment{i}_Name")) else {
@@ -639,16 +707,7 @@ fn finish_nrrd(
             layer,
         });
     }
-    Ok(Labelmap {
-        path: path.to_path_buf(),
-        format: "NRRD",
-        file_frame,
-        size,
-        direction,
-        origin,
-        layers: grids,
-        segments,
-    })
+    Ok(segments)
 }
 
 /// Write a one-layer `u8` labelmap as a gzip-compressed 3D Slicer segmentation (`.seg.nrrd`)
@@ -875,6 +934,33 @@ mod tests {
             [1.0, -1.0, -1.0]
         );
         assert!(nrrd_space("scanner-xyz").is_err());
+    }
+
+    #[test]
+    fn a_layered_segmentation_keeps_each_layer_and_its_segments() {
+        // Two layers (the list axis first, fastest), 2 x 1 x 1 voxels; "a" and "b" overlap
+        // in voxel 0, so Slicer put them in different layers, both with value 1.
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("two.seg.nrrd");
+        let mut bytes = b"NRRD0004\ntype: uint8\ndimension: 4\nspace: RAS\nsizes: 2 2 1 1\n\
+space directions: none (1,0,0) (0,1,0) (0,0,1)\nkinds: list domain domain domain\nencoding: raw\n\
+Segment0_Name:=a\nSegment0_LabelValue:=1\nSegment0_Layer:=0\n\
+Segment1_Name:=b\nSegment1_LabelValue:=1\nSegment1_Layer:=1\n\n"
+            .to_vec();
+        bytes.extend([1u8, 1, 1, 0]);
+        std::fs::write(&p, &bytes).unwrap();
+        let m = Labelmap::read(&p).unwrap();
+        assert_eq!(m.size, [2, 1, 1]);
+        assert_eq!(m.layers, vec![vec![1, 1], vec![1, 0]]);
+        assert_eq!(m.select(None, Some("b")).unwrap(), (1, 1));
+        assert!(m
+            .select(Some(1), None)
+            .unwrap_err()
+            .contains("several layers"));
+        assert_eq!(
+            m.voxel_mm(1.0, 0.0, 0.0, AnatomicalFrame::Lps),
+            Point3::new(-1.0, 0.0, 0.0)
+        );
     }
 
     #[test]
