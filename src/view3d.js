@@ -121,6 +121,7 @@
         prevT = q.t[i];
         localized++;
       }
+      var labels = [];
       (q.calyces || []).forEach(function (c) {
         transform(c.tip_mm[0], c.tip_mm[1], c.tip_mm[2], p, 0);
         ctx.fillStyle = STATUS[c.status] || "#555";
@@ -132,7 +133,17 @@
         ctx.stroke();
         ctx.fillStyle = "#222";
         ctx.font = "11px sans-serif";
-        ctx.fillText(c.name, p[0] + 8, p[1] - 6);
+        // Labels of calyces close in the view would overlap: move a label down until free.
+        var w = ctx.measureText(c.name).width, x = p[0] + 8, y = p[1] - 6;
+        for (var tries = 0; tries < 8; tries++) {
+          var hit = labels.some(function (b) {
+            return x < b[0] + b[2] && b[0] < x + w && y - 10 < b[1] && b[1] - 10 < y;
+          });
+          if (!hit) { break; }
+          y += 12;
+        }
+        labels.push([x, y, w]);
+        ctx.fillText(c.name, x, y);
       });
       legend(t0, t1, q);
       var reached = (q.calyces || []).filter(function (c) { return c.status === "visited"; }).length;
