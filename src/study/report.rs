@@ -513,7 +513,8 @@ fn views_html(s: &Study) -> String {
     )
 }
 
-pub fn html(s: &Study, dir: &Path) -> Result<String> {
+/// The page's head and style, when and with what it was made, and the phantoms.
+fn head_html(s: &Study) -> String {
     let mut h = String::from(
         "<!DOCTYPE html>\n<html lang=\"en\"><head><meta charset=\"utf-8\">\
          <title>RAUL skill study</title>\n<style>\
@@ -551,8 +552,12 @@ pub fn html(s: &Study, dir: &Path) -> Result<String> {
         );
     }
     h += "</table>\n";
-    h += &trust_html(s);
+    h
+}
 
+/// Table II: the metrics by group with the U tests, how to read them, and their notes.
+fn table2_html(s: &Study) -> String {
+    let mut h = String::new();
     // Table II.
     h += "<h2>Skill metrics by group (Table II)</h2>\n<p>Mean ± SD; lower is better for every metric but the wall inspected (%), where higher is. \
           Mann-Whitney U, two-sided, ";
@@ -629,7 +634,12 @@ pub fn html(s: &Study, dir: &Path) -> Result<String> {
     if let Some(t) = &s.truth_check {
         h += &truth_check_html(t);
     }
+    h
+}
 
+/// The box plots of every metric across the skill groups (Figs. 5–6).
+fn box_plots_html(dir: &Path) -> Result<String> {
+    let mut h = String::new();
     // Box plots.
     h += "<h2>Metrics across skill groups (Figs. 5–6)</h2>\n<div class=\"grid\">\n";
     for m in StudyMetric::ALL {
@@ -640,7 +650,12 @@ pub fn html(s: &Study, dir: &Path) -> Result<String> {
         )?;
     }
     h += "</div>\n";
+    Ok(h)
+}
 
+/// Every query's metrics and coverage, and the queries' warnings.
+fn queries_html(s: &Study) -> String {
+    let mut h = String::new();
     // Per query.
     h += "<h2>Queries: metrics and coverage</h2>\n<table><tr><th>Phantom</th><th>Query</th>\
           <th>Participant</th><th>Group</th><th>Coverage</th><th>Frames</th><th>T (s)</th>\
@@ -691,9 +706,12 @@ pub fn html(s: &Study, dir: &Path) -> Result<String> {
         }
         h += "</ul>\n";
     }
+    h
+}
 
-    h += &calyces_html(s);
-
+/// Every query's trajectory figure in the CT frame (Fig. 4).
+fn trajectories_html(s: &Study, dir: &Path) -> Result<String> {
+    let mut h = String::new();
     // Trajectories.
     h += "<h2>Trajectories in the CT frame (Fig. 4)</h2>\n";
     for q in &s.queries {
@@ -717,9 +735,12 @@ pub fn html(s: &Study, dir: &Path) -> Result<String> {
             );
         }
     }
+    Ok(h)
+}
 
-    h += &views_html(s);
-
+/// The conventions of the statistics and the metrics, the study's warnings, the files.
+fn conventions_html(s: &Study) -> String {
+    let mut h = String::new();
     // Conventions.
     let c = &s.conventions;
     h += "<h2>Conventions</h2>\n<dl>\n";
@@ -780,5 +801,18 @@ pub fn html(s: &Study, dir: &Path) -> Result<String> {
     h += "<h2>Files</h2>\n<p><code>study.json</code>, <code>metrics.csv</code>, \
           <code>table2.md</code> and <code>figures/</code> (PNG and SVG) next to this page.</p>\n\
           </body></html>\n";
+    h
+}
+
+pub fn html(s: &Study, dir: &Path) -> Result<String> {
+    let mut h = head_html(s);
+    h += &trust_html(s);
+    h += &table2_html(s);
+    h += &box_plots_html(dir)?;
+    h += &queries_html(s);
+    h += &calyces_html(s);
+    h += &trajectories_html(s, dir)?;
+    h += &views_html(s);
+    h += &conventions_html(s);
     Ok(h)
 }
