@@ -86,7 +86,8 @@
 
     function drawQuery(q) {
       var p = [0, 0, 0], prev = null, prevT = 0, localized = 0, gaps = 0, gapFrom = null;
-      var t0 = q.t.length ? q.t[0] : 0, t1 = q.t.length ? q.t[q.t.length - 1] : 1;
+      var times = q.t.filter(function (t) { return typeof t === "number" && isFinite(t); });
+      var t0 = times.length ? times[0] : 0, t1 = times.length ? times[times.length - 1] : 1;
       var span = Math.max(1e-9, t1 - t0);
       ctx.lineCap = "round";
       for (var i = 0; i < q.t.length; i++) {

@@ -81,7 +81,11 @@ pub fn decimate(mesh: &TriMesh, max_triangles: usize) -> (Vec<Point3<f64>>, Vec<
     }
     let (lo, _) = mesh.bounds();
     // About two triangles per cell of the surface.
-    let mut cell = (2.0 * mesh.area() / max_triangles as f64).sqrt();
+    let (lo2, hi2) = mesh.bounds();
+    let mut cell = (2.0 * mesh.area() / max_triangles as f64)
+        .sqrt()
+        .max(1e-6 * (hi2 - lo2).norm())
+        .max(1e-9);
     loop {
         let mut id_of: HashMap<[i64; 3], u32> = HashMap::new();
         let mut sum: Vec<(Vector3<f64>, usize)> = Vec::new();
@@ -144,10 +148,10 @@ pub fn fragment(dom_id: &str, mesh: &TriMesh, frame: &str, queries: &[ViewQuery]
             })
             .collect(),
     };
-    // JSON inside <script>: "</" must not end the element early.
+    // JSON inside <script>: no "<" at all, so nothing in it can end or open an element.
     let json = serde_json::to_string(&data)
         .unwrap_or_else(|_| "{}".into())
-        .replace("</", "<\\/");
+        .replace('<', "\\u003c");
     let mut s = String::new();
     let _ = write!(
         s,
@@ -225,7 +229,10 @@ mod tests {
             calyces: Vec::new(),
         };
         let html = fragment("v1", &mesh, "RAS", &[q]);
-        assert!(!html.contains("p01</script>"), "{html}");
+        assert!(
+            !html.contains("p01</script>") && html.contains("p01\\u003c/script>"),
+            "{html}"
+        );
         assert!(html.contains("[0.12,0.0,0.0],null"), "{html}");
     }
 }

@@ -1,6 +1,8 @@
 //! A surface mesh from a labelmap (the CT segmentation's collecting system): the structure's
 //! voxels as an indicator, lightly blurred (Gaussian, σ = 0.6 voxel) so that vertices fall
-//! between voxel centres instead of on a staircase, its 0.5 level set by marching tetrahedra
+//! between voxel centres instead of on a staircase — but never across one: a voxel of the
+//! structure stays inside and any other outside, so one-voxel-thin parts survive —, its 0.5
+//! level set by marching tetrahedra
 //! (each cube split into six tetrahedra along its main diagonal: no ambiguous cases, a closed
 //! 2-manifold), then Taubin smoothing (λ/μ, which does not shrink like plain Laplacian
 //! smoothing) and a final offset along the vertex normals that gives the mesh back the
@@ -107,7 +109,14 @@ pub fn labelmap_surface(
         }
     }
     if options.blur_voxels > 0.0 {
+        let inside: Vec<bool> = field.iter().map(|&v| v > 0.5).collect();
         blur(&mut field, dims, options.blur_voxels, radius as usize);
+        // The blur only moves the surface between voxel centres: every voxel of the structure
+        // stays inside and every other outside, so a structure one voxel thin (a narrow
+        // infundibulum) keeps its voxels and its connections.
+        for (v, &inside) in field.iter_mut().zip(&inside) {
+            *v = if inside { v.max(0.75) } else { v.min(0.25) };
+        }
     }
     // Negative inside, as the mesher expects.
     for v in field.iter_mut() {
@@ -134,13 +143,20 @@ pub fn labelmap_surface(
     let voxel_volume = voxels as f64 * map.voxel_volume_mm3();
     taubin_smooth(&mut vertices, &triangles, options.smoothing_iterations);
     let mut offset = 0.0;
+    // At most half the smallest voxel edge in all: a correction that large means the surface
+    // is not the voxels' (parts thinner than the blur), and inflating it would not help.
+    let max_offset = 0.5
+        * [0, 1, 2]
+            .map(|a| map.direction.column(a).norm())
+            .into_iter()
+            .fold(f64::INFINITY, f64::min);
     for _ in 0..3 {
         let v = enclosed_volume(&vertices, &triangles);
         let (normals, area) = vertex_normals(&vertices, &triangles);
         if area <= 0.0 {
             break;
         }
-        let d = (voxel_volume - v) / area;
+        let d = ((voxel_volume - v) / area).clamp(-max_offset - offset, max_offset - offset);
         offset += d;
         for (p, n) in vertices.iter_mut().zip(&normals) {
             *p += n * d;
@@ -422,6 +438,46 @@ mod tests {
         println!("off the sphere: mean {mean:.3} mm, worst {worst:.3} mm");
         // Within half the largest voxel everywhere, a small fraction of it on average.
         assert!(worst < 0.35 && mean < 0.1, "mean {mean}, worst {worst} mm");
+    }
+
+    #[test]
+    fn a_line_one_voxel_thin_stays_one_closed_piece() {
+        // A 1-voxel-thick line of 20 voxels (a narrow infundibulum on a coarse CT): the blur
+        // alone would lose it (a line's blurred peak is 0.44 < 0.5).
+        let size = [24, 5, 5];
+        let mut v = vec![0i32; 24 * 25];
+        for i in 2..22 {
+            v[(2 * 5 + 2) * 24 + i] = 1;
+        }
+        let map = Labelmap {
+            path: "line".into(),
+            format: "test",
+            file_frame: "RAS".into(),
+            size,
+            direction: Matrix3::identity(),
+            origin: Vector3::zeros(),
+            layers: vec![v],
+            segments: Vec::new(),
+        };
+        let (mesh, rep) = labelmap_surface(&map, 0, 1, false, &SurfaceOptions::default()).unwrap();
+        assert_eq!(rep.open_edges, 0);
+        println!("{rep:?}");
+        assert!((rep.mesh_volume_mm3 - 20.0).abs() < 2.0, "{rep:?}");
+        // One piece: every vertex reachable from the first through edges.
+        let mut seen = vec![false; mesh.vertices().len()];
+        let mut stack = vec![0u32];
+        let edges = mesh.edges();
+        let mut adj = vec![Vec::new(); seen.len()];
+        for ([a, b], _) in &edges {
+            adj[*a as usize].push(*b);
+            adj[*b as usize].push(*a);
+        }
+        while let Some(i) = stack.pop() {
+            if !std::mem::replace(&mut seen[i as usize], true) {
+                stack.extend(&adj[i as usize]);
+            }
+        }
+        assert!(seen.iter().all(|&s| s), "the line came apart");
     }
 
     #[test]

@@ -79,6 +79,12 @@ impl Labelmap {
         if self.layers.iter().any(|l| l.len() != n) {
             return Err("the voxel data does not match the sizes in the header".into());
         }
+        if self.origin.iter().any(|v| !v.is_finite()) {
+            return Err(format!(
+                "the origin is not finite ({:?})",
+                self.origin.as_slice()
+            ));
+        }
         let det = self.direction.determinant();
         if !det.is_finite() || det.abs() < 1e-12 {
             return Err(format!(
@@ -399,6 +405,29 @@ impl NrrdHeader {
     }
 }
 
+/// The files a labelmap is read from: itself, and for a `.nhdr` its detached data file (so
+/// that a changed data file makes the surface stale).
+pub fn input_files(path: &Path) -> Vec<PathBuf> {
+    let mut files = vec![path.to_path_buf()];
+    if path.extension().is_some_and(|e| e == "nhdr") {
+        if let Ok(bytes) = std::fs::read(path) {
+            if let Ok(h) = nrrd_header(&bytes, true) {
+                if let Some(f) = h
+                    .fields
+                    .get("data file")
+                    .or_else(|| h.fields.get("datafile"))
+                {
+                    let p = path.parent().unwrap_or(Path::new(".")).join(f);
+                    if p.is_file() {
+                        files.push(p);
+                    }
+                }
+            }
+        }
+    }
+    files
+}
+
 /// The voxel grid a NRRD header describes, in RAS.
 struct NrrdGrid {
     size: [usize; 3],
@@ -620,11 +649,18 @@ fn nrrd_values(
         Some(_) => return Err("data file: lists of data files are not supported".into()),
         None => bytes[h.body_start..].to_vec(),
     };
-    let skip: usize = h
-        .fields
-        .get("byte skip")
-        .map(|s| s.parse::<i64>().unwrap_or(0).max(0) as usize)
-        .unwrap_or(0);
+    let skip: usize = match h.fields.get("byte skip") {
+        None => 0,
+        Some(t) => match t.trim().parse::<i64>() {
+            Ok(v) if v >= -1 => v.max(0) as usize,
+            _ => return Err(format!("byte skip \"{t}\": expected a whole number ≥ -1")),
+        },
+    };
+    if let Some(t) = h.fields.get("line skip") {
+        if t.trim() != "0" {
+            return Err(format!("line skip \"{t}\": only 0 is supported"));
+        }
+    }
     let encoding = h
         .fields
         .get("encoding")
@@ -684,18 +720,23 @@ fn nrrd_segments(
     layers: usize,
 ) -> std::result::Result<Vec<Segment>, String> {
     let mut segments = Vec::new();
-    for i in 0.. {
-        let Some(name) = keys.get(&format!("Segment{i}_Name")) else {
-            break;
-        };
+    let count = (0..)
+        .take_while(|i| keys.contains_key(&format!("Segment{i}_Name")))
+        .count();
+    // Slicer 4.10 and earlier wrote one binary layer per segment without _Layer/_LabelValue.
+    let one_layer_each = layers > 1
+        && layers == count
+        && (0..count).all(|i| !keys.contains_key(&format!("Segment{i}_Layer")));
+    for i in 0..count {
+        let name = &keys[&format!("Segment{i}_Name")];
         let label = keys
             .get(&format!("Segment{i}_LabelValue"))
             .and_then(|v| v.trim().parse::<i64>().ok())
-            .unwrap_or(i as i64 + 1);
+            .unwrap_or(if one_layer_each { 1 } else { i as i64 + 1 });
         let layer = keys
             .get(&format!("Segment{i}_Layer"))
             .and_then(|v| v.trim().parse::<usize>().ok())
-            .unwrap_or(0);
+            .unwrap_or(if one_layer_each { i } else { 0 });
         if layer >= layers {
             return Err(format!(
                 "Segment{i}_Layer: {layer}, but the file has {layers} layer(s)"
@@ -815,7 +856,8 @@ fn read_nifti(path: &Path) -> std::result::Result<Labelmap, String> {
         .iter()
         .try_fold(1usize, |a, &d| a.checked_mul(d as usize));
     let bytes = voxels.and_then(|v| v.checked_mul((h0.bitpix as usize).div_ceil(8).max(1)));
-    if bytes.is_none_or(|b| b > MAX_BYTES) {
+    // The values are widened to f64 on the way (8 bytes a voxel): 2^29 voxels at most.
+    if bytes.is_none_or(|b| b > MAX_BYTES) || voxels.is_none_or(|v| v > 1 << 29) {
         return Err(format!(
             "dim {:?}: more than {MAX_BYTES} bytes of voxels",
             &h0.dim[..]

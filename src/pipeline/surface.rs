@@ -63,9 +63,11 @@ fn stage(config: &PhantomConfig, ws: &Workspace) -> Result<Option<(Stage, PathBu
         return Ok(None);
     };
     let o = options();
+    let files = crate::geometry::labelmap::input_files(seg);
+    let inputs: Vec<&std::path::Path> = files.iter().map(|p| p.as_path()).collect();
     let s = ws.stage(
         "surface",
-        &[seg],
+        &inputs,
         &(
             SURFACE_VERSION,
             ct.label,
@@ -129,7 +131,7 @@ pub fn ensure(
     let (mesh, report) = labelmap_surface(&map, layer, label, lps, &o).ok_or_else(|| {
         Error::input(
             &seg,
-            format!("no voxel of layer {layer} has the value {label}"),
+            format!("no surface from the voxels of value {label} (layer {layer}): none, or a degenerate voxel geometry"),
         )
     })?;
     tracing::info!(
