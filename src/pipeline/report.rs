@@ -8,6 +8,7 @@ use std::path::PathBuf;
 use crate::config::{AnatomicalFrame, PhantomConfig};
 use crate::error::Result;
 use crate::pipeline::metrics::QueryMetrics;
+use crate::study::report::esc;
 use crate::trajectory::Trajectory;
 use crate::view3d::{ViewCalyx, ViewQuery};
 use crate::workspace::Workspace;
@@ -77,13 +78,6 @@ pub fn frame_name(config: &PhantomConfig) -> &'static str {
         Some(AnatomicalFrame::Lps) => "LPS",
         _ => "RAS",
     }
-}
-
-fn esc(s: &str) -> String {
-    s.replace('&', "&amp;")
-        .replace('<', "&lt;")
-        .replace('>', "&gt;")
-        .replace('"', "&quot;")
 }
 
 fn num(v: Option<f64>, d: usize) -> String {

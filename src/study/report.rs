@@ -364,7 +364,8 @@ fn calyces_html(s: &Study) -> String {
     h
 }
 
-fn esc(s: &str) -> String {
+/// HTML-escape text (also for the phantom's report.html).
+pub(crate) fn esc(s: &str) -> String {
     s.replace('&', "&amp;")
         .replace('<', "&lt;")
         .replace('>', "&gt;")
