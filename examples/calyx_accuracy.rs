@@ -10,6 +10,11 @@
 //! worst error: RAUL says missed and the truth entered the calyx at a localized frame.
 //!
 //! `cargo run --release --example calyx_accuracy -- PHANTOM_DIR... [--fps F]`
+//!
+//! Environment: `ENTRY=f` and `VMAX=v` override `[anatomy] calyx_entry` and `max_speed_mm_s`;
+//! `WAVEFRONT=1` takes the calyces from the wavefront tree; `TIPS=1` prints each RAUL branch
+//! against the truth's (cup centre and fork offsets, lengths). Without a workspace, the tree
+//! computed from `ct/surface.*` is kept in `PHANTOM_DIR/calyx_tree.cache.json` for the next run.
 
 use std::path::{Path, PathBuf};
 
@@ -181,8 +186,8 @@ fn main() {
         i += 1;
     }
     let mut opts = AnatomyOptions::default();
-    if let Ok(f) = std::env::var("REACH") {
-        opts.calyx_reach = f.parse().unwrap();
+    if let Ok(f) = std::env::var("ENTRY") {
+        opts.calyx_entry = f.parse().unwrap();
     }
     if let Ok(v) = std::env::var("VMAX") {
         opts.max_speed_mm_s = v.parse().unwrap();
@@ -210,10 +215,24 @@ fn main() {
             if std::env::var("WAVEFRONT").is_err() {
                 o.paths = raul::anatomy::CenterlinePaths::Inscribed;
             }
-            centerline_from_file(&mesh, None, &o).unwrap()
+            let cache = dir.join(format!(
+                "calyx_tree.cache{}.json",
+                if std::env::var("WAVEFRONT").is_ok() {
+                    "-wavefront"
+                } else {
+                    ""
+                }
+            ));
+            if cache.is_file() {
+                serde_json::from_str(&std::fs::read_to_string(&cache).unwrap()).unwrap()
+            } else {
+                let c = centerline_from_file(&mesh, None, &o).unwrap();
+                std::fs::write(&cache, serde_json::to_string(&c).unwrap()).unwrap();
+                c
+            }
         };
         let surface = MeshSurface::read(&mesh).unwrap();
-        let map = CalyxMap::new(&centerline, opts.calyx_reach, AnatomicalFrame::Ras);
+        let map = CalyxMap::new(&centerline, opts.calyx_entry, AnatomicalFrame::Ras);
         let tc: Value = serde_json::from_str(
             &std::fs::read_to_string(truth_dir.join("centerline.json")).unwrap(),
         )
@@ -229,6 +248,39 @@ fn main() {
                     p[1].as_f64().unwrap(),
                     p[2].as_f64().unwrap(),
                 )
+            })
+            .collect();
+        let node_pos = |n: u64| {
+            let p = &tc["nodes"][n as usize]["position_mm"];
+            Point3::new(
+                p[0].as_f64().unwrap(),
+                p[1].as_f64().unwrap(),
+                p[2].as_f64().unwrap(),
+            )
+        };
+        let tip_segment = |tip: u64| {
+            tc["segments"]
+                .as_array()
+                .unwrap()
+                .iter()
+                .find(|s| s["to"].as_u64() == Some(tip))
+                .unwrap()
+                .clone()
+        };
+        let truth_fork: Vec<Point3<f64>> = tc["calyx_tips"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|i| node_pos(tip_segment(i.as_u64().unwrap())["from"].as_u64().unwrap()))
+            .collect();
+        let truth_len: Vec<f64> = tc["calyx_tips"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|i| {
+                tip_segment(i.as_u64().unwrap())["length_mm"]
+                    .as_f64()
+                    .unwrap()
             })
             .collect();
         let pairing: Vec<usize> = tips
@@ -251,10 +303,12 @@ fn main() {
                 let u = (tip - fork).normalize();
                 let off = t - tip;
                 println!(
-                    "  tip offset {:.2} mm, along fork->tip {:+.2}, branch {:.2}, wall at RAUL tip {:.2}, at truth tip {:.2}",
+                    "  tip offset {:.2} mm, along fork->tip {:+.2}, branch {:.2} (truth {:.2}), fork offset {:.2}, wall at RAUL tip {:.2}, at truth tip {:.2}",
                     off.norm(),
                     off.dot(&u),
                     c.length_mm,
+                    truth_len[i],
+                    (fork - truth_fork[i]).norm(),
                     surface.distance(&tip),
                     surface.distance(t)
                 );

@@ -686,12 +686,19 @@ impl PhantomConfig {
     }
 
     /// Parse `text` as if it were the file `source` (paths resolve against its folder).
+    ///
+    /// A key of an earlier version is refused like any unknown key, with what replaced it.
     pub fn from_toml(text: &str, source: &Path) -> Result<PhantomConfig> {
         let de = toml::Deserializer::new(text);
         let mut config: PhantomConfig = serde_path_to_error::deserialize(de).map_err(|e| {
             let key = e.path().to_string();
             let inner = e.inner();
             let mut message = plain_types(inner.message().trim());
+            for (old, hint) in REPLACED_KEYS {
+                if message.starts_with(&format!("unknown field `{old}`")) {
+                    message = format!("{message}; {hint}");
+                }
+            }
             if let Some(span) = inner.span() {
                 let line = text[..span.start.min(text.len())].matches('\n').count() + 1;
                 message = format!("{message} (line {line})");
@@ -1199,6 +1206,14 @@ impl PhantomConfig {
 
 /// The study's own groups (`study::GROUPS`): a group is compared by its exact name, so
 /// spellings of these are made these, and near misses refused.
+/// Keys an earlier version read, with what replaced them (said when one is found).
+const REPLACED_KEYS: [(&str, &str); 1] = [(
+    "calyx_reach",
+    "`anatomy.calyx_reach` (a ball around the cup's centre) was replaced by \
+     `anatomy.calyx_entry`: the fraction of a calyx's branch from its fork past which the scope \
+     is inside (default 0.55; README, \"Calyces reached and missed\")",
+)];
+
 const KNOWN_GROUPS: [&str; 3] = ["expert", "high_pgy", "low_pgy"];
 
 /// `Low_PGY` and `low-pgy` are `low_pgy`; `lowpgy` or `hihg_pgy` is refused with the group it
@@ -1509,7 +1524,6 @@ impl crate::anatomy::AnatomyOptions {
     /// Its values, checked: the first bad one as (key, what was expected).
     fn check(&self) -> std::result::Result<(), Invalid> {
         all_positive(&[
-            ("anatomy.calyx_reach", self.calyx_reach),
             ("anatomy.max_speed_mm_s", self.max_speed_mm_s),
             ("anatomy.wall_threshold_mm", self.wall_threshold_mm),
             (
@@ -1517,6 +1531,15 @@ impl crate::anatomy::AnatomyOptions {
                 self.inspect_max_distance_mm,
             ),
         ])?;
+        if !(self.calyx_entry >= 0.0 && self.calyx_entry < 1.0) {
+            return Err(invalid(
+                "anatomy.calyx_entry",
+                format!(
+                    "expected a fraction of the branch in [0, 1), found {}",
+                    self.calyx_entry
+                ),
+            ));
+        }
         if !(self.merge_s.is_finite() && self.merge_s >= 0.0) {
             return Err(invalid(
                 "anatomy.merge_s",
@@ -1679,7 +1702,8 @@ group = "expert"
     fn bad_anatomy_options_name_the_field() {
         let d = setup();
         for (section, key) in [
-            ("calyx_reach = 0.0", "anatomy.calyx_reach"),
+            ("calyx_entry = 1.0", "anatomy.calyx_entry"),
+            ("calyx_entry = nan", "anatomy.calyx_entry"),
             ("max_speed_mm_s = -1.0", "anatomy.max_speed_mm_s"),
             ("wall_threshold_mm = nan", "anatomy.wall_threshold_mm"),
             ("merge_s = -0.1", "anatomy.merge_s"),
@@ -1698,9 +1722,18 @@ group = "expert"
         )
         .unwrap();
         assert_eq!(c.anatomy.wall_threshold_mm, 0.5);
-        assert_eq!(c.anatomy.calyx_reach, 0.5);
+        assert_eq!(c.anatomy.calyx_entry, 0.55);
         let m = message(parse(&d, &format!("{MINIMAL}\n[anatomy]\nneck = 1\n")));
         assert!(m.contains("neck"), "{m}");
+        // A key of an earlier version: refused, saying what replaced it.
+        let m = message(parse(
+            &d,
+            &format!("{MINIMAL}\n[anatomy]\ncalyx_reach = 0.5\n"),
+        ));
+        assert!(
+            m.contains("unknown field `calyx_reach`") && m.contains("anatomy.calyx_entry"),
+            "{m}"
+        );
     }
 
     #[test]

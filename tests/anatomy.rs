@@ -44,7 +44,11 @@ fn calyces(phantom: &Path) -> (CalyxMap, MeshSurface, Vec<usize>) {
         ..Default::default()
     };
     let centerline = centerline_from_file(&mesh, None, &options).unwrap();
-    let map = CalyxMap::new(&centerline, 0.5, AnatomicalFrame::Ras);
+    let map = CalyxMap::new(
+        &centerline,
+        raul::anatomy::AnatomyOptions::default().calyx_entry,
+        AnatomicalFrame::Ras,
+    );
     let tc = json(&phantom.join("truth/centerline.json"));
     let pairing: Vec<usize> = tc["calyx_tips"]
         .as_array()
@@ -144,7 +148,7 @@ fn a_calyx_whose_frames_are_lost_is_unknown_not_missed() {
                 .iter()
                 .filter(|f| {
                     let c = f.localization.unwrap().camera_to_ct.unwrap().center();
-                    map.calyx_at(&c, &map.locate(&c).unwrap())
+                    map.calyx_at(&map.locate(&c).unwrap())
                         .is_some_and(|(j, _)| j == k)
                 })
                 .map(|f| f.t_s)

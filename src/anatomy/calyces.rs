@@ -3,17 +3,15 @@
 //!
 //! - A **calyx** is an end branch of the tree: from a tree end (the cup's centre) back to the
 //!   nearest node where the tree forks (its *branch node*), `length_mm` long along the tree.
-//!   The scope is *inside* the calyx while the camera is nearer to this cup's centre than to
-//!   any other's and within `reach · length_mm` of it (`[anatomy] calyx_reach`, default 0.5
-//!   on the inscribed tree the metrics use, `anatomy/calyx_tree.json`). A ball, not the
-//!   nearest point of the tree past a fraction of the branch (the synthetic truth's own rule),
-//!   because RAUL's forks do not lie where the anatomy branches (a wavefront tree forks where its
-//!   rings part, about a lumen radius beyond): a shallow entry into a cup can be nearer to the
-//!   trunk than to its branch. The camera must also be near the cup along the tree (within 1.5 times the ball's
-//!   radius plus the fork's lumen radius), so a part of the tree that only passes by a cup is
-//!   not in it.
-//!   Measured on the synthetic truth (README, "Calyces"). Depth is 1 at the cup's centre
-//!   and 0 at the ball's edge.
+//!   The scope is *inside* the calyx while the nearest point of the tree to the camera lies on
+//!   that branch at least `entry · length_mm` from the fork (`[anatomy] calyx_entry`, default
+//!   0.55): the synthetic truth's own rule (0.45 of its skeleton's calyx segment), on the tree
+//!   drawn to each cup's largest inscribed sphere (`anatomy/calyx_tree.json`), whose ends lie
+//!   about 1 mm short of the cup's centre, so the same place is a larger fraction of RAUL's
+//!   shorter branch. Measured on the synthetic truth (README, "Calyces reached and missed").
+//!   Depth is the fraction of the branch from the fork (1 at the tree's end, and beyond it).
+//! - Two ends at the same place (two wall twigs of one cup that climbed to the same inscribed
+//!   sphere) are one calyx.
 //! - **Ids** `C1, C2, …` run from the most superior tip down (ties: anterior first), so they
 //!   are the same for the same centerline. **Names** come from the tip's direction seen from
 //!   the pelvis: elevation above +20° (towards superior) is the upper pole, below −20° the lower
@@ -32,9 +30,8 @@ use serde::{Deserialize, Serialize};
 use super::centerline::Centerline;
 use crate::config::AnatomicalFrame;
 
-/// Inside a calyx, the camera is at most this many times the ball's radius (plus the fork's
-/// lumen radius) from the cup's centre along the tree.
-const ALONG_TREE: f64 = 1.5;
+/// Tree ends closer than this (mm) are one end.
+const SAME_END_MM: f64 = 1e-6;
 
 /// One calyx: an end branch of the centerline tree.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -49,9 +46,8 @@ pub struct Calyx {
     pub tip_mm: [f64; 3],
     /// Arc length from the branch node to the end (mm).
     pub length_mm: f64,
-    /// The calyx is the ball of this radius around the cup's centre (`reach · length_mm`),
-    /// where it is nearer to this cup than to any other.
-    pub reach_mm: f64,
+    /// The calyx begins this far along the branch from the branch node (`entry · length_mm`).
+    pub entry_mm: f64,
 }
 
 /// Where a point is on the tree: on the edge from `parent(node)` to `node`, `offset_mm` from
@@ -74,13 +70,16 @@ pub struct CalyxMap {
     depth: Vec<usize>,
     /// Arc length from the root to each node.
     arc: Vec<f64>,
-    /// Lumen radius at each node.
-    radius: Vec<f64>,
+    /// The calyx whose branch the edge into each node belongs to (from below its branch node
+    /// to its end).
+    branch_of: Vec<Option<usize>>,
+    /// Ends dropped as duplicates of another (their edge is not part of the tree).
+    dropped: Vec<bool>,
 }
 
 impl CalyxMap {
-    /// The calyces of `centerline`: every tree end but the root; `reach` > 0.
-    pub fn new(centerline: &Centerline, reach: f64, frame: AnatomicalFrame) -> CalyxMap {
+    /// The calyces of `centerline`: every tree end but the root; `entry` in [0, 1).
+    pub fn new(centerline: &Centerline, entry: f64, frame: AnatomicalFrame) -> CalyxMap {
         let n = centerline.nodes.len();
         let positions: Vec<Point3<f64>> = centerline
             .nodes
@@ -88,10 +87,6 @@ impl CalyxMap {
             .map(|c| Point3::from(c.position_mm))
             .collect();
         let parent: Vec<Option<usize>> = centerline.nodes.iter().map(|c| c.parent).collect();
-        let mut children = vec![0usize; n];
-        for p in parent.iter().flatten() {
-            children[*p] += 1;
-        }
         // Nodes are listed parents first.
         let mut arc = vec![0.0; n];
         let mut depth = vec![0usize; n];
@@ -109,6 +104,25 @@ impl CalyxMap {
             .collect();
         ends.sort_unstable();
         ends.dedup();
+        let mut dropped = vec![false; n];
+        let mut kept: Vec<usize> = Vec::with_capacity(ends.len());
+        for &e in &ends {
+            if kept
+                .iter()
+                .any(|&k| (positions[k] - positions[e]).norm() < SAME_END_MM)
+            {
+                dropped[e] = true;
+            } else {
+                kept.push(e);
+            }
+        }
+        let ends = kept;
+        let mut children = vec![0usize; n];
+        for (i, p) in parent.iter().enumerate() {
+            if let (Some(p), false) = (p, dropped[i]) {
+                children[*p] += 1;
+            }
+        }
         let mut raw = Vec::new();
         for &end in &ends {
             let mut branch = end;
@@ -172,7 +186,7 @@ impl CalyxMap {
                 branch_node: branch,
                 tip_mm: positions[end].into(),
                 length_mm: length,
-                reach_mm: reach * length,
+                entry_mm: entry * length,
             });
         }
         // Number the names two calyces share.
@@ -191,6 +205,17 @@ impl CalyxMap {
             .nodes
             .get(pelvis_node)
             .map_or(0.0, |c| c.radius_mm);
+        let mut branch_of = vec![None; n];
+        for (k, c) in calyces.iter().enumerate() {
+            let mut node = c.end_node;
+            while node != c.branch_node {
+                branch_of[node] = Some(k);
+                match parent[node] {
+                    Some(p) => node = p,
+                    None => break,
+                }
+            }
+        }
         CalyxMap {
             calyces,
             pelvis_node,
@@ -199,7 +224,8 @@ impl CalyxMap {
             parent,
             depth,
             arc,
-            radius: centerline.nodes.iter().map(|c| c.radius_mm).collect(),
+            branch_of,
+            dropped,
         }
     }
 
@@ -208,6 +234,9 @@ impl CalyxMap {
         let mut best: Option<TreeLocation> = None;
         for (i, par) in self.parent.iter().enumerate() {
             let Some(par) = *par else { continue };
+            if self.dropped[i] {
+                continue;
+            }
             let (a, b) = (self.positions[par], self.positions[i]);
             let ab = b - a;
             let len2 = ab.norm_squared();
@@ -236,21 +265,13 @@ impl CalyxMap {
         }
     }
 
-    /// The calyx a camera at `p` is inside, and how deep (1 at the cup's centre, 0 at the
-    /// edge of its ball).
-    pub fn calyx_at(&self, p: &Point3<f64>, l: &TreeLocation) -> Option<(usize, f64)> {
-        let (k, d) = self
-            .calyces
-            .iter()
-            .enumerate()
-            .map(|(k, c)| (k, (Point3::from(c.tip_mm) - p).norm()))
-            .min_by(|a, b| a.1.total_cmp(&b.1))?;
+    /// The calyx a camera at tree location `l` is inside, and how deep (the fraction of its
+    /// branch from the fork: at least `entry`, 1 at the tree's end).
+    pub fn calyx_at(&self, l: &TreeLocation) -> Option<(usize, f64)> {
+        let k = (*self.branch_of.get(l.node)?)?;
         let c = &self.calyces[k];
-        let r = c.reach_mm;
-        // Near along the tree too: not a part of the tree that only passes by the cup.
-        let along = self.tree_distance(l, &self.node_location(c.end_node));
-        (r > 0.0 && d <= r && along <= ALONG_TREE * r + self.radius[c.branch_node])
-            .then(|| (k, 1.0 - d / r))
+        let s = self.arc_mm(l) - self.arc[c.branch_node];
+        (c.length_mm > 0.0 && s >= c.entry_mm).then(|| (k, (s / c.length_mm).min(1.0)))
     }
 
     /// Whether the location is in the pelvis (within its node's radius along the tree).
@@ -375,7 +396,7 @@ pub(crate) mod tests {
 
     #[test]
     fn calyces_are_the_end_branches_named_by_direction() {
-        let map = CalyxMap::new(&y_tree(), 1.0, AnatomicalFrame::Ras);
+        let map = CalyxMap::new(&y_tree(), 0.0, AnatomicalFrame::Ras);
         assert_eq!(map.calyces.len(), 2);
         assert_eq!(map.pelvis_node, 10);
         let c1 = &map.calyces[0];
@@ -383,37 +404,66 @@ pub(crate) mod tests {
         assert_eq!(c1.name, "upper pole");
         assert_eq!(c1.branch_node, 10);
         assert!((c1.length_mm - 8.0).abs() < 1e-9);
-        assert!((c1.reach_mm - 8.0).abs() < 1e-9);
+        assert!(c1.entry_mm.abs() < 1e-9);
         assert_eq!(map.calyces[1].name, "middle");
         // LPS: anterior is -y; a tip off the coronal plane is named by it.
         let mut t = y_tree();
         let e = t.end_points[0];
         t.nodes[e].position_mm[1] = -6.0;
-        let lps = CalyxMap::new(&t, 1.0, AnatomicalFrame::Lps);
+        let lps = CalyxMap::new(&t, 0.0, AnatomicalFrame::Lps);
         assert_eq!(lps.calyces[0].name, "upper pole, anterior");
-        let ras = CalyxMap::new(&t, 1.0, AnatomicalFrame::Ras);
+        let ras = CalyxMap::new(&t, 0.0, AnatomicalFrame::Ras);
         assert_eq!(ras.calyces[0].name, "upper pole, posterior");
     }
 
     #[test]
-    fn inside_within_reach_of_the_nearest_cup_and_tree_distances() {
+    fn two_ends_at_one_place_are_one_calyx() {
+        // The upper arm's end forks into two ends where it is (two twigs of one cup that
+        // climbed to the same sphere): one calyx, 8 mm long from the trunk's fork.
+        let mut t = y_tree();
+        let e = t.end_points[0];
+        let mut twin = t.nodes[e].clone();
+        twin.parent = Some(e);
+        t.nodes.push(twin.clone());
+        t.nodes.push(twin);
+        let n = t.nodes.len();
+        t.end_points = vec![n - 2, n - 1, t.end_points[1]];
+        let map = CalyxMap::new(&t, 0.5, AnatomicalFrame::Ras);
+        assert_eq!(map.calyces.len(), 2);
+        assert!(
+            map.calyces.iter().all(|c| (c.length_mm - 8.0).abs() < 1e-9),
+            "{:?}",
+            map.calyces
+        );
+        let p = Point3::new(0.6 * 7.0, 0.0, 10.0 + 0.8 * 7.0);
+        let (k, depth) = map.calyx_at(&map.locate(&p).unwrap()).unwrap();
+        assert_eq!(map.calyces[k].name, "upper pole");
+        assert!((depth - 7.0 / 8.0).abs() < 1e-9);
+    }
+
+    #[test]
+    fn inside_past_the_entry_of_the_branch_and_tree_distances() {
         let map = CalyxMap::new(&y_tree(), 0.5, AnatomicalFrame::Ras);
-        // 6 mm along the upper arm, 0.5 mm off it: 2.06 mm from C1's tip (reach 4): inside.
+        assert!((map.calyces[0].entry_mm - 4.0).abs() < 1e-9);
+        // 6 mm along the upper arm (of 8), 0.5 mm off it: past the entry at 4 mm, inside, at
+        // depth 0.75.
         let p = Point3::new(0.6 * 6.0 + 0.4, 0.0, 10.0 + 0.8 * 6.0 - 0.3);
         let l = map.locate(&p).unwrap();
         assert!((l.distance_mm - 0.5).abs() < 1e-9);
-        let (k, depth) = map.calyx_at(&p, &l).unwrap();
+        let (k, depth) = map.calyx_at(&l).unwrap();
         assert_eq!(k, 0);
-        let d = (Point3::from(map.calyces[0].tip_mm) - p).norm();
-        assert!((depth - (1.0 - d / 4.0)).abs() < 1e-9);
-        // 2 mm along it: 6 mm from the tip, not inside; 2 mm from the pelvis, inside it.
+        assert!((depth - 0.75).abs() < 1e-9, "{depth}");
+        // Beyond the tree's end: depth 1.
+        let beyond = Point3::new(0.6 * 9.0, 0.0, 10.0 + 0.8 * 9.0);
+        let (k, depth) = map.calyx_at(&map.locate(&beyond).unwrap()).unwrap();
+        assert_eq!((k, depth), (0, 1.0));
+        // 2 mm along it: short of the entry, not inside; 2 mm from the pelvis, inside it.
         let p2 = Point3::new(1.2, 0.0, 11.6);
-        assert!(map.calyx_at(&p2, &map.locate(&p2).unwrap()).is_none());
+        assert!(map.calyx_at(&map.locate(&p2).unwrap()).is_none());
         assert!(map.in_pelvis(&map.locate(&p2).unwrap()));
-        // Within C2's ball (7.6 mm from its tip) but 14.4 mm from it along the tree: not
-        // inside.
+        // Near C2's cup (7.6 mm from its tip) but on the trunk: not inside.
         let p3 = Point3::new(4.0, 0.0, 3.6);
-        assert!(map.calyx_at(&p3, &map.locate(&p3).unwrap()).is_none());
+        assert!(map.calyx_at(&map.locate(&p3).unwrap()).is_none());
         // Tip of C1 to tip of C2: 16 mm along the tree; trunk point at z = 4 to C1's tip: 14.
         let t1 = map.node_location(map.calyces[0].end_node);
         let t2 = map.node_location(map.calyces[1].end_node);

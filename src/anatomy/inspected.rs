@@ -159,14 +159,17 @@ pub fn inspected_surface(
     };
     let total: f64 = (0..nt).map(area).sum();
     let seen_mm2: f64 = (0..nt).map(|t| area(t) * seen_share(t)).sum();
-    // A calyx's wall: the triangles nearest to its cup centre, within its reach plus the
-    // lumen's radius there (the wall lies beyond the ball the camera must enter).
+    // A calyx's wall: the triangles nearest to its cup centre, within the depth of the calyx
+    // past its entry plus the lumen's radius there (the wall lies beyond the tree's end).
     let tips: Vec<(Point3<f64>, f64)> = map
         .calyces
         .iter()
         .map(|c| {
             let tip = Point3::from(c.tip_mm);
-            (tip, c.reach_mm + surface.distance(&tip) + WALL_MARGIN_MM)
+            (
+                tip,
+                c.length_mm - c.entry_mm + surface.distance(&tip) + WALL_MARGIN_MM,
+            )
         })
         .collect();
     let mut per = vec![(0.0f64, 0.0f64); map.calyces.len()];
@@ -289,7 +292,7 @@ mod tests {
             0.25,
         );
         let camera = Camera::new(CameraModel::Pinhole, 100, 100, vec![50.0, 50.0, 50.0, 50.0]);
-        let map = CalyxMap::new(&y_tree(), 1.0, AnatomicalFrame::Ras);
+        let map = CalyxMap::new(&y_tree(), 0.0, AnatomicalFrame::Ras);
         (
             MeshSurface::new(mesh),
             CameraView { camera, fov: None },

@@ -32,9 +32,9 @@ use crate::trajectory::Trajectory;
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct AnatomyOptions {
-    /// A calyx is the ball around its cup's centre of this many times the length of its end
-    /// branch of the centerline (the cup's centre to the fork), where that cup is the nearest.
-    pub calyx_reach: f64,
+    /// The scope is inside a calyx while the nearest point of the centerline tree lies on the
+    /// calyx's end branch at least this fraction of the branch's length from its fork.
+    pub calyx_entry: f64,
     /// Visits of one calyx closer in time than this are one visit (s).
     pub merge_s: f64,
     /// From inside a calyx, the cup counts as inspected when the optical axis points within
@@ -60,7 +60,7 @@ pub struct AnatomyOptions {
 impl Default for AnatomyOptions {
     fn default() -> Self {
         AnatomyOptions {
-            calyx_reach: 0.5,
+            calyx_entry: 0.55,
             merge_s: 0.3,
             inspect_angle_deg: 45.0,
             max_speed_mm_s: 12.0,
@@ -173,7 +173,7 @@ pub struct FramePlace {
 }
 
 pub const CONVENTIONS: &str = "calyx = end branch of the centerline tree; inside while the \
-camera is nearest to its cup centre and within calyx_reach times the branch length of it; visits < merge_s apart are one; unknown = not \
+nearest point of the tree is on its branch at least calyx_entry of the branch length from the fork; depth = that fraction; visits < merge_s apart are one; unknown = not \
 seen inside but a localization gap could hold a visit at max_speed_mm_s along the tree; \
 inspected = optical axis within inspect_angle_deg of the cup centre from inside; wall distance \
 from the tip (camera centre + tip_offset_mm along the optical axis) to the CT surface";
@@ -297,7 +297,7 @@ fn place_frames(
         }
         let c = pose.center();
         let z: Vector3<f64> = pose.rotation() * Vector3::z();
-        let calyx = map.calyx_at(&c, &loc);
+        let calyx = map.calyx_at(&loc);
         let looks_in = calyx.is_some_and(|(k, _)| {
             let to = Point3::from(map.calyces[k].tip_mm) - c;
             to.norm() < 1e-6
@@ -495,7 +495,7 @@ mod tests {
 
     #[test]
     fn a_visit_is_seen_with_its_entry_and_the_other_calyx_is_missed() {
-        let map = CalyxMap::new(&y_tree(), 1.0, AnatomicalFrame::Ras);
+        let map = CalyxMap::new(&y_tree(), 0.0, AnatomicalFrame::Ras);
         let poses = into_upper_arm();
         let (m, places) = anatomy_metrics(&trajectory(&poses), &map, None, &Default::default());
         assert_eq!(places.len(), poses.len());
@@ -522,12 +522,12 @@ mod tests {
 
     #[test]
     fn a_calyx_entered_only_while_unlocalized_is_unknown_not_missed() {
-        let map = CalyxMap::new(&y_tree(), 1.0, AnatomicalFrame::Ras);
+        let map = CalyxMap::new(&y_tree(), 0.0, AnatomicalFrame::Ras);
         let mut traj = trajectory(&into_upper_arm());
         for f in traj.frames.iter_mut() {
             let c = f.localization.unwrap().camera_to_ct.unwrap().center();
             if map
-                .calyx_at(&c, &map.locate(&c).unwrap())
+                .calyx_at(&map.locate(&c).unwrap())
                 .is_some_and(|(k, _)| k == 0)
             {
                 f.localization = None;
@@ -544,7 +544,7 @@ mod tests {
 
     #[test]
     fn a_gap_too_short_to_reach_a_calyx_leaves_it_missed() {
-        let map = CalyxMap::new(&y_tree(), 1.0, AnatomicalFrame::Ras);
+        let map = CalyxMap::new(&y_tree(), 0.0, AnatomicalFrame::Ras);
         // Up the trunk to z = 2 and back, 10 frames/s; the fork (both calyces' entrance) is
         // 8 mm on, 16 mm there and back.
         let poses: Vec<TruthPose> = (0..=40)
@@ -587,7 +587,7 @@ mod tests {
             0.2,
         );
         let surface = MeshSurface::new(mesh);
-        let map = CalyxMap::new(&y_tree(), 1.0, AnatomicalFrame::Ras);
+        let map = CalyxMap::new(&y_tree(), 0.0, AnatomicalFrame::Ras);
         // Along the trunk, 0 to 2.7 mm off the axis; tip 1 mm ahead of the camera.
         let poses: Vec<TruthPose> = (0..=9)
             .map(|i| TruthPose {

@@ -113,7 +113,7 @@ pub fn anatomy_inputs(config: &PhantomConfig, ws: &Workspace) -> Result<Option<A
         Some(ct) if ct.mesh.is_file() => Some(MeshSurface::read(&ct.mesh)?),
         _ => None,
     };
-    let map = CalyxMap::new(&c, config.anatomy.calyx_reach, frame);
+    let map = CalyxMap::new(&c, config.anatomy.calyx_entry, frame);
     Ok(Some(AnatomyInputs { map, surface }))
 }
 
