@@ -137,7 +137,7 @@ const LUMEN: u8 = 0;
 /// boundary edges `open_edges`, which are closed by fans to their loop's centroid `caps`),
 /// from `root` to each of `ends`, on voxels of pitch `pitch` (widened if the grid would be
 /// too large). `None` if the lumen has no voxel at that pitch or an end is not connected to
-/// the root through the lumen.
+/// the root through the lumen. The steps of the file's header, one function each.
 pub fn inscribed_paths(
     surface: &MeshSurface,
     caps: &[(Point3<f64>, Vec<[u32; 2]>)],
@@ -145,28 +145,95 @@ pub fn inscribed_paths(
     ends: &[EndSpec],
     pitch: f64,
 ) -> Option<PathTree> {
+    let grid = Grid::covering(surface, pitch);
+    let state = voxel_states(&grid, surface, caps);
+    let lumen = Lumen::measure(&grid, state, surface, ends)?;
+    let (start, root_snap) = lumen.nearest(&grid, &root);
+    let steps = neighbour_steps(grid.h);
+    let (dist, pred) = lumen.cheapest_paths(&grid, start, &steps);
+    let mut max_snap = root_snap;
+    let mut targets = Vec::with_capacity(ends.len());
+    let mut end_points = Vec::with_capacity(ends.len());
+    for (i, e) in ends.iter().enumerate() {
+        let (k, snap) = lumen.nearest(&grid, &e.point);
+        max_snap = max_snap.max(snap);
+        if !dist[k].is_finite() {
+            return None;
+        }
+        let target = if e.twig.is_empty() {
+            k
+        } else {
+            lumen.climb(&grid, &dist, &steps, k, i)
+        };
+        targets.push(target);
+        end_points.push(if e.twig.is_empty() {
+            e.point
+        } else {
+            grid.centre(target)
+        });
+    }
+    let root_node = PathNode {
+        pos: root,
+        radius: lumen.radius[start] as f64,
+        parent: None,
+        arc_mm: 0.0,
+    };
+    let (mut nodes, end_nodes) = join_paths(
+        &grid,
+        &lumen,
+        surface,
+        root_node,
+        (&dist, &pred, start),
+        &targets,
+        &end_points,
+    );
+    smooth(&mut nodes, &end_nodes);
+    for i in 1..nodes.len() {
+        let p = nodes[i].parent.unwrap_or(0);
+        nodes[i].arc_mm = nodes[p].arc_mm + (nodes[i].pos - nodes[p].pos).norm();
+    }
+    Some(PathTree {
+        nodes,
+        end_nodes,
+        pitch_mm: grid.h,
+        max_snap_mm: max_snap,
+    })
+}
+
+impl Grid {
+    /// Voxels of `pitch` (widened by 1.25 until at most `MAX_VOXELS`) over the mesh's box
+    /// with a margin of two voxels.
+    fn covering(surface: &MeshSurface, pitch: f64) -> Grid {
+        let (lo, hi) = surface.mesh().bounds();
+        let mut h = pitch;
+        let ext = hi - lo;
+        let count = |h: f64| {
+            (0..3)
+                .map(|a| (ext[a] / h).ceil() as usize + 5)
+                .product::<usize>()
+        };
+        while count(h) > MAX_VOXELS {
+            h *= 1.25;
+        }
+        let n = [0, 1, 2].map(|a| (ext[a] / h).ceil() as usize + 5);
+        Grid {
+            origin: lo - Vector3::repeat(2.0 * h),
+            h,
+            n,
+        }
+    }
+}
+
+/// Step 1: each voxel's state: `WALL` within half a voxel diagonal of a triangle or a cap,
+/// `OUTSIDE` 6-connected to the corner voxel, else `LUMEN`.
+fn voxel_states(
+    grid: &Grid,
+    surface: &MeshSurface,
+    caps: &[(Point3<f64>, Vec<[u32; 2]>)],
+) -> Vec<u8> {
     let mesh = surface.mesh();
     let verts = mesh.vertices();
-    let (lo, hi) = mesh.bounds();
-    let mut h = pitch;
-    let ext = hi - lo;
-    let count = |h: f64| {
-        (0..3)
-            .map(|a| (ext[a] / h).ceil() as usize + 5)
-            .product::<usize>()
-    };
-    while count(h) > MAX_VOXELS {
-        h *= 1.25;
-    }
-    let n = [0, 1, 2].map(|a| (ext[a] / h).ceil() as usize + 5);
-    let grid = Grid {
-        origin: lo - Vector3::repeat(2.0 * h),
-        h,
-        n,
-    };
-
-    // 1. Wall voxels: within half a voxel diagonal of a triangle or a cap.
-    let reach = h * 3f64.sqrt() / 2.0;
+    let reach = grid.h * 3f64.sqrt() / 2.0;
     let mut tris: Vec<[Point3<f64>; 3]> = (0..mesh.triangles().len())
         .map(|t| mesh.triangle(t))
         .collect();
@@ -228,49 +295,154 @@ pub fn inscribed_paths(
             }
         }
     }
-    let lumen: Vec<usize> = (0..grid.len()).filter(|&k| state[k] == LUMEN).collect();
-    if lumen.is_empty() {
-        return None;
+    state
+}
+
+/// The lumen's voxels with their wall distance and, where the nearest wall is an end's twig,
+/// that end.
+struct Lumen {
+    state: Vec<u8>,
+    voxels: Vec<usize>,
+    /// Distance of each voxel's centre to the wall (0 off the lumen).
+    radius: Vec<f32>,
+    /// The end whose twig holds the nearest wall triangle (`u32::MAX`: none).
+    owner_of: Vec<u32>,
+}
+
+impl Lumen {
+    /// Step 2: wall distance of the lumen voxels (`None`: no lumen voxel).
+    fn measure(
+        grid: &Grid,
+        state: Vec<u8>,
+        surface: &MeshSurface,
+        ends: &[EndSpec],
+    ) -> Option<Lumen> {
+        let mesh = surface.mesh();
+        let voxels: Vec<usize> = (0..grid.len()).filter(|&k| state[k] == LUMEN).collect();
+        if voxels.is_empty() {
+            return None;
+        }
+        let mut vertex_end = vec![u32::MAX; mesh.vertices().len()];
+        for (i, e) in ends.iter().enumerate() {
+            for &v in &e.twig {
+                vertex_end[v as usize] = i as u32;
+            }
+        }
+        let closest: Vec<(f32, u32)> = voxels
+            .par_iter()
+            .map(|&k| {
+                let c = surface.closest_point(&grid.centre(k));
+                let tri = mesh.triangles()[c.triangle];
+                let e = vertex_end[tri[0] as usize];
+                let end = if tri.iter().all(|&v| vertex_end[v as usize] == e) {
+                    e
+                } else {
+                    u32::MAX
+                };
+                (c.distance_mm as f32, end)
+            })
+            .collect();
+        let mut radius = vec![0f32; grid.len()];
+        let mut owner_of = vec![u32::MAX; grid.len()];
+        for (&k, &(r, e)) in voxels.iter().zip(&closest) {
+            radius[k] = r.max(1e-3);
+            owner_of[k] = e;
+        }
+        Some(Lumen {
+            state,
+            voxels,
+            radius,
+            owner_of,
+        })
     }
 
-    // 2. Wall distance of the lumen voxels.
-    let mut vertex_end = vec![u32::MAX; verts.len()];
-    for (i, e) in ends.iter().enumerate() {
-        for &v in &e.twig {
-            vertex_end[v as usize] = i as u32;
-        }
-    }
-    let closest: Vec<(f32, u32)> = lumen
-        .par_iter()
-        .map(|&k| {
-            let c = surface.closest_point(&grid.centre(k));
-            let tri = mesh.triangles()[c.triangle];
-            let e = vertex_end[tri[0] as usize];
-            let end = if tri.iter().all(|&v| vertex_end[v as usize] == e) {
-                e
-            } else {
-                u32::MAX
-            };
-            (c.distance_mm as f32, end)
-        })
-        .collect();
-    let mut radius = vec![0f32; grid.len()];
-    let mut owner_of = vec![u32::MAX; grid.len()];
-    for (&k, &(r, e)) in lumen.iter().zip(&closest) {
-        radius[k] = r.max(1e-3);
-        owner_of[k] = e;
-    }
-    let nearest = |p: &Point3<f64>| -> (usize, f64) {
-        lumen
+    /// The lumen voxel nearest to `p`, and its distance.
+    fn nearest(&self, grid: &Grid, p: &Point3<f64>) -> (usize, f64) {
+        self.voxels
             .iter()
             .map(|&k| (k, (grid.centre(k) - p).norm_squared()))
             .min_by(|a, b| a.1.total_cmp(&b.1))
             .map(|(k, d)| (k, d.sqrt()))
             .unwrap_or((0, f64::INFINITY))
-    };
+    }
 
-    // 3. Dijkstra from the root's voxel.
-    let (start, mut max_snap) = nearest(&root);
+    /// Step 3: Dijkstra from `start` over the lumen, 26 neighbours, edge cost
+    /// ‖Δ‖ · ½(R_a^−p + R_b^−p): each voxel's cost from the start and predecessor.
+    fn cheapest_paths(
+        &self,
+        grid: &Grid,
+        start: usize,
+        steps: &[([i64; 3], f64)],
+    ) -> (Vec<f64>, Vec<u32>) {
+        let cost_of = |k: usize| (self.radius[k] as f64).powf(-COST_POWER);
+        let mut dist = vec![f64::INFINITY; grid.len()];
+        let mut pred = vec![u32::MAX; grid.len()];
+        let mut heap = BinaryHeap::new();
+        dist[start] = 0.0;
+        heap.push(Queued(0.0, start as u32));
+        while let Some(Queued(d, k)) = heap.pop() {
+            let k = k as usize;
+            if d > dist[k] {
+                continue;
+            }
+            let ck = cost_of(k);
+            for (s, len) in steps {
+                let Some(j) = grid.offset(k, s) else {
+                    continue;
+                };
+                if self.state[j] != LUMEN {
+                    continue;
+                }
+                let nd = d + len * 0.5 * (ck + cost_of(j));
+                if nd < dist[j] {
+                    dist[j] = nd;
+                    pred[j] = k as u32;
+                    heap.push(Queued(nd, j as u32));
+                }
+            }
+        }
+        (dist, pred)
+    }
+
+    /// Step 4: a closed end (number `end`, its tip at voxel `k`): the centre of the sphere
+    /// inscribed in the twig's lumen (the voxels whose nearest wall is the twig's) that the
+    /// tip leads up to — climbing the wall distance from the tip to its first maximum: the
+    /// middle of a cup, one radius from the cap of a tube.
+    fn climb(
+        &self,
+        grid: &Grid,
+        dist: &[f64],
+        steps: &[([i64; 3], f64)],
+        k: usize,
+        end: usize,
+    ) -> usize {
+        let mine = |v: usize| self.owner_of[v] == end as u32;
+        let within = mine(k);
+        let mut best = k;
+        loop {
+            let mut next = best;
+            for (st, _) in steps {
+                let Some(j) = grid.offset(best, st) else {
+                    continue;
+                };
+                if self.state[j] == LUMEN
+                    && dist[j].is_finite()
+                    && (!within || mine(j))
+                    && self.radius[j] > self.radius[next]
+                {
+                    next = j;
+                }
+            }
+            if next == best {
+                return best;
+            }
+            best = next;
+        }
+    }
+}
+
+/// The 26 neighbour offsets of a voxel and their lengths.
+fn neighbour_steps(h: f64) -> Vec<([i64; 3], f64)> {
     let mut steps = Vec::new();
     for dz in -1i64..=1 {
         for dy in -1i64..=1 {
@@ -284,90 +456,29 @@ pub fn inscribed_paths(
             }
         }
     }
-    let cost_of = |k: usize| (radius[k] as f64).powf(-COST_POWER);
-    let mut dist = vec![f64::INFINITY; grid.len()];
-    let mut pred = vec![u32::MAX; grid.len()];
-    let mut heap = BinaryHeap::new();
-    dist[start] = 0.0;
-    heap.push(Queued(0.0, start as u32));
-    while let Some(Queued(d, k)) = heap.pop() {
-        let k = k as usize;
-        if d > dist[k] {
-            continue;
-        }
-        let ck = cost_of(k);
-        for (s, len) in &steps {
-            let Some(j) = grid.offset(k, s) else {
-                continue;
-            };
-            if state[j] != LUMEN {
-                continue;
-            }
-            let nd = d + len * 0.5 * (ck + cost_of(j));
-            if nd < dist[j] {
-                dist[j] = nd;
-                pred[j] = k as u32;
-                heap.push(Queued(nd, j as u32));
-            }
-        }
-    }
+    steps
+}
 
-    // The tree: node 0 the root, then the paths, costliest first (step 5).
-    let mut nodes = vec![PathNode {
-        pos: root,
-        radius: radius[start] as f64,
-        parent: None,
-        arc_mm: 0.0,
-    }];
-    let mut targets = Vec::with_capacity(ends.len());
-    let mut end_points = Vec::with_capacity(ends.len());
-    for (i, e) in ends.iter().enumerate() {
-        let (k, snap) = nearest(&e.point);
-        max_snap = max_snap.max(snap);
-        if !dist[k].is_finite() {
-            return None;
-        }
-        if e.twig.is_empty() {
-            targets.push(k);
-            end_points.push(e.point);
-            continue;
-        }
-        // A closed end: the centre of the sphere inscribed in the twig's lumen (the voxels
-        // whose nearest wall is the twig's) that the tip leads up to — climbing the wall
-        // distance from the tip to its first maximum: the middle of a cup, one radius from
-        // the cap of a tube.
-        let mine = |v: usize| owner_of[v] == i as u32;
-        let within = mine(k);
-        let mut best = k;
-        loop {
-            let mut next = best;
-            for (st, _) in &steps {
-                let Some(j) = grid.offset(best, st) else {
-                    continue;
-                };
-                if state[j] == LUMEN
-                    && dist[j].is_finite()
-                    && (!within || mine(j))
-                    && radius[j] > radius[next]
-                {
-                    next = j;
-                }
-            }
-            if next == best {
-                break;
-            }
-            best = next;
-        }
-        targets.push(best);
-        end_points.push(grid.centre(best));
-    }
-    let mut order: Vec<usize> = (0..ends.len()).collect();
+/// Step 5: the tree: node 0 the root, then each end's predecessor chain, costliest first; a path
+/// joins the tree where it enters a sphere inscribed at a node of the tree. Returns the
+/// nodes and the node of each end.
+fn join_paths(
+    grid: &Grid,
+    lumen: &Lumen,
+    surface: &MeshSurface,
+    root: PathNode,
+    (dist, pred, start): (&[f64], &[u32], usize),
+    targets: &[usize],
+    end_points: &[Point3<f64>],
+) -> (Vec<PathNode>, Vec<usize>) {
+    let mut nodes = vec![root];
+    let mut order: Vec<usize> = (0..targets.len()).collect();
     order.sort_by(|&a, &b| {
         dist[targets[b]]
             .total_cmp(&dist[targets[a]])
             .then(a.cmp(&b))
     });
-    let mut end_nodes = vec![0; ends.len()];
+    let mut end_nodes = vec![0; targets.len()];
     for i in order {
         // Walk from the end towards the root until the path enters the tree's spheres.
         let mut chain = Vec::new();
@@ -393,7 +504,7 @@ pub fn inscribed_paths(
         for &v in chain.iter().rev() {
             nodes.push(PathNode {
                 pos: grid.centre(v),
-                radius: radius[v] as f64,
+                radius: lumen.radius[v] as f64,
                 parent: Some(parent),
                 arc_mm: 0.0,
             });
@@ -407,8 +518,11 @@ pub fn inscribed_paths(
         });
         end_nodes[i] = nodes.len() - 1;
     }
+    (nodes, end_nodes)
+}
 
-    // 4. Smoothing of the free (one parent, one child) nodes.
+/// Step 6: Laplacian smoothing (λ = ½) of the free nodes (one parent, one child; not an end).
+fn smooth(nodes: &mut [PathNode], end_nodes: &[usize]) {
     let mut kids = vec![Vec::new(); nodes.len()];
     for (i, nd) in nodes.iter().enumerate() {
         if let Some(p) = nd.parent {
@@ -417,7 +531,7 @@ pub fn inscribed_paths(
     }
     let mut fixed: Vec<bool> = kids.iter().map(|k| k.len() != 1).collect();
     fixed[0] = true;
-    for &e in &end_nodes {
+    for &e in end_nodes {
         fixed[e] = true;
     }
     for _ in 0..SMOOTHING_PASSES {
@@ -433,14 +547,4 @@ pub fn inscribed_paths(
             nodes[i].pos = pos[i] + (mid - pos[i]) * 0.5;
         }
     }
-    for i in 1..nodes.len() {
-        let p = nodes[i].parent.unwrap_or(0);
-        nodes[i].arc_mm = nodes[p].arc_mm + (nodes[i].pos - nodes[p].pos).norm();
-    }
-    Some(PathTree {
-        nodes,
-        end_nodes,
-        pitch_mm: h,
-        max_snap_mm: max_snap,
-    })
 }
