@@ -133,23 +133,7 @@ pub fn run(
     let total = names.len();
     // Progress of step k: "[k/N] name: phase".
     let step_progress = |k: usize| progress.prefixed(step_prefix(&names, k));
-    let steps = std::cell::RefCell::new(Vec::<Step>::new());
-    let record_seconds = |name: &str, seconds: f64, r: std::result::Result<StepStatus, Error>| {
-        let (status, code) = match r {
-            Ok(s) => (s, 0),
-            Err(e) => (StepStatus::Failed(e.to_string()), e.exit_code()),
-        };
-        tracing::info!("run: {name}: {status:?}");
-        steps.borrow_mut().push(Step {
-            name: name.to_string(),
-            status,
-            seconds,
-            exit_code: code,
-        });
-    };
-    let record = |name: &str, t: Instant, r: std::result::Result<StepStatus, Error>| {
-        record_seconds(name, t.elapsed().as_secs_f64(), r)
-    };
+    let log = StepLog::default();
 
     // The reference: without it nothing else can run, so its failure ends the run. While
     // COLMAP maps it, the queries' features are extracted (see `WorkOrder`).
@@ -175,24 +159,103 @@ pub fn run(
             computed_ago(reference.computed_unix_s)
         )
     });
-    record("reference", t, Ok(st));
+    log.record("reference", t, Ok(st));
 
-    // CT registration and centerline, when the phantom has a CT.
+    let ct = ct_steps(config, ws, force, &log, &step_progress)?;
+    let summary = |queries, report| RunSummary {
+        phantom: config.phantom.name.clone(),
+        workspace: ws.root().to_path_buf(),
+        reference: Some(reference.clone()),
+        registration_scale: ct.registration_scale,
+        centerline_length_mm: ct.centerline_length_mm,
+        steps: log.take(),
+        queries,
+        report,
+        seconds: started.elapsed().as_secs_f64(),
+    };
+    if reference_only {
+        // The calyx tree the query tasks' anatomy metrics read (they only read it).
+        if ct.centerline_length_mm.is_some() {
+            metrics::anatomy_inputs(config, ws)?;
+        }
+        return Ok(summary(Vec::new(), None));
+    }
+
+    // Every query, `jobs` at a time; one failing does not stop the others.
+    let localizations = localize_step(config, ws, colmap, force, jobs, &ahead, &log, &|i| {
+        step_progress(3 + i)
+    });
+    // The extraction ahead has stopped by now (its queries were waited for): finish it.
+    drop(extracting);
+    stop_if_interrupted()?;
+
+    progress.update(&format!("[{}/{total}] metrics", total - 1), 0, 1);
+    let (query_metrics, report) = metrics_step(config, ws, force, &ct, &log);
+    stop_if_interrupted()?;
+    progress.update(&format!("[{total}/{total}] evaluate"), 0, 1);
+    let evaluations = evaluate_step(config, ws, force, &ct, !localizations.is_empty(), &log);
+
+    let queries = query_lines(config, &localizations, &query_metrics, &evaluations);
+    Ok(summary(queries, report))
+}
+
+/// The steps of a run in the order they were taken.
+#[derive(Default)]
+struct StepLog(std::cell::RefCell<Vec<Step>>);
+
+impl StepLog {
+    fn record_seconds(&self, name: &str, seconds: f64, r: std::result::Result<StepStatus, Error>) {
+        let (status, code) = match r {
+            Ok(s) => (s, 0),
+            Err(e) => (StepStatus::Failed(e.to_string()), e.exit_code()),
+        };
+        tracing::info!("run: {name}: {status:?}");
+        self.0.borrow_mut().push(Step {
+            name: name.to_string(),
+            status,
+            seconds,
+            exit_code: code,
+        });
+    }
+
+    fn record(&self, name: &str, t: Instant, r: std::result::Result<StepStatus, Error>) {
+        self.record_seconds(name, t.elapsed().as_secs_f64(), r)
+    }
+
+    fn take(&self) -> Vec<Step> {
+        std::mem::take(&mut self.0.borrow_mut())
+    }
+}
+
+/// What the CT steps left for the later ones.
+struct CtSteps {
+    registration_scale: Option<f64>,
+    centerline_length_mm: Option<f64>,
+    /// Why later steps have no trajectory in mm, when `registration_scale` is `None`.
+    unregistered: &'static str,
+}
+
+/// CT registration and centerline (steps 2 and 3), when the phantom has a CT.
+fn ct_steps(
+    config: &PhantomConfig,
+    ws: &Workspace,
+    force: bool,
+    log: &StepLog,
+    step_progress: &dyn Fn(usize) -> Progress,
+) -> Result<CtSteps> {
+    let no_ct = || Ok(StepStatus::Skipped("no [ct] section in the config".into()));
     let mut registration_scale = None;
     let mut centerline_length_mm = None;
     let t = Instant::now();
     let r = match &config.ct {
-        None => Ok(StepStatus::Skipped("no [ct] section in the config".into())),
+        None => no_ct(),
         // With landmarks, or without (the landmark-free search).
-        Some(_) => {
-            let p = step_progress(1);
-            register::run(config, ws, force, &p).map(|s| {
-                registration_scale = Some(s.file.registration.model_to_ct.scale);
-                status(s.up_to_date, || {
-                    format!("scale {:.4}", s.file.registration.model_to_ct.scale)
-                })
+        Some(_) => register::run(config, ws, force, &step_progress(1)).map(|s| {
+            registration_scale = Some(s.file.registration.model_to_ct.scale);
+            status(s.up_to_date, || {
+                format!("scale {:.4}", s.file.registration.model_to_ct.scale)
             })
-        }
+        }),
     };
     // A failed registration is named as such by the steps it stops (not "not registered":
     // an earlier model_to_ct.json may well exist).
@@ -202,44 +265,40 @@ pub fn run(
         }
         Ok(_) => "the reference is not registered to a CT, so there is no trajectory in mm",
     };
-    record("register", t, r);
+    log.record("register", t, r);
     stop_if_interrupted()?;
     let t = Instant::now();
     let r = match &config.ct {
-        None => Ok(StepStatus::Skipped("no [ct] section in the config".into())),
-        Some(_) => {
-            let p = step_progress(2);
-            centerline::run(config, ws, force, &p).map(|s| {
-                centerline_length_mm = Some(s.total_length_mm);
-                status(s.up_to_date, || format!("{:.1} mm", s.total_length_mm))
-            })
-        }
+        None => no_ct(),
+        Some(_) => centerline::run(config, ws, force, &step_progress(2)).map(|s| {
+            centerline_length_mm = Some(s.total_length_mm);
+            status(s.up_to_date, || format!("{:.1} mm", s.total_length_mm))
+        }),
     };
-    record("centerline", t, r);
+    log.record("centerline", t, r);
     stop_if_interrupted()?;
-    if reference_only {
-        // The calyx tree the query tasks' anatomy metrics read (they only read it).
-        if centerline_length_mm.is_some() {
-            metrics::anatomy_inputs(config, ws)?;
-        }
-        return Ok(RunSummary {
-            phantom: config.phantom.name.clone(),
-            workspace: ws.root().to_path_buf(),
-            reference: Some(reference),
-            registration_scale,
-            centerline_length_mm,
-            steps: steps.into_inner(),
-            queries: Vec::new(),
-            report: None,
-            seconds: started.elapsed().as_secs_f64(),
-        });
-    }
+    Ok(CtSteps {
+        registration_scale,
+        centerline_length_mm,
+        unregistered,
+    })
+}
 
-    // Every query, `jobs` at a time; one failing does not stop the others.
+/// Every query localized, `jobs` at a time, each recorded as its own step; one failing does
+/// not stop the others. The summaries of those that were.
+#[allow(clippy::too_many_arguments)]
+fn localize_step(
+    config: &PhantomConfig,
+    ws: &Workspace,
+    colmap: &Colmap,
+    force: bool,
+    jobs: usize,
+    ahead: &WorkOrder,
+    log: &StepLog,
+    progress_of: &(dyn Fn(usize) -> Progress + Sync),
+) -> Vec<LocalizeSummary> {
     let mut localizations = Vec::new();
-    let done = localize_queries(config, ws, colmap, force, jobs, &ahead, &|i| {
-        step_progress(3 + i)
-    });
+    let done = localize_queries(config, ws, colmap, force, jobs, ahead, progress_of);
     for (q, outcome) in config.query.iter().zip(done) {
         let Some((seconds, r)) = outcome else {
             continue;
@@ -255,19 +314,25 @@ pub fn run(
             localizations.push(s);
             st
         });
-        record_seconds(&format!("localize {}", q.id), seconds, r);
+        log.record_seconds(&format!("localize {}", q.id), seconds, r);
     }
-    // The extraction ahead has stopped by now (its queries were waited for): finish it.
-    drop(extracting);
-    stop_if_interrupted()?;
+    localizations
+}
 
-    // Metrics of every localized query (they need the trajectory in the CT frame).
+/// Metrics of every localized query (they need the trajectory in the CT frame), and the
+/// phantom's report.
+fn metrics_step(
+    config: &PhantomConfig,
+    ws: &Workspace,
+    force: bool,
+    ct: &CtSteps,
+    log: &StepLog,
+) -> (Vec<metrics::QueryMetrics>, Option<std::path::PathBuf>) {
     let t = Instant::now();
-    progress.update(&format!("[{}/{total}] metrics", total - 1), 0, 1);
     let mut query_metrics = Vec::new();
     let mut report = None;
-    let r = if registration_scale.is_none() {
-        Ok(StepStatus::Skipped(unregistered.into()))
+    let r = if ct.registration_scale.is_none() {
+        Ok(StepStatus::Skipped(ct.unregistered.into()))
     } else {
         metrics::run(config, ws, None, force).map(|s| {
             let current = s.queries.iter().all(|q| q.up_to_date);
@@ -276,20 +341,28 @@ pub fn run(
             status(current, || format!("{} queries", query_metrics.len()))
         })
     };
-    record("metrics", t, r);
-    stop_if_interrupted()?;
+    log.record("metrics", t, r);
+    (query_metrics, report)
+}
 
-    // Accuracy against EM tracking, for the queries that have an export.
+/// Accuracy against EM tracking, for the queries that have an export.
+fn evaluate_step(
+    config: &PhantomConfig,
+    ws: &Workspace,
+    force: bool,
+    ct: &CtSteps,
+    any_localized: bool,
+    log: &StepLog,
+) -> Vec<evaluate::QueryEvaluation> {
     let t = Instant::now();
-    progress.update(&format!("[{total}/{total}] evaluate"), 0, 1);
     let mut evaluations = Vec::new();
     let r = if !config.query.iter().any(|q| q.em.is_some()) {
         Ok(StepStatus::Skipped(
             "no query has an EM export (query.em)".into(),
         ))
-    } else if registration_scale.is_none() {
-        Ok(StepStatus::Skipped(unregistered.into()))
-    } else if localizations.is_empty() {
+    } else if ct.registration_scale.is_none() {
+        Ok(StepStatus::Skipped(ct.unregistered.into()))
+    } else if !any_localized {
         Ok(StepStatus::Skipped("no query was localized".into()))
     } else {
         evaluate::run(config, ws, None, force).map(|s| {
@@ -298,20 +371,8 @@ pub fn run(
             status(current, || format!("{} queries", evaluations.len()))
         })
     };
-    record("evaluate", t, r);
-
-    let queries = query_lines(config, &localizations, &query_metrics, &evaluations);
-    Ok(RunSummary {
-        phantom: config.phantom.name.clone(),
-        workspace: ws.root().to_path_buf(),
-        reference: Some(reference),
-        registration_scale,
-        centerline_length_mm,
-        steps: steps.into_inner(),
-        queries,
-        report,
-        seconds: started.elapsed().as_secs_f64(),
-    })
+    log.record("evaluate", t, r);
+    evaluations
 }
 
 /// The phantom's own steps are done and current, so its queries can be localized against
