@@ -330,15 +330,68 @@ pub fn parse_em_export(text: &str) -> std::result::Result<(EmLayout, Vec<EmTool>
         .filter(|(_, l)| !l.trim().is_empty());
     let (header_line, header) = lines.next().ok_or("the file is empty")?;
     let header: Vec<&str> = header.split(',').map(clean).collect();
-    let layout = match header[0] {
-        "Tools" => EmLayout::NdiTrack,
-        "#Tools" | "ToolCount" | "#Tools " => EmLayout::Capi,
-        other => {
-            return Err(format!(
-                "line {header_line}, column 1: \"{other}\": expected an NDI Track header (\"Tools,Port…,Frame,Face,State,Q0,…\") or an NDI CAPI one (\"#Tools,ToolInfo,Frame#,PortHandle,…\")"
-            ))
+    let layout = layout_of(header[0], header_line)?;
+    let blocks = tool_blocks(&header, header_line)?;
+    let mut tools: Vec<EmTool> = blocks
+        .iter()
+        .map(|b| EmTool {
+            name: header[b.label].to_string(),
+            port: header[b.label].to_string(),
+            has_time_column: b.time.is_some(),
+            samples: Vec::new(),
+        })
+        .collect();
+    let mut first_row = true;
+    for (line, text) in lines {
+        let cells: Vec<&str> = text.split(',').map(clean).collect();
+        let row = Row {
+            line,
+            cells: &cells,
+            header: &header,
+        };
+        let count: usize = cells[0]
+            .parse()
+            .map_err(|_| format!("{}: \"{}\" is not a number of tools", row.at(0), cells[0]))?;
+        if count == 0 {
+            continue;
         }
-    };
+        for (bi, (b, tool)) in blocks.iter().zip(tools.iter_mut()).enumerate() {
+            if bi >= count && cells.len() <= b.label {
+                break;
+            }
+            if cells.len() <= b.last_needed() {
+                return Err(format!(
+                    "line {line}: {} columns, but tool {} {} needs {}",
+                    cells.len(),
+                    bi + 1,
+                    tool.describe(),
+                    b.last_needed() + 1
+                ));
+            }
+            if first_row && layout == EmLayout::Capi {
+                tool.name = cells[b.label].to_string();
+                tool.port = b.port.map_or(tool.name.clone(), |p| cells[p].to_string());
+            }
+            tool.samples.push(b.sample(&row)?);
+        }
+        first_row = false;
+    }
+    Ok((layout, tools))
+}
+
+/// The layout a header's first cell says.
+fn layout_of(first: &str, header_line: usize) -> std::result::Result<EmLayout, String> {
+    match first {
+        "Tools" => Ok(EmLayout::NdiTrack),
+        "#Tools" | "ToolCount" | "#Tools " => Ok(EmLayout::Capi),
+        other => Err(format!(
+            "line {header_line}, column 1: \"{other}\": expected an NDI Track header (\"Tools,Port…,Frame,Face,State,Q0,…\") or an NDI CAPI one (\"#Tools,ToolInfo,Frame#,PortHandle,…\")"
+        )),
+    }
+}
+
+/// The tool blocks of a header: each starts one column before a "Frame"/"Frame#" column.
+fn tool_blocks(header: &[&str], header_line: usize) -> std::result::Result<Vec<Block>, String> {
     let starts: Vec<usize> = header
         .iter()
         .enumerate()
@@ -392,126 +445,127 @@ pub fn parse_em_export(text: &str) -> std::result::Result<(EmLayout, Vec<EmTool>
             error: (tz..end).find(|&i| header[i] == "Error"),
         });
     }
-    let mut tools: Vec<EmTool> = blocks
-        .iter()
-        .map(|b| EmTool {
-            name: header[b.label].to_string(),
-            port: header[b.label].to_string(),
-            has_time_column: b.time.is_some(),
-            samples: Vec::new(),
-        })
-        .collect();
-    let mut first_row = true;
-    for (line, text) in lines {
-        let row: Vec<&str> = text.split(',').map(clean).collect();
-        let at = |k: usize| {
-            format!(
-                "line {line}, column {} ({})",
-                k + 1,
-                header.get(k).unwrap_or(&"?")
-            )
-        };
-        let count: usize = row[0]
-            .parse()
-            .map_err(|_| format!("{}: \"{}\" is not a number of tools", at(0), row[0]))?;
-        if count == 0 {
-            continue;
-        }
-        for (bi, (b, tool)) in blocks.iter().zip(tools.iter_mut()).enumerate() {
-            if bi >= count && row.len() <= b.label {
-                break;
-            }
-            if row.len() <= b.last_needed() {
-                return Err(format!(
-                    "line {line}: {} columns, but tool {} {} needs {}",
-                    row.len(),
-                    bi + 1,
-                    tool.describe(),
-                    b.last_needed() + 1
-                ));
-            }
-            if first_row && layout == EmLayout::Capi {
-                tool.name = row[b.label].to_string();
-                tool.port = b.port.map_or(tool.name.clone(), |p| row[p].to_string());
-            }
-            let frame: u64 = row[b.frame]
-                .parse::<u64>()
-                .or_else(|_| {
-                    row[b.frame]
-                        .parse::<f64>()
-                        .map(|f| f as u64)
-                        .map_err(|_| ())
-                })
-                .map_err(|_| {
-                    format!(
-                        "{}: frame \"{}\" is not a number",
-                        at(b.frame),
-                        row[b.frame]
-                    )
-                })?;
-            let num = |k: usize| -> std::result::Result<Option<f64>, String> {
-                let v = row[k];
-                if v.is_empty() {
-                    return Ok(None);
-                }
-                let x: f64 = v
-                    .parse()
-                    .map_err(|_| format!("{}: \"{v}\" is not a number", at(k)))?;
-                if !x.is_finite() {
-                    return Err(format!("{}: \"{v}\" is not finite", at(k)));
-                }
-                // The sentinel, and anything of its magnitude, means "no data".
-                Ok((x.abs() < 1e27).then_some(x))
-            };
-            let mut time_s = match b.time {
-                Some(k) => num(k)?,
-                None => None,
-            };
-            if let (Some(t), Some(k)) = (time_s, b.time_ns) {
-                time_s = Some(t + num(k)?.unwrap_or(0.0) * 1e-9);
-            }
-            let state = row[b.state].to_string();
-            let mut pose = None;
-            if usable_state(&state) {
-                let mut vals = [0.0; 7];
-                let mut complete = true;
-                for (slot, &k) in vals.iter_mut().zip(b.q.iter().chain(&b.t)) {
-                    match num(k)? {
-                        Some(x) => *slot = x,
-                        None => complete = false,
-                    }
-                }
-                if complete {
-                    let q = Quaternion::new(vals[0], vals[1], vals[2], vals[3]);
-                    let n = q.norm();
-                    if (n - 1.0).abs() > 0.05 {
-                        return Err(format!(
-                            "{}: quaternion (Q0, Qx, Qy, Qz) has norm {n:.4}, expected 1",
-                            at(b.q[0])
-                        ));
-                    }
-                    let error = match b.error {
-                        Some(k) if k < row.len() => num(k)?,
-                        _ => None,
-                    };
-                    pose = Some(EmPose {
-                        rotation: UnitQuaternion::from_quaternion(q),
-                        position_mm: Vector3::new(vals[4], vals[5], vals[6]),
-                        error,
-                    });
-                }
-            }
-            tool.samples.push(EmSample {
-                line,
-                frame,
-                time_s,
-                state,
-                pose,
-            });
-        }
-        first_row = false;
+    Ok(blocks)
+}
+
+/// One data row of an export, for messages that name its line and columns.
+struct Row<'a> {
+    line: usize,
+    cells: &'a [&'a str],
+    header: &'a [&'a str],
+}
+
+impl Row<'_> {
+    /// "line L, column C (its header)".
+    fn at(&self, k: usize) -> String {
+        format!(
+            "line {}, column {} ({})",
+            self.line,
+            k + 1,
+            self.header.get(k).unwrap_or(&"?")
+        )
     }
-    Ok((layout, tools))
+
+    /// The number in column `k`: `None` when empty or of the sentinel's magnitude.
+    fn num(&self, k: usize) -> std::result::Result<Option<f64>, String> {
+        let v = self.cells[k];
+        if v.is_empty() {
+            return Ok(None);
+        }
+        let x: f64 = v
+            .parse()
+            .map_err(|_| format!("{}: \"{v}\" is not a number", self.at(k)))?;
+        if !x.is_finite() {
+            return Err(format!("{}: \"{v}\" is not finite", self.at(k)));
+        }
+        // The sentinel, and anything of its magnitude, means "no data".
+        Ok((x.abs() < 1e27).then_some(x))
+    }
+}
+
+impl Block {
+    /// This tool's sample in `row` (which has every column the block needs).
+    fn sample(&self, row: &Row) -> std::result::Result<EmSample, String> {
+        let cells = row.cells;
+        let frame: u64 = cells[self.frame]
+            .parse::<u64>()
+            .or_else(|_| {
+                cells[self.frame]
+                    .parse::<f64>()
+                    .map(|f| f as u64)
+                    .map_err(|_| ())
+            })
+            .map_err(|_| {
+                format!(
+                    "{}: frame \"{}\" is not a number",
+                    row.at(self.frame),
+                    cells[self.frame]
+                )
+            })?;
+        let mut time_s = match self.time {
+            Some(k) => row.num(k)?,
+            None => None,
+        };
+        if let (Some(t), Some(k)) = (time_s, self.time_ns) {
+            time_s = Some(t + row.num(k)?.unwrap_or(0.0) * 1e-9);
+        }
+        let state = cells[self.state].to_string();
+        let pose = if usable_state(&state) {
+            self.pose(row)?
+        } else {
+            None
+        };
+        Ok(EmSample {
+            line: row.line,
+            frame,
+            time_s,
+            state,
+            pose,
+        })
+    }
+
+    /// The pose in `row`, `None` when a value is missing; a quaternion far from unit norm is
+    /// an error.
+    fn pose(&self, row: &Row) -> std::result::Result<Option<EmPose>, String> {
+        let mut vals = [0.0; 7];
+        for (slot, &k) in vals.iter_mut().zip(self.q.iter().chain(&self.t)) {
+            match row.num(k)? {
+                Some(x) => *slot = x,
+                None => return self.rest_checked(row, k).map(|_| None),
+            }
+        }
+        let q = Quaternion::new(vals[0], vals[1], vals[2], vals[3]);
+        let n = q.norm();
+        if (n - 1.0).abs() > 0.05 {
+            return Err(format!(
+                "{}: quaternion (Q0, Qx, Qy, Qz) has norm {n:.4}, expected 1",
+                row.at(self.q[0])
+            ));
+        }
+        let error = match self.error {
+            Some(k) if k < row.cells.len() => row.num(k)?,
+            _ => None,
+        };
+        Ok(Some(EmPose {
+            rotation: UnitQuaternion::from_quaternion(q),
+            position_mm: Vector3::new(vals[4], vals[5], vals[6]),
+            error,
+        }))
+    }
+
+    /// The pose's values after column `missing` are still read (a bad one is an error, as
+    /// when every value is there).
+    fn rest_checked(&self, row: &Row, missing: usize) -> std::result::Result<(), String> {
+        let cols: Vec<usize> = self.q.iter().chain(&self.t).copied().collect();
+        let from = cols
+            .iter()
+            .position(|&k| k == missing)
+            .map_or(cols.len(), |i| i + 1);
+        for &k in &cols[from..] {
+            row.num(k)?;
+        }
+        Ok(())
+    }
 }
 
 fn clean(cell: &str) -> &str {
