@@ -342,7 +342,70 @@ pub fn compute_metrics(
         localized: trajectory.num_localized(),
         ..Default::default()
     };
+    let samples = usable_samples(trajectory, &mut frames, &mut warnings)?;
+    let accepted = reject_jumps(&samples, options.max_speed_mm_s, &mut frames);
+    frames.used = accepted.len();
+    let frame_interval = trajectory
+        .frame_interval_s()
+        .or_else(|| median_interval(&accepted));
+    let paths = Segments::split(&accepted, options.max_gap_s, frame_interval);
 
+    let duration = match (accepted.first(), accepted.last()) {
+        (Some(a), Some(b)) => b.sample.t_s - a.sample.t_s,
+        _ => 0.0,
+    };
+    if accepted.len() < 2 {
+        warnings.push(format!(
+            "{} usable localized frame(s): no motion to measure",
+            accepted.len()
+        ));
+    }
+    let sm = smoothness(&paths.segments, options);
+    let ldlj = |amplitude: f64, integral: f64| -> Option<f64> {
+        let v = sm.duration_s.powi(5) / (amplitude * amplitude) * integral;
+        (amplitude > 0.0 && integral > 0.0 && v.is_finite()).then(|| v.ln())
+    };
+    let ldlj_t = ldlj(sm.path_length_mm, sm.jerk_integral);
+    let ldlj_a = ldlj(sm.rotation_rad, sm.angular_jerk_integral);
+    if sm.segments_used == 0 && accepted.len() >= 2 {
+        warnings.push(format!(
+            "no segment has the 4 resampled points a third derivative needs (resample_hz {})",
+            options.resample_hz
+        ));
+    }
+    if frames.rejected_jumps + frames.discontinuities > 0 {
+        warnings.push(format!(
+            "{} implausible jump(s) rejected, {} discontinuit(ies) kept as breaks",
+            frames.rejected_jumps, frames.discontinuities
+        ));
+    }
+    let path_length = paths.path_length_mm;
+    Ok(Metrics {
+        duration_s: duration,
+        path_length_mm: path_length,
+        centerline_length_mm,
+        path_length_norm: centerline_length_mm.map(|c| path_length / c),
+        duration_adj_s_per_mm: centerline_length_mm.map(|c| duration / c),
+        ldlj_t,
+        ldlj_a,
+        rotation_total_rad: paths.rotation_total_rad,
+        frames,
+        gaps: paths.gaps,
+        smoothness: sm,
+        conventions: conventions(options),
+        warnings,
+        truth: None,
+        anatomy: None,
+    })
+}
+
+/// The localized samples in time order: a non-finite one is dropped with a warning, one not
+/// after the previous is counted as a duplicate timestamp.
+fn usable_samples(
+    trajectory: &Trajectory,
+    frames: &mut FrameCounts,
+    warnings: &mut Vec<String>,
+) -> std::result::Result<Vec<PoseSample>, MetricsError> {
     let mut samples: Vec<PoseSample> = Vec::with_capacity(frames.localized);
     for s in trajectory.localized_samples()? {
         let finite = s.t_s.is_finite()
@@ -360,73 +423,81 @@ pub fn compute_metrics(
             _ => samples.push(s),
         }
     }
+    Ok(samples)
+}
 
-    let accepted = reject_jumps(&samples, options.max_speed_mm_s, &mut frames);
-    frames.used = accepted.len();
+/// The median time between accepted samples (for a trajectory without a frame rate).
+fn median_interval(accepted: &[Accepted]) -> Option<f64> {
+    let mut d: Vec<f64> = accepted
+        .windows(2)
+        .map(|w| w[1].sample.t_s - w[0].sample.t_s)
+        .collect();
+    d.sort_by(f64::total_cmp);
+    d.get(d.len() / 2).copied()
+}
 
-    let frame_interval = trajectory.frame_interval_s().or_else(|| {
-        let mut d: Vec<f64> = accepted
-            .windows(2)
-            .map(|w| w[1].sample.t_s - w[0].sample.t_s)
-            .collect();
-        d.sort_by(f64::total_cmp);
-        d.get(d.len() / 2).copied()
-    });
-    let mut gaps = GapStats {
-        frame_interval_s: frame_interval,
-        ..Default::default()
-    };
+/// The accepted samples cut into segments at breaks and at gaps longer than `max_gap_s`,
+/// with the path length and rotation within them (L and Θ) and the gaps.
+struct Segments {
+    segments: Vec<Vec<PoseSample>>,
+    path_length_mm: f64,
+    rotation_total_rad: f64,
+    gaps: GapStats,
+}
 
-    // Segments, L and Θ.
-    let mut segments: Vec<Vec<PoseSample>> = Vec::new();
-    let mut path_length = 0.0;
-    let mut rotation_total = 0.0;
-    for (i, a) in accepted.iter().enumerate() {
-        let s = a.sample;
-        if i == 0 {
-            segments.push(vec![s]);
-            continue;
-        }
-        let prev = accepted[i - 1].sample;
-        let dt = s.t_s - prev.t_s;
-        let step = (s.position - prev.position).norm();
-        if a.break_before || dt > options.max_gap_s {
-            if !a.break_before {
-                gaps.split_gaps += 1;
-                gaps.split_s += dt;
+impl Segments {
+    fn split(accepted: &[Accepted], max_gap_s: f64, frame_interval: Option<f64>) -> Segments {
+        let mut gaps = GapStats {
+            frame_interval_s: frame_interval,
+            ..Default::default()
+        };
+        let mut segments: Vec<Vec<PoseSample>> = Vec::new();
+        let mut path_length = 0.0;
+        let mut rotation_total = 0.0;
+        for (i, a) in accepted.iter().enumerate() {
+            let s = a.sample;
+            if i == 0 {
+                segments.push(vec![s]);
+                continue;
             }
-            gaps.split_chord_mm += step;
-            segments.push(vec![s]);
-            continue;
-        }
-        if let Some(fi) = frame_interval {
-            if dt > 1.5 * fi {
-                gaps.interpolated_gaps += 1;
-                gaps.interpolated_s += dt - fi;
+            let prev = accepted[i - 1].sample;
+            let dt = s.t_s - prev.t_s;
+            let step = (s.position - prev.position).norm();
+            if a.break_before || dt > max_gap_s {
+                if !a.break_before {
+                    gaps.split_gaps += 1;
+                    gaps.split_s += dt;
+                }
+                gaps.split_chord_mm += step;
+                segments.push(vec![s]);
+                continue;
             }
+            if let Some(fi) = frame_interval {
+                if dt > 1.5 * fi {
+                    gaps.interpolated_gaps += 1;
+                    gaps.interpolated_s += dt - fi;
+                }
+            }
+            path_length += step;
+            rotation_total += prev.rotation.angle_to(&s.rotation);
+            segments.push_or_extend(s);
         }
-        path_length += step;
-        rotation_total += prev.rotation.angle_to(&s.rotation);
-        segments.push_or_extend(s);
+        Segments {
+            segments,
+            path_length_mm: path_length,
+            rotation_total_rad: rotation_total,
+            gaps,
+        }
     }
+}
 
-    let duration = match (accepted.first(), accepted.last()) {
-        (Some(a), Some(b)) => b.sample.t_s - a.sample.t_s,
-        _ => 0.0,
-    };
-    if accepted.len() < 2 {
-        warnings.push(format!(
-            "{} usable localized frame(s): no motion to measure",
-            accepted.len()
-        ));
-    }
-
-    // Smoothness.
+/// What LDLJ is computed from, summed over the segments long enough for a third derivative.
+fn smoothness(segments: &[Vec<PoseSample>], options: &MetricsOptions) -> SmoothnessInputs {
     let mut sm = SmoothnessInputs {
         segments: segments.len(),
         ..Default::default()
     };
-    for seg in &segments {
+    for seg in segments {
         if seg.len() < 2 {
             continue;
         }
@@ -471,42 +542,7 @@ pub fn compute_metrics(
         sm.jerk_integral += jerk_integral(&pr, dt);
         sm.angular_jerk_integral += jerk_integral(&thr, dt);
     }
-    let ldlj = |amplitude: f64, integral: f64| -> Option<f64> {
-        let v = sm.duration_s.powi(5) / (amplitude * amplitude) * integral;
-        (amplitude > 0.0 && integral > 0.0 && v.is_finite()).then(|| v.ln())
-    };
-    let ldlj_t = ldlj(sm.path_length_mm, sm.jerk_integral);
-    let ldlj_a = ldlj(sm.rotation_rad, sm.angular_jerk_integral);
-    if sm.segments_used == 0 && accepted.len() >= 2 {
-        warnings.push(format!(
-            "no segment has the 4 resampled points a third derivative needs (resample_hz {})",
-            options.resample_hz
-        ));
-    }
-    if frames.rejected_jumps + frames.discontinuities > 0 {
-        warnings.push(format!(
-            "{} implausible jump(s) rejected, {} discontinuit(ies) kept as breaks",
-            frames.rejected_jumps, frames.discontinuities
-        ));
-    }
-
-    Ok(Metrics {
-        duration_s: duration,
-        path_length_mm: path_length,
-        centerline_length_mm,
-        path_length_norm: centerline_length_mm.map(|c| path_length / c),
-        duration_adj_s_per_mm: centerline_length_mm.map(|c| duration / c),
-        ldlj_t,
-        ldlj_a,
-        rotation_total_rad: rotation_total,
-        frames,
-        gaps,
-        smoothness: sm,
-        conventions: conventions(options),
-        warnings,
-        truth: None,
-        anatomy: None,
-    })
+    sm
 }
 
 trait PushOrExtend {
