@@ -37,6 +37,9 @@ struct Tally {
     entry_errors: Vec<f64>,
     wall_truth: usize,
     wall_found: usize,
+    /// Pairs both call visited, and those with as many entries (visits) as the truth's.
+    entries_pairs: usize,
+    entries_equal: usize,
 }
 
 impl Tally {
@@ -58,6 +61,10 @@ impl Tally {
             e.len(),
             e.get(e.len() / 2).copied().unwrap_or(f64::NAN),
             e.last().copied().unwrap_or(f64::NAN),
+        );
+        println!(
+            "  entries: as many as the truth's in {} of {} calyces both call visited",
+            self.entries_equal, self.entries_pairs
         );
         if self.wall_truth > 0 {
             println!(
@@ -146,6 +153,10 @@ fn compare(
             (c.status, enters.first(), c.first_entry_s)
         {
             tally.entry_errors.push((t0 - r0).abs());
+            tally.entries_pairs += 1;
+            if c.entries == enters.len() {
+                tally.entries_equal += 1;
+            }
         }
         if verbose || !right {
             println!(
