@@ -986,103 +986,13 @@ fn write_study(
     let result = (|| -> Result<Study> {
         let fig_dir = tmp.join("figures");
         std::fs::create_dir_all(&fig_dir).map_err(io_err(&fig_dir))?;
-        let mut figure_files = Vec::new();
-        // Box plots, one per metric.
-        for m in StudyMetric::ALL {
-            let stem = format!("box_{}", m.key());
-            let data = figures::BoxPlotData::new(&queries, &comparisons, m);
-            figures::write_box_plot(&fig_dir, &stem, &data)?;
-            figure_files.push(format!("figures/{stem}.png"));
-            figure_files.push(format!("figures/{stem}.svg"));
-        }
-        // Trajectories over the CT silhouette, one per query.
-        let mut meshes: BTreeMap<PathBuf, Option<figures::Silhouettes>> = BTreeMap::new();
-        for q in queries.iter_mut() {
-            let phantom = phantoms
-                .iter()
-                .find(|p| p.name == q.phantom)
-                .ok_or_else(|| Error::Internal(format!("phantom {} vanished", q.phantom)))?;
-            let silhouettes = match &phantom.ct_mesh {
-                Some(mesh) => meshes
-                    .entry(mesh.clone())
-                    .or_insert_with(|| match figures::Silhouettes::of_mesh(mesh) {
-                        Ok(s) => Some(s),
-                        Err(e) => {
-                            warnings.push(format!("{}: no CT silhouette: {e}", phantom.name));
-                            None
-                        }
-                    })
-                    .as_ref(),
-                None => None,
-            };
-            let read = match q.source {
-                TrajectorySource::Localized => Trajectory::read_csv(&q.trajectory_csv),
-                TrajectorySource::Truth => crate::synth::truth::read_poses(&q.trajectory_csv)
-                    .map(|p| crate::synth::truth::trajectory(&p)),
-            };
-            let trajectory = match read {
-                Ok(t) if t.has_ct_poses() => t,
-                Ok(_) => {
-                    q.warnings
-                        .push("trajectory.csv has no CT poses: no trajectory figure".into());
-                    continue;
-                }
-                Err(e) => {
-                    q.warnings.push(format!("no trajectory figure: {e}"));
-                    continue;
-                }
-            };
-            let stem = format!("trajectory_{}_{}", slug(&q.phantom), slug(&q.query));
-            let title = format!(
-                "{} / {} ({}, {}): {:.0}% of frames localized",
-                q.phantom,
-                q.query,
-                q.participant,
-                group_label(&q.group),
-                100.0 * q.coverage
-            );
-            let marks: Vec<figures::CalyxMark> = q
-                .metrics
-                .anatomy
-                .iter()
-                .flat_map(|a| &a.calyces)
-                .map(|c| figures::CalyxMark {
-                    id: c.id.clone(),
-                    tip_mm: c.tip_mm,
-                    status: c.status,
-                })
-                .collect();
-            // The wall the scope saw, next to the trajectory (`raul metrics` wrote it).
-            let seen = match q.source {
-                TrajectorySource::Localized => {
-                    let p = q.trajectory_csv.with_file_name("seen.ply");
-                    p.is_file()
-                        .then(|| crate::anatomy::inspected::read_seen_ply(&p).ok())
-                        .flatten()
-                }
-                TrajectorySource::Truth => None,
-            };
-            figures::write_trajectory_plot(
-                &fig_dir,
-                &stem,
-                &title,
-                &trajectory,
-                silhouettes,
-                &marks,
-                seen.as_deref(),
-            )?;
-            q.trajectory_figure = Some(format!("figures/{stem}.png"));
-            figure_files.push(format!("figures/{stem}.png"));
-            figure_files.push(format!("figures/{stem}.svg"));
-        }
-
-        let files = StudyFiles {
-            study_json: out.join("study.json"),
-            metrics_csv: out.join("metrics.csv"),
-            table2_md: out.join("table2.md"),
-            report_html: out.join("report.html"),
-            figures: figure_files,
-        };
+        let mut figure_files = box_plots(&fig_dir, &queries, &comparisons)?;
+        figure_files.extend(trajectory_figures(
+            &fig_dir,
+            &phantoms,
+            &mut queries,
+            &mut warnings,
+        )?);
         let study = Study {
             raul_version: env!("CARGO_PKG_VERSION").to_string(),
             created_utc: utc_iso8601(crate::workspace::now_unix_s()),
@@ -1093,39 +1003,21 @@ fn write_study(
             truth_check,
             queries,
             conventions,
-            files,
+            files: StudyFiles {
+                study_json: out.join("study.json"),
+                metrics_csv: out.join("metrics.csv"),
+                table2_md: out.join("table2.md"),
+                report_html: out.join("report.html"),
+                figures: figure_files,
+            },
             warnings,
         };
-        write_metrics_csv(&tmp.join("metrics.csv"), &study.queries)?;
-        write_file(
-            &tmp.join("table2.md"),
-            report::table2_markdown(&study).as_bytes(),
-        )?;
-        write_file(
-            &tmp.join("report.html"),
-            report::html(&study, &tmp)?.as_bytes(),
-        )?;
-        let mut json =
-            serde_json::to_vec_pretty(&study).map_err(|e| Error::Internal(e.to_string()))?;
-        json.push(b'\n');
-        write_file(&tmp.join("study.json"), &json)?;
+        write_study_files(&tmp, &study)?;
         Ok(study)
     })();
     match result {
         Ok(study) => {
-            // The cluster submission's folder moves into the new study whole (its logs
-            // still open by a running job follow it: the files are the same).
-            let slurm = slurm::slurm_dir(out);
-            let keep = slurm.is_dir();
-            if keep {
-                std::fs::rename(&slurm, slurm::slurm_dir(&tmp)).map_err(io_err(&slurm))?;
-            }
-            if let Err(e) = replace_dir(&tmp, out) {
-                if keep {
-                    let _ = std::fs::rename(slurm::slurm_dir(&tmp), &slurm);
-                }
-                return Err(e);
-            }
+            move_into_place(&tmp, out)?;
             Ok(study)
         }
         Err(e) => {
@@ -1133,6 +1025,159 @@ fn write_study(
             Err(e)
         }
     }
+}
+
+/// One box plot per metric (PNG and SVG); their paths in the study.
+fn box_plots(
+    fig_dir: &Path,
+    queries: &[StudyQuery],
+    comparisons: &[Comparison],
+) -> Result<Vec<String>> {
+    let mut files = Vec::new();
+    for m in StudyMetric::ALL {
+        let stem = format!("box_{}", m.key());
+        let data = figures::BoxPlotData::new(queries, comparisons, m);
+        figures::write_box_plot(fig_dir, &stem, &data)?;
+        files.push(format!("figures/{stem}.png"));
+        files.push(format!("figures/{stem}.svg"));
+    }
+    Ok(files)
+}
+
+/// The trajectory of each query over its phantom's CT silhouette (each mesh read once); a
+/// query whose trajectory cannot be drawn gets a warning instead. Their paths in the study.
+fn trajectory_figures(
+    fig_dir: &Path,
+    phantoms: &[StudyPhantom],
+    queries: &mut [StudyQuery],
+    warnings: &mut Vec<String>,
+) -> Result<Vec<String>> {
+    let mut files = Vec::new();
+    let mut meshes: BTreeMap<PathBuf, Option<figures::Silhouettes>> = BTreeMap::new();
+    for q in queries.iter_mut() {
+        let phantom = phantoms
+            .iter()
+            .find(|p| p.name == q.phantom)
+            .ok_or_else(|| Error::Internal(format!("phantom {} vanished", q.phantom)))?;
+        let silhouettes = match &phantom.ct_mesh {
+            Some(mesh) => meshes
+                .entry(mesh.clone())
+                .or_insert_with(|| match figures::Silhouettes::of_mesh(mesh) {
+                    Ok(s) => Some(s),
+                    Err(e) => {
+                        warnings.push(format!("{}: no CT silhouette: {e}", phantom.name));
+                        None
+                    }
+                })
+                .as_ref(),
+            None => None,
+        };
+        if let Some(stem) = trajectory_figure(fig_dir, q, silhouettes)? {
+            files.push(format!("figures/{stem}.png"));
+            files.push(format!("figures/{stem}.svg"));
+        }
+    }
+    Ok(files)
+}
+
+/// The trajectory figure of one query (its stem), or `None` with a warning on the query when
+/// its trajectory cannot be read or has no CT poses.
+fn trajectory_figure(
+    fig_dir: &Path,
+    q: &mut StudyQuery,
+    silhouettes: Option<&figures::Silhouettes>,
+) -> Result<Option<String>> {
+    let read = match q.source {
+        TrajectorySource::Localized => Trajectory::read_csv(&q.trajectory_csv),
+        TrajectorySource::Truth => crate::synth::truth::read_poses(&q.trajectory_csv)
+            .map(|p| crate::synth::truth::trajectory(&p)),
+    };
+    let trajectory = match read {
+        Ok(t) if t.has_ct_poses() => t,
+        Ok(_) => {
+            q.warnings
+                .push("trajectory.csv has no CT poses: no trajectory figure".into());
+            return Ok(None);
+        }
+        Err(e) => {
+            q.warnings.push(format!("no trajectory figure: {e}"));
+            return Ok(None);
+        }
+    };
+    let stem = format!("trajectory_{}_{}", slug(&q.phantom), slug(&q.query));
+    let title = format!(
+        "{} / {} ({}, {}): {:.0}% of frames localized",
+        q.phantom,
+        q.query,
+        q.participant,
+        group_label(&q.group),
+        100.0 * q.coverage
+    );
+    let marks: Vec<figures::CalyxMark> = q
+        .metrics
+        .anatomy
+        .iter()
+        .flat_map(|a| &a.calyces)
+        .map(|c| figures::CalyxMark {
+            id: c.id.clone(),
+            tip_mm: c.tip_mm,
+            status: c.status,
+        })
+        .collect();
+    // The wall the scope saw, next to the trajectory (`raul metrics` wrote it).
+    let seen = match q.source {
+        TrajectorySource::Localized => {
+            let p = q.trajectory_csv.with_file_name("seen.ply");
+            p.is_file()
+                .then(|| crate::anatomy::inspected::read_seen_ply(&p).ok())
+                .flatten()
+        }
+        TrajectorySource::Truth => None,
+    };
+    figures::write_trajectory_plot(
+        fig_dir,
+        &stem,
+        &title,
+        &trajectory,
+        silhouettes,
+        &marks,
+        seen.as_deref(),
+    )?;
+    q.trajectory_figure = Some(format!("figures/{stem}.png"));
+    Ok(Some(stem))
+}
+
+/// `metrics.csv`, `table2.md`, `report.html` and `study.json` of `study` into `dir`.
+fn write_study_files(dir: &Path, study: &Study) -> Result<()> {
+    write_metrics_csv(&dir.join("metrics.csv"), &study.queries)?;
+    write_file(
+        &dir.join("table2.md"),
+        report::table2_markdown(study).as_bytes(),
+    )?;
+    write_file(
+        &dir.join("report.html"),
+        report::html(study, dir)?.as_bytes(),
+    )?;
+    let mut json = serde_json::to_vec_pretty(study).map_err(|e| Error::Internal(e.to_string()))?;
+    json.push(b'\n');
+    write_file(&dir.join("study.json"), &json)
+}
+
+/// The study built in `tmp` replaces `out`; the cluster submission's folder moves into the
+/// new study whole (its logs still open by a running job follow it: the files are the same).
+fn move_into_place(tmp: &Path, out: &Path) -> Result<()> {
+    let slurm = slurm::slurm_dir(out);
+    let keep = slurm.is_dir();
+    if keep {
+        std::fs::rename(&slurm, slurm::slurm_dir(tmp)).map_err(io_err(&slurm))?;
+    }
+    if let Err(e) = replace_dir(tmp, out) {
+        if keep {
+            let _ = std::fs::rename(slurm::slurm_dir(tmp), &slurm);
+        }
+        return Err(e);
+    }
+    Ok(())
 }
 
 /// Remove `.DIR.tmp-PID` and `.DIR.old-PID` folders of earlier study runs that were killed
