@@ -10,6 +10,7 @@ use std::path::Path;
 use std::sync::Once;
 
 use nalgebra::Point3;
+use plotters::coord::types::RangedCoordf64;
 use plotters::coord::Shift;
 use plotters::prelude::*;
 use plotters::style::text_anchor::{HPos, Pos, VPos};
@@ -623,7 +624,17 @@ const TRAJ_W: u32 = 1280;
 const TRAJ_H: u32 = 640;
 const COLORBAR_W: u32 = 150;
 
+/// A projection's chart: millimetres on both axes.
+type ViewChart<'a, DB> = ChartContext<'a, DB, Cartesian2d<RangedCoordf64, RangedCoordf64>>;
+
+/// A drawing error as text.
+fn drawing_error<E: std::error::Error + Send + Sync>(e: DrawingAreaErrorKind<E>) -> String {
+    e.to_string()
+}
+
 impl TrajectoryFigure<'_> {
+    /// One projection (`axes`: the CT axes drawn as u and v): the silhouette, the gaps, the
+    /// runs coloured by time, the calyces, start and end.
     fn draw_view<DB: DrawingBackend>(
         &self,
         area: &DrawingArea<DB, Shift>,
@@ -633,35 +644,14 @@ impl TrajectoryFigure<'_> {
     where
         DB::ErrorType: 'static,
     {
-        let e = |e: DrawingAreaErrorKind<DB::ErrorType>| e.to_string();
         let names = ["x", "y", "z"];
-        // Data bounds: silhouette and trajectory.
-        let (mut u0, mut u1, mut v0, mut v1) = silhouette.map_or(
-            (
-                f64::INFINITY,
-                f64::NEG_INFINITY,
-                f64::INFINITY,
-                f64::NEG_INFINITY,
-            ),
-            |s| s.bounds(),
-        );
-        for (_, p) in self.points.runs.iter().flatten() {
-            (u0, u1) = (u0.min(p[axes.0]), u1.max(p[axes.0]));
-            (v0, v1) = (v0.min(p[axes.1]), v1.max(p[axes.1]));
-        }
-        if !u0.is_finite() {
-            (u0, u1, v0, v1) = (0.0, 1.0, 0.0, 1.0);
-        }
-        // Equal scale on both axes: widen the narrower range to the plot area's aspect.
         let (label_u, label_v, margin) = (45u32, 60u32, 15u32);
-        let (w, h) = area.dim_in_pixel();
-        let pw = (w.saturating_sub(label_v + 2 * margin)).max(10) as f64;
-        let ph = (h.saturating_sub(label_u + 2 * margin + 30)).max(10) as f64;
-        let pad = 0.04 * (u1 - u0).max(v1 - v0).max(1e-6);
-        let (du, dv) = (u1 - u0 + 2.0 * pad, v1 - v0 + 2.0 * pad);
-        let s = (du / pw).max(dv / ph);
-        let (cu, cv) = ((u0 + u1) / 2.0, (v0 + v1) / 2.0);
-        let (hu, hv) = (s * pw / 2.0, s * ph / 2.0);
+        let ((cu, cv), (hu, hv)) = self.view_window(
+            area.dim_in_pixel(),
+            axes,
+            silhouette,
+            (label_u, label_v, margin),
+        );
         let title = format!(
             "{}–{} projection{}",
             names[axes.0],
@@ -678,7 +668,7 @@ impl TrajectoryFigure<'_> {
             .x_label_area_size(label_u)
             .y_label_area_size(label_v)
             .build_cartesian_2d((cu - hu)..(cu + hu), (cv - hv)..(cv + hv))
-            .map_err(e)?;
+            .map_err(drawing_error)?;
         chart
             .configure_mesh()
             .x_desc(format!("{} (mm, CT)", names[axes.0]))
@@ -687,34 +677,99 @@ impl TrajectoryFigure<'_> {
             .axis_desc_style(font(14))
             .light_line_style(RGBColor(238, 238, 238))
             .draw()
-            .map_err(e)?;
+            .map_err(drawing_error)?;
         if let Some(sil) = silhouette {
-            chart
-                .draw_series(
-                    sil.runs()
-                        .into_iter()
-                        .map(|r| Rectangle::new(r, RGBColor(214, 218, 226).filled())),
-                )
-                .map_err(e)?;
-            if let Some(points) = self.seen {
-                let mask = sil.seen_cells(points);
-                chart
-                    .draw_series(
-                        sil.runs_where(&mask)
-                            .into_iter()
-                            .map(|r| Rectangle::new(r, SEEN_COLOR.filled())),
-                    )
-                    .map_err(e)?;
-            }
-            chart
-                .draw_series(sil.outline().into_iter().map(|seg| {
-                    PathElement::new(seg.to_vec(), RGBColor(140, 146, 160).stroke_width(1))
-                }))
-                .map_err(e)?;
+            self.draw_silhouette(&mut chart, sil)?;
         }
         let uv = |p: &Point3<f64>| (p[axes.0], p[axes.1]);
-        // Gaps: dashed grey chords from the end of one run to the start of the next.
-        let dash = 0.012 * (2.0 * hu).max(2.0 * hv);
+        self.draw_gaps(&mut chart, &uv, 0.012 * (2.0 * hu).max(2.0 * hv))?;
+        self.draw_runs(&mut chart, &uv)?;
+        self.draw_marks(&mut chart, &uv, (hu, hv))
+    }
+
+    /// The centre and half sizes (mm) of the window: silhouette and trajectory with a 4%
+    /// margin, the narrower range widened to the plot area's aspect (equal scale on both axes).
+    fn view_window(
+        &self,
+        (w, h): (u32, u32),
+        axes: (usize, usize),
+        silhouette: Option<&Silhouette>,
+        (label_u, label_v, margin): (u32, u32, u32),
+    ) -> ((f64, f64), (f64, f64)) {
+        let (mut u0, mut u1, mut v0, mut v1) = silhouette.map_or(
+            (
+                f64::INFINITY,
+                f64::NEG_INFINITY,
+                f64::INFINITY,
+                f64::NEG_INFINITY,
+            ),
+            |s| s.bounds(),
+        );
+        for (_, p) in self.points.runs.iter().flatten() {
+            (u0, u1) = (u0.min(p[axes.0]), u1.max(p[axes.0]));
+            (v0, v1) = (v0.min(p[axes.1]), v1.max(p[axes.1]));
+        }
+        if !u0.is_finite() {
+            (u0, u1, v0, v1) = (0.0, 1.0, 0.0, 1.0);
+        }
+        let pw = (w.saturating_sub(label_v + 2 * margin)).max(10) as f64;
+        let ph = (h.saturating_sub(label_u + 2 * margin + 30)).max(10) as f64;
+        let pad = 0.04 * (u1 - u0).max(v1 - v0).max(1e-6);
+        let (du, dv) = (u1 - u0 + 2.0 * pad, v1 - v0 + 2.0 * pad);
+        let s = (du / pw).max(dv / ph);
+        (
+            ((u0 + u1) / 2.0, (v0 + v1) / 2.0),
+            (s * pw / 2.0, s * ph / 2.0),
+        )
+    }
+
+    /// The CT silhouette, shaded where the scope saw the wall, and its outline.
+    fn draw_silhouette<DB: DrawingBackend>(
+        &self,
+        chart: &mut ViewChart<'_, DB>,
+        sil: &Silhouette,
+    ) -> std::result::Result<(), String>
+    where
+        DB::ErrorType: 'static,
+    {
+        chart
+            .draw_series(
+                sil.runs()
+                    .into_iter()
+                    .map(|r| Rectangle::new(r, RGBColor(214, 218, 226).filled())),
+            )
+            .map_err(drawing_error)?;
+        if let Some(points) = self.seen {
+            let mask = sil.seen_cells(points);
+            chart
+                .draw_series(
+                    sil.runs_where(&mask)
+                        .into_iter()
+                        .map(|r| Rectangle::new(r, SEEN_COLOR.filled())),
+                )
+                .map_err(drawing_error)?;
+        }
+        chart
+            .draw_series(
+                sil.outline().into_iter().map(|seg| {
+                    PathElement::new(seg.to_vec(), RGBColor(140, 146, 160).stroke_width(1))
+                }),
+            )
+            .map_err(drawing_error)?;
+        Ok(())
+    }
+
+    /// Gaps: dashed grey chords (dashes `dash` mm long) from the end of one run to the start
+    /// of the next.
+    fn draw_gaps<DB: DrawingBackend>(
+        &self,
+        chart: &mut ViewChart<'_, DB>,
+        uv: &dyn Fn(&Point3<f64>) -> (f64, f64),
+        dash: f64,
+    ) -> std::result::Result<(), String>
+    where
+        DB::ErrorType: 'static,
+    {
         for w in self.points.runs.windows(2) {
             let (Some(a), Some(b)) = (w[0].last(), w[1].first()) else {
                 continue;
@@ -730,20 +785,32 @@ impl TrajectoryFigure<'_> {
                 .draw_series((0..n).step_by(2).map(|k| {
                     PathElement::new(vec![at(k), at(k + 1)], RGBColor(90, 90, 90).stroke_width(2))
                 }))
-                .map_err(e)?;
+                .map_err(drawing_error)?;
             chart
                 .draw_series(
                     [pa, pb].map(|p| Circle::new(p, 3, RGBColor(90, 90, 90).stroke_width(1))),
                 )
-                .map_err(e)?;
+                .map_err(drawing_error)?;
         }
+        Ok(())
+    }
+
+    /// The localized runs, coloured by time (a run of one frame as a dot).
+    fn draw_runs<DB: DrawingBackend>(
+        &self,
+        chart: &mut ViewChart<'_, DB>,
+        uv: &dyn Fn(&Point3<f64>) -> (f64, f64),
+    ) -> std::result::Result<(), String>
+    where
+        DB::ErrorType: 'static,
+    {
         for run in &self.points.runs {
             chart
                 .draw_series(run.windows(2).map(|w| {
                     let c = self.points.color((w[0].0 + w[1].0) / 2.0);
                     PathElement::new(vec![uv(&w[0].1), uv(&w[1].1)], c.stroke_width(3))
                 }))
-                .map_err(e)?;
+                .map_err(drawing_error)?;
             if run.len() == 1 {
                 chart
                     .draw_series([Circle::new(
@@ -751,22 +818,36 @@ impl TrajectoryFigure<'_> {
                         3,
                         self.points.color(run[0].0).filled(),
                     )])
-                    .map_err(e)?;
+                    .map_err(drawing_error)?;
             }
         }
+        Ok(())
+    }
+
+    /// The calyces (ring and id in their status's colour), the start (white disc) and the
+    /// end (black square); `(hu, hv)` the window's half sizes.
+    fn draw_marks<DB: DrawingBackend>(
+        &self,
+        chart: &mut ViewChart<'_, DB>,
+        uv: &dyn Fn(&Point3<f64>) -> (f64, f64),
+        (hu, hv): (f64, f64),
+    ) -> std::result::Result<(), String>
+    where
+        DB::ErrorType: 'static,
+    {
         for c in self.calyces {
             let p = uv(&Point3::from(c.tip_mm));
             let col = status_color(c.status);
             chart
                 .draw_series([Circle::new(p, 6, col.stroke_width(2))])
-                .map_err(e)?;
+                .map_err(drawing_error)?;
             chart
                 .draw_series([Text::new(
                     c.id.clone(),
                     (p.0 + 0.02 * hu, p.1 + 0.02 * hv),
                     font(13).color(&col),
                 )])
-                .map_err(e)?;
+                .map_err(drawing_error)?;
         }
         if let Some(first) = self.points.runs.first().and_then(|r| r.first()) {
             chart
@@ -774,7 +855,7 @@ impl TrajectoryFigure<'_> {
                     Circle::new(uv(&first.1), 7, WHITE.filled()),
                     Circle::new(uv(&first.1), 7, BLACK.stroke_width(2)),
                 ])
-                .map_err(e)?;
+                .map_err(drawing_error)?;
         }
         if let Some(last) = self.points.runs.last().and_then(|r| r.last()) {
             let (x, y) = uv(&last.1);
@@ -784,7 +865,7 @@ impl TrajectoryFigure<'_> {
                     [(x - d, y - d), (x + d, y + d)],
                     BLACK.filled(),
                 )])
-                .map_err(e)?;
+                .map_err(drawing_error)?;
         }
         Ok(())
     }
