@@ -175,32 +175,85 @@ pub fn submit(configs: &[PathBuf], out: &Path, options: &SlurmOptions) -> Result
             ));
         }
     }
-    let dir = slurm_dir(&out);
     std::fs::create_dir_all(logs_dir(&out)).map_err(io_err(logs_dir(&out)))?;
-
-    let mut scripts = Vec::new();
-    let mut jobs = Vec::new();
+    let mut sub = Submitter {
+        raul,
+        dir: slurm_dir(&out),
+        out: out.clone(),
+        options,
+        scripts: Vec::new(),
+        jobs: Vec::new(),
+    };
     let mut already_done = Vec::new();
     let mut study_after = Vec::new();
     for p in &phantoms {
+        let (done, after) = sub.phantom(p)?;
+        already_done.push((p.config.phantom.name.clone(), done));
+        study_after.extend(after);
+    }
+    let configs_abs: Vec<PathBuf> = phantoms
+        .iter()
+        .map(|p| crate::workspace::absolute(&p.config.source))
+        .collect();
+    sub.study(&configs_abs, study_after)?;
+    history.configs = configs_abs;
+    history.submissions.push(Submission {
+        submitted_unix_s: now_unix_s(),
+        dry_run: options.dry_run,
+        options: options.clone(),
+        jobs: sub.jobs.clone(),
+    });
+    write_json_atomic(&jobs_path, &history)?;
+    Ok(SubmitSummary {
+        out,
+        scripts: sub.scripts,
+        jobs: sub.jobs,
+        already_done,
+        dry_run: options.dry_run,
+    })
+}
+
+/// The scripts written and the jobs submitted so far.
+struct Submitter<'a> {
+    raul: PathBuf,
+    out: PathBuf,
+    dir: PathBuf,
+    options: &'a SlurmOptions,
+    scripts: Vec<PathBuf>,
+    jobs: Vec<JobRecord>,
+}
+
+impl Submitter<'_> {
+    /// A phantom's reference job (unless its steps are current) and its query array (the
+    /// queries not done since the reference was made). Returns the queries already done and
+    /// the jobs the study must wait for.
+    fn phantom(&mut self, p: &Phantom) -> Result<(Vec<String>, Vec<String>)> {
         let name = &p.config.phantom.name;
         let config_abs = crate::workspace::absolute(&p.config.source);
         // The phantom's own steps, unless they are current.
         let ready = crate::pipeline::run::check_reference_ready(&p.config, &p.ws).is_ok();
         let stem = format!("{:02}-reference", p.index);
-        let script = dir.join(format!("{stem}.sbatch"));
+        let script = self.dir.join(format!("{stem}.sbatch"));
         write_atomic(
             &script,
-            reference_script(&raul, &config_abs, &out, &stem, name, options).as_bytes(),
+            reference_script(
+                &self.raul,
+                &config_abs,
+                &self.out,
+                &stem,
+                name,
+                self.options,
+            )
+            .as_bytes(),
         )?;
-        scripts.push(script.clone());
+        self.scripts.push(script.clone());
         let mut after = Vec::new();
         if !ready {
-            let job_id = sbatch(&script, &[], options.dry_run)?;
+            let job_id = sbatch(&script, &[], self.options.dry_run)?;
             if let Some(j) = &job_id {
                 after.push(j.clone());
             }
-            jobs.push(JobRecord {
+            self.jobs.push(JobRecord {
                 kind: JobKind::Reference,
                 phantom: Some(name.clone()),
                 config: Some(config_abs.clone()),
@@ -210,95 +263,90 @@ pub fn submit(configs: &[PathBuf], out: &Path, options: &SlurmOptions) -> Result
                 after: Vec::new(),
             });
         }
-        // The queries whose latest task did not succeed after the reference was made.
-        let reference_made = reference_finished_unix_s(&p.ws);
-        let mut todo = Vec::new();
-        let mut done = Vec::new();
-        for (i, q) in p.config.query.iter().enumerate() {
-            let finished = read_json::<QueryTask>(&task_json(&p.ws, &q.id))
-                .ok()
-                .filter(|t| {
-                    t.ok && ready && reference_made.is_some_and(|r| t.finished_unix_s >= r)
-                });
-            if finished.is_some() {
-                done.push(q.id.clone());
-            } else {
-                todo.push((i, q.id.clone()));
-            }
-        }
-        already_done.push((name.clone(), done));
+        let (todo, done) = queries_to_do(p, ready);
         let stem = format!("{:02}-queries", p.index);
-        let script = dir.join(format!("{stem}.sbatch"));
+        let script = self.dir.join(format!("{stem}.sbatch"));
         let ids: Vec<&str> = p.config.query.iter().map(|q| q.id.as_str()).collect();
         write_atomic(
             &script,
-            queries_script(&raul, &config_abs, &out, &stem, name, &ids, options).as_bytes(),
+            queries_script(
+                &self.raul,
+                &config_abs,
+                &self.out,
+                &stem,
+                name,
+                &ids,
+                self.options,
+            )
+            .as_bytes(),
         )?;
-        scripts.push(script.clone());
-        if !todo.is_empty() {
-            let indices: Vec<String> = todo.iter().map(|(i, _)| i.to_string()).collect();
-            let mut args = vec![format!("--array={}", indices.join(","))];
-            if !after.is_empty() {
-                args.push(format!("--dependency=afterok:{}", after.join(":")));
-                args.push("--kill-on-invalid-dep=yes".into());
-            }
-            let job_id = sbatch(&script, &args, options.dry_run)?;
-            if let Some(j) = &job_id {
-                study_after.push(j.clone());
-            }
-            jobs.push(JobRecord {
-                kind: JobKind::Queries,
-                phantom: Some(name.clone()),
-                config: Some(config_abs.clone()),
-                script,
-                job_id,
-                tasks: todo,
-                after,
-            });
+        self.scripts.push(script.clone());
+        if todo.is_empty() {
+            return Ok((done, after));
+        }
+        let indices: Vec<String> = todo.iter().map(|(i, _)| i.to_string()).collect();
+        let mut args = vec![format!("--array={}", indices.join(","))];
+        if !after.is_empty() {
+            args.push(format!("--dependency=afterok:{}", after.join(":")));
+            args.push("--kill-on-invalid-dep=yes".into());
+        }
+        let job_id = sbatch(&script, &args, self.options.dry_run)?;
+        self.jobs.push(JobRecord {
+            kind: JobKind::Queries,
+            phantom: Some(name.clone()),
+            config: Some(config_abs),
+            script,
+            job_id: job_id.clone(),
+            tasks: todo,
+            after,
+        });
+        Ok((done, job_id.into_iter().collect()))
+    }
+
+    /// The study job, after every job in `after`.
+    fn study(&mut self, configs_abs: &[PathBuf], after: Vec<String>) -> Result<()> {
+        let script = self.dir.join("study.sbatch");
+        write_atomic(
+            &script,
+            study_script(&self.raul, configs_abs, &self.out, self.options).as_bytes(),
+        )?;
+        self.scripts.push(script.clone());
+        let mut args = Vec::new();
+        if !after.is_empty() {
+            args.push(format!("--dependency=afterok:{}", after.join(":")));
+            args.push("--kill-on-invalid-dep=yes".into());
+        }
+        let job_id = sbatch(&script, &args, self.options.dry_run)?;
+        self.jobs.push(JobRecord {
+            kind: JobKind::Study,
+            phantom: None,
+            config: None,
+            script,
+            job_id,
+            tasks: Vec::new(),
+            after,
+        });
+        Ok(())
+    }
+}
+
+/// The queries whose latest task did not succeed after the reference was made (their index
+/// in the config and id), and the ids of those that did.
+fn queries_to_do(p: &Phantom, ready: bool) -> (Vec<(usize, String)>, Vec<String>) {
+    let reference_made = reference_finished_unix_s(&p.ws);
+    let mut todo = Vec::new();
+    let mut done = Vec::new();
+    for (i, q) in p.config.query.iter().enumerate() {
+        let finished = read_json::<QueryTask>(&task_json(&p.ws, &q.id))
+            .ok()
+            .filter(|t| t.ok && ready && reference_made.is_some_and(|r| t.finished_unix_s >= r));
+        if finished.is_some() {
+            done.push(q.id.clone());
         } else {
-            study_after.extend(after);
+            todo.push((i, q.id.clone()));
         }
     }
-    let configs_abs: Vec<PathBuf> = phantoms
-        .iter()
-        .map(|p| crate::workspace::absolute(&p.config.source))
-        .collect();
-    let script = dir.join("study.sbatch");
-    write_atomic(
-        &script,
-        study_script(&raul, &configs_abs, &out, options).as_bytes(),
-    )?;
-    scripts.push(script.clone());
-    let mut args = Vec::new();
-    if !study_after.is_empty() {
-        args.push(format!("--dependency=afterok:{}", study_after.join(":")));
-        args.push("--kill-on-invalid-dep=yes".into());
-    }
-    let job_id = sbatch(&script, &args, options.dry_run)?;
-    jobs.push(JobRecord {
-        kind: JobKind::Study,
-        phantom: None,
-        config: None,
-        script,
-        job_id,
-        tasks: Vec::new(),
-        after: study_after,
-    });
-    history.configs = configs_abs;
-    history.submissions.push(Submission {
-        submitted_unix_s: now_unix_s(),
-        dry_run: options.dry_run,
-        options: options.clone(),
-        jobs: jobs.clone(),
-    });
-    write_json_atomic(&jobs_path, &history)?;
-    Ok(SubmitSummary {
-        out,
-        scripts,
-        jobs,
-        already_done,
-        dry_run: options.dry_run,
-    })
+    (todo, done)
 }
 
 /// When the reference model the queries are localized against was made (its stage record).
@@ -590,37 +638,91 @@ pub fn status(out: &Path) -> Result<StudyStatus> {
         ));
     }
     let history: JobsFile = read_json(&jobs_path)?;
-    let queue = squeue();
-    let state_of = |id: &str| -> Option<String> {
-        queue
-            .as_ref()?
-            .iter()
-            .find(|s| s.id == id)
-            .map(|s| s.state.clone())
-    };
-    let submissions: Vec<&Submission> = history.submissions.iter().filter(|s| !s.dry_run).collect();
-    // The latest submitted job of `kind` for `config` (and the query's index for an array).
-    let latest = |kind: JobKind, config: Option<&Path>, task: Option<usize>| {
-        submissions.iter().rev().find_map(|s| {
-            s.jobs.iter().find(|j| {
-                j.kind == kind
-                    && j.config.as_deref() == config
-                    && task.is_none_or(|t| j.tasks.iter().any(|(i, _)| *i == t))
-            })
-        })
+    let records = Records {
+        out: &out,
+        queue: squeue(),
+        submissions: history.submissions.iter().filter(|s| !s.dry_run).collect(),
     };
     let mut phantoms = Vec::new();
     for (k, config_path) in history.configs.iter().enumerate() {
         let index = k + 1;
         let config = PhantomConfig::load(config_path)?;
         let ws = Workspace::new(&config.phantom.workspace);
-        let ready = crate::pipeline::run::check_reference_ready(&config, &ws);
-        let reference = match latest(JobKind::Reference, Some(config_path), None) {
+        let reference = records.reference(index, config_path, &config, &ws);
+        let reference_made = reference_finished_unix_s(&ws);
+        let queries = config
+            .query
+            .iter()
+            .enumerate()
+            .map(|(i, q)| {
+                let st = records.query(index, config_path, &ws, (i, &q.id), reference_made);
+                (q.id.clone(), st)
+            })
+            .collect();
+        phantoms.push(PhantomStatus {
+            name: config.phantom.name.clone(),
+            config: config_path.clone(),
+            reference,
+            queries,
+        });
+    }
+    Ok(StudyStatus {
+        squeue: records.queue.is_some(),
+        study: records.study(),
+        out,
+        phantoms,
+    })
+}
+
+/// What `raul status` reads: the study folder, squeue's states (`None`: squeue cannot be
+/// run) and the real (not dry-run) submissions.
+struct Records<'a> {
+    out: &'a Path,
+    queue: Option<Vec<JobState>>,
+    submissions: Vec<&'a Submission>,
+}
+
+impl Records<'_> {
+    /// Slurm's state of job `id`, if squeue knows it.
+    fn state_of(&self, id: &str) -> Option<String> {
+        self.queue
+            .as_ref()?
+            .iter()
+            .find(|s| s.id == id)
+            .map(|s| s.state.clone())
+    }
+
+    /// The latest submitted job of `kind` for `config` (and the query's index for an array).
+    fn latest(
+        &self,
+        kind: JobKind,
+        config: Option<&Path>,
+        task: Option<usize>,
+    ) -> Option<&JobRecord> {
+        self.submissions.iter().rev().find_map(|s| {
+            s.jobs.iter().find(|j| {
+                j.kind == kind
+                    && j.config.as_deref() == config
+                    && task.is_none_or(|t| j.tasks.iter().any(|(i, _)| *i == t))
+            })
+        })
+    }
+
+    /// The reference job of phantom `index`: done when its steps are current.
+    fn reference(
+        &self,
+        index: usize,
+        config_path: &Path,
+        config: &PhantomConfig,
+        ws: &Workspace,
+    ) -> ItemStatus {
+        let ready = crate::pipeline::run::check_reference_ready(config, ws);
+        match self.latest(JobKind::Reference, Some(config_path), None) {
             _ if ready.is_ok() => ItemStatus::new("done"),
             Some(j) => {
                 let id = j.job_id.clone().unwrap_or_default();
-                let log = job_log(&out, &format!("{index:02}-reference"), &id);
-                match state_of(&id) {
+                let log = job_log(self.out, &format!("{index:02}-reference"), &id);
+                match self.state_of(&id) {
                     Some(st) if is_active(&st) => ItemStatus {
                         job: Some(id),
                         log: Some(log),
@@ -641,102 +743,99 @@ pub fn status(out: &Path) -> Result<StudyStatus> {
                 detail: ready.err().map(|e| e.to_string()),
                 ..ItemStatus::new("not_submitted")
             },
-        };
-        let reference_made = reference_finished_unix_s(&ws);
-        let mut queries = Vec::new();
-        for (i, q) in config.query.iter().enumerate() {
-            let task = read_json::<QueryTask>(&task_json(&ws, &q.id)).ok();
-            let job = latest(JobKind::Queries, Some(config_path), Some(i));
-            let slurm_id = job
-                .and_then(|j| j.job_id.clone())
-                .map(|a| format!("{a}_{i}"));
-            let log = job
-                .and_then(|j| j.job_id.as_deref())
-                .map(|a| task_log(&out, index, a, i));
-            let slurm_state = slurm_id.as_deref().and_then(state_of);
-            let holder = ws.query_lock_holder(&q.id);
-            let st = match (&slurm_state, &task) {
-                (Some(st), _) if is_active(st) => ItemStatus::new(&st.to_lowercase()),
-                _ if holder.is_some() => ItemStatus::new("running"),
-                (_, Some(t)) if t.ok && reference_made.is_some_and(|r| t.finished_unix_s >= r) => {
-                    ItemStatus::new("done")
-                }
-                (_, Some(t)) if !t.ok => ItemStatus {
-                    detail: t.error.clone(),
-                    ..ItemStatus::new("failed")
-                },
-                (Some(st), _) => ItemStatus {
-                    detail: Some(format!(
-                        "Slurm: {}, no record of its end",
-                        st.to_lowercase()
-                    )),
-                    ..ItemStatus::new("failed")
-                },
-                (None, _) if job.is_some() => ItemStatus {
-                    detail: Some("ended without a record (killed?)".into()),
-                    ..ItemStatus::new("failed")
-                },
-                _ => ItemStatus::new("not_submitted"),
-            };
-            queries.push((
-                q.id.clone(),
-                ItemStatus {
-                    job: slurm_id,
-                    log,
-                    ..st
-                },
-            ));
         }
-        phantoms.push(PhantomStatus {
-            name: config.phantom.name.clone(),
-            config: config_path.clone(),
-            reference,
-            queries,
-        });
     }
-    let study = match latest(JobKind::Study, None, None) {
-        Some(j) => {
-            let id = j.job_id.clone().unwrap_or_default();
-            let log = job_log(&out, "study", &id);
-            let submitted = submissions
-                .iter()
-                .rev()
-                .find(|s| s.jobs.iter().any(|x| x.job_id.as_deref() == Some(&id)))
-                .map(|s| s.submitted_unix_s)
-                .unwrap_or(0);
-            let written = std::fs::metadata(out.join("study.json"))
-                .and_then(|m| m.modified())
-                .ok()
-                .and_then(|t| t.duration_since(std::time::UNIX_EPOCH).ok())
-                .map(|d| d.as_secs());
-            let st = match state_of(&id) {
-                Some(st) if is_active(&st) => ItemStatus::new(&st.to_lowercase()),
-                Some(st) if st == "COMPLETED" => ItemStatus::new("done"),
-                Some(st) => ItemStatus {
-                    detail: Some(format!("Slurm: {}", st.to_lowercase())),
-                    ..ItemStatus::new("failed")
-                },
-                // Slurm no longer knows the job: study.json written after the submission.
-                None if written.is_some_and(|w| w > submitted) => ItemStatus::new("done"),
-                None => ItemStatus {
-                    detail: Some("ended without writing study.json".into()),
-                    ..ItemStatus::new("failed")
-                },
-            };
-            ItemStatus {
-                job: Some(id),
-                log: Some(log),
-                ..st
+
+    /// Query `i` (`id`) of phantom `index`: from Slurm, its lock and its task record (done
+    /// only when it finished after the reference was made).
+    fn query(
+        &self,
+        index: usize,
+        config_path: &Path,
+        ws: &Workspace,
+        (i, id): (usize, &str),
+        reference_made: Option<u64>,
+    ) -> ItemStatus {
+        let task = read_json::<QueryTask>(&task_json(ws, id)).ok();
+        let job = self.latest(JobKind::Queries, Some(config_path), Some(i));
+        let slurm_id = job
+            .and_then(|j| j.job_id.clone())
+            .map(|a| format!("{a}_{i}"));
+        let log = job
+            .and_then(|j| j.job_id.as_deref())
+            .map(|a| task_log(self.out, index, a, i));
+        let slurm_state = slurm_id.as_deref().and_then(|s| self.state_of(s));
+        let holder = ws.query_lock_holder(id);
+        let st = match (&slurm_state, &task) {
+            (Some(st), _) if is_active(st) => ItemStatus::new(&st.to_lowercase()),
+            _ if holder.is_some() => ItemStatus::new("running"),
+            (_, Some(t)) if t.ok && reference_made.is_some_and(|r| t.finished_unix_s >= r) => {
+                ItemStatus::new("done")
             }
+            (_, Some(t)) if !t.ok => ItemStatus {
+                detail: t.error.clone(),
+                ..ItemStatus::new("failed")
+            },
+            (Some(st), _) => ItemStatus {
+                detail: Some(format!(
+                    "Slurm: {}, no record of its end",
+                    st.to_lowercase()
+                )),
+                ..ItemStatus::new("failed")
+            },
+            (None, _) if job.is_some() => ItemStatus {
+                detail: Some("ended without a record (killed?)".into()),
+                ..ItemStatus::new("failed")
+            },
+            _ => ItemStatus::new("not_submitted"),
+        };
+        ItemStatus {
+            job: slurm_id,
+            log,
+            ..st
         }
-        None => ItemStatus::new("not_submitted"),
-    };
-    Ok(StudyStatus {
-        out,
-        squeue: queue.is_some(),
-        phantoms,
-        study,
-    })
+    }
+
+    /// The study job: done when Slurm says so or, once Slurm forgot it, when study.json was
+    /// written after its submission.
+    fn study(&self) -> ItemStatus {
+        let Some(j) = self.latest(JobKind::Study, None, None) else {
+            return ItemStatus::new("not_submitted");
+        };
+        let id = j.job_id.clone().unwrap_or_default();
+        let log = job_log(self.out, "study", &id);
+        let submitted = self
+            .submissions
+            .iter()
+            .rev()
+            .find(|s| s.jobs.iter().any(|x| x.job_id.as_deref() == Some(&id)))
+            .map(|s| s.submitted_unix_s)
+            .unwrap_or(0);
+        let written = std::fs::metadata(self.out.join("study.json"))
+            .and_then(|m| m.modified())
+            .ok()
+            .and_then(|t| t.duration_since(std::time::UNIX_EPOCH).ok())
+            .map(|d| d.as_secs());
+        let st = match self.state_of(&id) {
+            Some(st) if is_active(&st) => ItemStatus::new(&st.to_lowercase()),
+            Some(st) if st == "COMPLETED" => ItemStatus::new("done"),
+            Some(st) => ItemStatus {
+                detail: Some(format!("Slurm: {}", st.to_lowercase())),
+                ..ItemStatus::new("failed")
+            },
+            // Slurm no longer knows the job: study.json written after the submission.
+            None if written.is_some_and(|w| w > submitted) => ItemStatus::new("done"),
+            None => ItemStatus {
+                detail: Some("ended without writing study.json".into()),
+                ..ItemStatus::new("failed")
+            },
+        };
+        ItemStatus {
+            job: Some(id),
+            log: Some(log),
+            ..st
+        }
+    }
 }
 
 /// `raul status` as text: one line per phantom's reference, query and the study.
