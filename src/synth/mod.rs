@@ -613,29 +613,7 @@ fn generate_phantom(
     progress("anatomy", 0, 1);
     let t = Instant::now();
     let anatomy = Anatomy::generate(&spec.anatomy, pseed)?;
-    for &seg in &opts.reference_skip {
-        let kind = anatomy.centerline.segments.get(seg).map(|s| s.kind);
-        if !matches!(
-            kind,
-            Some(anatomy::SegmentKind::Calyx | anatomy::SegmentKind::Infundibulum)
-        ) {
-            return Err(Error::input(
-                &opts.out,
-                format!(
-                    "--reference-skip {seg}: expected the id of a calyx or infundibulum segment of {name}'s centerline (truth/centerline.json: {}), found {}",
-                    anatomy
-                        .centerline
-                        .segments
-                        .iter()
-                        .filter(|s| s.kind != anatomy::SegmentKind::Ureter)
-                        .map(|s| format!("{} {:?}", s.id, s.kind).to_lowercase())
-                        .collect::<Vec<_>>()
-                        .join(", "),
-                    kind.map_or("no such segment".to_string(), |k| format!("{k:?}").to_lowercase())
-                ),
-            ));
-        }
-    }
+    check_reference_skip(opts, &anatomy, name)?;
     // Drawn in either mode, so the plans below (and the trajectories) are the same.
     let texture_seed = rng.gen();
     let render_assets = (!opts.trajectories_only).then(|| {
@@ -660,92 +638,8 @@ fn generate_phantom(
 
     // Plans: the reference, then the queries.
     let t = Instant::now();
-    let mut plans = vec![VideoPlan {
-        id: crate::config::REFERENCE_ID.to_string(),
-        participant: "REF".into(),
-        skill: Skill::for_group(SkillGroup::Reference),
-        plan: Plan::Reference {
-            speed_scale: spec.reference_speed_scale,
-            turn_scale: spec.reference_turn_scale,
-            skip: opts.reference_skip.clone(),
-        },
-        appearance: if spec.same_equipment.is_some() {
-            Appearance::same_equipment_reference()
-        } else {
-            Appearance::draw(&mut rng, 0.0, true)
-        },
-        rng: ChaCha8Rng::seed_from_u64(rng.gen()),
-    }];
-    let reference_look = plans[0].appearance.clone();
-    let burst_seed = |q: usize| pseed ^ 0xB0B5_0000 ^ ((q as u64 + 1) << 40);
-    for (q, (group, (d0, d1))) in spec.queries.iter().enumerate() {
-        let (plan, bursts, skill) = match spec.explore {
-            // The bursts need the duration: drawn once the trajectory is made.
-            Some(spread) => {
-                let level = path::group_level(*group) + spread * rng.gen_range(-1.0..=1.0);
-                (
-                    Plan::Explore {
-                        start_back_mm: spec.query_start_back_mm,
-                        style: ExplorationStyle::at_level(level),
-                    },
-                    Vec::new(),
-                    Skill::for_exploration_level(*group, level),
-                )
-            }
-            None => {
-                let duration_s = if d1 > d0 {
-                    rng.gen_range(*d0..=*d1)
-                } else {
-                    *d0
-                };
-                let duration_s = (duration_s * spec.render_fps).round() / spec.render_fps;
-                (
-                    Plan::Query {
-                        duration_s,
-                        start_back_mm: spec.query_start_back_mm,
-                    },
-                    Appearance::draw_bursts(burst_seed(q), duration_s, spec.severity),
-                    (spec.query_skill)(*group),
-                )
-            }
-        };
-        plans.push(VideoPlan {
-            id: format!("p{:02}", q + 1),
-            participant: format!("P{:02}", q + 1),
-            skill,
-            plan,
-            appearance: Appearance {
-                bursts,
-                ..if spec.same_equipment.is_some() {
-                    Appearance::same_equipment(&mut rng, &reference_look)
-                } else {
-                    Appearance::draw(&mut rng, spec.severity, false)
-                }
-            },
-            rng: ChaCha8Rng::seed_from_u64(rng.gen()),
-        });
-    }
-    let mut trajectories: Vec<Trajectory> = plans
-        .iter_mut()
-        .map(|v| path::explore(&anatomy, &v.skill, &v.plan, &mut v.rng, 0.45))
-        .collect();
-    for (q, (vp, traj)) in plans.iter_mut().zip(&trajectories).skip(1).enumerate() {
-        if let Plan::Explore { style, .. } = &vp.plan {
-            match spec.same_equipment {
-                Some(rates) => {
-                    let rates = rates(style.level).scaled(spec.episode_scale);
-                    let (bursts, episodes) =
-                        Appearance::draw_episodes(burst_seed(q), traj.duration_s, &rates);
-                    vp.appearance.bursts = bursts;
-                    vp.appearance.episodes = episodes;
-                }
-                None => {
-                    vp.appearance.bursts =
-                        Appearance::draw_bursts(burst_seed(q), traj.duration_s, spec.severity)
-                }
-            }
-        }
-    }
+    let mut plans = draw_plans(opts, spec, pseed, &mut rng);
+    let mut trajectories = plan_trajectories(&anatomy, spec, pseed, &mut plans);
     // Every plan is drawn before the limit applies, so the kept videos do not change.
     if let Some(n) = opts.queries {
         plans.truncate(n + 1);
@@ -774,119 +668,47 @@ fn generate_phantom(
 
     let (camera, fov_radius) = preset_camera(opts.preset);
     let rays = render::camera_rays(&camera, fov_radius);
+    let scene = Scene {
+        anatomy: &anatomy,
+        grid: &grid,
+        texture: &texture,
+        camera: &camera,
+        rays: &rays,
+        fov_radius,
+    };
     let mut videos = Vec::new();
     let mut samples_for_sheet: Vec<(String, Vec<u8>)> = Vec::new();
     let mut em_truths = Vec::new();
     let mut landmarks = Vec::new();
     for (vi, (vp, traj)) in plans.iter_mut().zip(&trajectories).enumerate() {
-        let n_frames = (traj.duration_s * spec.render_fps).floor() as usize + 1;
-        let video_path = dir.join(format!("videos/{}.mp4", vp.id));
-        let poses_path = dir.join(format!("truth/{}_poses.csv", vp.id));
-        let t = Instant::now();
-        let mut renderer = VideoRenderer::new(
-            &anatomy,
-            &grid,
-            &texture,
-            &camera,
-            &rays,
-            fov_radius,
-            vp.appearance.clone(),
-            traj,
-            &mut vp.rng,
-        );
-        let mut enc = encode::Encoder::start(
-            &video_path,
-            camera.width,
-            camera.height,
-            spec.render_fps,
-            vp.appearance.crf,
-        )?;
-        let shutter_s = vp.skill.shutter_s;
-        let mut hasher = Sha256::new();
-        let mut csv = String::from("frame,t_s,tx,ty,tz,qw,qx,qy,qz\n");
-        let sheet_every = if vi == 0 { n_frames / 6 } else { n_frames / 3 }.max(1);
-        let mut blurred = 0;
-        let mut rolled = 0;
-        let mut in_burst = 0;
+        let sheet = opts.contact_sheet.then_some(&mut samples_for_sheet);
         let stage = format!("render {name}/{}", vp.id);
-        for f in 0..n_frames {
-            let time = f as f64 / spec.render_fps;
-            let rgb = renderer.render_frame(traj, time, shutter_s, f as u64);
-            if renderer.blur_samples(traj, time, shutter_s) > 1 {
-                blurred += 1;
-            }
-            if traj.event_roll_at(time).abs() > 90.0 {
-                rolled += 1;
-            }
-            if vp.appearance.burst_at(time) > 0.5 {
-                in_burst += 1;
-            }
-            hasher.update(&rgb);
-            enc.push(&rgb)?;
-            if opts.contact_sheet && f % sheet_every == sheet_every / 2 {
-                samples_for_sheet.push((format!("{} t = {time:.1} s", vp.id), rgb));
-            }
-            pose_row(&mut csv, f, time, traj);
-            progress(&stage, f as u64 + 1, n_frames as u64);
-        }
-        timings.render_s += t.elapsed().as_secs_f64();
+        let mut video =
+            scene.render_video(dir, spec, (vi, vp, traj), &stage, sheet, timings, progress)?;
         let t = Instant::now();
-        enc.finish()?;
-        timings.encode_wait_s += t.elapsed().as_secs_f64();
-        write_atomic(&poses_path, csv.as_bytes())?;
-
-        let t = Instant::now();
-        let em_path = if vi == 0 {
-            landmarks = pick_landmarks(traj, n_frames, spec);
-            None
+        if vi == 0 {
+            landmarks = pick_landmarks(traj, video.frames, spec);
         } else {
             let p = dir.join(format!("em/{}.csv", vp.id));
             let truth = write_em(&p, &vp.id, traj, &mut vp.rng)?;
             em_truths.push(truth);
-            Some(p)
-        };
+            video.em = Some(p);
+        }
         timings.truth_s += t.elapsed().as_secs_f64();
-        videos.push(VideoSummary {
-            id: vp.id.clone(),
-            group: vp.skill.group.name().to_string(),
-            participant: vp.participant.clone(),
-            video: Some(video_path),
-            poses: poses_path,
-            calyces: Some(calyces_path(dir, &vp.id)),
-            em: em_path,
-            frames: n_frames,
-            fps: spec.render_fps,
-            duration_s: traj.duration_s,
-            frames_sha256: Some(format!("{:x}", hasher.finalize())),
-            blurred_frames: blurred,
-            rolled_frames: rolled,
-            burst_frames: in_burst,
-        });
+        videos.push(video);
     }
 
     let em_truth_path = dir.join("truth/em_truth.json");
     json(&em_truth_path, &em_truths)?;
     write_truth_records(dir, &plans)?;
-
-    let config_path = dir.join("phantom.toml");
-    let config = phantom_toml(
-        name, &camera, fov_radius, spec, &landmarks, &videos, &em_truths,
-    );
-    write_atomic(&config_path, config.as_bytes())?;
-    // The same phantom as a lab would hand it over from 3D Slicer: the segmentation instead of
-    // the mesh, and no landmarks.
-    let seg_config = phantom_toml(name, &camera, fov_radius, spec, &[], &videos, &em_truths)
-        .replace(
-            "workspace = \"workspace\"",
-            "workspace = \"workspace-segmentation\"",
-        )
-        .replace(
-            "mesh = \"ct/surface.stl\"",
-            &format!("segmentation = \"{SEGMENTATION}\"\nsegment = \"collecting system\""),
-        );
-    write_atomic(
-        &dir.join("phantom-segmentation.toml"),
-        seg_config.as_bytes(),
+    let config_path = write_configs(
+        dir,
+        name,
+        (&camera, fov_radius),
+        spec,
+        &landmarks,
+        &videos,
+        &em_truths,
     )?;
 
     let contact_sheet = if opts.contact_sheet {
@@ -913,6 +735,280 @@ fn generate_phantom(
         mesh_triangles: mesh.triangles.len(),
         videos,
     })
+}
+
+/// `--reference-skip` names calyx or infundibulum segments of this phantom's centerline.
+fn check_reference_skip(opts: &SynthOptions, anatomy: &Anatomy, name: &str) -> Result<()> {
+    for &seg in &opts.reference_skip {
+        let kind = anatomy.centerline.segments.get(seg).map(|s| s.kind);
+        if !matches!(
+            kind,
+            Some(anatomy::SegmentKind::Calyx | anatomy::SegmentKind::Infundibulum)
+        ) {
+            return Err(Error::input(
+                &opts.out,
+                format!(
+                    "--reference-skip {seg}: expected the id of a calyx or infundibulum segment of {name}'s centerline (truth/centerline.json: {}), found {}",
+                    anatomy
+                        .centerline
+                        .segments
+                        .iter()
+                        .filter(|s| s.kind != anatomy::SegmentKind::Ureter)
+                        .map(|s| format!("{} {:?}", s.id, s.kind).to_lowercase())
+                        .collect::<Vec<_>>()
+                        .join(", "),
+                    kind.map_or("no such segment".to_string(), |k| format!("{k:?}").to_lowercase())
+                ),
+            ));
+        }
+    }
+    Ok(())
+}
+
+/// The seed of query `q`'s bursts (and episodes) on the phantom of seed `pseed`.
+fn burst_seed(pseed: u64, q: usize) -> u64 {
+    pseed ^ 0xB0B5_0000 ^ ((q as u64 + 1) << 40)
+}
+
+/// The videos' plans drawn from the phantom's `rng`, in this order: the reference, then the
+/// queries (an exploration's bursts wait for its duration: `plan_trajectories`).
+fn draw_plans(
+    opts: &SynthOptions,
+    spec: &Spec,
+    pseed: u64,
+    rng: &mut ChaCha8Rng,
+) -> Vec<VideoPlan> {
+    let mut plans = vec![VideoPlan {
+        id: crate::config::REFERENCE_ID.to_string(),
+        participant: "REF".into(),
+        skill: Skill::for_group(SkillGroup::Reference),
+        plan: Plan::Reference {
+            speed_scale: spec.reference_speed_scale,
+            turn_scale: spec.reference_turn_scale,
+            skip: opts.reference_skip.clone(),
+        },
+        appearance: if spec.same_equipment.is_some() {
+            Appearance::same_equipment_reference()
+        } else {
+            Appearance::draw(rng, 0.0, true)
+        },
+        rng: ChaCha8Rng::seed_from_u64(rng.gen()),
+    }];
+    let reference_look = plans[0].appearance.clone();
+    for (q, (group, (d0, d1))) in spec.queries.iter().enumerate() {
+        let (plan, bursts, skill) = match spec.explore {
+            // The bursts need the duration: drawn once the trajectory is made.
+            Some(spread) => {
+                let level = path::group_level(*group) + spread * rng.gen_range(-1.0..=1.0);
+                (
+                    Plan::Explore {
+                        start_back_mm: spec.query_start_back_mm,
+                        style: ExplorationStyle::at_level(level),
+                    },
+                    Vec::new(),
+                    Skill::for_exploration_level(*group, level),
+                )
+            }
+            None => {
+                let duration_s = if d1 > d0 {
+                    rng.gen_range(*d0..=*d1)
+                } else {
+                    *d0
+                };
+                let duration_s = (duration_s * spec.render_fps).round() / spec.render_fps;
+                (
+                    Plan::Query {
+                        duration_s,
+                        start_back_mm: spec.query_start_back_mm,
+                    },
+                    Appearance::draw_bursts(burst_seed(pseed, q), duration_s, spec.severity),
+                    (spec.query_skill)(*group),
+                )
+            }
+        };
+        plans.push(VideoPlan {
+            id: format!("p{:02}", q + 1),
+            participant: format!("P{:02}", q + 1),
+            skill,
+            plan,
+            appearance: Appearance {
+                bursts,
+                ..if spec.same_equipment.is_some() {
+                    Appearance::same_equipment(rng, &reference_look)
+                } else {
+                    Appearance::draw(rng, spec.severity, false)
+                }
+            },
+            rng: ChaCha8Rng::seed_from_u64(rng.gen()),
+        });
+    }
+    plans
+}
+
+/// Each plan's trajectory (from the plan's own rng), then the explorations' bursts and
+/// episodes, which need its duration.
+fn plan_trajectories(
+    anatomy: &Anatomy,
+    spec: &Spec,
+    pseed: u64,
+    plans: &mut [VideoPlan],
+) -> Vec<Trajectory> {
+    let trajectories: Vec<Trajectory> = plans
+        .iter_mut()
+        .map(|v| path::explore(anatomy, &v.skill, &v.plan, &mut v.rng, 0.45))
+        .collect();
+    for (q, (vp, traj)) in plans.iter_mut().zip(&trajectories).skip(1).enumerate() {
+        if let Plan::Explore { style, .. } = &vp.plan {
+            match spec.same_equipment {
+                Some(rates) => {
+                    let rates = rates(style.level).scaled(spec.episode_scale);
+                    let (bursts, episodes) =
+                        Appearance::draw_episodes(burst_seed(pseed, q), traj.duration_s, &rates);
+                    vp.appearance.bursts = bursts;
+                    vp.appearance.episodes = episodes;
+                }
+                None => {
+                    vp.appearance.bursts = Appearance::draw_bursts(
+                        burst_seed(pseed, q),
+                        traj.duration_s,
+                        spec.severity,
+                    )
+                }
+            }
+        }
+    }
+    trajectories
+}
+
+/// What every video of a phantom is rendered from.
+struct Scene<'a> {
+    anatomy: &'a Anatomy,
+    grid: &'a SdfGrid,
+    texture: &'a WallTexture,
+    camera: &'a Camera,
+    rays: &'a [Option<Vector3<f32>>],
+    fov_radius: f64,
+}
+
+impl Scene<'_> {
+    /// Video `vi` (0: the reference) rendered and encoded with its truth poses
+    /// (`truth/<id>_poses.csv`); samples for the contact sheet into `sheet` when asked for.
+    /// The summary's `em` is left for the caller.
+    #[allow(clippy::too_many_arguments)]
+    fn render_video(
+        &self,
+        dir: &Path,
+        spec: &Spec,
+        (vi, vp, traj): (usize, &mut VideoPlan, &Trajectory),
+        stage: &str,
+        mut sheet: Option<&mut Vec<(String, Vec<u8>)>>,
+        timings: &mut Timings,
+        progress: &dyn Fn(&str, u64, u64),
+    ) -> Result<VideoSummary> {
+        let n_frames = (traj.duration_s * spec.render_fps).floor() as usize + 1;
+        let video_path = dir.join(format!("videos/{}.mp4", vp.id));
+        let poses_path = dir.join(format!("truth/{}_poses.csv", vp.id));
+        let t = Instant::now();
+        let mut renderer = VideoRenderer::new(
+            self.anatomy,
+            self.grid,
+            self.texture,
+            self.camera,
+            self.rays,
+            self.fov_radius,
+            vp.appearance.clone(),
+            traj,
+            &mut vp.rng,
+        );
+        let mut enc = encode::Encoder::start(
+            &video_path,
+            self.camera.width,
+            self.camera.height,
+            spec.render_fps,
+            vp.appearance.crf,
+        )?;
+        let shutter_s = vp.skill.shutter_s;
+        let mut hasher = Sha256::new();
+        let mut csv = String::from("frame,t_s,tx,ty,tz,qw,qx,qy,qz\n");
+        let sheet_every = if vi == 0 { n_frames / 6 } else { n_frames / 3 }.max(1);
+        let mut blurred = 0;
+        let mut rolled = 0;
+        let mut in_burst = 0;
+        for f in 0..n_frames {
+            let time = f as f64 / spec.render_fps;
+            let rgb = renderer.render_frame(traj, time, shutter_s, f as u64);
+            if renderer.blur_samples(traj, time, shutter_s) > 1 {
+                blurred += 1;
+            }
+            if traj.event_roll_at(time).abs() > 90.0 {
+                rolled += 1;
+            }
+            if vp.appearance.burst_at(time) > 0.5 {
+                in_burst += 1;
+            }
+            hasher.update(&rgb);
+            enc.push(&rgb)?;
+            if let Some(sheet) = sheet.as_deref_mut() {
+                if f % sheet_every == sheet_every / 2 {
+                    sheet.push((format!("{} t = {time:.1} s", vp.id), rgb));
+                }
+            }
+            pose_row(&mut csv, f, time, traj);
+            progress(stage, f as u64 + 1, n_frames as u64);
+        }
+        timings.render_s += t.elapsed().as_secs_f64();
+        let t = Instant::now();
+        enc.finish()?;
+        timings.encode_wait_s += t.elapsed().as_secs_f64();
+        write_atomic(&poses_path, csv.as_bytes())?;
+        Ok(VideoSummary {
+            id: vp.id.clone(),
+            group: vp.skill.group.name().to_string(),
+            participant: vp.participant.clone(),
+            video: Some(video_path),
+            poses: poses_path,
+            calyces: Some(calyces_path(dir, &vp.id)),
+            em: None,
+            frames: n_frames,
+            fps: spec.render_fps,
+            duration_s: traj.duration_s,
+            frames_sha256: Some(format!("{:x}", hasher.finalize())),
+            blurred_frames: blurred,
+            rolled_frames: rolled,
+            burst_frames: in_burst,
+        })
+    }
+}
+
+/// `phantom.toml`, and `phantom-segmentation.toml`: the same phantom as a lab would hand it
+/// over from 3D Slicer (the segmentation instead of the mesh, and no landmarks). The first's
+/// path.
+fn write_configs(
+    dir: &Path,
+    name: &str,
+    (camera, fov_radius): (&Camera, f64),
+    spec: &Spec,
+    landmarks: &[(String, [f64; 3])],
+    videos: &[VideoSummary],
+    em_truths: &[EmTruth],
+) -> Result<PathBuf> {
+    let config_path = dir.join("phantom.toml");
+    let config = phantom_toml(name, camera, fov_radius, spec, landmarks, videos, em_truths);
+    write_atomic(&config_path, config.as_bytes())?;
+    let seg_config = phantom_toml(name, camera, fov_radius, spec, &[], videos, em_truths)
+        .replace(
+            "workspace = \"workspace\"",
+            "workspace = \"workspace-segmentation\"",
+        )
+        .replace(
+            "mesh = \"ct/surface.stl\"",
+            &format!("segmentation = \"{SEGMENTATION}\"\nsegment = \"collecting system\""),
+        );
+    write_atomic(
+        &dir.join("phantom-segmentation.toml"),
+        seg_config.as_bytes(),
+    )?;
+    Ok(config_path)
 }
 
 /// The phantom's collecting system as a 3D Slicer segmentation, relative to its folder.
