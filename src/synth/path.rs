@@ -1223,6 +1223,8 @@ pub enum Plan {
 }
 
 /// Build a trajectory. `clearance_mm`: the camera is pushed at least this far inside the wall.
+/// The draws from `rng` come in a fixed order (the walk, the time warp, the perturbations,
+/// the rolls), so a seed gives the same trajectory.
 pub fn explore(
     anatomy: &Anatomy,
     skill: &Skill,
@@ -1231,38 +1233,7 @@ pub fn explore(
     clearance_mm: f64,
 ) -> Trajectory {
     let cl = &anatomy.centerline;
-    let mut skill = skill.clone();
-    let mut walk_log = None;
-    let (moves, duration) = match plan {
-        Plan::Reference {
-            speed_scale,
-            turn_scale,
-            skip,
-        } => {
-            skill.speed_mm_s *= speed_scale;
-            skill.turn_deg_s *= turn_scale;
-            skill.dwell_s /= speed_scale;
-            (reference_walk(cl, &skill, skip), f64::NAN)
-        }
-        Plan::Query {
-            duration_s,
-            start_back_mm,
-        } => {
-            let len = skill.speed_mm_s * duration_s * 1.6;
-            (
-                query_walk(cl, &skill, rng, *start_back_mm, len),
-                *duration_s,
-            )
-        }
-        Plan::Explore {
-            start_back_mm,
-            style,
-        } => {
-            let (moves, log) = exploration_walk(cl, &skill, style, rng, *start_back_mm);
-            walk_log = Some(log);
-            (moves, f64::NAN)
-        }
-    };
+    let (skill, moves, duration, walk_log) = plan_moves(cl, skill, plan, rng);
     let keys = keys_from_moves(cl, &moves, &skill);
     let tau_end = keys.last().map(|k| k.tau).unwrap_or(0.0);
     // Darts and rolls are spread over the query's length: the fixed duration of a query, the
@@ -1272,8 +1243,114 @@ pub fn explore(
         Plan::Explore { .. } => tau_end,
         _ => duration,
     };
+    let taus = time_warp(&skill, rng, duration, tau_end, events_s);
+    let n = taus.len();
+    let dt = 1.0 / TRAJECTORY_HZ;
+    let duration_s = (n - 1) as f64 * dt;
 
-    // Real time -> nominal time through the speed factor.
+    let base: Vec<(V3, V3, f64)> = taus.iter().map(|&s| key_at(&keys, s)).collect();
+    let sigma = 0.12 * TRAJECTORY_HZ;
+    let pos = gaussian_smooth(&base.iter().map(|b| b.0).collect::<Vec<_>>(), sigma);
+    let looks: Vec<V3> = gaussian_smooth(&base.iter().map(|b| b.1).collect::<Vec<_>>(), sigma)
+        .into_iter()
+        .map(|l| l.normalize())
+        .collect();
+
+    // Perturbations.
+    let (f_lo, f_hi) = skill.jerk_band_hz;
+    let wob: Vec<BandNoise> = (0..2).map(|_| BandNoise::new(rng, f_lo, f_hi, 4)).collect();
+    let gaze: Vec<BandNoise> = (0..2).map(|_| BandNoise::new(rng, f_lo, f_hi, 4)).collect();
+    let roll_noise = BandNoise::new(rng, f_lo * 0.5, f_hi * 0.5, 4);
+    let rolls = roll_events(&skill, rng, events_s);
+
+    // Parallel-transported camera "down" axis, so the image does not twist on its own.
+    let mut down = perp(&looks[0]);
+    if down.dot(&V3::new(0.0, 0.0, -1.0)) < 0.0 {
+        down = -down;
+    }
+    let mut positions = Vec::with_capacity(n);
+    let mut rotations = Vec::with_capacity(n);
+    let mut event_roll_deg = Vec::with_capacity(n);
+    for i in 0..n {
+        let t = i as f64 * dt;
+        let look = looks[i];
+        down = (down - look * down.dot(&look)).normalize();
+        let right = down.cross(&look);
+        let r_local = base[i].2;
+        let p =
+            pos[i] + (right * wob[0].at(t) + down * wob[1].at(t)) * (skill.wobble_frac * r_local);
+        let g = skill.gaze_jitter_deg.to_radians();
+        let dir = (look + right * (g * gaze[0].at(t)) + down * (g * gaze[1].at(t))).normalize();
+        let ev = event_roll(&rolls, t);
+        let roll = (skill.roll_jitter_deg * roll_noise.at(t) + ev).to_radians();
+        let dn = (down - dir * down.dot(&dir)).normalize();
+        let rt = dn.cross(&dir);
+        let m = Matrix3::from_columns(&[rt, dn, dir]);
+        let base_rot = UnitQuaternion::from_rotation_matrix(&Rotation3::from_matrix_unchecked(m));
+        let q = base_rot * UnitQuaternion::from_axis_angle(&V3::z_axis(), roll);
+        positions.push(inside_lumen(anatomy, p, clearance_mm));
+        rotations.push(q);
+        event_roll_deg.push(ev);
+    }
+    Trajectory {
+        positions,
+        rotations,
+        event_roll_deg,
+        duration_s,
+        walk: walk_log,
+    }
+}
+
+/// The plan's moves through the tree, with the skill it is done with (the reference's
+/// scaled), its fixed duration (NaN: as long as the walk takes) and, for an exploration, what
+/// the trainee did.
+fn plan_moves(
+    cl: &Centerline,
+    skill: &Skill,
+    plan: &Plan,
+    rng: &mut ChaCha8Rng,
+) -> (Skill, Vec<Move>, f64, Option<WalkLog>) {
+    let mut skill = skill.clone();
+    match plan {
+        Plan::Reference {
+            speed_scale,
+            turn_scale,
+            skip,
+        } => {
+            skill.speed_mm_s *= speed_scale;
+            skill.turn_deg_s *= turn_scale;
+            skill.dwell_s /= speed_scale;
+            let moves = reference_walk(cl, &skill, skip);
+            (skill, moves, f64::NAN, None)
+        }
+        Plan::Query {
+            duration_s,
+            start_back_mm,
+        } => {
+            let len = skill.speed_mm_s * duration_s * 1.6;
+            let moves = query_walk(cl, &skill, rng, *start_back_mm, len);
+            (skill, moves, *duration_s, None)
+        }
+        Plan::Explore {
+            start_back_mm,
+            style,
+        } => {
+            let (moves, log) = exploration_walk(cl, &skill, style, rng, *start_back_mm);
+            (skill, moves, f64::NAN, Some(log))
+        }
+    }
+}
+
+/// Real time → nominal time (the walk's τ) at `TRAJECTORY_HZ` through a speed factor: band
+/// noise plus darts (short bursts of speed) spread over `events_s`. Until `duration` (NaN:
+/// until the walk's end `tau_end`).
+fn time_warp(
+    skill: &Skill,
+    rng: &mut ChaCha8Rng,
+    duration: f64,
+    tau_end: f64,
+    events_s: f64,
+) -> Vec<f64> {
     let dt = 1.0 / TRAJECTORY_HZ;
     let speed_noise = BandNoise::new(
         rng,
@@ -1312,103 +1389,67 @@ pub fn explore(
         tau += factor.max(0.15) * dt;
         t += dt;
     }
-    let n = taus.len();
-    let duration_s = (n - 1) as f64 * dt;
+    taus
+}
 
-    let base: Vec<(V3, V3, f64)> = taus.iter().map(|&s| key_at(&keys, s)).collect();
-    let sigma = 0.12 * TRAJECTORY_HZ;
-    let pos = gaussian_smooth(&base.iter().map(|b| b.0).collect::<Vec<_>>(), sigma);
-    let looks: Vec<V3> = gaussian_smooth(&base.iter().map(|b| b.1).collect::<Vec<_>>(), sigma)
-        .into_iter()
-        .map(|l| l.normalize())
-        .collect();
+/// A roll of the scope: (start, ramp, hold, angle in degrees).
+type RollEvent = (f64, f64, f64, f64);
 
-    // Perturbations.
-    let (f_lo, f_hi) = skill.jerk_band_hz;
-    let wob: Vec<BandNoise> = (0..2).map(|_| BandNoise::new(rng, f_lo, f_hi, 4)).collect();
-    let gaze: Vec<BandNoise> = (0..2).map(|_| BandNoise::new(rng, f_lo, f_hi, 4)).collect();
-    let roll_noise = BandNoise::new(rng, f_lo * 0.5, f_hi * 0.5, 4);
-    let mut events: Vec<(f64, f64, f64, f64)> = Vec::new(); // start, ramp, hold, angle
-    if !events_s.is_nan() {
-        let n_rolls =
-            ((skill.rolls_per_min * events_s / 60.0).round() as usize).max(skill.min_rolls);
-        let slot = events_s / n_rolls.max(1) as f64;
-        for k in 0..n_rolls {
-            // Short videos (tiny) keep most frames unrolled.
-            let hold = rng
-                .gen_range(skill.roll_hold_s.0..=skill.roll_hold_s.1)
-                .min(0.25 * slot);
-            let ramp = rng.gen_range(0.25..0.5);
-            let span = (slot - hold - 2.0 * ramp).max(0.0);
-            let start = k as f64 * slot + rng.gen_range(0.15..0.85) * span;
-            let sign = if rng.gen_bool(0.5) { 1.0 } else { -1.0 };
-            events.push((start, ramp, hold, sign * rng.gen_range(165.0..195.0)));
-        }
+/// The ~180° rolls of a query or exploration, one per slot of `events_s` (none for the
+/// reference, whose `events_s` is NaN).
+fn roll_events(skill: &Skill, rng: &mut ChaCha8Rng, events_s: f64) -> Vec<RollEvent> {
+    let mut events = Vec::new();
+    if events_s.is_nan() {
+        return events;
     }
-    let event_roll = |t: f64| -> f64 {
-        let mut r = 0.0;
-        for &(s, ramp, hold, ang) in &events {
-            let smooth = |x: f64| {
-                let x = x.clamp(0.0, 1.0);
-                x * x * (3.0 - 2.0 * x)
-            };
-            let up = smooth((t - s) / ramp);
-            let down = smooth((t - (s + ramp + hold)) / ramp);
-            r += ang * (up - down);
-        }
-        r
-    };
+    let n_rolls = ((skill.rolls_per_min * events_s / 60.0).round() as usize).max(skill.min_rolls);
+    let slot = events_s / n_rolls.max(1) as f64;
+    for k in 0..n_rolls {
+        // Short videos (tiny) keep most frames unrolled.
+        let hold = rng
+            .gen_range(skill.roll_hold_s.0..=skill.roll_hold_s.1)
+            .min(0.25 * slot);
+        let ramp = rng.gen_range(0.25..0.5);
+        let span = (slot - hold - 2.0 * ramp).max(0.0);
+        let start = k as f64 * slot + rng.gen_range(0.15..0.85) * span;
+        let sign = if rng.gen_bool(0.5) { 1.0 } else { -1.0 };
+        events.push((start, ramp, hold, sign * rng.gen_range(165.0..195.0)));
+    }
+    events
+}
 
-    // Parallel-transported camera "down" axis, so the image does not twist on its own.
-    let mut down = perp(&looks[0]);
-    if down.dot(&V3::new(0.0, 0.0, -1.0)) < 0.0 {
-        down = -down;
+/// The roll of the events at time `t` (degrees): each ramps up smoothly, holds, ramps back.
+fn event_roll(events: &[RollEvent], t: f64) -> f64 {
+    let mut r = 0.0;
+    for &(s, ramp, hold, ang) in events {
+        let smooth = |x: f64| {
+            let x = x.clamp(0.0, 1.0);
+            x * x * (3.0 - 2.0 * x)
+        };
+        let up = smooth((t - s) / ramp);
+        let down = smooth((t - (s + ramp + hold)) / ramp);
+        r += ang * (up - down);
     }
-    let mut positions = Vec::with_capacity(n);
-    let mut rotations = Vec::with_capacity(n);
-    let mut event_roll_deg = Vec::with_capacity(n);
-    for i in 0..n {
-        let t = i as f64 * dt;
-        let look = looks[i];
-        down = (down - look * down.dot(&look)).normalize();
-        let right = down.cross(&look);
-        let r_local = base[i].2;
-        let mut p =
-            pos[i] + (right * wob[0].at(t) + down * wob[1].at(t)) * (skill.wobble_frac * r_local);
-        let g = skill.gaze_jitter_deg.to_radians();
-        let dir = (look + right * (g * gaze[0].at(t)) + down * (g * gaze[1].at(t))).normalize();
-        // Keep the camera inside the lumen with some clearance.
-        for _ in 0..8 {
-            let d = anatomy.sdf(&p);
-            if d < -clearance_mm {
-                break;
-            }
-            let e = 1e-3;
-            let grad = V3::new(
-                anatomy.sdf(&(p + V3::x() * e)) - anatomy.sdf(&(p - V3::x() * e)),
-                anatomy.sdf(&(p + V3::y() * e)) - anatomy.sdf(&(p - V3::y() * e)),
-                anatomy.sdf(&(p + V3::z() * e)) - anatomy.sdf(&(p - V3::z() * e)),
-            ) / (2.0 * e);
-            p -= grad.normalize() * (d + clearance_mm + 0.05);
+    r
+}
+
+/// `p` pushed along the anatomy's SDF gradient until it is at least `clearance_mm` inside
+/// the lumen (at most 8 steps).
+fn inside_lumen(anatomy: &Anatomy, mut p: V3, clearance_mm: f64) -> V3 {
+    for _ in 0..8 {
+        let d = anatomy.sdf(&p);
+        if d < -clearance_mm {
+            break;
         }
-        let ev = event_roll(t);
-        let roll = (skill.roll_jitter_deg * roll_noise.at(t) + ev).to_radians();
-        let dn = (down - dir * down.dot(&dir)).normalize();
-        let rt = dn.cross(&dir);
-        let m = Matrix3::from_columns(&[rt, dn, dir]);
-        let base_rot = UnitQuaternion::from_rotation_matrix(&Rotation3::from_matrix_unchecked(m));
-        let q = base_rot * UnitQuaternion::from_axis_angle(&V3::z_axis(), roll);
-        positions.push(p);
-        rotations.push(q);
-        event_roll_deg.push(ev);
+        let e = 1e-3;
+        let grad = V3::new(
+            anatomy.sdf(&(p + V3::x() * e)) - anatomy.sdf(&(p - V3::x() * e)),
+            anatomy.sdf(&(p + V3::y() * e)) - anatomy.sdf(&(p - V3::y() * e)),
+            anatomy.sdf(&(p + V3::z() * e)) - anatomy.sdf(&(p - V3::z() * e)),
+        ) / (2.0 * e);
+        p -= grad.normalize() * (d + clearance_mm + 0.05);
     }
-    Trajectory {
-        positions,
-        rotations,
-        event_roll_deg,
-        duration_s,
-        walk: walk_log,
-    }
+    p
 }
 
 #[cfg(test)]
