@@ -308,6 +308,216 @@ fn tube(points: &[V3], radii: &[f64]) -> Vec<TaperedCapsule> {
         .collect()
 }
 
+/// The pelvis an anatomy is drawn around.
+struct Pelvis {
+    center: V3,
+    radii: V3,
+    rotation: Rotation3<f64>,
+    node: usize,
+}
+
+/// An infundibulum's end, where its minor calyces fan out: the branch node, its point,
+/// the end direction, the radius, a direction across it and the fan's first angle.
+struct Fan {
+    node: usize,
+    end: V3,
+    end_dir: V3,
+    radius: f64,
+    across: V3,
+    phi0: f64,
+}
+
+/// An anatomy while it is drawn: its centerline, its parts, and what a new calyx must keep
+/// clear of.
+struct Draft {
+    b: Builder,
+    parts: Vec<Part>,
+    /// Cup centres and radii placed so far.
+    cups: Vec<(V3, f64)>,
+    /// The calyx tip nodes.
+    tips: Vec<usize>,
+    /// Each infundibulum's tube.
+    inf_tubes: Vec<Vec<TaperedCapsule>>,
+    blend_mm: f64,
+}
+
+impl Draft {
+    /// The ureter, from the entrance (origin) up and lateral (+x) to the pelvis centre, and
+    /// the pelvis: an ellipsoid whose long axis is tilted in the frontal (x-z) plane.
+    fn ureter_and_pelvis(&mut self, params: &AnatomyParams, rng: &mut ChaCha8Rng) -> Pelvis {
+        let lu = rand_in(rng, params.ureter_length_mm);
+        let ru = rand_in(rng, params.ureter_radius_mm);
+        let a = params.pelvis_semi_axis_mm;
+        let semi = rand_in(rng, a);
+        let radii = V3::new(
+            semi * rng.gen_range(0.6..0.72),
+            semi * rng.gen_range(0.5..0.6),
+            semi,
+        );
+        let tilt = rng.gen_range(-0.25..0.25);
+        let rotation = Rotation3::from_axis_angle(&V3::y_axis(), tilt);
+        let ureter_dir = V3::new(0.35, rng.gen_range(-0.1..0.1), 1.0).normalize();
+        let entrance = V3::zeros();
+        let pelvis_center = entrance + ureter_dir * (lu + radii.z * 0.8);
+        let bend = perpendicular(&ureter_dir) * rng.gen_range(-2.5..2.5);
+        let upts = curved(&entrance, &pelvis_center, &bend, 8);
+        let uradii: Vec<f64> = (0..upts.len())
+            .map(|i| ru * (1.0 + 0.5 * (i as f64 / (upts.len() - 1) as f64).powi(3)))
+            .collect();
+        let n0 = self.b.node(NodeKind::UreterEntrance, &entrance, ru);
+        let np = self.b.node(NodeKind::Pelvis, &pelvis_center, radii.x);
+        self.b.segment(SegmentKind::Ureter, n0, np, &upts, &uradii);
+        self.parts.push(Part::Tube {
+            pieces: tube(&upts, &uradii),
+        });
+        self.parts.push(Part::Ellipsoid {
+            center: pelvis_center,
+            rotation,
+            radii,
+        });
+        Pelvis {
+            center: pelvis_center,
+            radii,
+            rotation,
+            node: np,
+        }
+    }
+
+    /// An infundibulum leaving the pelvis near `base` degrees of elevation, and the fan of
+    /// its calyces.
+    fn infundibulum(
+        &mut self,
+        params: &AnatomyParams,
+        rng: &mut ChaCha8Rng,
+        pelvis: &Pelvis,
+        base: f64,
+    ) -> Fan {
+        let ang = (base + rng.gen_range(-10.0..10.0f64)).to_radians();
+        let out = rng.gen_range(-0.3..0.3);
+        let dir = pelvis.rotation * V3::new(ang.cos(), out, ang.sin()).normalize();
+        // Distance from the pelvis centre to its wall along `dir`.
+        let q = pelvis.rotation.inverse_transform_vector(&dir);
+        let wall = 1.0 / q.component_div(&pelvis.radii).norm();
+        let len = wall * 0.6 + rand_in(rng, params.infundibulum_length_mm);
+        let ri = rand_in(rng, params.infundibulum_radius_mm);
+        let end = pelvis.center + dir * len;
+        let bend = perpendicular(&dir) * rng.gen_range(-1.5..1.5);
+        let pts = curved(&pelvis.center, &end, &bend, 7);
+        let rr: Vec<f64> = (0..pts.len())
+            .map(|j| {
+                let t = j as f64 / (pts.len() - 1) as f64;
+                ri * (1.0 + 0.6 * (1.0 - t).powi(2))
+            })
+            .collect();
+        let nb = self.b.node(NodeKind::Branch, &end, ri);
+        self.b
+            .segment(SegmentKind::Infundibulum, pelvis.node, nb, &pts, &rr);
+        let pieces = tube(&pts, &rr);
+        self.inf_tubes.push(pieces.clone());
+        self.parts.push(Part::Tube { pieces });
+        let end_dir = (pts[pts.len() - 1] - pts[pts.len() - 2]).normalize();
+        Fan {
+            node: nb,
+            end,
+            end_dir,
+            radius: ri,
+            across: perpendicular(&end_dir),
+            phi0: rng.gen_range(0.0..std::f64::consts::TAU),
+        }
+    }
+
+    /// Minor calyx `j` of `n` of infundibulum `i`, around the fan's end direction: up to 40
+    /// tries until its cup is clear of the other cups, the pelvis and the earlier
+    /// infundibula, so no two parts merge into an unplanned cavity (`None`: never).
+    fn place_calyx(
+        &mut self,
+        params: &AnatomyParams,
+        rng: &mut ChaCha8Rng,
+        fan: &Fan,
+        i: usize,
+        (j, n): (usize, usize),
+    ) -> Option<()> {
+        let (end, end_dir) = (fan.end, fan.end_dir);
+        for _try in 0..40 {
+            let phi =
+                fan.phi0 + std::f64::consts::TAU * j as f64 / n as f64 + rng.gen_range(-0.35..0.35);
+            let theta = rng.gen_range(38.0..70.0f64).to_radians();
+            let axis = Unit::new_normalize(
+                Rotation3::from_axis_angle(&Unit::new_normalize(end_dir), phi) * fan.across,
+            );
+            let cdir = Rotation3::from_axis_angle(&axis, theta) * end_dir;
+            let ln = rand_in(rng, params.neck_length_mm);
+            let rn = rand_in(rng, params.neck_radius_mm).min(fan.radius * 0.95);
+            let rc = rand_in(rng, params.cup_radius_mm);
+            let cup_c = end + cdir * (ln + rc * 0.8);
+            let clear = self
+                .cups
+                .iter()
+                .all(|(c, r)| (c - cup_c).norm() > r + rc + 1.2)
+                && self.parts[1].sdf(&cup_c, self.blend_mm) > rc + 1.5
+                && self.inf_tubes[..i]
+                    .iter()
+                    .all(|t| t.iter().map(|c| c.sdf(&cup_c)).fold(f64::MAX, f64::min) > rc + 1.5);
+            if !clear {
+                continue;
+            }
+            let neck_end = end + cdir * ln;
+            let pts = [end, neck_end, cup_c];
+            let npts: Vec<V3> = (0..6)
+                .map(|s| end + (cup_c - end) * (s as f64 / 5.0))
+                .collect();
+            let nrad: Vec<f64> = (0..6)
+                .map(|s| {
+                    let t = s as f64 / 5.0;
+                    rn + (rc - rn) * t * t
+                })
+                .collect();
+            let nt = self.b.node(NodeKind::CalyxTip, &cup_c, rc);
+            self.b
+                .segment(SegmentKind::Calyx, fan.node, nt, &npts, &nrad);
+            self.tips.push(nt);
+            self.cups.push((cup_c, rc));
+            self.parts.push(Part::Calyx {
+                neck: tube(&pts[..2], &[rn, rn]),
+                cup_center: cup_c,
+                cup_radius: rc,
+                papilla_center: cup_c + cdir * (rc * 1.05),
+                papilla_radius: rc * 0.55,
+            });
+            return Some(());
+        }
+        None
+    }
+
+    /// Calyces of different infundibula must not touch the other infundibula either
+    /// (`None`: one does).
+    fn calyces_clear_of_other_infundibula(&self) -> Option<()> {
+        for seg in &self.b.segments {
+            if seg.kind != SegmentKind::Calyx {
+                continue;
+            }
+            let cup = V3::from(*seg.points_mm.last()?);
+            let own_inf = self.b.segments.iter().position(|s| s.to == seg.from)?;
+            let mut inf_i = 0;
+            for (si, s) in self.b.segments.iter().enumerate() {
+                if s.kind == SegmentKind::Infundibulum {
+                    if si != own_inf {
+                        let d = self.inf_tubes[inf_i]
+                            .iter()
+                            .map(|c| c.sdf(&cup))
+                            .fold(f64::MAX, f64::min);
+                        if d < 2.0 + seg.radii_mm.last()? {
+                            return None;
+                        }
+                    }
+                    inf_i += 1;
+                }
+            }
+        }
+        Some(())
+    }
+}
+
 struct Builder {
     nodes: Vec<CenterlineNode>,
     segments: Vec<CenterlineSegment>,
@@ -357,45 +567,18 @@ impl Anatomy {
     }
 
     fn try_generate(params: &AnatomyParams, rng: &mut ChaCha8Rng) -> Option<Anatomy> {
-        let mut b = Builder {
-            nodes: Vec::new(),
-            segments: Vec::new(),
+        let mut d = Draft {
+            b: Builder {
+                nodes: Vec::new(),
+                segments: Vec::new(),
+            },
+            parts: Vec::new(),
+            cups: Vec::new(),
+            tips: Vec::new(),
+            inf_tubes: Vec::new(),
+            blend_mm: params.blend_mm,
         };
-        let mut parts = Vec::new();
-        let k = params.blend_mm;
-
-        // Ureter: from the entrance (origin) up and lateral (+x) to the pelvis centre.
-        let lu = rand_in(rng, params.ureter_length_mm);
-        let ru = rand_in(rng, params.ureter_radius_mm);
-        let a = params.pelvis_semi_axis_mm;
-        let semi = rand_in(rng, a);
-        let radii = V3::new(
-            semi * rng.gen_range(0.6..0.72),
-            semi * rng.gen_range(0.5..0.6),
-            semi,
-        );
-        // The pelvis' long axis is tilted in the frontal (x-z) plane.
-        let tilt = rng.gen_range(-0.25..0.25);
-        let rotation = Rotation3::from_axis_angle(&V3::y_axis(), tilt);
-        let ureter_dir = V3::new(0.35, rng.gen_range(-0.1..0.1), 1.0).normalize();
-        let entrance = V3::zeros();
-        let pelvis_center = entrance + ureter_dir * (lu + radii.z * 0.8);
-        let bend = perpendicular(&ureter_dir) * rng.gen_range(-2.5..2.5);
-        let upts = curved(&entrance, &pelvis_center, &bend, 8);
-        let uradii: Vec<f64> = (0..upts.len())
-            .map(|i| ru * (1.0 + 0.5 * (i as f64 / (upts.len() - 1) as f64).powi(3)))
-            .collect();
-        let n0 = b.node(NodeKind::UreterEntrance, &entrance, ru);
-        let np = b.node(NodeKind::Pelvis, &pelvis_center, radii.x);
-        b.segment(SegmentKind::Ureter, n0, np, &upts, &uradii);
-        parts.push(Part::Tube {
-            pieces: tube(&upts, &uradii),
-        });
-        parts.push(Part::Ellipsoid {
-            center: pelvis_center,
-            rotation,
-            radii,
-        });
+        let pelvis = d.ureter_and_pelvis(params, rng);
 
         // Infundibula fan out laterally: upper, (middle), lower pole.
         let n_inf = rand_count(rng, params.infundibula);
@@ -409,127 +592,23 @@ impl Anatomy {
         for c in per_inf.iter_mut().take(n_cal % n_inf) {
             *c += 1;
         }
-        let mut cups: Vec<(V3, f64)> = Vec::new();
-        let mut tips = Vec::new();
-        let mut inf_tubes: Vec<Vec<TaperedCapsule>> = Vec::new();
         for (i, base) in base_angles.iter().enumerate() {
-            let ang = (base + rng.gen_range(-10.0..10.0f64)).to_radians();
-            let out = rng.gen_range(-0.3..0.3);
-            let dir = rotation * V3::new(ang.cos(), out, ang.sin()).normalize();
-            // Distance from the pelvis centre to its wall along `dir`.
-            let q = rotation.inverse_transform_vector(&dir);
-            let wall = 1.0 / q.component_div(&radii).norm();
-            let len = wall * 0.6 + rand_in(rng, params.infundibulum_length_mm);
-            let ri = rand_in(rng, params.infundibulum_radius_mm);
-            let end = pelvis_center + dir * len;
-            let bend = perpendicular(&dir) * rng.gen_range(-1.5..1.5);
-            let pts = curved(&pelvis_center, &end, &bend, 7);
-            let rr: Vec<f64> = (0..pts.len())
-                .map(|j| {
-                    let t = j as f64 / (pts.len() - 1) as f64;
-                    ri * (1.0 + 0.6 * (1.0 - t).powi(2))
-                })
-                .collect();
-            let nb = b.node(NodeKind::Branch, &end, ri);
-            b.segment(SegmentKind::Infundibulum, np, nb, &pts, &rr);
-            let pieces = tube(&pts, &rr);
-            inf_tubes.push(pieces.clone());
-            parts.push(Part::Tube { pieces });
-            let end_dir = (pts[pts.len() - 1] - pts[pts.len() - 2]).normalize();
-
-            // Minor calyces: a fan around the infundibulum's end direction.
-            let n = per_inf[i];
-            let u = perpendicular(&end_dir);
-            let phi0 = rng.gen_range(0.0..std::f64::consts::TAU);
-            for j in 0..n {
-                let mut placed = false;
-                for _try in 0..40 {
-                    let phi = phi0
-                        + std::f64::consts::TAU * j as f64 / n as f64
-                        + rng.gen_range(-0.35..0.35);
-                    let theta = rng.gen_range(38.0..70.0f64).to_radians();
-                    let axis = Unit::new_normalize(
-                        Rotation3::from_axis_angle(&Unit::new_normalize(end_dir), phi) * u,
-                    );
-                    let cdir = Rotation3::from_axis_angle(&axis, theta) * end_dir;
-                    let ln = rand_in(rng, params.neck_length_mm);
-                    let rn = rand_in(rng, params.neck_radius_mm).min(ri * 0.95);
-                    let rc = rand_in(rng, params.cup_radius_mm);
-                    let cup_c = end + cdir * (ln + rc * 0.8);
-                    // Keep cups apart from each other, from the pelvis and from the other
-                    // infundibula, so no two parts merge into an unplanned cavity.
-                    let clear = cups.iter().all(|(c, r)| (c - cup_c).norm() > r + rc + 1.2)
-                        && parts[1].sdf(&cup_c, k) > rc + 1.5
-                        && inf_tubes[..i].iter().all(|t| {
-                            t.iter().map(|c| c.sdf(&cup_c)).fold(f64::MAX, f64::min) > rc + 1.5
-                        });
-                    if !clear {
-                        continue;
-                    }
-                    let neck_end = end + cdir * ln;
-                    let pts = [end, neck_end, cup_c];
-                    let npts: Vec<V3> = (0..6)
-                        .map(|s| end + (cup_c - end) * (s as f64 / 5.0))
-                        .collect();
-                    let nrad: Vec<f64> = (0..6)
-                        .map(|s| {
-                            let t = s as f64 / 5.0;
-                            rn + (rc - rn) * t * t
-                        })
-                        .collect();
-                    let nt = b.node(NodeKind::CalyxTip, &cup_c, rc);
-                    b.segment(SegmentKind::Calyx, nb, nt, &npts, &nrad);
-                    tips.push(nt);
-                    cups.push((cup_c, rc));
-                    parts.push(Part::Calyx {
-                        neck: tube(&pts[..2], &[rn, rn]),
-                        cup_center: cup_c,
-                        cup_radius: rc,
-                        papilla_center: cup_c + cdir * (rc * 1.05),
-                        papilla_radius: rc * 0.55,
-                    });
-                    placed = true;
-                    break;
-                }
-                if !placed {
-                    return None;
-                }
+            let fan = d.infundibulum(params, rng, &pelvis, *base);
+            for j in 0..per_inf[i] {
+                d.place_calyx(params, rng, &fan, i, (j, per_inf[i]))?;
             }
         }
-        // Calyces of different infundibula must not touch the other infundibula either.
-        for (idx, seg) in b.segments.iter().enumerate() {
-            if seg.kind != SegmentKind::Calyx {
-                continue;
-            }
-            let cup = V3::from(*seg.points_mm.last()?);
-            let own_inf = b.segments.iter().position(|s| s.to == seg.from)?;
-            let mut inf_i = 0;
-            for (si, s) in b.segments.iter().enumerate() {
-                if s.kind == SegmentKind::Infundibulum {
-                    if si != own_inf {
-                        let d = inf_tubes[inf_i]
-                            .iter()
-                            .map(|c| c.sdf(&cup))
-                            .fold(f64::MAX, f64::min);
-                        if d < 2.0 + seg.radii_mm.last()? {
-                            return None;
-                        }
-                    }
-                    inf_i += 1;
-                }
-            }
-            let _ = idx;
-        }
-        let total_length_mm = b.segments.iter().map(|s| s.length_mm).sum();
+        d.calyces_clear_of_other_infundibula()?;
+        let total_length_mm = d.b.segments.iter().map(|s| s.length_mm).sum();
         Some(Anatomy {
-            parts,
-            blend_mm: k,
+            parts: d.parts,
+            blend_mm: d.blend_mm,
             centerline: Centerline {
                 units: "mm".into(),
                 frame: "ct".into(),
-                nodes: b.nodes,
-                segments: b.segments,
-                calyx_tips: tips,
+                nodes: d.b.nodes,
+                segments: d.b.segments,
+                calyx_tips: d.tips,
                 total_length_mm,
             },
         })
