@@ -872,6 +872,59 @@ fn convention(paths: CenterlinePaths) -> &'static str {
 }
 
 /// The level (ring index) of vertex `v`: its geodesic distance in steps; -1 if unreached.
+/// The spacing of the level rings: `step_mm`, else twice the median edge length; widened to
+/// at most 20000 rings over `max_dist` (with a warning).
+fn ring_step(
+    step_mm: Option<f64>,
+    lengths: &[f64],
+    max_dist: f64,
+    warnings: &mut Vec<String>,
+) -> std::result::Result<f64, CenterlineError> {
+    let step = match step_mm {
+        Some(s) if s.is_finite() && s > 0.0 => s,
+        Some(s) => return Err(CenterlineError::InvalidStep(s)),
+        None => {
+            let mut l = lengths.to_vec();
+            l.sort_by(f64::total_cmp);
+            2.0 * l[l.len() / 2]
+        }
+    };
+    Ok(if max_dist / step > 20_000.0 {
+        warnings.push(format!(
+            "step {step} mm would give more than 20000 rings; widened"
+        ));
+        max_dist / 20_000.0
+    } else {
+        step
+    })
+}
+
+/// Owner of every vertex: the ring just below it (node index; 0 the root, `usize::MAX`
+/// unreached), found down the shortest-path tree in the order Dijkstra settled the vertices.
+fn vertex_owners(
+    edges: &[([u32; 2], u32)],
+    (dist, pred, order): (&[f64], &[u32], &[u32]),
+    step: f64,
+    element_of: &std::collections::HashMap<(u32, i64), u32>,
+    ring_of_element: &[usize],
+) -> Vec<usize> {
+    let level = |v: u32| level_of(dist, step, v);
+    let mut owner = vec![usize::MAX; dist.len()];
+    for &v in order {
+        let p = pred[v as usize];
+        owner[v as usize] = if p == u32::MAX {
+            0
+        } else if level(p) < level(v) {
+            element_of
+                .get(&(edge_index(edges, p, v), level(v)))
+                .map_or(0, |&x| 1 + ring_of_element[x as usize])
+        } else {
+            owner[p as usize]
+        };
+    }
+    owner
+}
+
 fn level_of(dist: &[f64], step: f64, v: u32) -> i64 {
     let d = dist[v as usize];
     if d.is_finite() {
@@ -1139,26 +1192,7 @@ pub fn extract_centerline(
     }
     let max_dist = order.last().map_or(0.0, |&v| dist[v as usize]);
 
-    // Ring spacing.
-    let step = match options.step_mm {
-        Some(s) if s.is_finite() && s > 0.0 => s,
-        Some(s) => return Err(CenterlineError::InvalidStep(s)),
-        None => {
-            let mut l = lengths.clone();
-            l.sort_by(f64::total_cmp);
-            2.0 * l[l.len() / 2]
-        }
-    };
-    let step = if max_dist / step > 20_000.0 {
-        warnings.push(format!(
-            "step {step} mm would give more than 20000 rings; widened"
-        ));
-        max_dist / 20_000.0
-    } else {
-        step
-    };
-    let level = |v: u32| level_of(&dist, step, v);
-    let edge_id = |a: u32, b: u32| edge_index(&edges, a, b);
+    let step = ring_step(options.step_mm, &lengths, max_dist, &mut warnings)?;
 
     // Crossing points of the level sets with the edges, (edge, level) → element, joined
     // through the triangles into rings.
@@ -1176,21 +1210,13 @@ pub fn extract_centerline(
         (root_pos, root_radius),
         step,
     );
-    // Owner of every vertex: the ring just below it (node index), found down the shortest-path
-    // tree in the order Dijkstra settled the vertices.
-    let mut owner = vec![usize::MAX; nv];
-    for &v in &order {
-        let p = pred[v as usize];
-        owner[v as usize] = if p == u32::MAX {
-            0
-        } else if level(p) < level(v) {
-            element_of
-                .get(&(edge_id(p, v), level(v)))
-                .map_or(0, |&x| 1 + ring_of_element[x as usize])
-        } else {
-            owner[p as usize]
-        };
-    }
+    let owner = vertex_owners(
+        &edges,
+        (&dist, &pred, &order),
+        step,
+        &element_of,
+        &ring_of_element,
+    );
     // Parents: the ring one level down along the edge a ring's first element lies on, else
     // the owner of that edge's lower vertex.
     link_parents(
@@ -1204,16 +1230,13 @@ pub fn extract_centerline(
     );
 
     // Ends.
-    let is_boundary = {
-        let mut b = vec![false; nv];
-        for ((e, n), _) in edges.iter().zip(&lengths) {
-            if *n == 1 {
-                b[e[0] as usize] = true;
-                b[e[1] as usize] = true;
-            }
+    let mut is_boundary = vec![false; nv];
+    for (e, n) in &edges {
+        if *n == 1 {
+            is_boundary[e[0] as usize] = true;
+            is_boundary[e[1] as usize] = true;
         }
-        b
-    };
+    }
     let source_set: std::collections::HashSet<u32> = sources.iter().copied().collect();
     let mut owned: Vec<Vec<u32>> = vec![Vec::new(); nodes.len()];
     for &v in &order {
