@@ -925,6 +925,29 @@ fn vertex_owners(
     owner
 }
 
+/// Whether each vertex lies on an edge of one triangle (an open boundary).
+fn boundary_vertices(nv: usize, edges: &[([u32; 2], u32)]) -> Vec<bool> {
+    let mut b = vec![false; nv];
+    for (e, n) in edges {
+        if *n == 1 {
+            b[e[0] as usize] = true;
+            b[e[1] as usize] = true;
+        }
+    }
+    b
+}
+
+/// The vertices each node owns, in the order Dijkstra settled them.
+fn owned_vertices(order: &[u32], owner: &[usize], n_nodes: usize) -> Vec<Vec<u32>> {
+    let mut owned: Vec<Vec<u32>> = vec![Vec::new(); n_nodes];
+    for &v in order {
+        if owner[v as usize] != usize::MAX {
+            owned[owner[v as usize]].push(v);
+        }
+    }
+    owned
+}
+
 fn level_of(dist: &[f64], step: f64, v: u32) -> i64 {
     let d = dist[v as usize];
     if d.is_finite() {
@@ -1230,20 +1253,9 @@ pub fn extract_centerline(
     );
 
     // Ends.
-    let mut is_boundary = vec![false; nv];
-    for (e, n) in &edges {
-        if *n == 1 {
-            is_boundary[e[0] as usize] = true;
-            is_boundary[e[1] as usize] = true;
-        }
-    }
+    let is_boundary = boundary_vertices(nv, &edges);
     let source_set: std::collections::HashSet<u32> = sources.iter().copied().collect();
-    let mut owned: Vec<Vec<u32>> = vec![Vec::new(); nodes.len()];
-    for &v in &order {
-        if owner[v as usize] != usize::MAX {
-            owned[owner[v as usize]].push(v);
-        }
-    }
+    let mut owned = owned_vertices(&order, &owner, nodes.len());
     let surface = MeshSurface::new(mesh.clone());
     place_ends(
         &mut nodes,
