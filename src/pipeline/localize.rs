@@ -1185,13 +1185,10 @@ fn refine_rotated(
     ref_index: &Index,
     rotated_from: &mut HashMap<ImageId, u32>,
 ) -> Result<()> {
-    let (config, colmap, ws, progress) = (ctx.config, ctx.colmap, ctx.ws, ctx.progress);
     let set = &ctx.set;
-    let (w, h) = (set.width, set.height);
-    let opts = match_options(config);
-    let min = config.matching.min_num_matches as usize;
     let mut pair_lines = String::new();
-    let angles: Vec<Rotation> = config
+    let angles: Vec<Rotation> = ctx
+        .config
         .localization
         .rotation_angles_deg
         .iter()
@@ -1202,144 +1199,215 @@ fn refine_rotated(
         .into_iter()
         .map(|i| (i.image_id, i.name))
         .collect();
+    let names: Vec<String> = weak
+        .iter()
+        .map(|&i| set.colmap_name(&set.frames[i]))
+        .collect();
     for rot in angles {
         let root = work.join(format!("rotated_{}", rot.degrees()));
-        let img_dir = root.join(&set.video_id);
-        std::fs::create_dir_all(&img_dir).map_err(io_err(&img_dir))?;
-        let names: Vec<String> = weak
-            .iter()
-            .map(|&i| set.colmap_name(&set.frames[i]))
-            .collect();
-        weak.par_iter().try_for_each(|&i| -> Result<()> {
-            let src = ws.frames_dir(&set.video_id).join(&set.frames[i].name);
-            let img = image::open(&src)
-                .map_err(|e| Error::input(&src, format!("unreadable frame: {e}")))?
-                .to_rgb8();
-            let dst = img_dir.join(&set.frames[i].name);
-            crate::features::rotate::save_png_fast(&rot.apply(&img), &dst)
-                .map_err(Error::write(&dst))
-        })?;
-        let mask = match set.has_mask() {
-            true => {
-                let m = image::open(ws.fov_mask(&set.video_id))
-                    .map_err(|e| {
-                        Error::input(ws.fov_mask(&set.video_id), format!("unreadable mask: {e}"))
-                    })?
-                    .to_luma8();
-                let p = root.join("fov_mask.png");
-                rot.apply_gray(&m).save(&p).map_err(Error::write(&p))?;
-                Some(p)
-            }
-            false => None,
-        };
-        let scratch = root.join("rotated.db");
-        colmap.create_database(&scratch)?;
-        sift::extract_images(
-            colmap,
-            &scratch,
-            &root,
-            &names,
-            mask.as_deref(),
-            &config.sift,
-            CameraSource::Any,
-            &mut |d, t| progress.update(&format!("SIFT {}°", rot.degrees()), d, t),
-        )?;
+        let scratch = rotated_features(ctx, &root, weak, &names, rot)?;
         let scratch_db = Database::open(&scratch)?;
-
-        // Append the mapped keypoints and their descriptors to each original frame.
-        let mut rotated_desc = Vec::with_capacity(weak.len());
-        let mut offsets = Vec::with_capacity(weak.len());
-        db.transaction(|db| {
-            for (k, &i) in weak.iter().enumerate() {
-                let sid = scratch_db
-                    .image_id(&names[k])?
-                    .ok_or_else(|| Error::artifact(&scratch, "rotated frame missing"))?;
-                let kp_rot = scratch_db
-                    .read_keypoints(sid)?
-                    .unwrap_or_else(|| Keypoints::new(6, Vec::new()).unwrap());
-                let d_rot = scratch_db.read_descriptors(sid)?.unwrap_or(Descriptors {
-                    dim: 128,
-                    data: Vec::new(),
-                });
-                let qid = q_ids[i];
-                let mut kp = db
-                    .read_keypoints(qid)?
-                    .unwrap_or_else(|| Keypoints::new(6, Vec::new()).unwrap());
-                let mut desc = db.read_descriptors(qid)?.unwrap_or(Descriptors {
-                    dim: 128,
-                    data: Vec::new(),
-                });
-                let mapped = rot.keypoints_to_original(&kp_rot, w, h);
-                let start = kp.append(&mapped).ok_or_else(|| {
-                    Error::Internal(
-                        "keypoint column counts differ between frame and rotated copy".into(),
-                    )
-                })?;
-                desc.data.extend_from_slice(&d_rot.data);
-                db.write_keypoints(qid, &kp)?;
-                db.write_descriptors(qid, &desc)?;
-                rotated_from.entry(qid).or_insert(start as u32);
-                offsets.push(start as u32);
-                rotated_desc.push(DescriptorMatrix::from_descriptors(&d_rot));
-            }
-            Ok(())
-        })?;
-
-        // Match each rotated copy against the reference frames it retrieves.
-        let rotated_words = vocabulary.words_of_all(&rotated_desc);
-        let jobs: Vec<(usize, usize)> = weak
-            .iter()
-            .enumerate()
-            .flat_map(|(k, _)| {
-                ref_index
-                    .top_k(&rotated_words[k], config.retrieval.top_k as usize, |_| {
-                        false
-                    })
-                    .into_iter()
-                    .map(move |(j, _)| (k, j))
-            })
-            .collect();
-        let total = jobs.len() as u64;
-        let done = std::sync::atomic::AtomicU64::new(0);
-        let found: Vec<Vec<(u32, u32)>> = jobs
-            .par_iter()
-            .map(|&(k, j)| {
-                let m = match_descriptors(&rotated_desc[k], &ref_desc[j], &opts);
-                progress.update(
-                    "rotated matching",
-                    done.fetch_add(1, std::sync::atomic::Ordering::Relaxed) + 1,
-                    total,
-                );
-                m
-            })
-            .collect();
-        db.transaction(|db| {
-            for (&(k, j), m) in jobs.iter().zip(&found) {
-                if m.len() < min {
-                    continue;
-                }
-                let (qid, rid) = (q_ids[weak[k]], ref_ids[j]);
-                let own = db.read_matches(qid, rid)?.unwrap_or_default();
-                let Some((merged, added)) = merge_copy_matches(own, m, offsets[k], min) else {
-                    continue;
-                };
-                db.write_matches(qid, rid, &merged)?;
-                db.delete_two_view_geometry(qid, rid)?;
-                db.record_provenance(qid, rid, "rotation_refined", rot.degrees(), added)?;
-                let ref_name = ref_names
-                    .get(&rid)
-                    .ok_or_else(|| Error::artifact(db.path(), format!("image {rid} missing")))?;
-                pair_lines += &format!("{} {}\n", set.colmap_name(&set.frames[weak[k]]), ref_name);
-            }
-            Ok(())
-        })?;
+        let copies = append_copies(
+            db,
+            &scratch_db,
+            (weak, &names, q_ids),
+            (set.width, set.height),
+            rot,
+            rotated_from,
+        )?;
+        pair_lines += &match_copies(
+            ctx,
+            db,
+            &copies,
+            (weak, q_ids),
+            (ref_ids, ref_desc, &ref_names),
+            (vocabulary, ref_index),
+            rot,
+        )?;
         drop(scratch_db);
         let _ = std::fs::remove_dir_all(&root);
     }
     let pairs_file = work.join("pairs_rotated.txt");
     write_atomic(&pairs_file, pair_lines.as_bytes())?;
-    verify(colmap, db.path(), &pairs_file, config, progress)?;
+    verify(ctx.colmap, db.path(), &pairs_file, ctx.config, ctx.progress)?;
     Ok(())
+}
+
+/// The `weak` frames (COLMAP names `names`) rotated by `rot` under `root`, with the FOV mask
+/// rotated alike, and their SIFT features in a scratch database (its path).
+fn rotated_features(
+    ctx: &Ctx,
+    root: &Path,
+    weak: &[usize],
+    names: &[String],
+    rot: Rotation,
+) -> Result<PathBuf> {
+    let (config, ws, set) = (ctx.config, ctx.ws, &ctx.set);
+    let img_dir = root.join(&set.video_id);
+    std::fs::create_dir_all(&img_dir).map_err(io_err(&img_dir))?;
+    weak.par_iter().try_for_each(|&i| -> Result<()> {
+        let src = ws.frames_dir(&set.video_id).join(&set.frames[i].name);
+        let img = image::open(&src)
+            .map_err(|e| Error::input(&src, format!("unreadable frame: {e}")))?
+            .to_rgb8();
+        let dst = img_dir.join(&set.frames[i].name);
+        crate::features::rotate::save_png_fast(&rot.apply(&img), &dst).map_err(Error::write(&dst))
+    })?;
+    let mask = match set.has_mask() {
+        true => {
+            let m = image::open(ws.fov_mask(&set.video_id))
+                .map_err(|e| {
+                    Error::input(ws.fov_mask(&set.video_id), format!("unreadable mask: {e}"))
+                })?
+                .to_luma8();
+            let p = root.join("fov_mask.png");
+            rot.apply_gray(&m).save(&p).map_err(Error::write(&p))?;
+            Some(p)
+        }
+        false => None,
+    };
+    let scratch = root.join("rotated.db");
+    ctx.colmap.create_database(&scratch)?;
+    sift::extract_images(
+        ctx.colmap,
+        &scratch,
+        root,
+        names,
+        mask.as_deref(),
+        &config.sift,
+        CameraSource::Any,
+        &mut |d, t| {
+            ctx.progress
+                .update(&format!("SIFT {}°", rot.degrees()), d, t)
+        },
+    )?;
+    Ok(scratch)
+}
+
+/// The rotated copies' descriptors and, for each, where its keypoints start among its
+/// frame's.
+struct Copies {
+    descriptors: Vec<DescriptorMatrix>,
+    offsets: Vec<u32>,
+}
+
+/// Append each rotated copy's keypoints (mapped back to the frame of `w × h`) and
+/// descriptors to its original frame in `db`; the first copy's start is kept in
+/// `rotated_from`.
+fn append_copies(
+    db: &mut Database,
+    scratch_db: &Database,
+    (weak, names, q_ids): (&[usize], &[String], &[ImageId]),
+    (w, h): (u32, u32),
+    rot: Rotation,
+    rotated_from: &mut HashMap<ImageId, u32>,
+) -> Result<Copies> {
+    let mut descriptors = Vec::with_capacity(weak.len());
+    let mut offsets = Vec::with_capacity(weak.len());
+    db.transaction(|db| {
+        for (k, &i) in weak.iter().enumerate() {
+            let sid = scratch_db
+                .image_id(&names[k])?
+                .ok_or_else(|| Error::artifact(scratch_db.path(), "rotated frame missing"))?;
+            let kp_rot = scratch_db
+                .read_keypoints(sid)?
+                .unwrap_or_else(|| Keypoints::new(6, Vec::new()).unwrap());
+            let d_rot = scratch_db.read_descriptors(sid)?.unwrap_or(Descriptors {
+                dim: 128,
+                data: Vec::new(),
+            });
+            let qid = q_ids[i];
+            let mut kp = db
+                .read_keypoints(qid)?
+                .unwrap_or_else(|| Keypoints::new(6, Vec::new()).unwrap());
+            let mut desc = db.read_descriptors(qid)?.unwrap_or(Descriptors {
+                dim: 128,
+                data: Vec::new(),
+            });
+            let mapped = rot.keypoints_to_original(&kp_rot, w, h);
+            let start = kp.append(&mapped).ok_or_else(|| {
+                Error::Internal(
+                    "keypoint column counts differ between frame and rotated copy".into(),
+                )
+            })?;
+            desc.data.extend_from_slice(&d_rot.data);
+            db.write_keypoints(qid, &kp)?;
+            db.write_descriptors(qid, &desc)?;
+            rotated_from.entry(qid).or_insert(start as u32);
+            offsets.push(start as u32);
+            descriptors.push(DescriptorMatrix::from_descriptors(&d_rot));
+        }
+        Ok(())
+    })?;
+    Ok(Copies {
+        descriptors,
+        offsets,
+    })
+}
+
+/// Match each rotated copy against the reference frames it retrieves and merge the matches
+/// into its frame's (recorded as `rotation_refined`); the pairs to verify, one line each.
+fn match_copies(
+    ctx: &Ctx,
+    db: &mut Database,
+    copies: &Copies,
+    (weak, q_ids): (&[usize], &[ImageId]),
+    (ref_ids, ref_desc, ref_names): (&[ImageId], &[DescriptorMatrix], &HashMap<ImageId, String>),
+    (vocabulary, ref_index): (&Vocabulary, &Index),
+    rot: Rotation,
+) -> Result<String> {
+    let (config, set) = (ctx.config, &ctx.set);
+    let opts = match_options(config);
+    let min = config.matching.min_num_matches as usize;
+    let rotated_words = vocabulary.words_of_all(&copies.descriptors);
+    let jobs: Vec<(usize, usize)> = weak
+        .iter()
+        .enumerate()
+        .flat_map(|(k, _)| {
+            ref_index
+                .top_k(&rotated_words[k], config.retrieval.top_k as usize, |_| {
+                    false
+                })
+                .into_iter()
+                .map(move |(j, _)| (k, j))
+        })
+        .collect();
+    let total = jobs.len() as u64;
+    let done = std::sync::atomic::AtomicU64::new(0);
+    let found: Vec<Vec<(u32, u32)>> = jobs
+        .par_iter()
+        .map(|&(k, j)| {
+            let m = match_descriptors(&copies.descriptors[k], &ref_desc[j], &opts);
+            ctx.progress.update(
+                "rotated matching",
+                done.fetch_add(1, std::sync::atomic::Ordering::Relaxed) + 1,
+                total,
+            );
+            m
+        })
+        .collect();
+    let mut pair_lines = String::new();
+    db.transaction(|db| {
+        for (&(k, j), m) in jobs.iter().zip(&found) {
+            if m.len() < min {
+                continue;
+            }
+            let (qid, rid) = (q_ids[weak[k]], ref_ids[j]);
+            let own = db.read_matches(qid, rid)?.unwrap_or_default();
+            let Some((merged, added)) = merge_copy_matches(own, m, copies.offsets[k], min) else {
+                continue;
+            };
+            db.write_matches(qid, rid, &merged)?;
+            db.delete_two_view_geometry(qid, rid)?;
+            db.record_provenance(qid, rid, "rotation_refined", rot.degrees(), added)?;
+            let ref_name = ref_names
+                .get(&rid)
+                .ok_or_else(|| Error::artifact(db.path(), format!("image {rid} missing")))?;
+            pair_lines += &format!("{} {}\n", set.colmap_name(&set.frames[weak[k]]), ref_name);
+        }
+        Ok(())
+    })?;
+    Ok(pair_lines)
 }
 
 /// A frame's own matches to a reference frame with its rotated copy's (copy keypoint `a` is
