@@ -8,7 +8,8 @@ use std::sync::OnceLock;
 
 use nalgebra::{Quaternion, UnitQuaternion, Vector3};
 use raul::config::PhantomConfig;
-use raul::synth::{self, em, mesh::Mesh, Preset, SynthOptions, SynthSummary};
+use raul::geometry::mesh::TriMesh;
+use raul::synth::{self, em, Preset, SynthOptions, SynthSummary};
 
 const SEED: u64 = 7;
 
@@ -232,32 +233,30 @@ fn config_runs_as_is_and_matches_the_truth() {
 #[test]
 fn mesh_is_closed_and_on_the_implicit_surface() {
     let p = &fixture().phantoms[0];
-    let mesh = Mesh::read_ply(&p.mesh_ply).unwrap();
-    assert!(mesh.triangles.len() > 1000);
+    // Read back by the reader every stage uses.
+    let mesh = TriMesh::read(&p.mesh_ply).unwrap();
+    assert!(mesh.triangles().len() > 1000);
     assert_eq!(
-        mesh.open_or_nonmanifold_edges(),
+        mesh.edges().iter().filter(|(_, n)| *n != 2).count(),
         0,
         "every edge in exactly two triangles"
     );
     let stl = std::fs::read(&p.mesh_stl).unwrap();
     let n = u32::from_le_bytes([stl[80], stl[81], stl[82], stl[83]]) as usize;
-    assert_eq!(n, mesh.triangles.len());
+    assert_eq!(n, mesh.triangles().len());
     assert_eq!(stl.len(), 84 + 50 * n);
+    assert_eq!(TriMesh::read(&p.mesh_stl).unwrap().triangles().len(), n);
     let anatomy = synth::phantom_anatomy(Preset::Tiny, SEED, 0).unwrap();
     let voxel = 0.5;
     let worst = mesh
-        .vertices
+        .vertices()
         .iter()
-        .map(|v| {
-            anatomy
-                .sdf(&Vector3::new(v[0] as f64, v[1] as f64, v[2] as f64))
-                .abs()
-        })
+        .map(|v| anatomy.sdf(&v.coords).abs())
         .fold(0.0, f64::max);
     assert!(worst < voxel, "a vertex is {worst} mm off the surface");
     println!(
         "mesh: {} triangles, worst |sdf| {worst:.4} mm",
-        mesh.triangles.len()
+        mesh.triangles().len()
     );
 }
 

@@ -11,7 +11,7 @@ use nalgebra::Vector3;
 
 use super::anatomy::Anatomy;
 use crate::atomic::write_atomic;
-use crate::error::{Error, Result};
+use crate::error::Result;
 
 type V3 = Vector3<f64>;
 
@@ -199,90 +199,5 @@ impl Mesh {
 
     pub fn write_ply(&self, path: &Path) -> Result<()> {
         write_atomic(path, &self.ply_bytes())
-    }
-
-    /// Read a binary little-endian PLY with float vertex properties (x, y, z first) and a
-    /// triangle face list (`list uchar int|uint`), as written by [`Mesh::write_ply`].
-    pub fn read_ply(path: &Path) -> Result<Mesh> {
-        let bytes = std::fs::read(path).map_err(crate::error::io_err(path))?;
-        let bad = |m: &str| Error::input(path, format!("not a supported PLY file: {m}"));
-        let end = b"end_header\n";
-        let hend = bytes
-            .windows(end.len())
-            .position(|w| w == end)
-            .ok_or_else(|| bad("no end_header"))?
-            + end.len();
-        let header = std::str::from_utf8(&bytes[..hend]).map_err(|_| bad("header is not text"))?;
-        if !header.contains("format binary_little_endian 1.0") {
-            return Err(bad("only binary_little_endian is read"));
-        }
-        let (mut nv, mut nf, mut vprops, mut element) = (0usize, 0usize, 0usize, "");
-        for line in header.lines() {
-            let w: Vec<&str> = line.split_whitespace().collect();
-            match w.as_slice() {
-                ["element", "vertex", n] => {
-                    nv = n.parse().map_err(|_| bad("vertex count"))?;
-                    element = "vertex";
-                }
-                ["element", "face", n] => {
-                    nf = n.parse().map_err(|_| bad("face count"))?;
-                    element = "face";
-                }
-                ["property", "float", _] if element == "vertex" => vprops += 1,
-                ["property", t, _] if element == "vertex" => {
-                    return Err(bad(&format!("vertex property type {t}")))
-                }
-                _ => {}
-            }
-        }
-        if vprops < 3 {
-            return Err(bad("vertices need float x, y, z"));
-        }
-        let mut at = hend;
-        let f32_at = |at: &mut usize| -> Result<f32> {
-            let b = bytes.get(*at..*at + 4).ok_or_else(|| bad("truncated"))?;
-            *at += 4;
-            Ok(f32::from_le_bytes([b[0], b[1], b[2], b[3]]))
-        };
-        let mut mesh = Mesh::default();
-        for _ in 0..nv {
-            let mut v = [0f32; 3];
-            for (k, c) in (0..vprops).map(|k| (k, f32_at(&mut at))) {
-                if k < 3 {
-                    v[k] = c?;
-                }
-            }
-            mesh.vertices.push(v);
-        }
-        for _ in 0..nf {
-            let count = *bytes.get(at).ok_or_else(|| bad("truncated"))?;
-            at += 1;
-            if count != 3 {
-                return Err(bad("only triangles are read"));
-            }
-            let mut t = [0u32; 3];
-            for c in &mut t {
-                let b = bytes.get(at..at + 4).ok_or_else(|| bad("truncated"))?;
-                at += 4;
-                *c = u32::from_le_bytes([b[0], b[1], b[2], b[3]]);
-                if *c as usize >= nv {
-                    return Err(bad("face index out of range"));
-                }
-            }
-            mesh.triangles.push(t);
-        }
-        Ok(mesh)
-    }
-
-    /// Edges used by other than exactly two triangles (0 for a closed manifold mesh).
-    pub fn open_or_nonmanifold_edges(&self) -> usize {
-        let mut count: HashMap<(u32, u32), u32> = HashMap::new();
-        for t in &self.triangles {
-            for k in 0..3 {
-                let (a, b) = (t[k], t[(k + 1) % 3]);
-                *count.entry((a.min(b), a.max(b))).or_default() += 1;
-            }
-        }
-        count.values().filter(|&&c| c != 2).count()
     }
 }
