@@ -248,19 +248,6 @@ fn main() {
             &std::fs::read_to_string(truth_dir.join("centerline.json")).unwrap(),
         )
         .unwrap();
-        let tips: Vec<Point3<f64>> = tc["calyx_tips"]
-            .as_array()
-            .unwrap()
-            .iter()
-            .map(|i| {
-                let p = &tc["nodes"][i.as_u64().unwrap() as usize]["position_mm"];
-                Point3::new(
-                    p[0].as_f64().unwrap(),
-                    p[1].as_f64().unwrap(),
-                    p[2].as_f64().unwrap(),
-                )
-            })
-            .collect();
         let node_pos = |n: u64| {
             let p = &tc["nodes"][n as usize]["position_mm"];
             Point3::new(
@@ -269,30 +256,30 @@ fn main() {
                 p[2].as_f64().unwrap(),
             )
         };
-        let tip_segment = |tip: u64| {
-            tc["segments"]
-                .as_array()
-                .unwrap()
-                .iter()
-                .find(|s| s["to"].as_u64() == Some(tip))
-                .unwrap()
-                .clone()
-        };
-        let truth_fork: Vec<Point3<f64>> = tc["calyx_tips"]
-            .as_array()
-            .unwrap()
-            .iter()
-            .map(|i| node_pos(tip_segment(i.as_u64().unwrap())["from"].as_u64().unwrap()))
-            .collect();
-        let truth_len: Vec<f64> = tc["calyx_tips"]
+        // Each truth calyx's tip node and the segment that ends there.
+        let truth_tips: Vec<(u64, &Value)> = tc["calyx_tips"]
             .as_array()
             .unwrap()
             .iter()
             .map(|i| {
-                tip_segment(i.as_u64().unwrap())["length_mm"]
-                    .as_f64()
+                let tip = i.as_u64().unwrap();
+                let segment = tc["segments"]
+                    .as_array()
                     .unwrap()
+                    .iter()
+                    .find(|s| s["to"].as_u64() == Some(tip))
+                    .unwrap();
+                (tip, segment)
             })
+            .collect();
+        let tips: Vec<Point3<f64>> = truth_tips.iter().map(|(t, _)| node_pos(*t)).collect();
+        let truth_fork: Vec<Point3<f64>> = truth_tips
+            .iter()
+            .map(|(_, s)| node_pos(s["from"].as_u64().unwrap()))
+            .collect();
+        let truth_len: Vec<f64> = truth_tips
+            .iter()
+            .map(|(_, s)| s["length_mm"].as_f64().unwrap())
             .collect();
         let pairing: Vec<usize> = tips
             .iter()

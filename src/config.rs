@@ -1204,8 +1204,6 @@ impl PhantomConfig {
     }
 }
 
-/// The study's own groups (`study::GROUPS`): a group is compared by its exact name, so
-/// spellings of these are made these, and near misses refused.
 /// Keys an earlier version read, with what replaced them (said when one is found).
 const REPLACED_KEYS: [(&str, &str); 1] = [(
     "calyx_reach",
@@ -1214,6 +1212,8 @@ const REPLACED_KEYS: [(&str, &str); 1] = [(
      is inside (default 0.55; README, \"Calyces reached and missed\")",
 )];
 
+/// The study's own groups (`study::GROUPS`): a group is compared by its exact name, so
+/// spellings of these are made these, and near misses refused.
 const KNOWN_GROUPS: [&str; 3] = ["expert", "high_pgy", "low_pgy"];
 
 /// `Low_PGY` and `low-pgy` are `low_pgy`; `lowpgy` or `hihg_pgy` is refused with the group it

@@ -524,16 +524,16 @@ impl Block {
         })
     }
 
-    /// The pose in `row`, `None` when a value is missing; a quaternion far from unit norm is
-    /// an error.
+    /// The pose in `row`, `None` when a value is missing (every value is still read: a bad
+    /// one is an error); a quaternion far from unit norm is an error.
     fn pose(&self, row: &Row) -> std::result::Result<Option<EmPose>, String> {
-        let mut vals = [0.0; 7];
-        for (slot, &k) in vals.iter_mut().zip(self.q.iter().chain(&self.t)) {
-            match row.num(k)? {
-                Some(x) => *slot = x,
-                None => return self.rest_checked(row, k).map(|_| None),
-            }
+        let mut read = [None; 7];
+        for (slot, &k) in read.iter_mut().zip(self.q.iter().chain(&self.t)) {
+            *slot = row.num(k)?;
         }
+        let Some(vals) = read.into_iter().collect::<Option<Vec<f64>>>() else {
+            return Ok(None);
+        };
         let q = Quaternion::new(vals[0], vals[1], vals[2], vals[3]);
         let n = q.norm();
         if (n - 1.0).abs() > 0.05 {
@@ -551,20 +551,6 @@ impl Block {
             position_mm: Vector3::new(vals[4], vals[5], vals[6]),
             error,
         }))
-    }
-
-    /// The pose's values after column `missing` are still read (a bad one is an error, as
-    /// when every value is there).
-    fn rest_checked(&self, row: &Row, missing: usize) -> std::result::Result<(), String> {
-        let cols: Vec<usize> = self.q.iter().chain(&self.t).copied().collect();
-        let from = cols
-            .iter()
-            .position(|&k| k == missing)
-            .map_or(cols.len(), |i| i + 1);
-        for &k in &cols[from..] {
-            row.num(k)?;
-        }
-        Ok(())
     }
 }
 

@@ -182,9 +182,10 @@ pub fn run(
     }
 
     // Every query, `jobs` at a time; one failing does not stop the others.
-    let localizations = localize_step(config, ws, colmap, force, jobs, &ahead, &log, &|i| {
+    let done = localize_queries(config, ws, colmap, force, jobs, &ahead, &|i| {
         step_progress(3 + i)
     });
+    let localizations = record_localizations(config, done, &log);
     // The extraction ahead has stopped by now (its queries were waited for): finish it.
     drop(extracting);
     stop_if_interrupted()?;
@@ -284,21 +285,14 @@ fn ct_steps(
     })
 }
 
-/// Every query localized, `jobs` at a time, each recorded as its own step; one failing does
-/// not stop the others. The summaries of those that were.
-#[allow(clippy::too_many_arguments)]
-fn localize_step(
+/// Each query's localization (`localize_queries`' outcomes, in config order) recorded as its
+/// own step; the summaries of those localized.
+fn record_localizations(
     config: &PhantomConfig,
-    ws: &Workspace,
-    colmap: &Colmap,
-    force: bool,
-    jobs: usize,
-    ahead: &WorkOrder,
+    done: Vec<Option<Localized>>,
     log: &StepLog,
-    progress_of: &(dyn Fn(usize) -> Progress + Sync),
 ) -> Vec<LocalizeSummary> {
     let mut localizations = Vec::new();
-    let done = localize_queries(config, ws, colmap, force, jobs, ahead, progress_of);
     for (q, outcome) in config.query.iter().zip(done) {
         let Some((seconds, r)) = outcome else {
             continue;
