@@ -41,7 +41,8 @@ use super::dijkstra::Queued;
 use super::inscribed::{inscribed_paths, EndSpec};
 use crate::atomic::write_json_atomic;
 use crate::error::{Error, Result};
-use crate::geometry::mesh::{write_polyline_ply, MeshSurface, TriMesh};
+use crate::geometry::mesh::{MeshSurface, TriMesh};
+use crate::geometry::ply;
 
 /// Options of the skeletonization (config `[centerline]`).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -176,7 +177,7 @@ impl Centerline {
             .iter()
             .map(|n| Point3::from(n.position_mm))
             .collect();
-        write_polyline_ply(path, &pts, &self.edges())
+        ply::write_polyline(path, &pts, &self.edges())
     }
 }
 
@@ -1611,7 +1612,7 @@ mod tests {
 mod synthetic_phantom {
     use super::*;
     use crate::synth::anatomy::{Anatomy, AnatomyParams};
-    use crate::synth::mesh::Mesh;
+    use crate::synth::mesh::ct_surface;
 
     /// The synthetic kidney (`full`: the demo and bench presets' anatomy; else the tiny
     /// preset's) and its centerline, from its marching-cubes surface as `raul synth` writes it.
@@ -1626,13 +1627,7 @@ mod synthetic_phantom {
             AnatomyParams::small()
         };
         let anatomy = Anatomy::generate(&params, seed).unwrap();
-        let m = Mesh::from_anatomy(&anatomy, 0.4);
-        let verts = m
-            .vertices
-            .iter()
-            .map(|v| Point3::new(v[0] as f64, v[1] as f64, v[2] as f64))
-            .collect();
-        let mesh = TriMesh::new(verts, m.triangles.clone()).unwrap();
+        let mesh = ct_surface(&anatomy, 0.4).unwrap();
         let c = extract_centerline(&mesh, None, options).unwrap();
         (anatomy, c)
     }

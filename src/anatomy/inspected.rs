@@ -217,58 +217,40 @@ pub fn inspected_surface(
     (summary, seen)
 }
 
-/// The mesh with its seen vertices green and the others grey (ASCII PLY with per-vertex
-/// colours), written atomically.
+/// The mesh with its seen vertices green and the others grey (PLY with per-vertex colours),
+/// written atomically.
 pub fn write_seen_ply(path: &Path, surface: &MeshSurface, vertex_seen: &[bool]) -> Result<()> {
-    let mesh = surface.mesh();
-    let mut s = format!(
-        "ply\nformat ascii 1.0\ncomment RAUL inspected surface: green seen, grey not\n\
-         element vertex {}\nproperty float x\nproperty float y\nproperty float z\n\
-         property uchar red\nproperty uchar green\nproperty uchar blue\n\
-         element face {}\nproperty list uchar int vertex_indices\nend_header\n",
-        mesh.vertices().len(),
-        mesh.triangles().len()
-    );
-    for (v, p) in mesh.vertices().iter().enumerate() {
-        let (r, g, b) = if vertex_seen.get(v).copied().unwrap_or(false) {
-            SEEN_RGB
-        } else {
-            UNSEEN_RGB
-        };
-        s += &format!("{} {} {} {r} {g} {b}\n", p.x as f32, p.y as f32, p.z as f32);
-    }
-    for t in mesh.triangles() {
-        s += &format!("3 {} {} {}\n", t[0], t[1], t[2]);
-    }
-    crate::atomic::write_atomic(path, s.as_bytes())
+    let colours: Vec<[u8; 3]> = (0..surface.mesh().vertices().len())
+        .map(|v| {
+            let (r, g, b) = if vertex_seen.get(v).copied().unwrap_or(false) {
+                SEEN_RGB
+            } else {
+                UNSEEN_RGB
+            };
+            [r, g, b]
+        })
+        .collect();
+    let mut ply = surface
+        .mesh()
+        .ply(&["RAUL inspected surface: green seen, grey not"]);
+    ply.colours = Some(&colours);
+    crate::geometry::ply::write(path, &ply)
 }
 
 /// The vertices of a `seen.ply` this module wrote, and whether each was seen (green).
 pub fn read_seen_ply(path: &Path) -> Result<Vec<(Point3<f64>, bool)>> {
-    let text = std::fs::read_to_string(path).map_err(crate::error::io_err(path))?;
-    let bad = |m: &str| crate::error::Error::artifact(path, m.to_string());
-    let (header, body) = text
-        .split_once("end_header\n")
-        .ok_or_else(|| bad("no end_header"))?;
-    let n: usize = header
-        .lines()
-        .find_map(|l| l.strip_prefix("element vertex "))
-        .and_then(|n| n.trim().parse().ok())
-        .ok_or_else(|| bad("no vertex count"))?;
-    body.lines()
-        .take(n)
-        .map(|l| {
-            let v: Vec<f64> = l
-                .split_whitespace()
-                .filter_map(|x| x.parse().ok())
-                .collect();
-            if v.len() != 6 {
-                return Err(bad("expected x y z red green blue per vertex"));
-            }
-            let rgb = (v[3] as u8, v[4] as u8, v[5] as u8);
-            Ok((Point3::new(v[0], v[1], v[2]), rgb == SEEN_RGB))
-        })
-        .collect()
+    let bytes = std::fs::read(path).map_err(crate::error::io_err(path))?;
+    let bad = |m: String| crate::error::Error::artifact(path, m);
+    let ply = crate::geometry::ply::parse(&bytes).map_err(bad)?;
+    if ply.colours.len() != ply.vertices.len() {
+        return Err(bad("expected x y z red green blue per vertex".into()));
+    }
+    Ok(ply
+        .vertices
+        .into_iter()
+        .zip(ply.colours)
+        .map(|(p, [r, g, b])| (p, (r, g, b) == SEEN_RGB))
+        .collect())
 }
 
 #[cfg(test)]
@@ -385,8 +367,9 @@ mod tests {
         assert_eq!((none.frames_used, none.seen_mm2), (0, 0.0));
         let d = tempfile::tempdir().unwrap();
         write_seen_ply(&d.path().join("seen.ply"), &surface, &seen).unwrap();
-        let text = std::fs::read_to_string(d.path().join("seen.ply")).unwrap();
-        assert!(text.contains("property uchar green") && text.contains(" 40 170 70\n"));
+        let bytes = std::fs::read(d.path().join("seen.ply")).unwrap();
+        assert!(String::from_utf8_lossy(&bytes).contains("property uchar green"));
+        assert!(bytes.windows(3).any(|w| w == [40, 170, 70]));
         let back = read_seen_ply(&d.path().join("seen.ply")).unwrap();
         assert_eq!(back.len(), seen.len());
         assert!(back.iter().zip(&seen).all(|(b, s)| b.1 == *s));

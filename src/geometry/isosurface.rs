@@ -138,7 +138,7 @@ pub fn labelmap_surface(
             p
         }
     };
-    let (vertices, triangles) = marching_tetrahedra(dims, &field, to_mm);
+    let (vertices, triangles) = marching_tetrahedra(dims, &field, to_mm, |p| p);
     let mut vertices = vertices;
     let voxel_volume = voxels as f64 * map.voxel_volume_mm3();
     taubin_smooth(&mut vertices, &triangles, options.smoothing_iterations);
@@ -218,26 +218,29 @@ const TETS: [[usize; 4]; 6] = [
     [0, 4, 6, 7],
 ];
 
-/// The zero level set of `values` (a `dims` grid, x fastest; negative inside) with vertex
-/// positions from `to_mm(x, y, z)` of fractional grid coordinates; triangles face outward
-/// (towards positive values) whatever the handedness of `to_mm`.
-pub fn marching_tetrahedra(
+/// The zero level set of `values` (a `dims` grid, x fastest; negative inside), RAUL's one
+/// mesher (the labelmap surface here, the synthetic phantom's CT surface in `synth::mesh`, the
+/// test meshes): grid node `(x, y, z)` lies at `to_mm(x, y, z)`, a vertex where the values
+/// change sign along an edge of a tetrahedron, linearly between the edge's nodes in mm. Each
+/// vertex is stored as `store` returns it (the synthetic phantom rounds to `f32`, the precision
+/// it writes, so that the orientation test sees the written corners). Triangles face outward
+/// (towards positive values) whatever the handedness of `to_mm`. A node exactly at 0 must be
+/// nudged by the caller (it would give coincident vertices).
+pub fn marching_tetrahedra<T: Copy + Into<f64>>(
     dims: [usize; 3],
-    values: &[f32],
+    values: &[T],
     to_mm: impl Fn(f64, f64, f64) -> Point3<f64>,
+    store: impl Fn(Point3<f64>) -> Point3<f64>,
 ) -> (Vec<Point3<f64>>, Vec<[u32; 3]>) {
     let index = |x: usize, y: usize, z: usize| (z * dims[1] + y) * dims[0] + x;
-    let grid = |i: usize| {
-        (
+    let pos = |i: usize| {
+        to_mm(
             (i % dims[0]) as f64,
             ((i / dims[0]) % dims[1]) as f64,
             (i / (dims[0] * dims[1])) as f64,
         )
     };
-    let pos = |i: usize| {
-        let (x, y, z) = grid(i);
-        to_mm(x, y, z)
-    };
+    let value = |i: usize| -> f64 { values[i].into() };
     let mut vertices: Vec<Point3<f64>> = Vec::new();
     let mut on_edge: HashMap<(usize, usize), u32> = HashMap::new();
     let mut triangles = Vec::new();
@@ -247,27 +250,23 @@ pub fn marching_tetrahedra(
                 let corners: [usize; 8] = std::array::from_fn(|c| {
                     index(x + (c & 1), y + ((c >> 1) & 1), z + ((c >> 2) & 1))
                 });
-                let inside = corners.iter().filter(|&&c| values[c] < 0.0).count();
+                let inside = corners.iter().filter(|&&c| value(c) < 0.0).count();
                 if inside == 0 || inside == 8 {
                     continue;
                 }
                 for tet in TETS {
                     let t = tet.map(|c| corners[c]);
                     let (ins, outs): (Vec<usize>, Vec<usize>) =
-                        t.iter().partition(|&&c| values[c] < 0.0);
+                        t.iter().partition(|&&c| value(c) < 0.0);
                     if ins.is_empty() || outs.is_empty() {
                         continue;
                     }
                     let mut vert = |a: usize, b: usize| -> u32 {
                         *on_edge.entry((a.min(b), a.max(b))).or_insert_with(|| {
-                            let (va, vb) = (values[a] as f64, values[b] as f64);
+                            let (va, vb) = (value(a), value(b));
                             let s = va / (va - vb);
-                            let (ga, gb) = (grid(a), grid(b));
-                            vertices.push(to_mm(
-                                ga.0 + (gb.0 - ga.0) * s,
-                                ga.1 + (gb.1 - ga.1) * s,
-                                ga.2 + (gb.2 - ga.2) * s,
-                            ));
+                            let (pa, pb) = (pos(a), pos(b));
+                            vertices.push(store(pa + (pb - pa) * s));
                             (vertices.len() - 1) as u32
                         })
                     };
@@ -297,9 +296,6 @@ pub fn marching_tetrahedra(
                     };
                     let outward = centroid(&outs) - centroid(&ins);
                     for mut tri in tris {
-                        if tri[0] == tri[1] || tri[1] == tri[2] || tri[0] == tri[2] {
-                            continue;
-                        }
                         let [p0, p1, p2] = tri.map(|v| vertices[v as usize]);
                         if (p1 - p0).cross(&(p2 - p0)).dot(&outward) < 0.0 {
                             tri.swap(1, 2);

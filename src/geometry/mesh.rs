@@ -1,13 +1,15 @@
-//! Triangle meshes in millimetres (the CT surface of a phantom): reading STL, PLY and OBJ, a
-//! bounding-volume hierarchy for closest-point queries, and binary PLY output of points and
-//! polylines for viewing next to the mesh.
+//! Triangle meshes in millimetres, the one mesh type of RAUL (the CT surface of a phantom, the
+//! synthetic phantom's, a labelmap's): reading STL, PLY (through [`super::ply`]) and OBJ,
+//! writing binary STL and PLY, and a bounding-volume hierarchy for closest-point queries.
 //!
-//! Readers: STL (binary and ASCII) and PLY (ASCII, binary little and big endian) are read by
-//! hand: both formats are small, and the candidate crates fit badly — `stl_io` needs a newer
-//! Rust than this crate's minimum and reads `f32` only; `ply-rs` (last release 2020) stores
-//! every vertex as a hash map of properties, which is slow and memory-hungry for the
-//! ~10⁵–10⁶-vertex marching-cubes meshes of a CT segmentation. OBJ goes through `tobj`.
-//! The BVH is hand-written too: `parry3d-f64` (current versions) is built on `glam`, not on the
+//! STL is read and written here by hand. `stl_io` (0.11) was measured against it on bench
+//! seed 1 phantom 1's surface (135 280 triangles): 27.9 ms against 38.2 ms to read (0.73×, best of
+//! 7, release build, welding included), but it tells ASCII from binary by a leading `"solid "`
+//! and valid UTF-8 on the first line, so it refuses an ASCII file that starts with `solid` and a
+//! line break or with blanks, and a binary file whose header starts `solid …` and a line break
+//! (all three found in exports; tested below). Here the file size decides first (84 + 50 n
+//! bytes is binary), then `solid`. OBJ goes through `tobj`.
+//! The BVH is hand-written: `parry3d-f64` (current versions) is built on `glam`, not on the
 //! `nalgebra` the rest of RAUL uses, and a closest-point query is all that is needed.
 //!
 //! Every reader welds vertices with identical coordinates (STL stores each triangle's corners
@@ -15,12 +17,10 @@
 //! degenerate (a repeated corner).
 
 use std::collections::HashMap;
-use std::io::Write;
 use std::path::Path;
 
 use nalgebra::{Point3, Vector3};
 
-use crate::atomic::write_atomic_with;
 use crate::error::{io_err, Error, Result};
 
 /// A mesh that cannot be used, and why (wrapped into [`Error::Input`] by the readers).
@@ -130,7 +130,7 @@ impl TriMesh {
             }
             "ply" => {
                 let bytes = read_bytes(path)?;
-                parse_ply(&bytes)
+                super::ply::parse(&bytes).map(|d| (d.vertices, d.triangles))
             }
             "obj" => {
                 let bytes = read_bytes(path)?;
@@ -215,38 +215,54 @@ impl TriMesh {
 
     /// Binary little-endian PLY (float32 coordinates) for viewing.
     pub fn write_ply(&self, path: &Path) -> Result<()> {
-        self.write_ply_comment(path, "")
+        self.write_ply_with(path, &["RAUL mesh (mm)"])
     }
 
     /// [`TriMesh::write_ply`] with the anatomical coordinate system (`RAS` or `LPS`) in a
     /// `SPACE=` comment, which 3D Slicer reads when it loads the model.
     pub fn write_ply_in(&self, path: &Path, space: &str) -> Result<()> {
-        self.write_ply_comment(path, &format!("comment SPACE={space}\n"))
+        self.write_ply_with(path, &["RAUL mesh (mm)", &format!("SPACE={space}")])
     }
 
-    fn write_ply_comment(&self, path: &Path, extra: &str) -> Result<()> {
-        write_atomic_with(path, |w| {
-            write!(
-                w,
-                "ply\nformat binary_little_endian 1.0\ncomment RAUL mesh (mm)\n{extra}\
-                 element vertex {}\nproperty float x\nproperty float y\nproperty float z\n\
-                 element face {}\nproperty list uchar int vertex_indices\nend_header\n",
-                self.vertices.len(),
-                self.triangles.len()
-            )?;
-            for v in &self.vertices {
-                for c in [v.x, v.y, v.z] {
-                    w.write_all(&(c as f32).to_le_bytes())?;
+    /// The mesh as PLY with these `comment` lines.
+    pub fn write_ply_with(&self, path: &Path, comments: &[&str]) -> Result<()> {
+        super::ply::write(path, &self.ply(comments))
+    }
+
+    /// The mesh for [`super::ply`]'s writer.
+    pub fn ply<'a>(&'a self, comments: &'a [&'a str]) -> super::ply::PlyOut<'a> {
+        super::ply::PlyOut {
+            comments,
+            vertices: &self.vertices,
+            faces: &self.triangles,
+            ..Default::default()
+        }
+    }
+
+    /// Binary STL (float32 corners, a unit normal per triangle), `header` (at most 80 bytes)
+    /// padded with spaces.
+    pub fn stl_bytes(&self, header: &str) -> Vec<u8> {
+        let mut out = Vec::with_capacity(84 + 50 * self.triangles.len());
+        let mut head = [b' '; 80];
+        let text = &header.as_bytes()[..header.len().min(80)];
+        head[..text.len()].copy_from_slice(text);
+        out.extend_from_slice(&head);
+        out.extend_from_slice(&(self.triangles.len() as u32).to_le_bytes());
+        for t in 0..self.triangles.len() {
+            let n = self.triangle_normal(t);
+            for p in std::iter::once(Point3::from(n)).chain(self.triangle(t)) {
+                for c in [p.x, p.y, p.z] {
+                    out.extend_from_slice(&(c as f32).to_le_bytes());
                 }
             }
-            for t in &self.triangles {
-                w.write_all(&[3u8])?;
-                for &i in t {
-                    w.write_all(&(i as i32).to_le_bytes())?;
-                }
-            }
-            Ok(())
-        })
+            out.extend_from_slice(&0u16.to_le_bytes());
+        }
+        out
+    }
+
+    /// [`TriMesh::stl_bytes`] written atomically.
+    pub fn write_stl(&self, path: &Path, header: &str) -> Result<()> {
+        crate::atomic::write_atomic(path, &self.stl_bytes(header))
     }
 }
 
@@ -342,303 +358,6 @@ fn parse_stl_ascii(bytes: &[u8]) -> Parsed {
         }
     }
     Ok((vertices, triangles))
-}
-
-// ---------------------------------------------------------------------------------------------
-// PLY
-
-#[derive(Debug, Clone, Copy, PartialEq)]
-enum PlyType {
-    I8,
-    U8,
-    I16,
-    U16,
-    I32,
-    U32,
-    F32,
-    F64,
-}
-
-impl PlyType {
-    fn parse(s: &str) -> Option<PlyType> {
-        Some(match s {
-            "char" | "int8" => PlyType::I8,
-            "uchar" | "uint8" => PlyType::U8,
-            "short" | "int16" => PlyType::I16,
-            "ushort" | "uint16" => PlyType::U16,
-            "int" | "int32" => PlyType::I32,
-            "uint" | "uint32" => PlyType::U32,
-            "float" | "float32" => PlyType::F32,
-            "double" | "float64" => PlyType::F64,
-            _ => return None,
-        })
-    }
-
-    fn size(self) -> usize {
-        match self {
-            PlyType::I8 | PlyType::U8 => 1,
-            PlyType::I16 | PlyType::U16 => 2,
-            PlyType::I32 | PlyType::U32 | PlyType::F32 => 4,
-            PlyType::F64 => 8,
-        }
-    }
-}
-
-#[derive(Debug, Clone)]
-enum PlyProperty {
-    Scalar(PlyType, String),
-    List(PlyType, PlyType, String),
-}
-
-#[derive(Debug, Clone)]
-struct PlyElement {
-    name: String,
-    count: usize,
-    properties: Vec<PlyProperty>,
-}
-
-#[derive(Debug, Clone, Copy, PartialEq)]
-enum PlyFormat {
-    Ascii,
-    BinaryLe,
-    BinaryBe,
-}
-
-/// Values of a PLY body, read one at a time whatever the encoding.
-trait PlyValues {
-    fn next(&mut self, ty: PlyType) -> std::result::Result<f64, String>;
-}
-
-struct AsciiValues<'a> {
-    tokens: std::str::SplitAsciiWhitespace<'a>,
-}
-
-impl PlyValues for AsciiValues<'_> {
-    fn next(&mut self, _ty: PlyType) -> std::result::Result<f64, String> {
-        let tok = self
-            .tokens
-            .next()
-            .ok_or("the body ends before all elements announced in the header")?;
-        tok.parse::<f64>()
-            .map_err(|_| format!("expected a number in the body, found \"{tok}\""))
-    }
-}
-
-struct BinaryValues<'a> {
-    bytes: &'a [u8],
-    pos: usize,
-    big_endian: bool,
-}
-
-impl PlyValues for BinaryValues<'_> {
-    fn next(&mut self, ty: PlyType) -> std::result::Result<f64, String> {
-        let n = ty.size();
-        let Some(b) = self.bytes.get(self.pos..self.pos + n) else {
-            return Err("the body ends before all elements announced in the header".into());
-        };
-        self.pos += n;
-        let mut a = [0u8; 8];
-        a[..n].copy_from_slice(b);
-        if self.big_endian {
-            a[..n].reverse();
-        }
-        Ok(match ty {
-            PlyType::I8 => a[0] as i8 as f64,
-            PlyType::U8 => a[0] as f64,
-            PlyType::I16 => i16::from_le_bytes([a[0], a[1]]) as f64,
-            PlyType::U16 => u16::from_le_bytes([a[0], a[1]]) as f64,
-            PlyType::I32 => i32::from_le_bytes([a[0], a[1], a[2], a[3]]) as f64,
-            PlyType::U32 => u32::from_le_bytes([a[0], a[1], a[2], a[3]]) as f64,
-            PlyType::F32 => f32::from_le_bytes([a[0], a[1], a[2], a[3]]) as f64,
-            PlyType::F64 => f64::from_le_bytes(a),
-        })
-    }
-}
-
-fn parse_ply(bytes: &[u8]) -> Parsed {
-    // The header is ASCII lines up to `end_header`.
-    let marker = b"end_header";
-    let end = bytes
-        .windows(marker.len())
-        .position(|w| w == marker)
-        .ok_or("no `end_header` line: not a PLY file")?;
-    let mut body = end + marker.len();
-    while body < bytes.len() && (bytes[body] == b'\r' || bytes[body] == b' ') {
-        body += 1;
-    }
-    if body < bytes.len() && bytes[body] == b'\n' {
-        body += 1;
-    }
-    let header = std::str::from_utf8(&bytes[..end]).map_err(|_| "PLY header is not text")?;
-    let mut lines = header.lines();
-    if lines.next().map(str::trim) != Some("ply") {
-        return Err("the file does not start with `ply`".into());
-    }
-    let mut format = None;
-    let mut elements: Vec<PlyElement> = Vec::new();
-    for line in lines {
-        let tok: Vec<&str> = line.split_ascii_whitespace().collect();
-        match tok.as_slice() {
-            [] | ["comment", ..] | ["obj_info", ..] => {}
-            ["format", f, _version] => {
-                format = Some(match *f {
-                    "ascii" => PlyFormat::Ascii,
-                    "binary_little_endian" => PlyFormat::BinaryLe,
-                    "binary_big_endian" => PlyFormat::BinaryBe,
-                    other => return Err(format!("unknown PLY format \"{other}\"")),
-                })
-            }
-            ["element", name, count] => elements.push(PlyElement {
-                name: name.to_string(),
-                count: count
-                    .parse()
-                    .map_err(|_| format!("element {name}: bad count \"{count}\""))?,
-                properties: Vec::new(),
-            }),
-            ["property", "list", ct, it, name] => {
-                let el = elements.last_mut().ok_or("a property before any element")?;
-                let (Some(ct), Some(it)) = (PlyType::parse(ct), PlyType::parse(it)) else {
-                    return Err(format!("property list {name}: unknown type"));
-                };
-                el.properties
-                    .push(PlyProperty::List(ct, it, name.to_string()));
-            }
-            ["property", ty, name] => {
-                let el = elements.last_mut().ok_or("a property before any element")?;
-                let ty = PlyType::parse(ty)
-                    .ok_or_else(|| format!("property {name}: unknown type \"{ty}\""))?;
-                el.properties
-                    .push(PlyProperty::Scalar(ty, name.to_string()));
-            }
-            _ => return Err(format!("unexpected header line \"{}\"", line.trim())),
-        }
-    }
-    let format = format.ok_or("no `format` line in the PLY header")?;
-    let body_bytes = &bytes[body.min(bytes.len())..];
-    match format {
-        PlyFormat::Ascii => {
-            let text = std::str::from_utf8(body_bytes).map_err(|_| "ASCII PLY body is not text")?;
-            read_ply_body(
-                &elements,
-                &mut AsciiValues {
-                    tokens: text.split_ascii_whitespace(),
-                },
-                body_bytes.len(),
-            )
-        }
-        PlyFormat::BinaryLe | PlyFormat::BinaryBe => read_ply_body(
-            &elements,
-            &mut BinaryValues {
-                bytes: body_bytes,
-                pos: 0,
-                big_endian: format == PlyFormat::BinaryBe,
-            },
-            body_bytes.len(),
-        ),
-    }
-}
-
-fn read_ply_body(elements: &[PlyElement], values: &mut impl PlyValues, body_len: usize) -> Parsed {
-    let mut vertices = Vec::new();
-    let mut triangles = Vec::new();
-    let mut seen_vertex = false;
-    for el in elements {
-        // A corrupt count must not allocate gigabytes: every entry takes at least a byte.
-        let cap = el.count.min(body_len);
-        match el.name.as_str() {
-            "vertex" => {
-                seen_vertex = true;
-                let pos = |n: &str| {
-                    el.properties
-                        .iter()
-                        .position(|p| matches!(p, PlyProperty::Scalar(_, m) if m == n))
-                };
-                let (Some(ix), Some(iy), Some(iz)) = (pos("x"), pos("y"), pos("z")) else {
-                    return Err("the vertex element has no x, y and z properties".into());
-                };
-                vertices.reserve(cap);
-                let mut row = vec![0.0; el.properties.len()];
-                for _ in 0..el.count {
-                    for (k, p) in el.properties.iter().enumerate() {
-                        row[k] = read_ply_property(p, values, &mut |_| {})?;
-                    }
-                    vertices.push(Point3::new(row[ix], row[iy], row[iz]));
-                }
-            }
-            "face" => {
-                let list = el
-                    .properties
-                    .iter()
-                    .position(|p| {
-                        matches!(p, PlyProperty::List(_, _, n) if n == "vertex_indices" || n == "vertex_index")
-                    })
-                    .or_else(|| {
-                        el.properties
-                            .iter()
-                            .position(|p| matches!(p, PlyProperty::List(..)))
-                    })
-                    .ok_or("the face element has no vertex_indices list")?;
-                triangles.reserve(cap);
-                let mut polygon: Vec<f64> = Vec::new();
-                for f in 0..el.count {
-                    for (k, p) in el.properties.iter().enumerate() {
-                        if k == list {
-                            polygon.clear();
-                            read_ply_property(p, values, &mut |v| polygon.push(v))?;
-                        } else {
-                            read_ply_property(p, values, &mut |_| {})?;
-                        }
-                    }
-                    if polygon.len() < 3 {
-                        return Err(format!("face {f} has {} corners", polygon.len()));
-                    }
-                    let mut idx = Vec::with_capacity(polygon.len());
-                    for &v in &polygon {
-                        if !(v >= 0.0 && v.fract() == 0.0 && v <= u32::MAX as f64) {
-                            return Err(format!("face {f} has a bad vertex index {v}"));
-                        }
-                        idx.push(v as u32);
-                    }
-                    // Polygons become a fan of triangles.
-                    for k in 1..idx.len() - 1 {
-                        triangles.push([idx[0], idx[k], idx[k + 1]]);
-                    }
-                }
-            }
-            _ => {
-                for _ in 0..el.count {
-                    for p in &el.properties {
-                        read_ply_property(p, values, &mut |_| {})?;
-                    }
-                }
-            }
-        }
-    }
-    if !seen_vertex {
-        return Err("no vertex element in the PLY header".into());
-    }
-    Ok((vertices, triangles))
-}
-
-/// A scalar's value, or for a list its length (items go to `item`).
-fn read_ply_property(
-    p: &PlyProperty,
-    values: &mut impl PlyValues,
-    item: &mut impl FnMut(f64),
-) -> std::result::Result<f64, String> {
-    match p {
-        PlyProperty::Scalar(ty, _) => values.next(*ty),
-        PlyProperty::List(ct, it, name) => {
-            let n = values.next(*ct)?;
-            if !(n >= 0.0 && n.fract() == 0.0 && n <= 1.0e6) {
-                return Err(format!("list {name} has a bad length {n}"));
-            }
-            for _ in 0..n as usize {
-                item(values.next(*it)?);
-            }
-            Ok(n)
-        }
-    }
 }
 
 // ---------------------------------------------------------------------------------------------
@@ -1121,55 +840,6 @@ impl PointIndex {
     }
 }
 
-// ---------------------------------------------------------------------------------------------
-// PLY output for viewing
-
-/// Points as a binary little-endian PLY (float32 `x y z`), e.g. the registered model points.
-pub fn write_points_ply(path: &Path, points: &[Point3<f64>]) -> Result<()> {
-    write_polyline_ply(path, points, &[])
-}
-
-/// A polyline or tree as binary PLY: vertices plus an `edge` element (`vertex1 vertex2`), as
-/// MeshLab and CloudCompare read it. Edges must index `points`.
-pub fn write_polyline_ply(path: &Path, points: &[Point3<f64>], edges: &[[u32; 2]]) -> Result<()> {
-    if let Some(e) = edges
-        .iter()
-        .find(|e| e.iter().any(|&i| i as usize >= points.len()))
-    {
-        return Err(Error::Internal(format!(
-            "polyline edge {e:?} indexes past {} points",
-            points.len()
-        )));
-    }
-    write_atomic_with(path, |w| {
-        write!(
-            w,
-            "ply\nformat binary_little_endian 1.0\ncomment RAUL (mm)\nelement vertex {}\n\
-             property float x\nproperty float y\nproperty float z\n",
-            points.len()
-        )?;
-        if !edges.is_empty() {
-            write!(
-                w,
-                "element edge {}\nproperty int vertex1\nproperty int vertex2\n",
-                edges.len()
-            )?;
-        }
-        writeln!(w, "end_header")?;
-        for p in points {
-            for c in [p.x, p.y, p.z] {
-                w.write_all(&(c as f32).to_le_bytes())?;
-            }
-        }
-        for e in edges {
-            for &i in e {
-                w.write_all(&(i as i32).to_le_bytes())?;
-            }
-        }
-        Ok(())
-    })
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -1328,6 +998,37 @@ mod tests {
     }
 
     #[test]
+    fn stl_that_probing_by_solid_gets_wrong_reads() {
+        // The three files `stl_io` 0.11 refuses (module header): ASCII opening with `solid` and
+        // a line break, ASCII after blanks, binary whose header is `solid …` and a line break.
+        let d = tempfile::tempdir().unwrap();
+        let (v, t) = octahedron();
+        let mut ascii = String::from("solid\n");
+        for tri in &t {
+            ascii.push_str("facet normal 0 0 0\nouter loop\n");
+            for &i in tri {
+                let p = v[i as usize];
+                ascii.push_str(&format!("vertex {} {} {}\n", p.x, p.y, p.z));
+            }
+            ascii.push_str("endloop\nendfacet\n");
+        }
+        ascii.push_str("endsolid\n");
+        let mesh = TriMesh::new(v.clone(), t.clone()).unwrap();
+        let files = [
+            write(d.path(), "a.stl", ascii.as_bytes()),
+            write(d.path(), "b.stl", format!("  \t{ascii}").as_bytes()),
+            write(d.path(), "c.stl", &mesh.stl_bytes("solid exported\nby CAD")),
+        ];
+        for f in &files {
+            let m = TriMesh::read(f).unwrap_or_else(|e| panic!("{}: {e}", f.display()));
+            assert_eq!(m.triangles().len(), 8, "{}", f.display());
+        }
+        // The writer's own file reads back to the same triangles (corners are exact in f32).
+        let back = TriMesh::read(&files[2]).unwrap();
+        assert!((0..8).all(|t| back.triangle(t) == mesh.triangle(t)));
+    }
+
+    #[test]
     fn bad_meshes_are_input_errors_naming_the_file() {
         let d = tempfile::tempdir().unwrap();
         let (mut v, t) = octahedron();
@@ -1455,22 +1156,6 @@ mod tests {
         );
         assert!((s - Point3::new(1.0, 0.0, 0.0)).norm() < 1e-12);
     }
-
-    #[test]
-    fn polyline_ply_has_vertices_and_edges() {
-        let d = tempfile::tempdir().unwrap();
-        let p = d.path().join("line.ply");
-        let pts = [Point3::new(0.0, 0.0, 0.0), Point3::new(1.0, 2.0, 3.0)];
-        write_polyline_ply(&p, &pts, &[[0, 1]]).unwrap();
-        let bytes = std::fs::read(&p).unwrap();
-        let text = String::from_utf8_lossy(&bytes);
-        assert!(text.contains("element vertex 2") && text.contains("element edge 1"));
-        assert_eq!(
-            bytes.len(),
-            text.find("end_header\n").unwrap() + 11 + 2 * 12 + 8
-        );
-        assert!(write_polyline_ply(&p, &pts, &[[0, 2]]).is_err());
-    }
 }
 
 /// Meshes for tests: marching tetrahedra of a signed distance function (negative inside).
@@ -1504,7 +1189,7 @@ pub(crate) mod test_meshes {
             }
         }
         let (vertices, triangles) =
-            crate::geometry::isosurface::marching_tetrahedra(n, &values, pos);
+            crate::geometry::isosurface::marching_tetrahedra(n, &values, pos, |p| p);
         TriMesh::new(vertices, triangles).expect("a surface crosses the grid")
     }
 

@@ -6,5 +6,6 @@ pub mod icp;
 pub mod isosurface;
 pub mod labelmap;
 pub mod mesh;
+pub mod ply;
 pub mod pose;
 pub mod sim3;

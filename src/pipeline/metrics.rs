@@ -571,7 +571,7 @@ fn write_path_views(
     }
     let (mrk, ply) = (markups_curve(ws, id), path_ply(ws, id));
     crate::slicer::write_markups_curve(&mrk, &format!("{id} trajectory"), frame, &curve)?;
-    crate::geometry::mesh::write_polyline_ply(&ply, &points, &edges)?;
+    crate::geometry::ply::write_polyline(&ply, &points, &edges)?;
     Ok(vec![mrk, ply])
 }
 

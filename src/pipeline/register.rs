@@ -33,7 +33,8 @@ use crate::geometry::icp::{
     register_model_to_ct, register_model_to_ct_global, Registration, RegistrationError,
     SimilarityJson,
 };
-use crate::geometry::mesh::{write_points_ply, MeshSurface};
+use crate::geometry::mesh::MeshSurface;
+use crate::geometry::ply;
 use crate::geometry::sim3::Sim3;
 use crate::pipeline::Progress;
 use crate::trajectory::{LocalizationStage, Trajectory};
@@ -489,7 +490,7 @@ pub fn run(
         registered_points_ply: ply_path.clone(),
     };
     let registered: Vec<Point3<f64>> = points.iter().map(|p| sim.apply(p)).collect();
-    write_points_ply(&ply_path, &registered)?;
+    ply::write_points(&ply_path, &registered)?;
     let path_ply = reference_path_ply(ws);
     write_reference_path(&path_ply, &model, &sim)?;
     file.write(&json_path)?;
@@ -529,7 +530,7 @@ fn write_reference_path(path: &Path, model: &Reconstruction, sim: &Sim3) -> Resu
         )
         .map(|k| [k as u32 - 1, k as u32])
         .collect();
-    crate::geometry::mesh::write_polyline_ply(path, &centres, &edges)
+    ply::write_polyline(path, &centres, &edges)
 }
 
 fn stage(

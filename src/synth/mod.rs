@@ -628,11 +628,11 @@ fn generate_phantom(
 
     progress("ct mesh", 0, 1);
     let t = Instant::now();
-    let mesh = mesh::Mesh::from_anatomy(&anatomy, spec.mesh_h_mm);
+    let mesh = mesh::ct_surface(&anatomy, spec.mesh_h_mm)?;
     let stl = dir.join("ct/surface.stl");
     let ply = dir.join("ct/surface.ply");
-    mesh.write_stl(&stl)?;
-    mesh.write_ply(&ply)?;
+    mesh.write_stl(&stl, mesh::SURFACE_HEADER)?;
+    mesh.write_ply_with(&ply, &[mesh::SURFACE_HEADER])?;
     write_segmentation(&anatomy, spec.mesh_h_mm, &dir.join(SEGMENTATION))?;
     timings.mesh_s += t.elapsed().as_secs_f64();
 
@@ -661,7 +661,7 @@ fn generate_phantom(
             &plans,
             &trajectories,
             (stl, ply, centerline_path),
-            mesh.triangles.len(),
+            mesh.triangles().len(),
             timings,
         );
     };
@@ -732,7 +732,7 @@ fn generate_phantom(
         contact_sheet,
         calyces: anatomy.calyx_count(),
         centerline_length_mm: anatomy.centerline.total_length_mm,
-        mesh_triangles: mesh.triangles.len(),
+        mesh_triangles: mesh.triangles().len(),
         videos,
     })
 }
