@@ -1,5 +1,13 @@
-//! Running an external tool (COLMAP, ffmpeg, ffprobe) with its output streamed line by line,
-//! the tail kept for error messages, a timeout and cancellation.
+//! Running an external program, RAUL's one process runner: every tool (COLMAP, ffmpeg,
+//! ffprobe, sbatch, squeue) is a [`ToolCommand`] and fails as a [`ToolError`] (not installed,
+//! with the package to install; or how it failed, with its last lines of output). Three ways
+//! to run one:
+//! - [`run`] / [`run_blocking`]: its output streamed line by line to a callback, the tail kept
+//!   for error messages, a timeout and cancellation (COLMAP, ffmpeg extracting frames);
+//! - [`output`]: run to completion, its standard output returned whole (`sbatch --parsable`,
+//!   `squeue`);
+//! - [`Fed::start`]: fed bytes on its standard input while its messages go to a log file
+//!   (ffmpeg encoding the synthetic phantom's rendered frames).
 
 use std::collections::VecDeque;
 use std::ffi::OsString;
@@ -341,17 +349,17 @@ pub fn slurm_state_active(state: &str) -> bool {
 /// Whether Slurm job `job` (`JOB` or `ARRAYJOB_TASK`) is still queued or running, by
 /// `squeue`: `None` when squeue cannot tell (not installed, no controller).
 pub fn slurm_job_active(job: &str) -> Option<bool> {
-    let out = std::process::Command::new("squeue")
-        .args(["-h", "-t", "all", "-o", "%T", "-j", job])
-        .output()
-        .ok()?;
-    let stdout = String::from_utf8_lossy(&out.stdout);
-    if !out.status.success() {
+    let cmd =
+        ToolCommand::new("squeue", "slurm-client").args(["-h", "-t", "all", "-o", "%T", "-j", job]);
+    match output(&cmd) {
+        Ok(stdout) => Some(stdout.lines().any(|l| slurm_state_active(l.trim()))),
         // A job Slurm has forgotten has ended.
-        let stderr = String::from_utf8_lossy(&out.stderr);
-        return stderr.contains("Invalid job id").then_some(false);
+        Err(ToolError::Failed { last_lines, .. }) => last_lines
+            .iter()
+            .any(|l| l.contains("Invalid job id"))
+            .then_some(false),
+        Err(ToolError::NotFound { .. }) => None,
     }
-    Some(stdout.lines().any(|l| slurm_state_active(l.trim())))
 }
 
 /// The CPUs a batch scheduler gave this process (`SLURM_CPUS_PER_TASK`), if any: RAUL's
@@ -437,6 +445,127 @@ pub fn run_blocking(
         .build()
         .expect("a tokio runtime");
     rt.block_on(run(cmd, on_line))
+}
+
+/// Run `cmd` to completion from synchronous code and return its standard output (its standard
+/// error is in the error's last lines when it fails).
+pub fn output(cmd: &ToolCommand) -> Result<String, ToolError> {
+    let mut stdout = String::new();
+    run_blocking(cmd, &mut |stream, line| {
+        if stream == Stream::Stdout {
+            stdout.push_str(line);
+            stdout.push('\n');
+        }
+    })?;
+    Ok(stdout)
+}
+
+/// A program fed on its standard input ([`Fed::start`]); its standard error goes to a log file
+/// whose last lines name a failure. Dropped before [`Fed::finish`], the program is killed.
+pub struct Fed {
+    child: std::process::Child,
+    stdin: Option<std::process::ChildStdin>,
+    display: String,
+    log: PathBuf,
+}
+
+impl Fed {
+    /// Start `cmd` with its standard input piped from RAUL and its standard error written to
+    /// `log_file`, opened by the caller at `log`.
+    pub fn start(
+        cmd: &ToolCommand,
+        log_file: std::fs::File,
+        log: &std::path::Path,
+    ) -> Result<Fed, ToolError> {
+        use std::os::unix::process::CommandExt;
+        let not_started = |source| ToolError::NotFound {
+            program: cmd.program.to_string_lossy().into_owned(),
+            package: cmd.package.clone(),
+            source,
+        };
+        let mut command = std::process::Command::new(&cmd.program);
+        command
+            .args(&cmd.args)
+            .stdin(Stdio::piped())
+            .stdout(Stdio::null())
+            .stderr(Stdio::from(log_file));
+        for (k, v) in &cmd.env {
+            command.env(k, v);
+        }
+        if let Some(dir) = &cmd.current_dir {
+            command.current_dir(dir);
+        }
+        // As in `run`: the kernel stops the program if RAUL is killed outright.
+        // SAFETY: prctl is async-signal-safe and touches only the new process.
+        unsafe {
+            command.pre_exec(|| {
+                libc::prctl(libc::PR_SET_PDEATHSIG, libc::SIGKILL);
+                Ok(())
+            });
+        }
+        let mut child = command.spawn().map_err(not_started)?;
+        let stdin = child.stdin.take();
+        Ok(Fed {
+            child,
+            stdin,
+            display: cmd.command_line(),
+            log: log.to_path_buf(),
+        })
+    }
+
+    /// Write `bytes` to the program; when it has stopped reading (it failed), wait for it and
+    /// say how it failed.
+    pub fn write(&mut self, bytes: &[u8]) -> Result<(), ToolError> {
+        use std::io::Write;
+        let ok = match self.stdin.as_mut() {
+            Some(s) => s.write_all(bytes).is_ok(),
+            None => false,
+        };
+        if ok {
+            return Ok(());
+        }
+        self.stdin = None;
+        let status = self.child.wait();
+        Err(self.failed(status))
+    }
+
+    /// Close its input and wait for it to end; it must succeed.
+    pub fn finish(mut self) -> Result<(), ToolError> {
+        drop(self.stdin.take());
+        let status = self.child.wait();
+        match status {
+            Ok(s) if s.success() => Ok(()),
+            other => Err(self.failed(other)),
+        }
+    }
+
+    fn failed(&self, status: std::io::Result<std::process::ExitStatus>) -> ToolError {
+        let text = std::fs::read_to_string(&self.log).unwrap_or_default();
+        let lines: Vec<&str> = text.lines().collect();
+        let last_lines: Vec<String> = lines[lines.len().saturating_sub(TAIL_LINES)..]
+            .iter()
+            .map(|l| l.to_string())
+            .collect();
+        let failure = match status {
+            Ok(s) => classify(s, &last_lines),
+            Err(_) => Failure::ExitCode(-1),
+        };
+        ToolError::Failed {
+            command: self.display.clone(),
+            failure,
+            last_lines,
+        }
+    }
+}
+
+impl Drop for Fed {
+    fn drop(&mut self) {
+        // Not finished (an early return): stop the program, do not leave it waiting on input.
+        if self.stdin.take().is_some() {
+            let _ = self.child.kill();
+            let _ = self.child.wait();
+        }
+    }
 }
 
 /// Find `program` on `PATH` (or take it as given if it contains a slash).

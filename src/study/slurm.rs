@@ -12,13 +12,13 @@
 //! earlier submission are still queued or running.
 
 use std::path::{Path, PathBuf};
-use std::process::Command;
 
 use serde::{Deserialize, Serialize};
 
 use crate::atomic::{read_json, write_atomic, write_json_atomic};
 use crate::config::PhantomConfig;
 use crate::error::{io_err, Error, Result};
+use crate::process::{output, ToolCommand, ToolError};
 use crate::workspace::{now_unix_s, Workspace};
 
 /// What the jobs ask of Slurm (each given only when set; the site's defaults otherwise).
@@ -477,28 +477,21 @@ fn sbatch(script: &Path, args: &[String], dry_run: bool) -> Result<Option<String
     if dry_run {
         return Ok(None);
     }
-    let output = Command::new("sbatch")
+    let cmd = ToolCommand::new("sbatch", "slurm-client")
         .arg("--parsable")
         .args(args)
-        .arg(script)
-        .output()
-        .map_err(|e| {
-            Error::input(
-                script,
-                format!("cannot run sbatch ({e}): is Slurm installed and on PATH here?"),
-            )
-        })?;
-    if !output.status.success() {
-        return Err(Error::input(
+        .arg(script);
+    let text = output(&cmd).map_err(|e| match e {
+        ToolError::NotFound { source, .. } => Error::input(
             script,
-            format!(
-                "sbatch refused it: {}",
-                String::from_utf8_lossy(&output.stderr).trim()
-            ),
-        ));
-    }
+            format!("cannot run sbatch ({source}): is Slurm installed and on PATH here?"),
+        ),
+        ToolError::Failed { last_lines, .. } => Error::input(
+            script,
+            format!("sbatch refused it: {}", last_lines.join("\n").trim()),
+        ),
+    })?;
     // `--parsable`: "JOBID" or "JOBID;CLUSTER".
-    let text = String::from_utf8_lossy(&output.stdout);
     let id = text.trim().split(';').next().unwrap_or("").to_string();
     if id.is_empty() || !id.chars().all(|c| c.is_ascii_digit()) {
         return Err(Error::Internal(format!(
@@ -520,14 +513,9 @@ pub struct JobState {
 /// Every job Slurm still knows of (queued, running, and recently ended ones), by id; `None`
 /// when squeue cannot be run.
 pub fn squeue() -> Option<Vec<JobState>> {
-    let output = Command::new("squeue")
-        .args(["-h", "-r", "-t", "all", "-o", "%i|%T"])
-        .output()
-        .ok()?;
-    if !output.status.success() {
-        return None;
-    }
-    Some(parse_squeue(&String::from_utf8_lossy(&output.stdout)))
+    let cmd =
+        ToolCommand::new("squeue", "slurm-client").args(["-h", "-r", "-t", "all", "-o", "%i|%T"]);
+    output(&cmd).ok().map(|text| parse_squeue(&text))
 }
 
 fn parse_squeue(text: &str) -> Vec<JobState> {
