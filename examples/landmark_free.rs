@@ -70,7 +70,7 @@ fn main() {
             rg.max_reprojection_error_px,
         );
         let centres: Vec<Point3<f64>> = model.images.values().map(|im| im.center()).collect();
-        let icp = rg.icp();
+        let icp = rg.clone();
         let frames_dir = ws.frames_dir("reference");
         let landmark =
             raul::pipeline::register::resolve_landmarks(&config, ct, &model, &frames_dir)

@@ -10,7 +10,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::colmap::camera::{Camera, CameraModel};
 use crate::error::{Error, Result};
-use crate::geometry::icp::{IcpMethod, IcpOptions};
+use crate::geometry::icp::IcpOptions;
 
 /// The id under which the reference video's frames and artifacts live.
 pub const REFERENCE_ID: &str = "reference";
@@ -43,7 +43,7 @@ pub struct PhantomConfig {
     #[serde(default)]
     pub metrics: MetricsOptions,
     #[serde(default)]
-    pub registration: RegistrationOptions,
+    pub registration: IcpOptions,
     #[serde(default)]
     pub centerline: crate::anatomy::CenterlineOptions,
     #[serde(default)]
@@ -594,55 +594,6 @@ impl Default for MetricsOptions {
     }
 }
 
-/// CT registration (`raul register`): which model points take part, and the ICP.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields, default)]
-pub struct RegistrationOptions {
-    /// Model points seen in fewer reference frames are not used.
-    pub min_track_length: u32,
-    /// Model points with a larger mean reprojection error are not used.
-    pub max_reprojection_error_px: f64,
-    pub method: IcpMethod,
-    pub max_iterations: u32,
-    /// Converged when the inlier RMSE changes by less than this fraction.
-    pub tolerance: f64,
-    /// Fraction of point pairs kept each iteration (the closest).
-    pub keep_fraction: f64,
-    /// Allowed scale change from the landmark estimate (0.5: ×/÷ 1.5).
-    pub max_scale_change: f64,
-    /// Pairs farther apart are never used (none: trimming only).
-    pub max_correspondence_mm: Option<f64>,
-}
-
-impl Default for RegistrationOptions {
-    fn default() -> Self {
-        let icp = IcpOptions::default();
-        RegistrationOptions {
-            min_track_length: 3,
-            max_reprojection_error_px: 2.0,
-            method: icp.method,
-            max_iterations: icp.max_iterations,
-            tolerance: icp.tolerance,
-            keep_fraction: icp.keep_fraction,
-            max_scale_change: icp.max_scale_change,
-            max_correspondence_mm: icp.max_correspondence_mm,
-        }
-    }
-}
-
-impl RegistrationOptions {
-    pub fn icp(&self) -> IcpOptions {
-        IcpOptions {
-            method: self.method,
-            max_iterations: self.max_iterations,
-            tolerance: self.tolerance,
-            keep_fraction: self.keep_fraction,
-            max_scale_change: self.max_scale_change,
-            max_correspondence_mm: self.max_correspondence_mm,
-        }
-    }
-}
-
 /// Accuracy against EM tracking (`raul evaluate`, DESIGN.md §6).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
@@ -809,7 +760,10 @@ impl PhantomConfig {
         at(self.localization.check())?;
         at(self.metrics.check())?;
         at(self.anatomy.check())?;
-        at(self.registration.check())?;
+        at(self
+            .registration
+            .check()
+            .map_err(|(key, m)| invalid(format!("registration.{key}"), m)))?;
         at(self.evaluation.check())?;
         at(self.centerline.check())?;
         Ok(())
@@ -1575,44 +1529,6 @@ impl crate::anatomy::AnatomyOptions {
                 "anatomy.tip_offset_mm",
                 format!("expected a number of mm, found {}", self.tip_offset_mm),
             ));
-        }
-        Ok(())
-    }
-}
-
-impl RegistrationOptions {
-    /// Its values, checked: the first bad one as (key, what was expected).
-    fn check(&self) -> std::result::Result<(), Invalid> {
-        if self.max_iterations == 0 {
-            return Err(invalid(
-                "registration.max_iterations",
-                "expected at least 1",
-            ));
-        }
-        all_positive(&[
-            ("registration.tolerance", self.tolerance),
-            ("registration.max_scale_change", self.max_scale_change),
-            (
-                "registration.max_reprojection_error_px",
-                self.max_reprojection_error_px,
-            ),
-        ])?;
-        if !(self.keep_fraction > 0.0 && self.keep_fraction <= 1.0) {
-            return Err(invalid(
-                "registration.keep_fraction",
-                format!(
-                    "expected a fraction in (0, 1], found {}",
-                    self.keep_fraction
-                ),
-            ));
-        }
-        if let Some(d) = self.max_correspondence_mm {
-            if !(d.is_finite() && d > 0.0) {
-                return Err(invalid(
-                    "registration.max_correspondence_mm",
-                    format!("expected mm > 0, found {d}"),
-                ));
-            }
         }
         Ok(())
     }

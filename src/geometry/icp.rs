@@ -29,9 +29,16 @@ pub enum IcpMethod {
     PointToPlane,
 }
 
-/// ICP parameters (config `[registration]`).
+/// CT registration's parameters, the config's `[registration]` table: which of the reference
+/// model's points take part (`min_track_length`, `max_reprojection_error_px`: applied by
+/// `pipeline::register` when it picks the points it gives to the ICP) and the ICP itself.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
 pub struct IcpOptions {
+    /// Model points seen in fewer reference frames are not used.
+    pub min_track_length: u32,
+    /// Model points with a larger mean reprojection error are not used.
+    pub max_reprojection_error_px: f64,
     pub method: IcpMethod,
     pub max_iterations: u32,
     /// Converged when the inlier RMSE changes by less than this fraction between iterations.
@@ -47,6 +54,8 @@ pub struct IcpOptions {
 impl Default for IcpOptions {
     fn default() -> Self {
         IcpOptions {
+            min_track_length: 3,
+            max_reprojection_error_px: 2.0,
             method: IcpMethod::PointToPlane,
             max_iterations: 100,
             tolerance: 1e-6,
@@ -54,6 +63,44 @@ impl Default for IcpOptions {
             max_scale_change: 0.5,
             max_correspondence_mm: None,
         }
+    }
+}
+
+impl IcpOptions {
+    /// Its values, checked: the first bad one as (key within `[registration]`, what was
+    /// expected).
+    pub fn check(&self) -> Result<(), (&'static str, String)> {
+        let positive = |key, v: f64| {
+            if v.is_finite() && v > 0.0 {
+                Ok(())
+            } else {
+                Err((key, format!("expected a number > 0, found {v}")))
+            }
+        };
+        if self.max_iterations == 0 {
+            return Err(("max_iterations", "expected at least 1".into()));
+        }
+        positive("tolerance", self.tolerance)?;
+        positive("max_scale_change", self.max_scale_change)?;
+        positive("max_reprojection_error_px", self.max_reprojection_error_px)?;
+        if !(self.keep_fraction > 0.0 && self.keep_fraction <= 1.0) {
+            return Err((
+                "keep_fraction",
+                format!(
+                    "expected a fraction in (0, 1], found {}",
+                    self.keep_fraction
+                ),
+            ));
+        }
+        if let Some(d) = self.max_correspondence_mm {
+            if !(d.is_finite() && d > 0.0) {
+                return Err((
+                    "max_correspondence_mm",
+                    format!("expected mm > 0, found {d}"),
+                ));
+            }
+        }
+        Ok(())
     }
 }
 
@@ -218,37 +265,8 @@ fn planarity(pts: &[Point3<f64>]) -> f64 {
 }
 
 fn check_options(o: &IcpOptions) -> Result<(), RegistrationError> {
-    let bad = |key, message: String| Err(RegistrationError::Option { key, message });
-    if o.max_iterations == 0 {
-        return bad("max_iterations", "expected at least 1".into());
-    }
-    if !(o.tolerance.is_finite() && o.tolerance > 0.0) {
-        return bad(
-            "tolerance",
-            format!("expected a number > 0, found {}", o.tolerance),
-        );
-    }
-    if !(o.keep_fraction > 0.0 && o.keep_fraction <= 1.0) {
-        return bad(
-            "keep_fraction",
-            format!("expected a fraction in (0, 1], found {}", o.keep_fraction),
-        );
-    }
-    if !(o.max_scale_change.is_finite() && o.max_scale_change > 0.0) {
-        return bad(
-            "max_scale_change",
-            format!("expected a number > 0, found {}", o.max_scale_change),
-        );
-    }
-    if let Some(d) = o.max_correspondence_mm {
-        if !(d.is_finite() && d > 0.0) {
-            return bad(
-                "max_correspondence_mm",
-                format!("expected mm > 0, found {d}"),
-            );
-        }
-    }
-    Ok(())
+    o.check()
+        .map_err(|(key, message)| RegistrationError::Option { key, message })
 }
 
 struct Pairs {

@@ -302,7 +302,7 @@ fn check_landmarks(
     r: &Registration,
 ) -> Result<LandmarkCheck> {
     let rg = &config.registration;
-    let free = match register_model_to_ct_global(surface, points, centres, &rg.icp()) {
+    let free = match register_model_to_ct_global(surface, points, centres, rg) {
         Ok(f) => f,
         Err(e) => {
             return Ok(LandmarkCheck {
@@ -359,7 +359,7 @@ fn failed_from_landmarks(
     );
     if icp_failed {
         if let Ok(free) =
-            register_model_to_ct_global(surface, points, centres, &config.registration.icp())
+            register_model_to_ct_global(surface, points, centres, &config.registration)
         {
             return Error::config(
                 &config.source,
@@ -449,7 +449,7 @@ pub fn run(
     let centres: Vec<Point3<f64>> = model.images.values().map(|im| im.center()).collect();
     let (mut pairs, registration, landmark_check) = if landmark_free {
         progress.update("landmark-free search", 2, 3);
-        let r = register_model_to_ct_global(&surface, &points, &centres, &rg.icp())
+        let r = register_model_to_ct_global(&surface, &points, &centres, rg)
             .map_err(|e| e.into_input_error(&config.source))?;
         (Vec::new(), r, None)
     } else {
@@ -458,7 +458,7 @@ pub fn run(
             .iter()
             .map(|p| (Point3::from(p.model), Point3::from(p.ct_mm)))
             .collect();
-        let r = match register_model_to_ct(&surface, &points, &landmarks, &rg.icp()) {
+        let r = match register_model_to_ct(&surface, &points, &landmarks, rg) {
             Ok(r) => r,
             Err(e) => {
                 return Err(failed_from_landmarks(
