@@ -147,6 +147,33 @@ impl ToolCommand {
         self
     }
 
+    /// The process to start, with these standard streams. If RAUL is killed outright
+    /// (SIGKILL, no chance to stop its children), the kernel stops the program too, instead
+    /// of leaving it running on into a workspace that the next run cleans up.
+    fn std_command(&self, stdin: Stdio, stdout: Stdio, stderr: Stdio) -> std::process::Command {
+        use std::os::unix::process::CommandExt;
+        let mut command = std::process::Command::new(&self.program);
+        command
+            .args(&self.args)
+            .stdin(stdin)
+            .stdout(stdout)
+            .stderr(stderr);
+        for (k, v) in &self.env {
+            command.env(k, v);
+        }
+        if let Some(dir) = &self.current_dir {
+            command.current_dir(dir);
+        }
+        // SAFETY: prctl is async-signal-safe and touches only the new process.
+        unsafe {
+            command.pre_exec(|| {
+                libc::prctl(libc::PR_SET_PDEATHSIG, libc::SIGKILL);
+                Ok(())
+            });
+        }
+        command
+    }
+
     /// The full command line, shell-quoted enough to paste for debugging.
     pub fn command_line(&self) -> String {
         let mut s = self.program.to_string_lossy().into_owned();
@@ -175,29 +202,12 @@ pub async fn run(
     on_line: &mut (dyn FnMut(Stream, &str) + Send),
 ) -> Result<ToolOutput, ToolError> {
     tracing::debug!(command = %cmd.command_line(), "running");
-    let mut command = tokio::process::Command::new(&cmd.program);
-    command
-        .args(&cmd.args)
-        .stdin(Stdio::null())
-        .stdout(Stdio::piped())
-        .stderr(Stdio::piped())
-        .kill_on_drop(true);
-    for (k, v) in &cmd.env {
-        command.env(k, v);
-    }
-    if let Some(dir) = &cmd.current_dir {
-        command.current_dir(dir);
-    }
-    // If RAUL is killed outright (SIGKILL, no chance to stop its children), the kernel stops
-    // the tool too, instead of leaving it running on into a workspace that the next run
-    // cleans up.
-    // SAFETY: prctl is async-signal-safe and touches only the new process.
-    unsafe {
-        command.pre_exec(|| {
-            libc::prctl(libc::PR_SET_PDEATHSIG, libc::SIGKILL);
-            Ok(())
-        });
-    }
+    let mut command = tokio::process::Command::from(cmd.std_command(
+        Stdio::null(),
+        Stdio::piped(),
+        Stdio::piped(),
+    ));
+    command.kill_on_drop(true);
     let mut child = command.spawn().map_err(|source| ToolError::NotFound {
         program: cmd.program.to_string_lossy().into_owned(),
         package: cmd.package.clone(),
@@ -477,32 +487,12 @@ impl Fed {
         log_file: std::fs::File,
         log: &std::path::Path,
     ) -> Result<Fed, ToolError> {
-        use std::os::unix::process::CommandExt;
         let not_started = |source| ToolError::NotFound {
             program: cmd.program.to_string_lossy().into_owned(),
             package: cmd.package.clone(),
             source,
         };
-        let mut command = std::process::Command::new(&cmd.program);
-        command
-            .args(&cmd.args)
-            .stdin(Stdio::piped())
-            .stdout(Stdio::null())
-            .stderr(Stdio::from(log_file));
-        for (k, v) in &cmd.env {
-            command.env(k, v);
-        }
-        if let Some(dir) = &cmd.current_dir {
-            command.current_dir(dir);
-        }
-        // As in `run`: the kernel stops the program if RAUL is killed outright.
-        // SAFETY: prctl is async-signal-safe and touches only the new process.
-        unsafe {
-            command.pre_exec(|| {
-                libc::prctl(libc::PR_SET_PDEATHSIG, libc::SIGKILL);
-                Ok(())
-            });
-        }
+        let mut command = cmd.std_command(Stdio::piped(), Stdio::null(), Stdio::from(log_file));
         let mut child = command.spawn().map_err(not_started)?;
         let stdin = child.stdin.take();
         Ok(Fed {

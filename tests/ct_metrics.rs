@@ -8,7 +8,7 @@ use raul::colmap::model::Reconstruction;
 use raul::config::PhantomConfig;
 use raul::geometry::sim3::Sim3;
 use raul::pipeline::localize::{self, LocalizeRequest};
-use raul::pipeline::{centerline, metrics, register, Progress};
+use raul::pipeline::{baseline, centerline, metrics, register, Progress};
 use raul::trajectory::Trajectory;
 use raul::video::FrameSet;
 use raul::workspace::Workspace;
@@ -364,33 +364,12 @@ fn register_refuses_bad_landmarks_with_their_key() {
 /// stand in for p01's trajectory (stage `reference`), so this runs without `localize`.
 #[test]
 fn register_and_metrics_on_the_reference_trajectory() {
-    use raul::trajectory::{LocalizationStage, Localized, TrajectoryFrame};
+    use raul::trajectory::LocalizationStage;
     let config = common::tiny_workspace("ct_reference_traj", |t| t);
     let ws = Workspace::new(&config.phantom.workspace);
     let model = Reconstruction::read(&ws.reference_model()).unwrap();
     let set = FrameSet::load(&ws.frames_dir("reference")).unwrap();
-    let traj = Trajectory::new(
-        set.frames
-            .iter()
-            .map(|f| TrajectoryFrame {
-                frame: f.name.clone(),
-                t_s: f.t_s,
-                localization: model
-                    .image_by_name(&set.colmap_name(f))
-                    .map(|im| Localized {
-                        stage: LocalizationStage::Reference,
-                        inliers: im
-                            .points2d
-                            .iter()
-                            .filter(|p| p.point3d_id.is_some())
-                            .count(),
-                        quality: Default::default(),
-                        world_to_camera: im.world_to_camera(),
-                        camera_to_ct: None,
-                    }),
-            })
-            .collect(),
-    );
+    let traj = baseline::model_trajectory(&set, &model, LocalizationStage::Reference);
     std::fs::create_dir_all(ws.query_dir("p01")).unwrap();
     traj.write_csv(&ws.trajectory_csv("p01")).unwrap();
 

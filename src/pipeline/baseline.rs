@@ -86,6 +86,16 @@ pub fn trajectory_csv(ws: &Workspace, query_id: &str) -> PathBuf {
 /// model, with its pose in that model's own frame (stage `baseline`; no CT pose: the model is
 /// not registered to the CT).
 pub fn trajectory(set: &FrameSet, model: &Reconstruction) -> Trajectory {
+    model_trajectory(set, model, LocalizationStage::Baseline)
+}
+
+/// Every frame of `set`, localized (as `stage`) where `model` has an image of it, with its pose
+/// in the model's own frame and no CT pose.
+pub fn model_trajectory(
+    set: &FrameSet,
+    model: &Reconstruction,
+    stage: LocalizationStage,
+) -> Trajectory {
     Trajectory::new(
         set.frames
             .iter()
@@ -95,7 +105,7 @@ pub fn trajectory(set: &FrameSet, model: &Reconstruction) -> Trajectory {
                 localization: model
                     .image_by_name(&set.colmap_name(f))
                     .map(|im| Localized {
-                        stage: LocalizationStage::Baseline,
+                        stage,
                         inliers: im
                             .points2d
                             .iter()
