@@ -467,7 +467,12 @@ pub struct MappingOptions {
     /// reference: 20 images (with `ba_global_ratio` 1.05) took 4x the mapping time for the
     /// same centre accuracy; more may still hold the scale of a reference that drifts.
     pub ba_local_num_images: u32,
-    /// Global bundle adjustment after the model grew by this ratio (COLMAP's 1.1).
+    /// Global bundle adjustment after the model grew by this ratio (COLMAP's 1.1). 1.4:
+    /// bench seed 1 phantom 1's reference mapped in 202 s instead of 270 s (0.75), its p01 and
+    /// p02 localized against it at 83.3 / 75.6% and 0.384 / 0.488 mm EM RMSE against 82.8 /
+    /// 75.5% and 0.392 / 0.460 mm (same session); the demo reference's database 102 s
+    /// instead of 168 s (0.61), the demo's queries' coverage the same to the digit and their
+    /// EM error +0.00–0.01 mm (session 17).
     pub ba_global_ratio: f64,
     /// Local bundle adjustments after each registered image: COLMAP's 2 adjusts again when
     /// the first one filtered many observations. Measured on the demo reference (seed 1, its
@@ -483,7 +488,7 @@ impl Default for MappingOptions {
             abs_pose_min_num_inliers: 15,
             min_model_size: 10,
             ba_local_num_images: 6,
-            ba_global_ratio: 1.1,
+            ba_global_ratio: 1.4,
             ba_local_max_refinements: 1,
         }
     }
