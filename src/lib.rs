@@ -13,6 +13,7 @@ pub mod evaluation;
 pub mod features;
 pub mod geometry;
 pub mod metrics;
+pub mod paths;
 pub mod pipeline;
 pub mod process;
 pub mod slicer;

@@ -182,7 +182,7 @@ impl FrameSet {
         let mut set: FrameSet = serde_json::from_str(&text)
             .map_err(|e| Error::input(&p, format!("unreadable frames.json: {e}")))?;
         // Stored relative to the frames folder (older folders: absolute).
-        set.source = crate::workspace::resolve_from(dir, &set.source);
+        set.source = crate::paths::resolve_from(dir, &set.source);
         Ok(set)
     }
 
@@ -344,7 +344,7 @@ pub fn extract_frames(
     // The source relative to the frames folder: a phantom folder copied whole holds the same
     // bytes, so what was computed from these frames stays up to date.
     let stored = FrameSet {
-        source: crate::workspace::relative_to(out_dir, &set.source),
+        source: crate::paths::relative_to(out_dir, &set.source),
         ..set.clone()
     };
     write_json_atomic(&tmp.join("frames.json"), &stored)?;

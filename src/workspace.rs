@@ -11,6 +11,8 @@ use sha2::{Digest, Sha256};
 use crate::atomic::write_json_atomic;
 use crate::error::{io_err, Error, Result};
 
+pub use crate::paths::{absolute, relative_to, resolve_from};
+
 /// The folder of one phantom's artifacts (DESIGN.md §1).
 #[derive(Debug, Clone)]
 pub struct Workspace {
@@ -547,62 +549,6 @@ fn remove_all(paths: Vec<PathBuf>) -> (usize, u64) {
         }
     }
     (n, bytes)
-}
-
-/// `path` made absolute against the current folder and lexically normalised (`.` dropped,
-/// `a/..` folded; symbolic links are not followed).
-pub fn absolute(path: &Path) -> PathBuf {
-    use std::path::Component;
-    let joined = if path.is_absolute() {
-        path.to_path_buf()
-    } else {
-        std::env::current_dir().unwrap_or_default().join(path)
-    };
-    let mut out = PathBuf::new();
-    for c in joined.components() {
-        match c {
-            Component::CurDir => {}
-            Component::ParentDir => {
-                if !out.pop() {
-                    out.push(c);
-                }
-            }
-            other => out.push(other),
-        }
-    }
-    out
-}
-
-/// `path` relative to the folder `base` (e.g. `../videos/p01.mp4`), lexically.
-pub fn relative_to(base: &Path, path: &Path) -> PathBuf {
-    let (base, path) = (absolute(base), absolute(path));
-    let b: Vec<_> = base.components().collect();
-    let p: Vec<_> = path.components().collect();
-    let common = b.iter().zip(&p).take_while(|(x, y)| x == y).count();
-    if common == 0 {
-        return path;
-    }
-    let mut out = PathBuf::new();
-    for _ in common..b.len() {
-        out.push("..");
-    }
-    for c in &p[common..] {
-        out.push(c);
-    }
-    if out.as_os_str().is_empty() {
-        out.push(".");
-    }
-    out
-}
-
-/// A path stored by [`relative_to`]`(base, …)` read back: `base` joined and normalised
-/// (absolute paths, as older artifacts hold them, are returned as they are).
-pub fn resolve_from(base: &Path, stored: &Path) -> PathBuf {
-    if stored.is_absolute() {
-        stored.to_path_buf()
-    } else {
-        absolute(&base.join(stored))
-    }
 }
 
 /// The name of a lock file: the workspace's (at its root) and each query's (in its folder).
