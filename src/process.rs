@@ -588,6 +588,55 @@ mod tests {
     }
 
     #[test]
+    fn output_is_the_whole_standard_output() {
+        let out = output(&sh("echo one; echo noise >&2; echo two")).unwrap();
+        assert_eq!(out, "one\ntwo\n");
+        let e = output(&sh("echo job; echo 'Invalid job id' >&2; exit 1")).unwrap_err();
+        assert_eq!(e.failure(), Some(&Failure::ExitCode(1)));
+        match &e {
+            ToolError::Failed { last_lines, .. } => {
+                assert!(last_lines.iter().any(|l| l == "Invalid job id"))
+            }
+            other => panic!("{other:?}"),
+        }
+        let missing = ToolCommand::new("/nonexistent/raul-no-such-tool", "nothing");
+        assert!(matches!(output(&missing), Err(ToolError::NotFound { .. })));
+    }
+
+    #[test]
+    fn a_fed_program_gets_its_input_and_its_failure_is_named() {
+        let d = tempfile::tempdir().unwrap();
+        let (log, copy) = (d.path().join("log"), d.path().join("copy"));
+        let cat = sh(&format!("cat > '{}'", copy.display()));
+        let mut fed = Fed::start(&cat, std::fs::File::create(&log).unwrap(), &log).unwrap();
+        fed.write(b"abc").unwrap();
+        fed.write(b"def").unwrap();
+        fed.finish().unwrap();
+        assert_eq!(std::fs::read(&copy).unwrap(), b"abcdef");
+        // A program that stops reading and fails: the writes fail or `finish` does, with its
+        // exit code and the last lines of its log.
+        let failing = sh("echo 'bad frame size' >&2; exit 3");
+        let mut fed = Fed::start(&failing, std::fs::File::create(&log).unwrap(), &log).unwrap();
+        let big = vec![0u8; 1 << 20];
+        let e = match (0..64).find_map(|_| fed.write(&big).err()) {
+            Some(e) => e,
+            None => fed.finish().unwrap_err(),
+        };
+        assert_eq!(e.failure(), Some(&Failure::ExitCode(3)), "{e}");
+        assert!(e.to_string().contains("bad frame size"), "{e}");
+        // Dropped before `finish`: the program is stopped, not left waiting for input.
+        let waiting = Fed::start(
+            &sh("cat > /dev/null"),
+            std::fs::File::create(&log).unwrap(),
+            &log,
+        )
+        .unwrap();
+        let pid = waiting.child.id();
+        drop(waiting);
+        assert!(!std::path::Path::new(&format!("/proc/{pid}")).exists());
+    }
+
+    #[test]
     fn streams_lines_and_succeeds() {
         let mut seen = Vec::new();
         let out = run_blocking(&sh("echo one; echo two >&2; echo three"), &mut |s, l| {

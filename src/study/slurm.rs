@@ -486,10 +486,7 @@ fn sbatch(script: &Path, args: &[String], dry_run: bool) -> Result<Option<String
             script,
             format!("cannot run sbatch ({source}): is Slurm installed and on PATH here?"),
         ),
-        ToolError::Failed { last_lines, .. } => Error::input(
-            script,
-            format!("sbatch refused it: {}", last_lines.join("\n").trim()),
-        ),
+        e @ ToolError::Failed { .. } => Error::input(script, format!("sbatch refused it: {e}")),
     })?;
     // `--parsable`: "JOBID" or "JOBID;CLUSTER".
     let id = text.trim().split(';').next().unwrap_or("").to_string();

@@ -7,6 +7,7 @@ use crate::error::{io_err, Error, Result};
 use crate::process::{Fed, ToolCommand, ToolError};
 
 pub struct Encoder {
+    /// `None` once ffmpeg failed (the error was returned) or finished.
     ffmpeg: Option<Fed>,
     tmp: PathBuf,
     out: PathBuf,
@@ -74,21 +75,28 @@ impl Encoder {
     }
 
     pub fn push(&mut self, rgb: &[u8]) -> Result<()> {
-        let r = self.ffmpeg.as_mut().map(|f| f.write(rgb));
-        match r {
-            Some(Err(e)) => {
-                self.ffmpeg = None;
-                Err(self.failed(e))
-            }
-            _ => Ok(()),
+        let Some(ffmpeg) = self.ffmpeg.as_mut() else {
+            return Err(Error::Internal(format!(
+                "frames pushed to the encoder of {} after ffmpeg failed",
+                self.out.display()
+            )));
+        };
+        if let Err(e) = ffmpeg.write(rgb) {
+            self.ffmpeg = None;
+            return Err(self.failed(e));
         }
+        Ok(())
     }
 
     /// Close the stream, wait for ffmpeg and move the video into place.
     pub fn finish(mut self) -> Result<PathBuf> {
-        if let Some(f) = self.ffmpeg.take() {
-            f.finish().map_err(|e| self.failed(e))?;
-        }
+        let Some(ffmpeg) = self.ffmpeg.take() else {
+            return Err(Error::Internal(format!(
+                "the encoder of {} is finished after ffmpeg failed",
+                self.out.display()
+            )));
+        };
+        ffmpeg.finish().map_err(|e| self.failed(e))?;
         std::fs::rename(&self.tmp, &self.out).map_err(io_err(&self.out))?;
         let _ = std::fs::remove_file(&self.log);
         Ok(self.out.clone())
