@@ -885,6 +885,21 @@ mod tests {
         b
     }
 
+    /// ASCII STL whose first line is `solid` (`solid` or `solid NAME`).
+    fn stl_ascii(v: &[Point3<f64>], t: &[[u32; 3]], solid: &str) -> String {
+        let mut s = format!("{solid}\n");
+        for tri in t {
+            s.push_str(" facet normal 0 0 0\n  outer loop\n");
+            for &i in tri {
+                let p = v[i as usize];
+                s.push_str(&format!("   vertex {} {} {}\n", p.x, p.y, p.z));
+            }
+            s.push_str("  endloop\n endfacet\n");
+        }
+        s.push_str(&format!("end{solid}\n"));
+        s
+    }
+
     fn ply_binary(v: &[Point3<f64>], t: &[[u32; 3]], big: bool) -> Vec<u8> {
         let fmt = if big {
             "binary_big_endian"
@@ -941,16 +956,7 @@ mod tests {
         let d = tempfile::tempdir().unwrap();
         let (v, t) = octahedron();
         let reference = TriMesh::new(v.clone(), t.clone()).unwrap();
-        let mut ascii_stl = String::from("solid oct\n");
-        for tri in &t {
-            ascii_stl.push_str(" facet normal 0 0 0\n  outer loop\n");
-            for &i in tri {
-                let p = v[i as usize];
-                ascii_stl.push_str(&format!("   vertex {} {} {}\n", p.x, p.y, p.z));
-            }
-            ascii_stl.push_str("  endloop\n endfacet\n");
-        }
-        ascii_stl.push_str("endsolid oct\n");
+        let ascii_stl = stl_ascii(&v, &t, "solid oct");
         let mut ascii_ply = format!(
             "ply\nformat ascii 1.0\nelement vertex {}\nproperty float x\nproperty float y\n\
              property float z\nelement face {}\nproperty list uchar int vertex_index\nend_header\n",
@@ -1003,16 +1009,7 @@ mod tests {
         // a line break, ASCII after blanks, binary whose header is `solid …` and a line break.
         let d = tempfile::tempdir().unwrap();
         let (v, t) = octahedron();
-        let mut ascii = String::from("solid\n");
-        for tri in &t {
-            ascii.push_str("facet normal 0 0 0\nouter loop\n");
-            for &i in tri {
-                let p = v[i as usize];
-                ascii.push_str(&format!("vertex {} {} {}\n", p.x, p.y, p.z));
-            }
-            ascii.push_str("endloop\nendfacet\n");
-        }
-        ascii.push_str("endsolid\n");
+        let ascii = stl_ascii(&v, &t, "solid");
         let mesh = TriMesh::new(v.clone(), t.clone()).unwrap();
         let files = [
             write(d.path(), "a.stl", ascii.as_bytes()),
