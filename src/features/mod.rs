@@ -1,8 +1,10 @@
-//! Data association, done in Rust: SIFT via COLMAP's extractor, visual-word retrieval,
-//! descriptor matching, and (later) rotated-frame features.
+//! Data association, done in Rust: SIFT via COLMAP's extractor or XFeat in Rust, visual-word
+//! retrieval, descriptor matching, rotated-frame features.
 
 pub mod matching;
+pub mod models;
 pub mod retrieval;
 pub mod rotate;
 pub mod sift;
 pub mod verify;
+pub mod xfeat;
