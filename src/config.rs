@@ -31,6 +31,8 @@ pub struct PhantomConfig {
     #[serde(default)]
     pub video: VideoOptions,
     #[serde(default)]
+    pub features: FeatureOptions,
+    #[serde(default)]
     pub sift: SiftOptions,
     #[serde(default)]
     pub retrieval: RetrievalOptions,
@@ -329,6 +331,70 @@ impl<'de> Deserialize<'de> for QueryFirstOctave {
                 "expected \"auto\" or an octave number, found \"{t}\""
             ))),
         }
+    }
+}
+
+/// Which features every video of the phantom gets (the reference and its queries alike).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Extractor {
+    /// COLMAP's CPU SIFT (`[sift]`), 128 bytes per descriptor.
+    #[default]
+    Sift,
+    /// XFeat in Rust (`features::xfeat`, weights from `raul models fetch`), 64 signed bytes.
+    Xfeat,
+}
+
+/// `[features]`: the extractor, and XFeat's options (`[sift]` holds SIFT's).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct FeatureOptions {
+    pub extractor: Extractor,
+    /// XFeat: keypoints kept per frame, the best by score (the package's `top_k`).
+    pub xfeat_top_k: usize,
+    /// XFeat: keypoint-heatmap threshold of a detection (the package's 0.05).
+    pub xfeat_detection_threshold: f32,
+}
+
+impl Default for FeatureOptions {
+    fn default() -> Self {
+        let x = crate::features::xfeat::XFeatOptions::default();
+        FeatureOptions {
+            extractor: Extractor::Sift,
+            xfeat_top_k: x.top_k,
+            xfeat_detection_threshold: x.detection_threshold,
+        }
+    }
+}
+
+/// What the feature stages' records hash: `[sift]` alone while the extractor is SIFT (so
+/// workspaces from before `[features]` stay up to date), `[features]` once it is XFeat.
+#[derive(Debug, Clone, Copy, Serialize)]
+#[serde(untagged)]
+pub enum FeaturesKey<'a> {
+    Sift(&'a SiftOptions),
+    Xfeat(&'a FeatureOptions),
+}
+
+impl FeatureOptions {
+    pub fn xfeat(&self) -> crate::features::xfeat::XFeatOptions {
+        crate::features::xfeat::XFeatOptions {
+            top_k: self.xfeat_top_k,
+            detection_threshold: self.xfeat_detection_threshold,
+        }
+    }
+
+    fn check(&self) -> std::result::Result<(), Invalid> {
+        if self.xfeat_top_k == 0 {
+            return Err(invalid("features.xfeat_top_k", "expected a count > 0 (default 4096)"));
+        }
+        if !(self.xfeat_detection_threshold > 0.0 && self.xfeat_detection_threshold < 1.0) {
+            return Err(invalid(
+                "features.xfeat_detection_threshold",
+                "expected a number in (0, 1) (default 0.05)",
+            ));
+        }
+        Ok(())
     }
 }
 
@@ -758,6 +824,7 @@ impl PhantomConfig {
             r.map_err(|(key, message)| self.err(&key, message))
         };
         at(self.video.check(width, height))?;
+        at(self.features.check())?;
         at(self.sift.check())?;
         at(self.matching.check())?;
         at(self.retrieval.check())?;
@@ -1095,6 +1162,22 @@ impl PhantomConfig {
                 ),
             )
         })
+    }
+
+    /// The extractor and its options, as `features::extract` takes them.
+    pub fn extraction(&self) -> crate::features::extract::Extraction<'_> {
+        crate::features::extract::Extraction {
+            features: &self.features,
+            sift: &self.sift,
+        }
+    }
+
+    /// The feature options a stage record hashes (see [`FeaturesKey`]).
+    pub fn features_key(&self) -> FeaturesKey<'_> {
+        match self.features.extractor {
+            Extractor::Sift => FeaturesKey::Sift(&self.sift),
+            Extractor::Xfeat => FeaturesKey::Xfeat(&self.features),
+        }
     }
 
     /// The inlier rule of a localized frame, for the localization and for the baseline rows

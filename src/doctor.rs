@@ -23,12 +23,41 @@ pub struct DoctorReport {
     pub workspace: PathBuf,
     pub workspace_writable: bool,
     pub workspace_error: Option<String>,
+    /// Trained weights: XFeat's (needed only with `[features] extractor = "xfeat"`).
+    pub models: Vec<ModelReport>,
     /// The command that installs what is missing, if anything is.
     pub install: Option<String>,
     pub ok: bool,
 }
 
-pub fn check(workspace: &Path) -> DoctorReport {
+#[derive(Debug, Serialize)]
+pub struct ModelReport {
+    pub model: &'static str,
+    pub path: PathBuf,
+    /// The file is there and is the pinned one (sha256).
+    pub ok: bool,
+    /// Whether the checked config uses it (a problem then stops RAUL).
+    pub needed: bool,
+    pub error: Option<String>,
+}
+
+/// XFeat's weights where RAUL looks for them.
+pub fn check_xfeat_weights(needed: bool) -> ModelReport {
+    let path = crate::features::xfeat::default_weights_path();
+    let error = crate::features::models::verify_xfeat_weights(&path)
+        .err()
+        .map(|e| e.to_string());
+    ModelReport {
+        model: "xfeat",
+        ok: error.is_none(),
+        path,
+        needed,
+        error,
+    }
+}
+
+/// The tools, the workspace, and XFeat's weights (`xfeat_needed`: the config extracts with it).
+pub fn check(workspace: &Path, xfeat_needed: bool) -> DoctorReport {
     let mut tools = Vec::new();
     for tool in Tool::ALL {
         let mut r = ToolReport {
@@ -80,9 +109,13 @@ pub fn check(workspace: &Path) -> DoctorReport {
         Err(e) => (false, Some(e)),
     };
     let missing = tools.iter().any(|t| t.path.is_none());
-    let ok = tools.iter().all(|t| t.error.is_none()) && workspace_writable;
+    let models = vec![check_xfeat_weights(xfeat_needed)];
+    let ok = tools.iter().all(|t| t.error.is_none())
+        && workspace_writable
+        && models.iter().all(|m| m.ok || !m.needed);
     DoctorReport {
         tools,
+        models,
         workspace: workspace.to_path_buf(),
         workspace_writable,
         workspace_error,

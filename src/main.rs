@@ -137,11 +137,18 @@ fn models(cmd: &cli::ModelsCommand, ui: Ui) -> Result<u8> {
 
 /// `raul doctor`: the tools and the workspace, and what to install.
 fn doctor_report(args: &cli::DoctorArgs, ui: Ui) -> Result<u8> {
-    let workspace = match &args.config {
-        Some(c) => PhantomConfig::load(c)?.phantom.workspace,
-        None => std::env::current_dir().map_err(|e| Error::Internal(e.to_string()))?,
+    let (workspace, xfeat_needed) = match &args.config {
+        Some(c) => {
+            let c = PhantomConfig::load(c)?;
+            let xfeat = c.features.extractor == raul::config::Extractor::Xfeat;
+            (c.phantom.workspace, xfeat)
+        }
+        None => (
+            std::env::current_dir().map_err(|e| Error::Internal(e.to_string()))?,
+            false,
+        ),
     };
-    let report = doctor::check(&workspace);
+    let report = doctor::check(&workspace, xfeat_needed);
     let value = serde_json::to_value(&report).map_err(|e| Error::Internal(e.to_string()))?;
     emit(ui, value, || {
         let mut s = String::new();
@@ -177,6 +184,18 @@ fn doctor_report(args: &cli::DoctorArgs, ui: Ui) -> Result<u8> {
         if let Some(e) = &report.workspace_error {
             s += &format!("         {e}\n");
         }
+        for m in &report.models {
+            let status = match (m.ok, m.needed) {
+                (true, _) => "ok",
+                (false, true) => "MISSING",
+                (false, false) => "absent",
+            };
+            s += &format!("{:<8} {:<8} {}\n", m.model, status, m.path.display());
+            if let Some(e) = m.error.as_ref().filter(|_| !m.ok) {
+                let why = if m.needed { "" } else { " (only needed with [features] extractor = \"xfeat\")" };
+                s += &format!("         {e}{why}\n");
+            }
+        }
         if let Some(cmd) = &report.install {
             s += &format!("\nInstall what is missing with:\n  {cmd}\n(as root, or with sudo, after apt-get update)\n");
         }
@@ -185,7 +204,14 @@ fn doctor_report(args: &cli::DoctorArgs, ui: Ui) -> Result<u8> {
         }
         s
     });
-    Ok(if report.ok { 0 } else { 1 })
+    // Missing tools: 1 (install them); weights the config needs, missing or wrong: 2, as the
+    // stage that would read them fails.
+    let bad_model = report.models.iter().any(|m| m.needed && !m.ok);
+    Ok(match (report.ok, bad_model) {
+        (true, _) => 0,
+        (false, true) if report.tools.iter().all(|t| t.error.is_none()) => 2,
+        (false, _) => 1,
+    })
 }
 
 /// `raul synth`: a synthetic phantom.

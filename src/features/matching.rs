@@ -69,6 +69,19 @@ impl DescriptorMatrix {
         DescriptorMatrix::from_int_rows(d.len(), dim, d.data.iter().map(|&v| i16::from(v)))
     }
 
+    /// Descriptors as the database holds them for `extractor`: SIFT's unsigned bytes, or
+    /// XFeat's signed ones ([`super::extract`]).
+    pub fn from_stored(d: &Descriptors, extractor: crate::config::Extractor) -> Self {
+        match extractor {
+            crate::config::Extractor::Sift => DescriptorMatrix::from_descriptors(d),
+            crate::config::Extractor::Xfeat => DescriptorMatrix::from_int_rows(
+                d.len(),
+                d.dim.max(1),
+                d.data.iter().map(|&v| i16::from(v as i8)),
+            ),
+        }
+    }
+
     /// From float rows (normalised, then quantised to [`QUANT`] steps per unit).
     pub fn from_rows(n: usize, dim: usize, data: &[f32]) -> Self {
         let mut q = Vec::with_capacity(n * dim);

@@ -1,40 +1,13 @@
 //! SIFT keypoints and descriptors by COLMAP's `feature_extractor` (CPU), one camera for all
-//! frames of a video, the FOV mask applied.
+//! frames of a video, the FOV mask applied. [`super::extract`] calls it and checks its work.
 
 use std::path::Path;
 
-use serde::{Deserialize, Serialize};
-
+use super::extract::CameraSource;
 use crate::atomic::{temp_path_for, write_atomic};
-use crate::colmap::camera::Camera;
-use crate::colmap::database::{CameraId, Database};
 use crate::colmap::runner::{Colmap, ColmapCommand, ColmapProgress};
 use crate::config::SiftOptions;
-use crate::error::{Error, Result};
-use crate::video::FrameSet;
-
-#[derive(Debug, Clone, Serialize, Deserialize)]
-pub struct ExtractionSummary {
-    pub images: usize,
-    pub mean_keypoints: f64,
-    pub min_keypoints: usize,
-    pub max_keypoints: usize,
-    pub seconds: f64,
-}
-
-/// Where the frames' camera comes from.
-#[derive(Debug, Clone, Copy)]
-pub enum CameraSource<'a> {
-    /// A new camera with these intrinsics; `calibrated` = trust the focal length.
-    New {
-        camera: &'a Camera,
-        calibrated: bool,
-    },
-    /// A camera already in the database (query frames reuse the reference camera).
-    Existing(CameraId),
-    /// One new camera guessed by COLMAP (only the keypoints will be used).
-    Any,
-}
+use crate::error::Result;
 
 /// The `SiftExtraction.*` options COLMAP gets.
 pub fn sift_args(cmd: ColmapCommand, s: &SiftOptions) -> ColmapCommand {
@@ -64,35 +37,10 @@ pub fn sift_args(cmd: ColmapCommand, s: &SiftOptions) -> ColmapCommand {
     .opt("SiftExtraction.num_threads", s.num_threads.to_string())
 }
 
-/// Extract features of every frame of `set` (images under `frames_root`) into `database`.
-pub fn extract(
-    colmap: &Colmap,
-    database: &Path,
-    frames_root: &Path,
-    set: &FrameSet,
-    sift: &SiftOptions,
-    camera: CameraSource,
-    progress: &mut (dyn FnMut(u64, u64) + Send),
-) -> Result<ExtractionSummary> {
-    let names: Vec<String> = set.frames.iter().map(|f| set.colmap_name(f)).collect();
-    let mask = set
-        .has_mask()
-        .then(|| frames_root.join(&set.video_id).join("fov_mask.png"));
-    extract_images(
-        colmap,
-        database,
-        frames_root,
-        &names,
-        mask.as_deref(),
-        sift,
-        camera,
-        progress,
-    )
-}
-
-/// Extract features of the images `names` (relative to `image_root`) into `database`.
+/// COLMAP's `feature_extractor` on the images `names` (relative to `image_root`), into
+/// `database` (the checks of what it wrote are [`super::extract`]'s).
 #[allow(clippy::too_many_arguments)]
-pub fn extract_images(
+pub(super) fn run_extractor(
     colmap: &Colmap,
     database: &Path,
     image_root: &Path,
@@ -101,8 +49,7 @@ pub fn extract_images(
     sift: &SiftOptions,
     camera: CameraSource,
     progress: &mut (dyn FnMut(u64, u64) + Send),
-) -> Result<ExtractionSummary> {
-    let started = std::time::Instant::now();
+) -> Result<()> {
     let list = temp_path_for(&database.with_file_name("image_list.txt"));
     write_atomic(&list, (names.join("\n") + "\n").as_bytes())?;
 
@@ -133,44 +80,5 @@ pub fn extract_images(
         }
     })?;
     let _ = std::fs::remove_file(&list);
-
-    // feature_extractor returns 0 even when it could not read images: check the artifact.
-    let mut db = Database::open(database)?;
-    // Ids in frame order, whatever order COLMAP's threads finished in (reproducible runs).
-    if names.iter().all(|n| matches!(db.image_id(n), Ok(Some(_)))) {
-        db.renumber_images_in_order(names)?;
-    }
-    if let CameraSource::New {
-        calibrated: false, ..
-    } = camera
-    {
-        db.set_prior_focal_length(false)?;
-    }
-    let mut counts = Vec::with_capacity(names.len());
-    let mut missing = Vec::new();
-    for n in names {
-        match db.image_id(n)? {
-            Some(id) => counts.push(db.read_keypoints(id)?.map(|k| k.len()).unwrap_or(0)),
-            None => missing.push(n.as_str()),
-        }
-    }
-    if !missing.is_empty() {
-        return Err(Error::artifact(
-            database,
-            format!(
-                "colmap feature_extractor did not add {} of {} frames (first: {})",
-                missing.len(),
-                names.len(),
-                missing[0]
-            ),
-        ));
-    }
-    let sum: usize = counts.iter().sum();
-    Ok(ExtractionSummary {
-        images: counts.len(),
-        mean_keypoints: sum as f64 / counts.len().max(1) as f64,
-        min_keypoints: counts.iter().copied().min().unwrap_or(0),
-        max_keypoints: counts.iter().copied().max().unwrap_or(0),
-        seconds: started.elapsed().as_secs_f64(),
-    })
+    Ok(())
 }

@@ -54,6 +54,9 @@ pub struct XFeatFeatures {
     pub scores: Vec<f32>,
     /// `keypoints.len()` rows of [`DESCRIPTOR_DIM`], each of unit length.
     pub descriptors: Vec<f32>,
+    /// Input pixels per pixel of the resized grid (x, y): 1 when the input's sides are
+    /// multiples of 32.
+    pub resize: (f32, f32),
 }
 
 impl XFeatFeatures {
@@ -566,6 +569,7 @@ pub fn sparse(
         keypoints: Vec::with_capacity(candidates.len()),
         scores: Vec::with_capacity(candidates.len()),
         descriptors: vec![0f32; candidates.len() * DESCRIPTOR_DIM],
+        resize: (rw, rh),
     };
     for (i, &(px, py, score)) in candidates.iter().enumerate() {
         let desc = &mut f.descriptors[i * DESCRIPTOR_DIM..(i + 1) * DESCRIPTOR_DIM];

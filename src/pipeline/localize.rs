@@ -18,12 +18,12 @@ use crate::atomic::{read_json, replace_dir, write_atomic, write_json_atomic};
 use crate::colmap::database::{Database, Descriptors, ImageId, Keypoints};
 use crate::colmap::model::Reconstruction;
 use crate::colmap::runner::{Colmap, ColmapCommand, ColmapProgress};
-use crate::config::{LocalizationStrategy, PhantomConfig, QueryFirstOctave, REFERENCE_ID};
+use crate::config::{Extractor, LocalizationStrategy, PhantomConfig, QueryFirstOctave, REFERENCE_ID};
 use crate::error::{io_err, Error, Result};
 use crate::features::matching::{match_descriptors, match_pairs, DescriptorMatrix, MatchOptions};
 use crate::features::retrieval::{Index, Vocabulary};
 use crate::features::rotate::Rotation;
-use crate::features::sift::{self, CameraSource, ExtractionSummary};
+use crate::features::extract::{self, CameraSource, ExtractionSummary};
 use crate::pipeline::reference::{
     frame_pairs, load_descriptors, mapper_intrinsics_args, verify, SfmPaths,
 };
@@ -278,7 +278,7 @@ impl Ctx<'_> {
                 return Ok(f.clone());
             }
         }
-        let (ids, desc) = load_descriptors(db, names)?;
+        let (ids, desc) = load_descriptors(db, names, self.config.features.extractor)?;
         let vocabulary = Vocabulary::load(&self.reference.vocabulary())?;
         let words = vocabulary.words_of_all(&desc);
         let index = Index::build(vocabulary.num_words(), &words);
@@ -570,6 +570,34 @@ fn auto_first_octave(
     Ok(Some(octave))
 }
 
+/// The reference's descriptors must be the configured extractor's: a query's features are
+/// matched against them (SIFT's are 128 bytes, XFeat's 64).
+fn check_reference_extractor(db_path: &Path, ref_set: &FrameSet, config: &PhantomConfig) -> Result<()> {
+    let db = Database::open(db_path)?;
+    let dim = match ref_set.frames.first().map(|f| ref_set.colmap_name(f)) {
+        Some(n) => match db.image_id(&n)? {
+            Some(id) => db.read_descriptors(id)?.map(|d| d.dim),
+            None => None,
+        },
+        None => None,
+    };
+    let (want, name) = match config.features.extractor {
+        Extractor::Sift => (128, "sift"),
+        Extractor::Xfeat => (crate::features::xfeat::DESCRIPTOR_DIM, "xfeat"),
+    };
+    match dim {
+        Some(d) if d != want => Err(Error::config(
+            &config.source,
+            "features.extractor",
+            format!(
+                "the reference was extracted with the other extractor ({d}-column descriptors; \"{name}\" gives {want}): the reference and its queries must use the same one; run `raul reference {}` again",
+                config.source.display()
+            ),
+        )),
+        _ => Ok(()),
+    }
+}
+
 /// Stage 1.1: the query's SIFT into a copy of the reference database, with the reference's
 /// camera (`queries/<id>/features/`). Returns its record and whether it ran.
 fn query_features(ctx: &Ctx, out: &QueryPaths, force: bool) -> Result<(QueryFeatures, bool)> {
@@ -580,7 +608,7 @@ fn query_features(ctx: &Ctx, out: &QueryPaths, force: bool) -> Result<(QueryFeat
     let stage = ws.stage(
         &format!("{}/extract", ctx.rel(&dir)),
         &[&reference_db, &frames_dir],
-        &config.sift,
+        &config.features_key(),
     )?;
     if !force && stage.is_done() {
         if let Ok(f) = read_json::<QueryFeatures>(&dir.join("features.json")) {
@@ -608,14 +636,16 @@ fn query_features(ctx: &Ctx, out: &QueryPaths, force: bool) -> Result<(QueryFeat
             .map(|i| i.camera_id)
             .unwrap_or(1)
     };
-    let extraction = sift::extract(
+    check_reference_extractor(&db_path, ref_set, config)?;
+    let ex = config.extraction();
+    let extraction = extract::extract(
         colmap,
         &db_path,
         &ws.frames_root(),
         &ctx.set,
-        &config.sift,
+        ex,
         CameraSource::Existing(ref_camera),
-        &mut |d, t| progress.update("SIFT", d, t),
+        &mut |d, t| progress.update(ex.label(), d, t),
     )?;
     tracing::info!(
         query = ctx.query_id,
@@ -681,7 +711,7 @@ fn match_query(
     let q_names: Vec<String> = set.frames.iter().map(|f| set.colmap_name(f)).collect();
     let rf = ctx.ref_features(&db, &ref_names)?;
     let (ref_ids, ref_desc, ref_index) = (rf.ids.clone(), &rf.desc, &rf.index);
-    let (q_ids, q_desc) = load_descriptors(&db, &q_names)?;
+    let (q_ids, q_desc) = load_descriptors(&db, &q_names, config.features.extractor)?;
     let vocabulary = &rf.vocabulary;
     let q_words: Vec<Vec<u32>> = vocabulary.words_of_all(&q_desc);
     let q_index = Index::build(vocabulary.num_words(), &q_words);
@@ -769,7 +799,7 @@ fn refine_query(
         &(
             l.rotation_min_reference_matches,
             &l.rotation_angles_deg,
-            &config.sift,
+            config.features_key(),
             &config.retrieval,
             &config.matching,
         ),
@@ -1214,6 +1244,7 @@ fn refine_rotated(
             (set.width, set.height),
             rot,
             rotated_from,
+            ctx.config.features.extractor,
         )?;
         pair_lines += &match_copies(
             ctx,
@@ -1268,17 +1299,18 @@ fn rotated_features(
     };
     let scratch = root.join("rotated.db");
     ctx.colmap.create_database(&scratch)?;
-    sift::extract_images(
+    let ex = config.extraction();
+    extract::extract_images(
         ctx.colmap,
         &scratch,
         root,
         names,
         mask.as_deref(),
-        &config.sift,
+        ex,
         CameraSource::Any,
         &mut |d, t| {
             ctx.progress
-                .update(&format!("SIFT {}°", rot.degrees()), d, t)
+                .update(&format!("{} {}°", ex.label(), rot.degrees()), d, t)
         },
     )?;
     Ok(scratch)
@@ -1301,6 +1333,7 @@ fn append_copies(
     (w, h): (u32, u32),
     rot: Rotation,
     rotated_from: &mut HashMap<ImageId, u32>,
+    extractor: Extractor,
 ) -> Result<Copies> {
     let mut descriptors = Vec::with_capacity(weak.len());
     let mut offsets = Vec::with_capacity(weak.len());
@@ -1335,7 +1368,7 @@ fn append_copies(
             db.write_descriptors(qid, &desc)?;
             rotated_from.entry(qid).or_insert(start as u32);
             offsets.push(start as u32);
-            descriptors.push(DescriptorMatrix::from_descriptors(&d_rot));
+            descriptors.push(DescriptorMatrix::from_stored(&d_rot, extractor));
         }
         Ok(())
     })?;

@@ -19,11 +19,11 @@ use crate::atomic::{
 use crate::colmap::database::{Database, Descriptors, ImageId};
 use crate::colmap::model::Reconstruction;
 use crate::colmap::runner::{Colmap, ColmapCommand, ColmapProgress};
-use crate::config::{PhantomConfig, Verifier};
+use crate::config::{Extractor, PhantomConfig, Verifier};
 use crate::error::{io_err, Error, Result};
 use crate::features::matching::{match_pairs, DescriptorMatrix, MatchOptions};
 use crate::features::retrieval::{Index, Vocabulary, VocabularyOptions};
-use crate::features::sift::{self, CameraSource, ExtractionSummary};
+use crate::features::extract::{self, CameraSource, ExtractionSummary};
 use crate::features::verify::{verify_pairs, VerifyOptions, VerifySummary};
 use crate::pipeline::{frames, Progress};
 use crate::video::FrameSet;
@@ -198,7 +198,7 @@ pub fn reconstruct(
     let stage = ws.stage(
         &stage_name("features"),
         &[&frames_dir],
-        &(&config.sift, &set.camera, config.camera.calibrated),
+        &(config.features_key(), &set.camera, config.camera.calibrated),
     )?;
     let features: ExtractionSummary = if !force && stage.is_done() {
         read_json(&paths.features_json())?
@@ -207,17 +207,18 @@ pub fn reconstruct(
         let tmp = temp_path_for(&paths.features_db());
         let _ = std::fs::remove_file(&tmp);
         colmap.create_database(&tmp)?;
-        let summary = sift::extract(
+        let ex = config.extraction();
+        let summary = extract::extract(
             colmap,
             &tmp,
             &ws.frames_root(),
             set,
-            &config.sift,
+            ex,
             CameraSource::New {
                 camera: &set.camera,
                 calibrated: config.camera.calibrated,
             },
-            &mut |d, t| progress.update("SIFT", d, t),
+            &mut |d, t| progress.update(ex.label(), d, t),
         )?;
         std::fs::rename(&tmp, paths.features_db()).map_err(io_err(paths.features_db()))?;
         write_json_atomic(&paths.features_json(), &summary)?;
@@ -382,7 +383,7 @@ fn match_and_verify(
     let mut db = Database::open(&tmp_db)?;
 
     let names: Vec<String> = set.frames.iter().map(|f| set.colmap_name(f)).collect();
-    let (ids, descriptors) = load_descriptors(&db, &names)?;
+    let (ids, descriptors) = load_descriptors(&db, &names, config.features.extractor)?;
 
     let t = Instant::now();
     progress.update("vocabulary", 0, 1);
@@ -461,6 +462,7 @@ fn match_and_verify(
 pub fn load_descriptors(
     db: &Database,
     names: &[String],
+    extractor: Extractor,
 ) -> Result<(Vec<ImageId>, Vec<DescriptorMatrix>)> {
     let mut ids = Vec::with_capacity(names.len());
     let mut raw = Vec::with_capacity(names.len());
@@ -478,7 +480,7 @@ pub fn load_descriptors(
     // The database reads one at a time; the conversion on every core.
     let descriptors = raw
         .par_iter()
-        .map(DescriptorMatrix::from_descriptors)
+        .map(|d| DescriptorMatrix::from_stored(d, extractor))
         .collect();
     Ok((ids, descriptors))
 }
