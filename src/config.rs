@@ -354,6 +354,12 @@ pub struct FeatureOptions {
     pub xfeat_top_k: usize,
     /// XFeat: keypoint-heatmap threshold of a detection (the package's 0.05).
     pub xfeat_detection_threshold: f32,
+    /// XFeat: the ratio test of its descriptor matching (`[matching] max_ratio` is SIFT's):
+    /// XFeat's 64-dimensional descriptors have closer second neighbours than SIFT's, and its
+    /// own matcher uses none (mutual nearest neighbours only). 0.9: on the tiny phantom (seed
+    /// 7) SIFT's 0.8 left 358 of 1748 reference pairs with 20 raw matches and 40 of 132
+    /// frames registered, 0.9 971 pairs and 132 frames.
+    pub xfeat_max_ratio: f64,
 }
 
 impl Default for FeatureOptions {
@@ -363,6 +369,7 @@ impl Default for FeatureOptions {
             extractor: Extractor::Sift,
             xfeat_top_k: x.top_k,
             xfeat_detection_threshold: x.detection_threshold,
+            xfeat_max_ratio: 0.9,
         }
     }
 }
@@ -386,12 +393,21 @@ impl FeatureOptions {
 
     fn check(&self) -> std::result::Result<(), Invalid> {
         if self.xfeat_top_k == 0 {
-            return Err(invalid("features.xfeat_top_k", "expected a count > 0 (default 4096)"));
+            return Err(invalid(
+                "features.xfeat_top_k",
+                "expected a count > 0 (default 4096)",
+            ));
         }
         if !(self.xfeat_detection_threshold > 0.0 && self.xfeat_detection_threshold < 1.0) {
             return Err(invalid(
                 "features.xfeat_detection_threshold",
                 "expected a number in (0, 1) (default 0.05)",
+            ));
+        }
+        if !(self.xfeat_max_ratio > 0.0 && self.xfeat_max_ratio <= 1.0) {
+            return Err(invalid(
+                "features.xfeat_max_ratio",
+                "expected a number in (0, 1] (default 0.9)",
             ));
         }
         Ok(())
@@ -1169,6 +1185,20 @@ impl PhantomConfig {
         crate::features::extract::Extraction {
             features: &self.features,
             sift: &self.sift,
+        }
+    }
+
+    /// How descriptors are matched: `[matching]`'s ratio test for SIFT,
+    /// `features.xfeat_max_ratio` for XFeat.
+    pub fn match_options(&self) -> crate::features::matching::MatchOptions {
+        let max_ratio = match self.features.extractor {
+            Extractor::Sift => self.matching.max_ratio,
+            Extractor::Xfeat => self.features.xfeat_max_ratio,
+        };
+        crate::features::matching::MatchOptions {
+            max_ratio: max_ratio as f32,
+            mutual: self.matching.mutual,
+            ..Default::default()
         }
     }
 

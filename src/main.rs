@@ -192,7 +192,11 @@ fn doctor_report(args: &cli::DoctorArgs, ui: Ui) -> Result<u8> {
             };
             s += &format!("{:<8} {:<8} {}\n", m.model, status, m.path.display());
             if let Some(e) = m.error.as_ref().filter(|_| !m.ok) {
-                let why = if m.needed { "" } else { " (only needed with [features] extractor = \"xfeat\")" };
+                let why = if m.needed {
+                    ""
+                } else {
+                    " (only needed with [features] extractor = \"xfeat\")"
+                };
                 s += &format!("         {e}{why}\n");
             }
         }

@@ -49,7 +49,7 @@ fn retrieval_finds_temporal_neighbours() {
     let db =
         raul::colmap::database::Database::open(&ws.reference_dir().join("database.db")).unwrap();
     let names: Vec<String> = set.frames.iter().map(|f| set.colmap_name(f)).collect();
-    let (_, desc) = load_descriptors(&db, &names).unwrap();
+    let (_, desc) = load_descriptors(&db, &names, config.features.extractor).unwrap();
     let voc = Vocabulary::load(&ws.reference_dir().join("vocabulary.bin")).unwrap();
     let words: Vec<Vec<u32>> = desc.iter().map(|d| voc.words(d)).collect();
     let index = Index::build(voc.num_words(), &words);

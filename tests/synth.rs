@@ -382,7 +382,7 @@ fn em_export_parses_and_matches_the_truth() {
 /// default options, retrieval, Rust matching, COLMAP verification and mapper), shared with the
 /// other integration tests.
 fn reference() -> (
-    raul::features::sift::ExtractionSummary,
+    raul::features::extract::ExtractionSummary,
     raul::pipeline::reference::SfmSummary,
 ) {
     let config = common::tiny_reference();

@@ -111,9 +111,15 @@ pub fn extract_images(
         Extractor::Sift => super::sift::run_extractor(
             colmap, database, image_root, names, mask, ex.sift, camera, progress,
         )?,
-        Extractor::Xfeat => {
-            extract_xfeat(database, image_root, names, mask, ex.features, camera, progress)?
-        }
+        Extractor::Xfeat => extract_xfeat(
+            database,
+            image_root,
+            names,
+            mask,
+            ex.features,
+            camera,
+            progress,
+        )?,
     }
     check_extracted(database, names, camera, started)
 }
@@ -167,6 +173,30 @@ fn check_extracted(
     })
 }
 
+/// XFeat keypoints this close to the FOV mask's edge (in pixels, a square neighbourhood) are
+/// dropped: the network sees 8×8 cells and more, so a keypoint near the edge of the field of
+/// view describes the edge, which stays where it is in every frame while the scene moves.
+const XFEAT_MASK_MARGIN_PX: u32 = 8;
+
+/// `mask` with every pixel within `r` (a square) of a zero pixel, or of the border, set to 0.
+fn erode(mask: &GrayImage, r: u32) -> GrayImage {
+    let (w, h) = mask.dimensions();
+    let min_run = |get: &dyn Fn(u32) -> u8, n: u32, i: u32| {
+        let lo = i.saturating_sub(r);
+        let hi = i + r;
+        if i < r || hi >= n {
+            return 0;
+        }
+        (lo..=hi).map(get).min().unwrap_or(0)
+    };
+    let rows = GrayImage::from_fn(w, h, |x, y| {
+        image::Luma([min_run(&|xx| mask.get_pixel(xx, y)[0], w, x)])
+    });
+    GrayImage::from_fn(w, h, |x, y| {
+        image::Luma([min_run(&|yy| rows.get_pixel(x, yy)[0], h, y)])
+    })
+}
+
 /// Frames the network holds at a time (their features are written, then the next part runs).
 const XFEAT_CHUNK: usize = 64;
 
@@ -187,7 +217,7 @@ fn extract_xfeat(
     let mask: Option<GrayImage> = mask
         .map(|m| {
             image::open(m)
-                .map(|i| i.to_luma8())
+                .map(|i| erode(&i.to_luma8(), XFEAT_MASK_MARGIN_PX))
                 .map_err(|e| Error::input(m, format!("unreadable mask: {e}")))
         })
         .transpose()?;
@@ -287,6 +317,19 @@ fn signed_bytes(f: &XFeatFeatures) -> Descriptors {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn erosion_keeps_pixels_r_away_from_zeros_and_borders() {
+        let mut m = GrayImage::from_pixel(20, 20, image::Luma([255]));
+        m.put_pixel(10, 10, image::Luma([0]));
+        let e = erode(&m, 2);
+        assert_eq!(e.get_pixel(12, 12)[0], 0);
+        assert_eq!(e.get_pixel(13, 10)[0], 255);
+        assert_eq!(e.get_pixel(1, 5)[0], 0);
+        assert_eq!(e.get_pixel(2, 5)[0], 255);
+        assert_eq!(e.get_pixel(17, 5)[0], 255);
+        assert_eq!(e.get_pixel(18, 5)[0], 0);
+    }
 
     #[test]
     fn descriptors_go_in_as_signed_bytes_and_keypoints_shift_to_colmap_pixels() {

@@ -18,12 +18,14 @@ use crate::atomic::{read_json, replace_dir, write_atomic, write_json_atomic};
 use crate::colmap::database::{Database, Descriptors, ImageId, Keypoints};
 use crate::colmap::model::Reconstruction;
 use crate::colmap::runner::{Colmap, ColmapCommand, ColmapProgress};
-use crate::config::{Extractor, LocalizationStrategy, PhantomConfig, QueryFirstOctave, REFERENCE_ID};
+use crate::config::{
+    Extractor, LocalizationStrategy, PhantomConfig, QueryFirstOctave, REFERENCE_ID,
+};
 use crate::error::{io_err, Error, Result};
+use crate::features::extract::{self, CameraSource, ExtractionSummary};
 use crate::features::matching::{match_descriptors, match_pairs, DescriptorMatrix, MatchOptions};
 use crate::features::retrieval::{Index, Vocabulary};
 use crate::features::rotate::Rotation;
-use crate::features::extract::{self, CameraSource, ExtractionSummary};
 use crate::pipeline::reference::{
     frame_pairs, load_descriptors, mapper_intrinsics_args, verify, SfmPaths,
 };
@@ -572,7 +574,11 @@ fn auto_first_octave(
 
 /// The reference's descriptors must be the configured extractor's: a query's features are
 /// matched against them (SIFT's are 128 bytes, XFeat's 64).
-fn check_reference_extractor(db_path: &Path, ref_set: &FrameSet, config: &PhantomConfig) -> Result<()> {
+fn check_reference_extractor(
+    db_path: &Path,
+    ref_set: &FrameSet,
+    config: &PhantomConfig,
+) -> Result<()> {
     let db = Database::open(db_path)?;
     let dim = match ref_set.frames.first().map(|f| ref_set.colmap_name(f)) {
         Some(n) => match db.image_id(&n)? {
@@ -1178,11 +1184,7 @@ fn set_anchor_gaps(frames: &mut [TrajectoryFrame]) {
 }
 
 fn match_options(config: &PhantomConfig) -> MatchOptions {
-    MatchOptions {
-        max_ratio: config.matching.max_ratio as f32,
-        mutual: config.matching.mutual,
-        ..MatchOptions::default()
-    }
+    config.match_options()
 }
 
 /// Per query frame: the most verified inliers it has with any reference frame.

@@ -21,9 +21,9 @@ use crate::colmap::model::Reconstruction;
 use crate::colmap::runner::{Colmap, ColmapCommand, ColmapProgress};
 use crate::config::{Extractor, PhantomConfig, Verifier};
 use crate::error::{io_err, Error, Result};
-use crate::features::matching::{match_pairs, DescriptorMatrix, MatchOptions};
-use crate::features::retrieval::{Index, Vocabulary, VocabularyOptions};
 use crate::features::extract::{self, CameraSource, ExtractionSummary};
+use crate::features::matching::{match_pairs, DescriptorMatrix};
+use crate::features::retrieval::{Index, Vocabulary, VocabularyOptions};
 use crate::features::verify::{verify_pairs, VerifyOptions, VerifySummary};
 use crate::pipeline::{frames, Progress};
 use crate::video::FrameSet;
@@ -409,11 +409,7 @@ fn match_and_verify(
     let seconds_retrieval = t.elapsed().as_secs_f64();
 
     let t = Instant::now();
-    let opts = MatchOptions {
-        max_ratio: config.matching.max_ratio as f32,
-        mutual: config.matching.mutual,
-        ..MatchOptions::default()
-    };
+    let opts = config.match_options();
     let total = pairs.len() as u64;
     let all = match_pairs(&descriptors, &pairs, &opts, &|d| {
         progress.update("matching", d, total)
