@@ -27,7 +27,8 @@ pub struct Cli {
 
 #[derive(Debug, Subcommand)]
 pub enum Command {
-    /// Check that colmap, ffmpeg and ffprobe are installed and the workspace is writable.
+    /// Check that colmap, ffmpeg and ffprobe are installed, XFeat's weights (needed when the config
+    /// uses them), and that the workspace is writable.
     Doctor(DoctorArgs),
     /// Generate a synthetic kidney phantom (videos, CT mesh, centerline, EM, config, truth).
     Synth(SynthArgs),

@@ -360,6 +360,11 @@ pub struct FeatureOptions {
     /// 7) SIFT's 0.8 left 358 of 1748 reference pairs with 20 raw matches and 40 of 132
     /// frames registered, 0.9 971 pairs and 132 frames.
     pub xfeat_max_ratio: f64,
+    /// XFeat: the smallest cosine similarity of a match (0.82, as the package's own matcher).
+    /// On the tiny phantom's 192-pixel frames 0.9 drops most wrong loop closures (44 of 595
+    /// verified reference pairs → 2 of 483) but also the reference's cohesion (81 of 132
+    /// frames registered), so 0.82 stays.
+    pub xfeat_min_similarity: f64,
 }
 
 impl Default for FeatureOptions {
@@ -370,6 +375,7 @@ impl Default for FeatureOptions {
             xfeat_top_k: x.top_k,
             xfeat_detection_threshold: x.detection_threshold,
             xfeat_max_ratio: 0.9,
+            xfeat_min_similarity: 0.82,
         }
     }
 }
@@ -381,6 +387,16 @@ impl Default for FeatureOptions {
 pub enum FeaturesKey<'a> {
     Sift(&'a SiftOptions),
     Xfeat(&'a FeatureOptions),
+}
+
+/// What the matching stages' records hash: `[matching]` alone while the extractor is SIFT
+/// (workspaces from before `[features]` stay up to date), with the descriptor matching that
+/// XFeat's own options give once it is XFeat.
+#[derive(Debug, Clone, Copy, Serialize)]
+#[serde(untagged)]
+pub enum MatchingKey<'a> {
+    Sift(&'a MatchingOptions),
+    Xfeat(&'a MatchingOptions, crate::features::matching::MatchOptions),
 }
 
 impl FeatureOptions {
@@ -408,6 +424,12 @@ impl FeatureOptions {
             return Err(invalid(
                 "features.xfeat_max_ratio",
                 "expected a number in (0, 1] (default 0.9)",
+            ));
+        }
+        if !(self.xfeat_min_similarity > -1.0 && self.xfeat_min_similarity < 1.0) {
+            return Err(invalid(
+                "features.xfeat_min_similarity",
+                "expected a cosine similarity in (-1, 1) (default 0.82)",
             ));
         }
         Ok(())
@@ -1188,17 +1210,30 @@ impl PhantomConfig {
         }
     }
 
-    /// How descriptors are matched: `[matching]`'s ratio test for SIFT,
-    /// `features.xfeat_max_ratio` for XFeat.
+    /// How descriptors are matched: `[matching]`'s ratio test and COLMAP's distance limit for
+    /// SIFT, `features.xfeat_max_ratio` and `features.xfeat_min_similarity` for XFeat (unit
+    /// descriptors: distance = sqrt(2 - 2 cos)).
     pub fn match_options(&self) -> crate::features::matching::MatchOptions {
-        let max_ratio = match self.features.extractor {
-            Extractor::Sift => self.matching.max_ratio,
-            Extractor::Xfeat => self.features.xfeat_max_ratio,
+        let defaults = crate::features::matching::MatchOptions::default();
+        let (max_ratio, max_distance) = match self.features.extractor {
+            Extractor::Sift => (self.matching.max_ratio, defaults.max_distance),
+            Extractor::Xfeat => (
+                self.features.xfeat_max_ratio,
+                (2.0 - 2.0 * self.features.xfeat_min_similarity).sqrt() as f32,
+            ),
         };
         crate::features::matching::MatchOptions {
             max_ratio: max_ratio as f32,
             mutual: self.matching.mutual,
-            ..Default::default()
+            max_distance,
+        }
+    }
+
+    /// The matching options a stage record hashes (see [`MatchingKey`]).
+    pub fn matching_key(&self) -> MatchingKey<'_> {
+        match self.features.extractor {
+            Extractor::Sift => MatchingKey::Sift(&self.matching),
+            Extractor::Xfeat => MatchingKey::Xfeat(&self.matching, self.match_options()),
         }
     }
 
@@ -1798,6 +1833,41 @@ group = "expert"
             parse(&d, MINIMAL).unwrap().mapping.ba_local_max_refinements,
             1
         );
+    }
+
+    #[test]
+    fn sift_stage_keys_are_as_before_features_and_xfeat_keys_carry_its_matching() {
+        let d = setup();
+        let sift = parse(&d, MINIMAL).unwrap();
+        assert_eq!(
+            json(&sift.matching_key()),
+            serde_json::to_value(&sift.matching).unwrap()
+        );
+        assert_eq!(
+            json(&sift.features_key()),
+            serde_json::to_value(&sift.sift).unwrap()
+        );
+        let xfeat = parse(
+            &d,
+            &format!("{MINIMAL}\n[features]\nextractor = \"xfeat\"\nxfeat_min_similarity = 0.9\n"),
+        )
+        .unwrap();
+        let o = xfeat.match_options();
+        assert_eq!(o.max_ratio, 0.9);
+        assert!((o.max_distance - 0.2f32.sqrt()).abs() < 1e-6, "{o:?}");
+        assert_ne!(
+            json(&xfeat.matching_key()),
+            serde_json::to_value(&xfeat.matching).unwrap()
+        );
+        let m = message(parse(
+            &d,
+            &format!("{MINIMAL}\n[features]\nxfeat_min_similarity = 1.5\n"),
+        ));
+        assert!(m.contains("features.xfeat_min_similarity"), "{m}");
+    }
+
+    fn json<T: serde::Serialize>(v: &T) -> serde_json::Value {
+        serde_json::to_value(v).unwrap()
     }
 
     #[test]

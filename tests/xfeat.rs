@@ -159,3 +159,158 @@ fn sparse_features_equal_the_packages() {
         );
     }
 }
+
+mod common;
+
+/// The tiny phantom's config with `[features] extractor = "xfeat"` and a workspace of its own
+/// (`name`, under the test's scratch folder).
+fn xfeat_config(name: &str) -> (PathBuf, PathBuf) {
+    let phantom = common::tiny_phantom();
+    let ws = common::scratch(name);
+    let text = std::fs::read_to_string(phantom.join("phantom.toml")).unwrap();
+    assert!(
+        !text.contains("[features]"),
+        "the tiny config sets no extractor"
+    );
+    let text = text.replace(
+        "workspace = \"workspace\"",
+        &format!("workspace = \"{}\"", ws.display()),
+    ) + "\n[features]\nextractor = \"xfeat\"\n";
+    let cfg = phantom.join(format!("phantom-{name}.toml"));
+    std::fs::write(&cfg, text).unwrap();
+    (cfg, ws)
+}
+
+#[test]
+fn missing_or_corrupted_weights_are_refused_with_the_fix() {
+    let (cfg, ws) = xfeat_config("xfeat_bad_weights");
+    let dir = common::scratch("xfeat_weights");
+    let missing = dir.join("absent.pt");
+    let corrupt = dir.join("xfeat.pt");
+    // The right size and the right first bytes, one byte changed further in.
+    let mut bytes = std::fs::read(xfeat::default_weights_path()).unwrap();
+    let n = bytes.len() / 2;
+    bytes[n] ^= 0x5a;
+    std::fs::write(&corrupt, &bytes).unwrap();
+    for (weights, says) in [(&missing, "not found"), (&corrupt, "sha256")] {
+        let run = |args: &[&str]| {
+            let out = common::raul()
+                .args(args)
+                .env("RAUL_XFEAT_WEIGHTS", weights)
+                .output()
+                .unwrap();
+            (
+                out.status.code(),
+                String::from_utf8_lossy(&out.stdout).into_owned()
+                    + &String::from_utf8_lossy(&out.stderr),
+            )
+        };
+        for args in [
+            vec!["models", "check"],
+            vec!["doctor", cfg.to_str().unwrap()],
+            vec!["reference", cfg.to_str().unwrap()],
+        ] {
+            let (code, text) = run(&args);
+            assert_eq!(
+                code,
+                Some(2),
+                "raul {args:?} with {}: {text}",
+                weights.display()
+            );
+            assert!(
+                text.contains(says) && text.contains("raul models fetch"),
+                "raul {args:?} names the problem and the fix: {text}"
+            );
+        }
+        assert!(
+            !ws.join("reference/database.db").exists(),
+            "no database is left by a refused extraction"
+        );
+    }
+}
+
+#[test]
+fn tiny_phantom_end_to_end_with_xfeat() {
+    let sift = common::tiny_reference();
+    let sift_ref: raul::pipeline::reference::SfmSummary =
+        raul::atomic::read_json(&sift.phantom.workspace.join("reference/summary.json")).unwrap();
+    let sift_rmse = centre_rmse_against_truth(&sift);
+    let (cfg, _) = xfeat_config("xfeat_run");
+    let config = raul::config::PhantomConfig::load(&cfg).unwrap();
+    let ws = raul::workspace::Workspace::new(&config.phantom.workspace);
+    let summary = raul::pipeline::run::run(
+        &config,
+        &ws,
+        &common::colmap(),
+        false,
+        1,
+        raul::pipeline::run::Scope::All,
+        &raul::pipeline::Progress::none(),
+    )
+    .unwrap();
+    let reference = summary
+        .reference
+        .as_ref()
+        .expect("the reference is reconstructed");
+    println!(
+        "reference: XFeat {}/{} frames, {} points, {:.2} px; SIFT {}/{} frames, {} points, {:.2} px",
+        reference.registered,
+        reference.frames,
+        reference.points,
+        reference.mean_reprojection_error_px,
+        sift_ref.registered,
+        sift_ref.frames,
+        sift_ref.points,
+        sift_ref.mean_reprojection_error_px
+    );
+    // Reported, not asserted: on the tiny phantom's 192-pixel frames XFeat's 24×24 descriptor
+    // grid lets similar-looking places match (wrong loop closures; see the README).
+    println!(
+        "reference camera centres after a similarity to the truth: RMSE XFeat {:.3} mm, SIFT {sift_rmse:.3} mm",
+        centre_rmse_against_truth(&config)
+    );
+    // XFeat's descriptors went in, not COLMAP's SIFT.
+    let db =
+        raul::colmap::database::Database::open(&ws.reference_dir().join("database.db")).unwrap();
+    let first = db.image_id(&format!("reference/{:06}.png", 0)).unwrap();
+    let d = db
+        .read_descriptors(first.expect("frame 0 is in"))
+        .unwrap()
+        .unwrap();
+    assert_eq!(d.dim, DESCRIPTOR_DIM);
+    assert!(
+        reference.registered_pct >= 90.0,
+        "XFeat reference registers {:.1}% of frames",
+        reference.registered_pct
+    );
+    assert!(!summary.queries.is_empty());
+    for q in &summary.queries {
+        let l = q.localization.as_ref().expect("the query is localized");
+        println!(
+            "query {}: XFeat coverage {:.1}% of {} frames, EM RMSE {:?} mm",
+            q.id,
+            l.coverage_pct,
+            l.frames,
+            q.evaluation.as_ref().map(|e| e.translation_rmse_mm)
+        );
+        assert!(l.coverage_pct > 0.0, "query {} localizes", q.id);
+    }
+}
+
+/// RMSE (mm) of the reference model's camera centres against the truth's after the best
+/// similarity (Umeyama).
+fn centre_rmse_against_truth(config: &raul::config::PhantomConfig) -> f64 {
+    let ws = raul::workspace::Workspace::new(&config.phantom.workspace);
+    let model = raul::colmap::model::Reconstruction::read(&ws.reference_model()).unwrap();
+    let set = raul::video::FrameSet::load(&ws.frames_dir("reference")).unwrap();
+    let truth = common::truth_poses(&common::tiny_phantom(), "reference");
+    let (mut est, mut gt) = (Vec::new(), Vec::new());
+    for f in &set.frames {
+        if let Some(im) = model.image_by_name(&set.colmap_name(f)) {
+            est.push(im.center());
+            gt.push(common::truth_at(&truth, f.t_s));
+        }
+    }
+    let sim = raul::geometry::sim3::umeyama(&est, &gt, true).unwrap();
+    raul::geometry::sim3::alignment_rmse(&sim, &est, &gt)
+}

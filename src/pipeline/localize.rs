@@ -686,7 +686,7 @@ fn match_query(
     let stage = ws.stage(
         &format!("{}/match", ctx.rel(&dir)),
         &[&out.features_dir(), &reference.model()],
-        &(&config.retrieval, &config.matching),
+        &(&config.retrieval, config.matching_key()),
     )?;
     if !force && stage.is_done() {
         if let Ok(m) = read_json::<Matched>(&dir.join("matched.json")) {
@@ -807,7 +807,7 @@ fn refine_query(
             &l.rotation_angles_deg,
             config.features_key(),
             &config.retrieval,
-            &config.matching,
+            config.matching_key(),
         ),
     )?;
     if !force && stage.is_done() {

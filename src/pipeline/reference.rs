@@ -243,7 +243,7 @@ pub fn reconstruct(
             config.retrieval.temporal_window,
             config.retrieval.vocabulary_size,
             config.retrieval.top_k_same_video,
-            &config.matching,
+            config.matching_key(),
         ),
     )?;
     let matching: MatchingSummary = if !force && stage.is_done() {
