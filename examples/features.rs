@@ -3,7 +3,7 @@
 //! phantom's config as it is but for `[features] extractor`.
 //!
 //! `cargo run --release --example features -- [--preset bench] [--seed 1] [--phantoms 2]
-//!  [--queries 2] [--out DIR] [--resume]`
+//!  [--queries 2] [--out DIR] [--resume] [--extraction-only]`
 //!
 //! Per phantom and extractor: the reference (frames registered, points, reprojection error,
 //! its camera centres against the truth after the CT registration), every query (coverage,
@@ -11,6 +11,8 @@
 //! (reference and queries). The totals line gives XFeat's extraction time per frame as a
 //! ratio to SIFT's of the same run (issue #26's target: ≥ 3× faster at equal or better
 //! coverage and accuracy). Every run starts from fresh workspaces unless `--resume`.
+//! `--extraction-only` times the extractors alone on each phantom's reference frames, back to
+//! back (see [`extraction_only`]).
 
 use std::path::{Path, PathBuf};
 
@@ -68,6 +70,9 @@ fn run() -> raul::Result<()> {
     raul::features::models::verify_xfeat_weights(&raul::features::xfeat::default_weights_path())?;
     let colmap = Colmap::find()?;
     let synth = support::phantoms_once(preset, seed, &out, Some(phantoms), Some(queries), false)?;
+    if args.iter().any(|a| a == "--extraction-only") {
+        return extraction_only(&synth, &out, &colmap);
+    }
     let mut rows = Vec::new();
     for phantom in &synth.phantoms {
         let dir = support::phantom_dir(&synth, phantom, &out);
@@ -124,6 +129,76 @@ fn run() -> raul::Result<()> {
         &json!({ "preset": preset.to_string(), "seed": seed, "rows": value }),
     )?;
     println!("\n(written to {})", path.display());
+    Ok(())
+}
+
+/// `--extraction-only`: the reference frames of each phantom (from an earlier whole run's
+/// SIFT workspace) through SIFT as the reference has it, XFeat, and SIFT at `first_octave = 0`
+/// (the queries' usual setting), twice over (the second pass of each is the one reported, so
+/// all start with the frames in the page cache), into scratch databases: the time per frame of
+/// extraction alone, with nothing else in the run.
+fn extraction_only(
+    synth: &raul::synth::SynthSummary,
+    out: &Path,
+    colmap: &Colmap,
+) -> raul::Result<()> {
+    println!("\n| phantom | frames | SIFT s/frame (reference: first_octave -1) | SIFT, first_octave 0 (queries) | XFeat | SIFT / XFeat | SIFT octave 0 / XFeat | keypoints SIFT / octave 0 / XFeat |");
+    println!("|---|---:|---:|---:|---:|---:|---:|---:|");
+    for phantom in &synth.phantoms {
+        let dir = support::phantom_dir(synth, phantom, out);
+        let config = write_config(&dir, "sift")?;
+        let ws = Workspace::new(&config.phantom.workspace);
+        // The frames of an earlier whole run (`scripts/bench --features` without the flag).
+        let set = FrameSet::load(&ws.frames_dir("reference"))?;
+        let scratch = ws.root().join("tmp/extraction-only");
+        std::fs::create_dir_all(&scratch).map_err(raul::error::io_err(&scratch))?;
+        let mut last = std::collections::HashMap::new();
+        // "sift0": SIFT at first_octave 0, what the queries use when the reference's frames
+        // allow it (`[sift] query_first_octave = "auto"`).
+        for extractor in ["sift", "xfeat", "sift0", "sift", "xfeat", "sift0"] {
+            let mut config = write_config(&dir, extractor.trim_end_matches('0'))?;
+            if extractor == "sift0" {
+                config.sift.first_octave = 0;
+            }
+            let db = scratch.join(format!("{extractor}.db"));
+            let _ = std::fs::remove_file(&db);
+            colmap.create_database(&db)?;
+            let t = std::time::Instant::now();
+            let summary = raul::features::extract::extract(
+                colmap,
+                &db,
+                &ws.frames_root(),
+                &set,
+                config.extraction(),
+                raul::features::extract::CameraSource::New {
+                    camera: &set.camera,
+                    calibrated: config.camera.calibrated,
+                },
+                &mut |_, _| {},
+            )?;
+            last.insert(
+                extractor,
+                (
+                    t.elapsed().as_secs_f64() / set.frames.len() as f64,
+                    summary.mean_keypoints,
+                ),
+            );
+        }
+        let (s, x, s0) = (last["sift"], last["xfeat"], last["sift0"]);
+        println!(
+            "| {} | {} | {:.4} | {:.4} | {:.4} | {:.2}× | {:.2}× | {:.0} / {:.0} / {:.0} |",
+            phantom.name,
+            set.frames.len(),
+            s.0,
+            s0.0,
+            x.0,
+            s.0 / x.0,
+            s0.0 / x.0,
+            s.1,
+            s0.1,
+            x.1
+        );
+    }
     Ok(())
 }
 
