@@ -3,7 +3,6 @@
 mod common;
 
 use raul::atomic::read_json;
-use raul::colmap::model::Reconstruction;
 use raul::features::retrieval::{Index, Vocabulary};
 use raul::geometry::sim3::umeyama;
 use raul::pipeline::reference::{load_descriptors, SfmSummary};
@@ -21,16 +20,7 @@ fn reference_registers_most_frames_where_they_truly_are() {
     );
     assert!(summary.registered_pct >= 90.0, "{summary:?}");
 
-    let model = Reconstruction::read(&ws.reference_model()).unwrap();
-    let set = FrameSet::load(&ws.frames_dir("reference")).unwrap();
-    let truth = common::truth_poses(&common::tiny_phantom(), "reference");
-    let (mut est, mut gt) = (Vec::new(), Vec::new());
-    for f in &set.frames {
-        if let Some(im) = model.image_by_name(&set.colmap_name(f)) {
-            est.push(im.center());
-            gt.push(common::truth_at(&truth, f.t_s));
-        }
-    }
+    let (est, gt) = common::reference_centres_and_truth(&config);
     let sim = umeyama(&est, &gt, true).unwrap();
     let rmse = raul::geometry::sim3::alignment_rmse(&sim, &est, &gt);
     let extent = common::extent(&gt);

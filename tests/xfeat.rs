@@ -300,17 +300,7 @@ fn tiny_phantom_end_to_end_with_xfeat() {
 /// RMSE (mm) of the reference model's camera centres against the truth's after the best
 /// similarity (Umeyama).
 fn centre_rmse_against_truth(config: &raul::config::PhantomConfig) -> f64 {
-    let ws = raul::workspace::Workspace::new(&config.phantom.workspace);
-    let model = raul::colmap::model::Reconstruction::read(&ws.reference_model()).unwrap();
-    let set = raul::video::FrameSet::load(&ws.frames_dir("reference")).unwrap();
-    let truth = common::truth_poses(&common::tiny_phantom(), "reference");
-    let (mut est, mut gt) = (Vec::new(), Vec::new());
-    for f in &set.frames {
-        if let Some(im) = model.image_by_name(&set.colmap_name(f)) {
-            est.push(im.center());
-            gt.push(common::truth_at(&truth, f.t_s));
-        }
-    }
+    let (est, gt) = common::reference_centres_and_truth(config);
     let sim = raul::geometry::sim3::umeyama(&est, &gt, true).unwrap();
     raul::geometry::sim3::alignment_rmse(&sim, &est, &gt)
 }

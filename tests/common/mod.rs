@@ -204,6 +204,25 @@ pub fn copy_dir(from: &Path, to: &Path) {
     }
 }
 
+/// The reference model's camera centres of `config`'s workspace and the tiny phantom's truth
+/// centres at the same frames' times (registered frames only, in frame order).
+pub fn reference_centres_and_truth(
+    config: &PhantomConfig,
+) -> (Vec<nalgebra::Point3<f64>>, Vec<nalgebra::Point3<f64>>) {
+    let ws = Workspace::new(&config.phantom.workspace);
+    let model = raul::colmap::model::Reconstruction::read(&ws.reference_model()).unwrap();
+    let set = raul::video::FrameSet::load(&ws.frames_dir("reference")).unwrap();
+    let truth = truth_poses(&tiny_phantom(), "reference");
+    let (mut est, mut gt) = (Vec::new(), Vec::new());
+    for f in &set.frames {
+        if let Some(im) = model.image_by_name(&set.colmap_name(f)) {
+            est.push(im.center());
+            gt.push(truth_at(&truth, f.t_s));
+        }
+    }
+    (est, gt)
+}
+
 /// Truth poses of a video: (t_s, camera centre in CT mm, camera-to-CT rotation).
 pub fn truth_poses(
     phantom: &Path,
