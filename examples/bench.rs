@@ -37,7 +37,6 @@ use raul::colmap::runner::{Colmap, ColmapCommand};
 use raul::config::{LocalizationStrategy, PhantomConfig};
 use raul::pipeline::localize::{self, LocalizeRequest, QueryPaths};
 use raul::pipeline::{ablation, baseline, evaluate, reference, register, Progress};
-use raul::synth::Preset;
 use raul::workspace::Workspace;
 use serde_json::json;
 
@@ -65,13 +64,7 @@ fn secs(t: Instant) -> f64 {
 
 fn run() -> raul::Result<()> {
     let args: Vec<String> = std::env::args().skip(1).collect();
-    let preset: Preset = arg(&args, "--preset")
-        .unwrap_or_else(|| "demo".into())
-        .parse()
-        .map_err(|e: String| raul::Error::Internal(e))?;
-    let seed: u64 = arg(&args, "--seed")
-        .and_then(|s| s.parse().ok())
-        .unwrap_or(1);
+    let (preset, seed) = support::preset_and_seed(&args, "demo")?;
     let max_phantoms: Option<usize> = arg(&args, "--phantoms").and_then(|s| s.parse().ok());
     let max_queries: Option<usize> = arg(&args, "--queries").and_then(|s| s.parse().ok());
     let limits = match (max_phantoms, max_queries) {

@@ -50,13 +50,7 @@ struct Row {
 
 fn run() -> raul::Result<()> {
     let args: Vec<String> = std::env::args().skip(1).collect();
-    let preset: Preset = arg(&args, "--preset")
-        .unwrap_or_else(|| "bench".into())
-        .parse()
-        .map_err(|e: String| raul::Error::Internal(e))?;
-    let seed: u64 = arg(&args, "--seed")
-        .and_then(|s| s.parse().ok())
-        .unwrap_or(1);
+    let (preset, seed) = support::preset_and_seed(&args, "bench")?;
     let phantoms: usize = arg(&args, "--phantoms")
         .and_then(|s| s.parse().ok())
         .unwrap_or(2);
@@ -251,45 +245,17 @@ fn reference_truth_rmse(dir: &Path, ws: &Workspace) -> Option<f64> {
     let sim = raul::pipeline::register::load_model_to_ct(ws).ok()??;
     let model = Reconstruction::read(&ws.reference_model()).ok()?;
     let set = FrameSet::load(&ws.frames_dir("reference")).ok()?;
-    let truth = truth_centres(&dir.join("truth/reference_poses.csv"))?;
+    let truth = raul::synth::truth::read_poses(&dir.join("truth/reference_poses.csv")).ok()?;
     let (mut sum, mut n) = (0.0, 0usize);
     for f in &set.frames {
         if let Some(im) = model.image_by_name(&set.colmap_name(f)) {
             let est = sim.apply(&im.center());
-            let gt = truth_at(&truth, f.t_s)?;
+            let (gt, _) = raul::synth::truth::pose_at(&truth, f.t_s)?;
             sum += (est - gt).norm_squared();
             n += 1;
         }
     }
     (n > 0).then(|| (sum / n as f64).sqrt())
-}
-
-fn truth_centres(path: &Path) -> Option<Vec<(f64, nalgebra::Point3<f64>)>> {
-    let text = std::fs::read_to_string(path).ok()?;
-    text.lines()
-        .skip(1)
-        .map(|l| {
-            let v: Vec<f64> = l
-                .split(',')
-                .map(|x| x.trim().parse().ok())
-                .collect::<Option<_>>()?;
-            Some((v[1], nalgebra::Point3::new(v[2], v[3], v[4])))
-        })
-        .collect()
-}
-
-/// The truth centre at `t` (linear between its samples).
-fn truth_at(truth: &[(f64, nalgebra::Point3<f64>)], t: f64) -> Option<nalgebra::Point3<f64>> {
-    let i = truth.partition_point(|(ti, _)| *ti <= t);
-    match (i.checked_sub(1).and_then(|k| truth.get(k)), truth.get(i)) {
-        (Some(a), Some(b)) if b.0 > a.0 => {
-            let w = (t - a.0) / (b.0 - a.0);
-            Some(a.1 + (b.1 - a.1) * w)
-        }
-        (Some(a), _) => Some(a.1),
-        (None, Some(b)) => Some(b.1),
-        _ => None,
-    }
 }
 
 fn print_table(preset: Preset, seed: u64, rows: &[Row]) {

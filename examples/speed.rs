@@ -35,7 +35,6 @@ use raul::colmap::runner::{self, CallTime, Colmap};
 use raul::config::PhantomConfig;
 use raul::pipeline::localize::{self, LocalizeRequest, LocalizeSummary};
 use raul::pipeline::{evaluate, frames, reference, register, Progress};
-use raul::synth::Preset;
 use raul::video::FrameSet;
 use raul::workspace::Workspace;
 use serde_json::json;
@@ -58,13 +57,7 @@ fn main() {
 
 fn run() -> raul::Result<()> {
     let args: Vec<String> = std::env::args().skip(1).collect();
-    let preset: Preset = arg(&args, "--preset")
-        .unwrap_or_else(|| "bench".into())
-        .parse()
-        .map_err(|e: String| raul::Error::Internal(e))?;
-    let seed: u64 = arg(&args, "--seed")
-        .and_then(|s| s.parse().ok())
-        .unwrap_or(1);
+    let (preset, seed) = support::preset_and_seed(&args, "bench")?;
     let lengths: Vec<usize> = arg(&args, "--lengths")
         .unwrap_or_else(|| "150,300,600,1200".into())
         .split(',')

@@ -12,6 +12,18 @@ pub fn arg(args: &[String], name: &str) -> Option<String> {
         .and_then(|i| args.get(i + 1).cloned())
 }
 
+/// `--preset` (default `default_preset`) and `--seed` (default 1) of `args`.
+pub fn preset_and_seed(args: &[String], default_preset: &str) -> raul::Result<(Preset, u64)> {
+    let preset: Preset = arg(args, "--preset")
+        .unwrap_or_else(|| default_preset.into())
+        .parse()
+        .map_err(|e: String| raul::Error::Internal(e))?;
+    let seed = arg(args, "--seed")
+        .and_then(|s| s.parse().ok())
+        .unwrap_or(1);
+    Ok((preset, seed))
+}
+
 /// The `preset` phantoms of `seed` in `out`: generated when `out` has none yet (`phantoms` and
 /// `queries` limit them, as `raul synth` does), then read from its `synth_summary.json`.
 pub fn phantoms_once(

@@ -23,7 +23,7 @@ use crate::config::{
 };
 use crate::error::{io_err, Error, Result};
 use crate::features::extract::{self, CameraSource, ExtractionSummary};
-use crate::features::matching::{match_descriptors, match_pairs, DescriptorMatrix, MatchOptions};
+use crate::features::matching::{match_descriptors, match_pairs, DescriptorMatrix};
 use crate::features::retrieval::{Index, Vocabulary};
 use crate::features::rotate::Rotation;
 use crate::pipeline::reference::{
@@ -747,7 +747,7 @@ fn match_query(
         .copied()
         .chain(qr.iter().map(|&(i, j)| (i, nq + j)))
         .collect();
-    let opts = match_options(config);
+    let opts = config.match_options();
     let total = pairs.len() as u64;
     let matches = match_pairs(&all_desc, &pairs, &opts, &|d| {
         progress.update("matching", d, total)
@@ -1183,10 +1183,6 @@ fn set_anchor_gaps(frames: &mut [TrajectoryFrame]) {
     }
 }
 
-fn match_options(config: &PhantomConfig) -> MatchOptions {
-    config.match_options()
-}
-
 /// Per query frame: the most verified inliers it has with any reference frame.
 fn reference_support(
     db: &Database,
@@ -1392,7 +1388,7 @@ fn match_copies(
     rot: Rotation,
 ) -> Result<String> {
     let (config, set) = (ctx.config, &ctx.set);
-    let opts = match_options(config);
+    let opts = config.match_options();
     let min = config.matching.min_num_matches as usize;
     let rotated_words = vocabulary.words_of_all(&copies.descriptors);
     let jobs: Vec<(usize, usize)> = weak
