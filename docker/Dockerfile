@@ -8,7 +8,8 @@ WORKDIR /src
 COPY Cargo.toml Cargo.lock ./
 COPY src ./src
 COPY configs ./configs
-RUN cargo build --release --locked --bin raul
+# With XFeat (the `xfeat` feature): the image is built once, so its build time does not matter.
+RUN cargo build --release --locked --features xfeat --bin raul
 
 FROM debian:bookworm-slim
 RUN apt-get update \

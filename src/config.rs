@@ -408,6 +408,7 @@ impl FeatureOptions {
     }
 
     fn check(&self) -> std::result::Result<(), Invalid> {
+        extractor_built(self.extractor, crate::features::xfeat::BUILT)?;
         if self.xfeat_top_k == 0 {
             return Err(invalid(
                 "features.xfeat_top_k",
@@ -434,6 +435,20 @@ impl FeatureOptions {
         }
         Ok(())
     }
+}
+
+/// An extractor this build can run (`built`: whether it has XFeat's network).
+fn extractor_built(extractor: Extractor, built: bool) -> std::result::Result<(), Invalid> {
+    if extractor == Extractor::Xfeat && !built {
+        return Err(invalid(
+            "features.extractor",
+            format!(
+                "\"xfeat\" needs XFeat's network, but {}",
+                crate::features::xfeat::NOT_BUILT
+            ),
+        ));
+    }
+    Ok(())
 }
 
 /// COLMAP `SiftExtraction.*`. The default `peak_threshold` is RAUL's, not COLMAP's: on
@@ -1850,8 +1865,16 @@ group = "expert"
         let xfeat = parse(
             &d,
             &format!("{MINIMAL}\n[features]\nextractor = \"xfeat\"\nxfeat_min_similarity = 0.9\n"),
-        )
-        .unwrap();
+        );
+        if !crate::features::xfeat::BUILT {
+            let m = message(xfeat);
+            assert!(
+                m.contains("features.extractor") && m.contains("--features xfeat"),
+                "{m}"
+            );
+            return;
+        }
+        let xfeat = xfeat.unwrap();
         let o = xfeat.match_options();
         assert_eq!(o.max_ratio, 0.9);
         assert!((o.max_distance - 0.2f32.sqrt()).abs() < 1e-6, "{o:?}");
@@ -1864,6 +1887,15 @@ group = "expert"
             &format!("{MINIMAL}\n[features]\nxfeat_min_similarity = 1.5\n"),
         ));
         assert!(m.contains("features.xfeat_min_similarity"), "{m}");
+    }
+
+    #[test]
+    fn xfeat_in_a_build_without_it_is_refused_with_the_build_command() {
+        assert!(extractor_built(Extractor::Sift, false).is_ok());
+        assert!(extractor_built(Extractor::Xfeat, true).is_ok());
+        let (key, m) = extractor_built(Extractor::Xfeat, false).unwrap_err();
+        assert_eq!(key, "features.extractor");
+        assert!(m.contains("cargo build --release --features xfeat"), "{m}");
     }
 
     fn json<T: serde::Serialize>(v: &T) -> serde_json::Value {

@@ -38,6 +38,8 @@ pub struct ModelReport {
     pub ok: bool,
     /// Whether the checked config uses it (a problem then stops RAUL).
     pub needed: bool,
+    /// Whether this build can run it (XFeat: the `xfeat` cargo feature).
+    pub built: bool,
     pub error: Option<String>,
 }
 
@@ -52,6 +54,7 @@ pub fn check_xfeat_weights(needed: bool) -> ModelReport {
         ok: error.is_none(),
         path,
         needed,
+        built: crate::features::xfeat::BUILT,
         error,
     }
 }

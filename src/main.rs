@@ -199,6 +199,9 @@ fn doctor_report(args: &cli::DoctorArgs, ui: Ui) -> Result<u8> {
                 };
                 s += &format!("         {e}{why}\n");
             }
+            if !m.built {
+                s += &format!("         {}\n", raul::features::xfeat::NOT_BUILT);
+            }
         }
         if let Some(cmd) = &report.install {
             s += &format!("\nInstall what is missing with:\n  {cmd}\n(as root, or with sudo, after apt-get update)\n");
