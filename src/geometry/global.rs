@@ -347,12 +347,16 @@ fn rigid_icp(
 ) -> Sim3 {
     let mut t = *start;
     let mut prev = f64::INFINITY;
+    // Each point's closest triangle of the last iteration: where this one's search starts.
+    let mut near: Vec<Option<usize>> = vec![None; points.len()];
     for _ in 0..iterations {
         let mut pairs: Vec<(f64, Point3<f64>, Point3<f64>)> = points
             .iter()
-            .map(|p| {
+            .zip(near.iter_mut())
+            .map(|(p, hint)| {
                 let y = t.apply(p);
-                let q = surface.closest_point(&y);
+                let q = surface.closest_point_from(&y, *hint);
+                *hint = Some(q.triangle);
                 (q.distance_mm, y, q.point)
             })
             .collect();

@@ -620,15 +620,64 @@ impl Bvh {
             todo.push((left, start, mid));
             todo.push((left + 1, mid, end));
         }
-        Bvh { nodes, order }
+        let bvh = Bvh { nodes, order };
+        assert!(
+            bvh.depth() + 1 < MAX_STACK,
+            "BVH of {} primitives is {} deep",
+            boxes.len(),
+            bvh.depth()
+        );
+        bvh
+    }
+
+    /// Levels below the root.
+    fn depth(&self) -> usize {
+        let mut deepest = 0;
+        let mut todo = vec![(0usize, 0usize)];
+        while let Some((n, d)) = todo.pop() {
+            deepest = deepest.max(d);
+            let node = &self.nodes[n];
+            // Inner nodes have no primitives and their children after the root.
+            if node.count == 0 && node.first != 0 {
+                let l = node.first as usize;
+                todo.push((l, d + 1));
+                todo.push((l + 1, d + 1));
+            }
+        }
+        deepest
     }
 
     /// The primitive minimising `dist2(prim)` (squared distance, exact for the primitive) among
     /// those whose box could beat the best so far.
-    fn nearest(&self, p: &Point3<f64>, mut dist2: impl FnMut(u32) -> f64) -> Option<(u32, f64)> {
-        let mut best: Option<(u32, f64)> = None;
-        let mut stack: Vec<(u32, f64)> = vec![(0, self.nodes[0].bounds.distance_squared(p))];
-        while let Some((n, box_d2)) = stack.pop() {
+    fn nearest(&self, p: &Point3<f64>, dist2: impl FnMut(u32) -> f64) -> Option<(u32, f64)> {
+        self.nearest_from(p, None, dist2)
+    }
+
+    /// [`Bvh::nearest`] starting from a known candidate `(prim, dist2(prim))`: only boxes
+    /// nearer than it are searched, and another primitive replaces it only when strictly
+    /// nearer, so the distance found is the same as without it (the primitive too, but where
+    /// two are exactly as near, e.g. both end at the vertex nearest to `p`).
+    fn nearest_from(
+        &self,
+        p: &Point3<f64>,
+        start: Option<(u32, f64)>,
+        mut dist2: impl FnMut(u32) -> f64,
+    ) -> Option<(u32, f64)> {
+        let mut best = start;
+        // Depth-first, nearer child first; a node is pushed only if its box could beat the
+        // best so far, and checked again when popped (the best may have improved meanwhile).
+        // At most one pending sibling per level plus the node itself: `depth + 1` entries.
+        let mut stack = [(0u32, 0f64); MAX_STACK];
+        let mut top = 0;
+        let root = self.nodes[0].bounds.distance_squared(p);
+        if best.is_some_and(|(_, b)| root >= b) {
+            return best;
+        }
+        stack[0] = (0, root);
+        top += 1;
+        while top > 0 {
+            top -= 1;
+            let (n, box_d2) = stack[top];
             if best.is_some_and(|(_, b)| box_d2 >= b) {
                 continue;
             }
@@ -646,18 +695,26 @@ impl Bvh {
                 let dl = self.nodes[l as usize].bounds.distance_squared(p);
                 let dr = self.nodes[r as usize].bounds.distance_squared(p);
                 // Push the farther first so the nearer child is searched first.
-                if dl <= dr {
-                    stack.push((r, dr));
-                    stack.push((l, dl));
+                let (near, far) = if dl <= dr {
+                    ((l, dl), (r, dr))
                 } else {
-                    stack.push((l, dl));
-                    stack.push((r, dr));
+                    ((r, dr), (l, dl))
+                };
+                for c in [far, near] {
+                    if best.is_none_or(|(_, b)| c.1 < b) {
+                        stack[top] = c;
+                        top += 1;
+                    }
                 }
             }
         }
         best
     }
 }
+
+/// The traversal stack's size: a median-split tree over `n` primitives is `log2(n / 4) + 1`
+/// deep, so 64 levels hold any index of `u32` primitives ([`Bvh::build`] checks).
+const MAX_STACK: usize = 66;
 
 /// The point of a triangle closest to `p` (Ericson, Real-Time Collision Detection §5.1.5:
 /// classify `p` against the Voronoi regions of the corners, edges and face).
@@ -777,13 +834,25 @@ impl MeshSurface {
 
     /// The closest point of the surface to `p` (`p` must be finite).
     pub fn closest_point(&self, p: &Point3<f64>) -> SurfacePoint {
+        self.closest_point_from(p, None)
+    }
+
+    /// [`MeshSurface::closest_point`] searched from triangle `hint` (e.g. the answer for a
+    /// nearby point, as in ICP's next iteration): the same point and distance, found sooner
+    /// when the hint is near. Where two triangles are exactly as near (both end at the
+    /// vertex nearest to `p`) the triangle and its normal may be the other one's.
+    pub fn closest_point_from(&self, p: &Point3<f64>, hint: Option<usize>) -> SurfacePoint {
         let mesh = &self.mesh;
+        let dist2 = |t: u32| {
+            let [a, b, c] = mesh.triangle(t as usize);
+            (closest_point_on_triangle(p, &a, &b, &c) - p).norm_squared()
+        };
+        let start = hint
+            .filter(|&t| t < mesh.triangles.len())
+            .map(|t| (t as u32, dist2(t as u32)));
         let (t, d2) = self
             .bvh
-            .nearest(p, |t| {
-                let [a, b, c] = mesh.triangle(t as usize);
-                (closest_point_on_triangle(p, &a, &b, &c) - p).norm_squared()
-            })
+            .nearest_from(p, start, dist2)
             .unwrap_or((0, f64::INFINITY));
         let [a, b, c] = mesh.triangle(t as usize);
         SurfacePoint {
@@ -1117,6 +1186,18 @@ mod tests {
                 q.distance_mm
             );
             assert!(((q.point - p).norm() - q.distance_mm).abs() < 1e-12);
+            // From any triangle, near or far (or none, or out of range): the same answer.
+            let n = mesh.triangles().len();
+            for hint in [
+                Some(q.triangle),
+                Some(rng.gen_range(0..n)),
+                Some(n + 7),
+                None,
+            ] {
+                let h = surface.closest_point_from(&p, hint);
+                assert_eq!(h.distance_mm, q.distance_mm, "hint {hint:?}");
+                assert_eq!(h.point, q.point, "hint {hint:?}");
+            }
         }
         let pts: Vec<Point3<f64>> = mesh.vertices().to_vec();
         let index = PointIndex::new(pts.clone());
