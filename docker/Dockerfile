@@ -8,6 +8,9 @@ WORKDIR /src
 COPY Cargo.toml Cargo.lock ./
 COPY src ./src
 COPY configs ./configs
+# Cargo.toml names a bench and an example: their files must be there for cargo to read it.
+COPY benches ./benches
+COPY examples ./examples
 # With XFeat (the `xfeat` feature): the image is built once, so its build time does not matter.
 RUN cargo build --release --locked --features xfeat --bin raul
 

@@ -655,8 +655,9 @@ impl Bvh {
 
     /// [`Bvh::nearest`] starting from a known candidate `(prim, dist2(prim))`: only boxes
     /// nearer than it are searched, and another primitive replaces it only when strictly
-    /// nearer, so the distance found is the same as without it (the primitive too, but where
-    /// two are exactly as near, e.g. both end at the vertex nearest to `p`).
+    /// nearer, so the distance found is the same as without it; the primitive too, unless
+    /// another is exactly as near (both end at the vertex nearest to `p`, or two walls are
+    /// exactly as far), when the candidate is kept.
     fn nearest_from(
         &self,
         p: &Point3<f64>,
@@ -838,9 +839,10 @@ impl MeshSurface {
     }
 
     /// [`MeshSurface::closest_point`] searched from triangle `hint` (e.g. the answer for a
-    /// nearby point, as in ICP's next iteration): the same point and distance, found sooner
-    /// when the hint is near. Where two triangles are exactly as near (both end at the
-    /// vertex nearest to `p`) the triangle and its normal may be the other one's.
+    /// nearby point, as in ICP's next iteration): the same distance, found sooner when the
+    /// hint is near, and the same point unless the hint ties with the nearest (both end at
+    /// the vertex nearest to `p`: the same point, but the triangle and its normal may be the
+    /// hint's; two walls exactly as far: the hint's point).
     pub fn closest_point_from(&self, p: &Point3<f64>, hint: Option<usize>) -> SurfacePoint {
         let mesh = &self.mesh;
         let dist2 = |t: u32| {
