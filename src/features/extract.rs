@@ -211,10 +211,6 @@ fn extract_xfeat(
     progress: &mut (dyn FnMut(u64, u64) + Send),
 ) -> Result<()> {
     let weights = super::xfeat::default_weights_path();
-    // Without the network no weights help: say that first.
-    if !super::xfeat::BUILT {
-        return Err(Error::input(database, super::xfeat::NOT_BUILT));
-    }
     super::models::verify_xfeat_weights(&weights)?;
     let net = XFeat::load(&weights)?;
     let xopts = opts.xfeat();

@@ -579,9 +579,11 @@ impl Bvh {
             first: 0,
             count: 0,
         }];
-        // (node index, range start, range end) still to split.
-        let mut todo = vec![(0usize, 0usize, boxes.len())];
-        while let Some((node, start, end)) = todo.pop() {
+        // (node index, range start, range end, level) still to split.
+        let mut todo = vec![(0usize, 0usize, boxes.len(), 0usize)];
+        let mut depth = 0;
+        while let Some((node, start, end, level)) = todo.pop() {
+            depth = depth.max(level);
             let mut bounds = Aabb::empty();
             let mut cbounds = Aabb::empty();
             for &i in &order[start..end] {
@@ -617,34 +619,15 @@ impl Bvh {
             }
             nodes[node].first = left as u32;
             nodes[node].count = 0;
-            todo.push((left, start, mid));
-            todo.push((left + 1, mid, end));
+            todo.push((left, start, mid, level + 1));
+            todo.push((left + 1, mid, end, level + 1));
         }
-        let bvh = Bvh { nodes, order };
         assert!(
-            bvh.depth() + 1 < MAX_STACK,
-            "BVH of {} primitives is {} deep",
-            boxes.len(),
-            bvh.depth()
+            depth + 1 < MAX_STACK,
+            "BVH of {} primitives is {depth} deep",
+            boxes.len()
         );
-        bvh
-    }
-
-    /// Levels below the root.
-    fn depth(&self) -> usize {
-        let mut deepest = 0;
-        let mut todo = vec![(0usize, 0usize)];
-        while let Some((n, d)) = todo.pop() {
-            deepest = deepest.max(d);
-            let node = &self.nodes[n];
-            // Inner nodes have no primitives and their children after the root.
-            if node.count == 0 && node.first != 0 {
-                let l = node.first as usize;
-                todo.push((l, d + 1));
-                todo.push((l + 1, d + 1));
-            }
-        }
-        deepest
+        Bvh { nodes, order }
     }
 
     /// The primitive minimising `dist2(prim)` (squared distance, exact for the primitive) among
@@ -669,13 +652,8 @@ impl Bvh {
         // best so far, and checked again when popped (the best may have improved meanwhile).
         // At most one pending sibling per level plus the node itself: `depth + 1` entries.
         let mut stack = [(0u32, 0f64); MAX_STACK];
-        let mut top = 0;
-        let root = self.nodes[0].bounds.distance_squared(p);
-        if best.is_some_and(|(_, b)| root >= b) {
-            return best;
-        }
-        stack[0] = (0, root);
-        top += 1;
+        stack[0] = (0, self.nodes[0].bounds.distance_squared(p));
+        let mut top = 1;
         while top > 0 {
             top -= 1;
             let (n, box_d2) = stack[top];
