@@ -623,6 +623,16 @@ pub enum Verifier {
     Colmap,
 }
 
+/// Who triangulates between two registration rounds.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Triangulator {
+    /// RAUL, for the newly registered frames only (`colmap::triangulate`).
+    Raul,
+    /// COLMAP's `point_triangulator`, which re-triangulates the whole model every round.
+    Colmap,
+}
+
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
 pub enum LocalizationStrategy {
@@ -658,8 +668,10 @@ impl LocalizationStrategy {
 #[serde(deny_unknown_fields, default)]
 pub struct LocalizationOptions {
     pub strategy: LocalizationStrategy,
-    /// Registration rounds at most (`register` strategy).
+    /// Registration rounds at most (`register` and `extend`).
     pub max_rounds: u32,
+    /// Who adds the points of a round's newly registered frames for the next round.
+    pub triangulator: Triangulator,
     pub rotation_refinement: bool,
     /// Query frames with fewer verified matches to any reference frame get rotated copies.
     pub rotation_min_reference_matches: u32,
@@ -680,6 +692,7 @@ impl Default for LocalizationOptions {
         LocalizationOptions {
             strategy: LocalizationStrategy::Extend,
             max_rounds: 5,
+            triangulator: Triangulator::Raul,
             rotation_refinement: true,
             rotation_min_reference_matches: 30,
             rotation_angles_deg: vec![180],

@@ -4,7 +4,7 @@
 mod common;
 
 use raul::colmap::model::Reconstruction;
-use raul::config::{LocalizationStrategy, PhantomConfig};
+use raul::config::{LocalizationStrategy, PhantomConfig, Triangulator};
 use raul::pipeline::localize::{self, LocalizeRequest, LocalizeSummary, QueryPaths};
 use raul::pipeline::Progress;
 use raul::video::FrameSet;
@@ -108,6 +108,97 @@ fn localized_query_is_accurate_and_the_reference_is_untouched() {
     );
     let tum = std::fs::read_to_string(ws.query_dir("p01").join("trajectory.tum")).unwrap();
     assert_eq!(tum.lines().count(), s.localized);
+}
+
+/// The query's centres through the reference's truth similarity against its truth: RMSE
+/// (mm) and the reference trajectory's extent (mm).
+fn centre_rmse(config: &PhantomConfig, query: &str) -> (f64, f64) {
+    let ws = Workspace::new(&config.phantom.workspace);
+    let sim = common::model_to_ct_truth(config);
+    let req = LocalizeRequest::from_config(config, query);
+    let model = Reconstruction::read(&QueryPaths::new(&ws, config, &req).model()).unwrap();
+    let set = FrameSet::load(&ws.frames_dir(query)).unwrap();
+    let truth = common::truth_poses(&common::tiny_phantom(), query);
+    let (mut sq, mut n) = (0.0, 0);
+    for f in &set.frames {
+        if let Some(im) = model.image_by_name(&set.colmap_name(f)) {
+            sq += (sim.apply(&im.center()) - common::truth_at(&truth, f.t_s)).norm_squared();
+            n += 1;
+        }
+    }
+    let ref_truth: Vec<_> = common::truth_poses(&common::tiny_phantom(), "reference")
+        .into_iter()
+        .map(|t| t.1)
+        .collect();
+    ((sq / n.max(1) as f64).sqrt(), common::extent(&ref_truth))
+}
+
+#[test]
+fn raul_triangulation_between_rounds_localizes_as_colmaps_does() {
+    const QUERY: &str = "p02";
+    // The same query placed with COLMAP's point_triangulator between the rounds and with
+    // RAUL's own triangulation of each round's new frames (the default). Measured: both
+    // 41/46 frames in rounds [33, 40, 41], centre RMSE 0.267 (COLMAP) and 0.265 mm (RAUL).
+    let run = |t: Triangulator| {
+        let mut config = common::tiny_workspace(&format!("localize_tri_{t:?}"), |t| t);
+        config.localization.triangulator = t;
+        // `register`: the rounds alone (no mapper after them to make up for weak points).
+        config.localization.strategy = LocalizationStrategy::Register;
+        let s = localize(&config, QUERY, true, config.localization.strategy);
+        let (rmse, extent) = centre_rmse(&config, QUERY);
+        println!(
+            "{t:?}: {}/{} frames ({:.1}%), rounds {:?}, {} mapped, centre RMSE {rmse:.3} mm ({:.2}% of {extent:.1} mm)",
+            s.localized,
+            s.frames,
+            s.coverage_pct,
+            s.registered_per_round,
+            s.mapped,
+            100.0 * rmse / extent
+        );
+        (s, rmse, extent, config)
+    };
+    let (colmap, colmap_rmse, _, _) = run(Triangulator::Colmap);
+    let (raul, raul_rmse, extent, config) = run(Triangulator::Raul);
+    // p02 leaves what the reference saw: frames register in later rounds, through points of
+    // other query frames (else this test would show nothing about the triangulation).
+    assert!(colmap.registered_per_round.len() > 1, "{colmap:?}");
+    assert!(raul.registered_per_round.len() > 1, "{raul:?}");
+    assert!(raul.coverage_pct >= 80.0, "{raul:?}");
+    let slack = 2.max(colmap.frames / 30);
+    assert!(
+        raul.localized + slack >= colmap.localized,
+        "RAUL's triangulation localized {} frames, COLMAP's {}",
+        raul.localized,
+        colmap.localized
+    );
+    assert!(raul_rmse < 0.02 * extent, "{raul_rmse} mm of {extent} mm");
+    assert!(
+        raul_rmse < colmap_rmse + 0.005 * extent,
+        "RAUL {raul_rmse} mm, COLMAP {colmap_rmse} mm"
+    );
+    // The model COLMAP's registrator wrote after reading RAUL's (RAUL's own is checked by a
+    // debug assertion in `triangulate_images`, on in test builds): every observation of a
+    // point is the point of that image's keypoint, and back.
+    let ws = Workspace::new(&config.phantom.workspace);
+    let req = LocalizeRequest::from_config(&config, QUERY);
+    let model = Reconstruction::read(&QueryPaths::new(&ws, &config, &req).model()).unwrap();
+    for (id, p) in &model.points3d {
+        assert!(p.track.len() >= 2, "point {id}: {:?}", p.track);
+        for (im, k) in &p.track {
+            assert_eq!(
+                model.images[im].points2d[*k as usize].point3d_id,
+                Some(*id),
+                "point {id}, image {im}, keypoint {k}"
+            );
+        }
+    }
+    for im in model.images.values() {
+        for (k, p) in im.points2d.iter().enumerate() {
+            if let Some(id) = p.point3d_id {
+                assert!(model.points3d[&id].track.contains(&(im.image_id, k as u32)));
+            }
+        }
+    }
 }
 
 /// Localize the roll query of the tiny phantom with upright SIFT (the reference rebuilt with

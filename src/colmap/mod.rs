@@ -5,3 +5,4 @@ pub mod camera;
 pub mod database;
 pub mod model;
 pub mod runner;
+pub mod triangulate;

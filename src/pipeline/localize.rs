@@ -18,8 +18,11 @@ use crate::atomic::{read_json, replace_dir, write_atomic, write_json_atomic};
 use crate::colmap::database::{Database, Descriptors, ImageId, Keypoints};
 use crate::colmap::model::Reconstruction;
 use crate::colmap::runner::{Colmap, ColmapCommand, ColmapProgress};
+use crate::colmap::triangulate::{
+    supports, triangulate_images, Correspondences, TriangulationOptions,
+};
 use crate::config::{
-    Extractor, LocalizationStrategy, PhantomConfig, QueryFirstOctave, REFERENCE_ID,
+    Extractor, LocalizationStrategy, PhantomConfig, QueryFirstOctave, Triangulator, REFERENCE_ID,
 };
 use crate::error::{io_err, Error, Result};
 use crate::features::extract::{self, CameraSource, ExtractionSummary};
@@ -888,6 +891,7 @@ fn place_query(
         &(
             req.strategy,
             l.max_rounds,
+            l.triangulator,
             config.localization_min_inliers(),
             config.matching.min_num_inliers,
             MAPPER_SCHEDULE,
@@ -1493,9 +1497,45 @@ fn no_images(work: &Path) -> Result<PathBuf> {
     Ok(dir)
 }
 
-/// `register`: rounds of `image_registrator` + `point_triangulator` until a round adds no
-/// frame. Returns the final model, its folder and, per registered query frame, its round
-/// (1-based).
+/// The correspondences RAUL's triangulation between the rounds works from, when the config
+/// asks for it (`[localization] triangulator = "raul"`) and RAUL can unproject through every
+/// camera of the placement database; `None`: COLMAP's `point_triangulator` (with a warning in
+/// the second case).
+fn raul_triangulation(
+    config: &PhantomConfig,
+    db_path: &Path,
+    queries: &std::collections::HashSet<ImageId>,
+) -> Result<Option<Correspondences>> {
+    if config.localization.triangulator != Triangulator::Raul {
+        return Ok(None);
+    }
+    let db = Database::open(db_path)?;
+    let mut cameras: Vec<_> = db.images()?.iter().map(|i| i.camera_id).collect();
+    cameras.sort_unstable();
+    cameras.dedup();
+    for id in cameras {
+        if let Some((camera, _)) = db.camera(id)? {
+            if !supports(&camera) {
+                tracing::warn!(
+                    model = camera.model.name(),
+                    "RAUL cannot unproject through this camera model: COLMAP's \
+                     point_triangulator between the registration rounds"
+                );
+                return Ok(None);
+            }
+        }
+    }
+    Ok(Some(Correspondences::new(
+        &db.two_view_geometries()?,
+        config.matching.min_num_inliers as usize,
+        |id| queries.contains(&id),
+    )))
+}
+
+/// `register`: rounds of `image_registrator` until a round adds no frame, the points of each
+/// round's new frames triangulated in between ([`raul_triangulation`] or COLMAP's
+/// `point_triangulator`). Returns the final model, its folder and, per registered query
+/// frame, its round (1-based).
 fn register_rounds(
     ctx: &Ctx,
     work: &Path,
@@ -1508,6 +1548,7 @@ fn register_rounds(
     let mut round_of: HashMap<ImageId, usize> = HashMap::new();
     let mut model = Reconstruction::read(reference_model)?;
     let total = queries.len() as u64;
+    let correspondences = raul_triangulation(config, db_path, queries)?;
     for round in 1..=config.localization.max_rounds as usize {
         let registered = work.join(format!("round{round}_registered"));
         let triangulated = work.join(format!("round{round}"));
@@ -1530,12 +1571,12 @@ fn register_rounds(
             },
         )?;
         // Which query frames this round registered (image_registrator only adds poses).
-        let next = Reconstruction::read(&registered)?;
-        let mut added = 0;
+        let mut next = Reconstruction::read(&registered)?;
+        let mut added = Vec::new();
         for id in next.images.keys() {
             if queries.contains(id) && !round_of.contains_key(id) {
                 round_of.insert(*id, round);
-                added += 1;
+                added.push(*id);
             }
         }
         progress.update(
@@ -1545,19 +1586,37 @@ fn register_rounds(
         );
         tracing::info!(
             round,
-            added,
+            added = added.len(),
             registered = round_of.len(),
             "registration round"
         );
-        if added == 0 || round == config.localization.max_rounds as usize {
+        if added.is_empty() || round == config.localization.max_rounds as usize {
             // No next round to triangulate for (the poses are final).
             model = next;
             current = registered;
             break;
         }
         // Points from the new frames, so that frames seeing only other query frames can
-        // register in the next round. This re-triangulates every registered frame (poses
-        // fixed): the round's largest cost, so it is skipped when nothing was added.
+        // register in the next round (poses fixed).
+        if let Some(corr) = &correspondences {
+            let t = Instant::now();
+            let stats =
+                triangulate_images(&mut next, &added, corr, &TriangulationOptions::default());
+            next.write_bin(&triangulated)?;
+            tracing::info!(
+                round,
+                continued = stats.continued,
+                created = stats.created,
+                observations = stats.created_observations,
+                seconds = t.elapsed().as_secs_f64(),
+                "triangulated the round's frames"
+            );
+            model = next;
+            current = triangulated;
+            continue;
+        }
+        // COLMAP's point_triangulator re-triangulates every registered frame: the round's
+        // largest cost (~5 s a call on the demo), so it is skipped when nothing was added.
         colmap.run(
             &ColmapCommand::new("point_triangulator")
                 .path("database_path", db_path)
