@@ -9,6 +9,11 @@
 //! entered the calyx only while RAUL had no localization. "Missed while localized" counts the
 //! worst error: RAUL says missed and the truth entered the calyx at a localized frame.
 //!
+//! Wall proximity, where RAUL's trajectory exists: the truth's episodes closer than
+//! `wall_threshold_mm` at RAUL's localized frames found by RAUL's within ±0.3 s (by how close
+//! the truth came), RAUL's episodes the truth has, and RAUL's wall distance minus the truth's
+//! per frame (mean, spread, frame-to-frame change).
+//!
 //! `cargo run --release --example calyx_accuracy -- PHANTOM_DIR... [--fps F]`
 //!
 //! Environment: `ENTRY=f` and `VMAX=v` override `[anatomy] calyx_entry` and `max_speed_mm_s`;
@@ -37,6 +42,15 @@ struct Tally {
     entry_errors: Vec<f64>,
     wall_truth: usize,
     wall_found: usize,
+    /// Per localized frame: the query's index (frame-to-frame changes are taken within a
+    /// query only), the truth's wall distance and RAUL's minus it (mm).
+    wall_errors: Vec<(usize, f64, f64)>,
+    queries: usize,
+    /// Episodes RAUL reports where the truth at its frames has none within ±0.3 s.
+    wall_raul: usize,
+    /// Per truth episode: the truth's closest distance in it (mm) and whether RAUL found it.
+    wall_episode_depths: Vec<(f64, bool)>,
+    wall_raul_true: usize,
     /// Pairs both call visited, and those with as many entries (visits) as the truth's.
     entries_pairs: usize,
     entries_equal: usize,
@@ -72,6 +86,65 @@ impl Tally {
                 self.wall_found,
                 self.wall_truth,
                 100.0 * self.wall_found as f64 / self.wall_truth as f64
+            );
+        }
+        if !self.wall_episode_depths.is_empty() {
+            let bins = [(0.0, 0.5), (0.5, 0.8), (0.8, 1.0)];
+            let parts: Vec<String> = bins
+                .iter()
+                .map(|(lo, hi)| {
+                    let inb: Vec<bool> = self
+                        .wall_episode_depths
+                        .iter()
+                        .filter(|(d, _)| *d >= *lo && *d < *hi)
+                        .map(|(_, f)| *f)
+                        .collect();
+                    format!(
+                        "closest {lo}–{hi} mm: {} of {}",
+                        inb.iter().filter(|f| **f).count(),
+                        inb.len()
+                    )
+                })
+                .collect();
+            println!(
+                "  found by the truth's closest distance: {}",
+                parts.join(", ")
+            );
+        }
+        if self.wall_raul > 0 {
+            println!(
+                "  wall episodes < 1 mm of this trajectory that the truth has within ±0.3 s: {} of {} ({:.0}%)",
+                self.wall_raul_true,
+                self.wall_raul,
+                100.0 * self.wall_raul_true as f64 / self.wall_raul as f64
+            );
+        }
+        if !self.wall_errors.is_empty() {
+            let stats = |near: f64| {
+                let e: Vec<f64> = self
+                    .wall_errors
+                    .iter()
+                    .filter(|w| w.1 < near)
+                    .map(|w| w.2)
+                    .collect();
+                let n = e.len().max(1) as f64;
+                let mean = e.iter().sum::<f64>() / n;
+                let sd = (e.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / n).sqrt();
+                (e.len(), mean, sd)
+            };
+            // Frame to frame: jitter (what smoothing could remove) against a slow offset.
+            let steps: Vec<f64> = self
+                .wall_errors
+                .windows(2)
+                .filter(|w| w[0].0 == w[1].0)
+                .map(|w| w[1].2 - w[0].2)
+                .collect();
+            let step_rms =
+                (steps.iter().map(|d| d * d).sum::<f64>() / steps.len().max(1) as f64).sqrt();
+            let (n, mean, sd) = stats(f64::INFINITY);
+            let (n2, mean2, sd2) = stats(2.0);
+            println!(
+                "  wall distance, this trajectory minus the truth at its frames: {n} frames, mean {mean:+.3} mm, sd {sd:.3} mm, frame-to-frame change RMS {step_rms:.3} mm; where the truth is within 2 mm: {n2} frames, mean {mean2:+.3} mm, sd {sd2:.3} mm"
             );
         }
     }
@@ -378,12 +451,64 @@ fn main() {
                     if close && prev.is_none_or(|t| p.t_s - t > 0.25) {
                         // A new truth episode: found if RAUL is close within ±0.3 s of it.
                         on_raul.wall_truth += 1;
-                        if close_t.iter().any(|t| (t - p.t_s).abs() <= 0.3) {
+                        let found = close_t.iter().any(|t| (t - p.t_s).abs() <= 0.3);
+                        if found {
                             on_raul.wall_found += 1;
+                        }
+                        on_raul.wall_episode_depths.push((f64::INFINITY, found));
+                        if !found && verbose {
+                            let near: Vec<String> = rp
+                                .iter()
+                                .filter(|r| (r.t_s - p.t_s).abs() <= 0.3)
+                                .map(|r| {
+                                    format!("{:.1}s {:.2}", r.t_s, r.wall_mm.unwrap_or(f64::NAN))
+                                })
+                                .collect();
+                            println!(
+                                "  {id}: truth wall episode at {:.1} s ({:.2} mm) not found; RAUL within ±0.3 s: {}",
+                                p.t_s,
+                                p.wall_mm.unwrap_or(f64::NAN),
+                                near.join(", ")
+                            );
                         }
                     }
                     if close {
                         prev = Some(p.t_s);
+                        if let (Some(w), Some(last)) =
+                            (p.wall_mm, on_raul.wall_episode_depths.last_mut())
+                        {
+                            last.0 = last.0.min(w);
+                        }
+                    }
+                }
+                // And the other way: RAUL's episodes the truth at its frames has.
+                let truth_close_t: Vec<f64> = tp
+                    .iter()
+                    .filter(|p| p.wall_mm.is_some_and(|w| w < opts.wall_threshold_mm))
+                    .map(|p| p.t_s)
+                    .collect();
+                let mut prev: Option<f64> = None;
+                for p in &rp {
+                    let close = p.wall_mm.is_some_and(|w| w < opts.wall_threshold_mm);
+                    if close && prev.is_none_or(|t| p.t_s - t > 0.25) {
+                        on_raul.wall_raul += 1;
+                        if truth_close_t.iter().any(|t| (t - p.t_s).abs() <= 0.3) {
+                            on_raul.wall_raul_true += 1;
+                        }
+                    }
+                    if close {
+                        prev = Some(p.t_s);
+                    }
+                }
+                let truth_wall: std::collections::HashMap<&str, f64> = tp
+                    .iter()
+                    .filter_map(|p| p.wall_mm.map(|w| (p.frame.as_str(), w)))
+                    .collect();
+                let q = on_raul.queries;
+                on_raul.queries += 1;
+                for p in &rp {
+                    if let (Some(w), Some(t)) = (p.wall_mm, truth_wall.get(p.frame.as_str())) {
+                        on_raul.wall_errors.push((q, *t, w - t));
                     }
                 }
             }
