@@ -24,7 +24,7 @@
 use std::path::{Path, PathBuf};
 
 use nalgebra::Point3;
-use raul::anatomy::visits::AnatomyMetrics;
+use raul::anatomy::visits::{AnatomyMetrics, FramePlace};
 use raul::anatomy::{anatomy_metrics, centerline_from_file, AnatomyOptions, CalyxMap, CalyxStatus};
 use raul::config::AnatomicalFrame;
 use raul::geometry::mesh::MeshSurface;
@@ -440,65 +440,32 @@ fn main() {
                     }
                 }
                 let (_, tp) = anatomy_metrics(&truth_at, &map, Some(&surface), &opts);
-                let close_t: Vec<f64> = rp
-                    .iter()
-                    .filter(|p| p.wall_mm.is_some_and(|w| w < opts.wall_threshold_mm))
-                    .map(|p| p.t_s)
-                    .collect();
-                let mut prev: Option<f64> = None;
-                for p in &tp {
-                    let close = p.wall_mm.is_some_and(|w| w < opts.wall_threshold_mm);
-                    if close && prev.is_none_or(|t| p.t_s - t > 0.25) {
-                        // A new truth episode: found if RAUL is close within ±0.3 s of it.
-                        on_raul.wall_truth += 1;
-                        let found = close_t.iter().any(|t| (t - p.t_s).abs() <= 0.3);
-                        if found {
-                            on_raul.wall_found += 1;
-                        }
-                        on_raul.wall_episode_depths.push((f64::INFINITY, found));
-                        if !found && verbose {
-                            let near: Vec<String> = rp
-                                .iter()
-                                .filter(|r| (r.t_s - p.t_s).abs() <= 0.3)
-                                .map(|r| {
-                                    format!("{:.1}s {:.2}", r.t_s, r.wall_mm.unwrap_or(f64::NAN))
-                                })
-                                .collect();
-                            println!(
-                                "  {id}: truth wall episode at {:.1} s ({:.2} mm) not found; RAUL within ±0.3 s: {}",
-                                p.t_s,
-                                p.wall_mm.unwrap_or(f64::NAN),
-                                near.join(", ")
-                            );
-                        }
-                    }
-                    if close {
-                        prev = Some(p.t_s);
-                        if let (Some(w), Some(last)) =
-                            (p.wall_mm, on_raul.wall_episode_depths.last_mut())
-                        {
-                            last.0 = last.0.min(w);
-                        }
+                let threshold = opts.wall_threshold_mm;
+                let raul_close = close_times(&rp, threshold);
+                for (t, closest) in wall_episodes(&tp, threshold) {
+                    // A truth episode: found if RAUL is close within ±0.3 s of its start.
+                    let found = raul_close.iter().any(|c| (c - t).abs() <= 0.3);
+                    on_raul.wall_truth += 1;
+                    on_raul.wall_found += found as usize;
+                    on_raul.wall_episode_depths.push((closest, found));
+                    if !found && verbose {
+                        let near: Vec<String> = rp
+                            .iter()
+                            .filter(|r| (r.t_s - t).abs() <= 0.3)
+                            .map(|r| format!("{:.1}s {:.2}", r.t_s, r.wall_mm.unwrap_or(f64::NAN)))
+                            .collect();
+                        println!(
+                            "  {id}: truth wall episode at {t:.1} s (closest {closest:.2} mm) not found; RAUL within ±0.3 s: {}",
+                            near.join(", ")
+                        );
                     }
                 }
                 // And the other way: RAUL's episodes the truth at its frames has.
-                let truth_close_t: Vec<f64> = tp
-                    .iter()
-                    .filter(|p| p.wall_mm.is_some_and(|w| w < opts.wall_threshold_mm))
-                    .map(|p| p.t_s)
-                    .collect();
-                let mut prev: Option<f64> = None;
-                for p in &rp {
-                    let close = p.wall_mm.is_some_and(|w| w < opts.wall_threshold_mm);
-                    if close && prev.is_none_or(|t| p.t_s - t > 0.25) {
-                        on_raul.wall_raul += 1;
-                        if truth_close_t.iter().any(|t| (t - p.t_s).abs() <= 0.3) {
-                            on_raul.wall_raul_true += 1;
-                        }
-                    }
-                    if close {
-                        prev = Some(p.t_s);
-                    }
+                let truth_close = close_times(&tp, threshold);
+                for (t, _) in wall_episodes(&rp, threshold) {
+                    on_raul.wall_raul += 1;
+                    on_raul.wall_raul_true +=
+                        truth_close.iter().any(|c| (c - t).abs() <= 0.3) as usize;
                 }
                 let truth_wall: std::collections::HashMap<&str, f64> = tp
                     .iter()
@@ -518,4 +485,31 @@ fn main() {
     if on_raul.pairs > 0 {
         on_raul.print("RAUL's trajectories");
     }
+}
+
+/// The times of the frames closer to the wall than `threshold` (mm).
+fn close_times(places: &[FramePlace], threshold: f64) -> Vec<f64> {
+    places
+        .iter()
+        .filter(|p| p.wall_mm.is_some_and(|w| w < threshold))
+        .map(|p| p.t_s)
+        .collect()
+}
+
+/// The wall episodes of `places`: runs of frames closer than `threshold` (mm) less than
+/// 0.25 s apart, each as its start (s) and its closest distance (mm).
+fn wall_episodes(places: &[FramePlace], threshold: f64) -> Vec<(f64, f64)> {
+    let mut episodes: Vec<(f64, f64)> = Vec::new();
+    let mut prev: Option<f64> = None;
+    for p in places {
+        let Some(w) = p.wall_mm.filter(|w| *w < threshold) else {
+            continue;
+        };
+        match episodes.last_mut() {
+            Some(last) if prev.is_some_and(|t| p.t_s - t <= 0.25) => last.1 = last.1.min(w),
+            _ => episodes.push((p.t_s, w)),
+        }
+        prev = Some(p.t_s);
+    }
+    episodes
 }
