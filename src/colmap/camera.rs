@@ -195,6 +195,7 @@ impl Camera {
 
     /// Project a point in camera coordinates (z forward) to pixels; `None` behind the camera
     /// or for models whose distortion is not implemented here.
+    #[inline]
     pub fn project(&self, p_cam: &Vector3<f64>) -> Option<Point2<f64>> {
         if p_cam.z <= 0.0 {
             return None;
@@ -206,6 +207,7 @@ impl Camera {
     }
 
     /// Apply lens distortion to normalised coordinates, as COLMAP's `Distortion` does.
+    #[inline]
     pub fn distort(&self, u: f64, v: f64) -> Option<(f64, f64)> {
         let e = self.extra_params();
         let r2 = u * u + v * v;
@@ -249,6 +251,7 @@ impl Camera {
     }
 
     /// The viewing ray (unit, camera coordinates) through a pixel.
+    #[inline]
     pub fn ray(&self, pixel: &Point2<f64>) -> Option<Vector3<f64>> {
         let (fx, fy, cx, cy) = self.pinhole();
         let (u, v) = self.undistort((pixel.x - cx) / fx, (pixel.y - cy) / fy)?;

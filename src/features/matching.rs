@@ -104,6 +104,7 @@ impl DescriptorMatrix {
         self.dim
     }
 
+    #[inline]
     fn ints(&self, i: usize) -> &[i16] {
         &self.values[i * self.stride..(i + 1) * self.stride]
     }
@@ -272,10 +273,15 @@ mod avx2 {
                     _mm256_permute2x128_si256(s0, s1, 0x20),
                     _mm256_permute2x128_si256(s0, s1, 0x31),
                 );
-                let mut lanes = [0i32; 8];
-                _mm256_storeu_si256(lanes.as_mut_ptr() as *mut __m256i, sum);
-                out[r * m + j..r * m + j + 4].copy_from_slice(&lanes[..4]);
-                out[(r + 1) * m + j..(r + 1) * m + j + 4].copy_from_slice(&lanes[4..]);
+                // Each half straight into its row (a copy through a stack array became a
+                // call to memcpy where the build does not inline across codegen units).
+                let (lo, hi) = (
+                    &mut out[r * m + j..r * m + j + 4],
+                    _mm256_extracti128_si256::<1>(sum),
+                );
+                _mm_storeu_si128(lo.as_mut_ptr() as *mut __m128i, _mm256_castsi256_si128(sum));
+                let hi_row = &mut out[(r + 1) * m + j..(r + 1) * m + j + 4];
+                _mm_storeu_si128(hi_row.as_mut_ptr() as *mut __m128i, hi);
                 j += 4;
             }
             for j in j..m {

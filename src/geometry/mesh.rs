@@ -154,8 +154,13 @@ impl TriMesh {
         &self.triangles
     }
 
+    /// (Written out, not `array::map`: ray casting calls it per triangle tested, and the map
+    /// stays a call where the release build does not inline across codegen units.)
+    #[inline]
     pub fn triangle(&self, t: usize) -> [Point3<f64>; 3] {
-        self.triangles[t].map(|i| self.vertices[i as usize])
+        let [a, b, c] = self.triangles[t];
+        let v = &self.vertices;
+        [v[a as usize], v[b as usize], v[c as usize]]
     }
 
     /// Unit normal of triangle `t` (right-hand rule over its corners); zero for a sliver.

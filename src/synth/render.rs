@@ -555,6 +555,17 @@ fn tone_table() -> Vec<f32> {
         .collect()
 }
 
+/// `m * v` as nalgebra computes it (per row, the column terms added left to right), written
+/// out so it inlines into the render loop without link-time optimization.
+#[inline(always)]
+fn mat3_mul(m: &nalgebra::Matrix3<f32>, v: &V3f) -> V3f {
+    V3f::new(
+        m[(0, 0)] * v.x + m[(0, 1)] * v.y + m[(0, 2)] * v.z,
+        m[(1, 0)] * v.x + m[(1, 1)] * v.y + m[(1, 2)] * v.z,
+        m[(2, 0)] * v.x + m[(2, 1)] * v.y + m[(2, 2)] * v.z,
+    )
+}
+
 #[inline]
 fn tone_map(lut: &[f32], v: f32) -> f32 {
     let u = (v.max(0.0) / TONE_MAX * TONE_STEPS as f32).min(TONE_STEPS as f32 - 1.0);
@@ -785,33 +796,32 @@ impl<'a> VideoRenderer<'a> {
         let (fx, _, _, _) = self.camera.pinhole();
         let pixel_angle = (1.0 / fx) as f32;
         let o = V3f::from(origin);
-        let samples: Vec<Sample> = self
-            .rays
-            .par_chunks(PACKET)
+        // Written in place, a packet of pixels per task (no per-pixel iterator to inline).
+        let n_px = self.rays.len();
+        let mut rgb = vec![[0f32; 3]; n_px];
+        let mut depth = vec![0f32; n_px];
+        rgb.par_chunks_mut(PACKET)
+            .zip(depth.par_chunks_mut(PACKET))
+            .zip(self.rays.par_chunks(PACKET))
             .with_min_len(256 / PACKET)
-            .flat_map_iter(|rays| {
+            .for_each(|((rgb, depth), rays)| {
                 let mut dirs = [V3f::zeros(); PACKET];
                 let mut n = 0;
                 for d in rays.iter().flatten() {
-                    dirs[n] = m * d;
+                    dirs[n] = mat3_mul(&m, d);
                     n += 1;
                 }
                 let stops = self.march(o, &dirs[..n], pixel_angle);
                 let mut k = 0;
-                rays.iter().map(move |ray| match ray {
-                    None => Sample {
-                        rgb: [0.0; 3],
-                        depth: 0.0,
-                    },
-                    Some(_) => {
+                for (j, ray) in rays.iter().enumerate() {
+                    if ray.is_some() {
+                        let s = self.shade(o, dirs[k], stops[k], pixel_angle, fluid);
+                        rgb[j] = s.rgb;
+                        depth[j] = s.depth;
                         k += 1;
-                        self.shade(o, dirs[k - 1], stops[k - 1], pixel_angle, fluid)
                     }
-                })
-            })
-            .collect();
-        let rgb = samples.iter().map(|s| s.rgb).collect();
-        let depth = samples.iter().map(|s| s.depth).collect();
+                }
+            });
         (rgb, depth)
     }
 
@@ -903,12 +913,14 @@ impl<'a> VideoRenderer<'a> {
         self.gain = Some(gain);
         let wb = self.appearance.white_balance;
         let tone = &self.tone_lut;
-        let mut img: Vec<[f32; 3]> = acc
-            .par_iter()
-            .zip(vig.par_iter())
-            .with_min_len(512)
-            .map(|(a, v)| std::array::from_fn(|k| tone_map(tone, a[k] * gain * wb[k] * v)))
-            .collect();
+        let mut img = vec![[0f32; 3]; acc.len()];
+        img.par_chunks_mut(512)
+            .zip(acc.par_chunks(512).zip(vig.par_chunks(512)))
+            .for_each(|(out, (acc, vig))| {
+                for ((o, a), v) in out.iter_mut().zip(acc).zip(vig) {
+                    *o = std::array::from_fn(|k| tone_map(tone, a[k] * gain * wb[k] * v));
+                }
+            });
         let near = if self.appearance.near_defocus {
             near_blur_px(&depth, w, h)
         } else {
@@ -924,22 +936,26 @@ impl<'a> VideoRenderer<'a> {
         let sigma = self.appearance.noise_dn;
         let seed = self.noise_seed;
         let rays = self.rays;
-        img.par_iter()
+        const CHUNK: usize = 512;
+        let mut out = vec![0u8; img.len() * 3];
+        out.par_chunks_mut(CHUNK * 3)
             .enumerate()
-            .with_min_len(512)
-            .flat_map_iter(|(i, o)| {
-                let inside = rays[i].is_some();
-                (0..3).map(move |k| {
-                    if !inside {
-                        return 0u8;
+            .for_each(|(c, out)| {
+                for (j, px) in out.chunks_exact_mut(3).enumerate() {
+                    let i = c * CHUNK + j;
+                    if rays[i].is_none() {
+                        continue;
                     }
-                    let hsh = hash3(seed, index, (i * 3 + k) as u64);
-                    // Read noise plus shot noise.
-                    let s = (sigma * sigma + 0.04 * o[k]).sqrt();
-                    (o[k] + s * gauss(hsh)).round().clamp(0.0, 255.0) as u8
-                })
-            })
-            .collect()
+                    let o = &img[i];
+                    for (k, b) in px.iter_mut().enumerate() {
+                        let hsh = hash3(seed, index, (i * 3 + k) as u64);
+                        // Read noise plus shot noise.
+                        let s = (sigma * sigma + 0.04 * o[k]).sqrt();
+                        *b = (o[k] + s * gauss(hsh)).round().clamp(0.0, 255.0) as u8;
+                    }
+                }
+            });
+        out
     }
 
     /// Mean luminance of the vignetted image (pixel order: deterministic).
