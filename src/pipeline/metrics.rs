@@ -5,6 +5,7 @@
 
 use std::path::{Path, PathBuf};
 
+use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
 use crate::anatomy::centerline::Centerline;
@@ -358,7 +359,7 @@ fn compute(
             config.source.display()
         ));
     }
-    let mut queries = Vec::new();
+    let mut todo = Vec::new();
     let mut not_localized = Vec::new();
     for id in ids {
         let q = config
@@ -395,16 +396,26 @@ fn compute(
             not_localized.push(id.to_string());
             continue;
         }
-        queries.push(query_metrics(
-            config,
-            ws,
-            q,
-            trajectory,
-            centerline,
-            anatomy.as_ref(),
-            force,
-        )?);
+        todo.push((q, trajectory));
     }
+    // One query per core (the inspected surface casts rays over the CT mesh for every
+    // frame); the results in config order, the first error in that order returned.
+    let queries = todo
+        .into_par_iter()
+        .map(|(q, trajectory)| {
+            query_metrics(
+                config,
+                ws,
+                q,
+                trajectory,
+                centerline,
+                anatomy.as_ref(),
+                force,
+            )
+        })
+        .collect::<Vec<_>>()
+        .into_iter()
+        .collect::<Result<Vec<_>>>()?;
     if queries.is_empty() {
         return Err(Error::input(
             ws.root().join("queries"),
