@@ -275,13 +275,14 @@ mod avx2 {
                 );
                 // Each half straight into its row (a copy through a stack array became a
                 // call to memcpy where the build does not inline across codegen units).
-                let (lo, hi) = (
-                    &mut out[r * m + j..r * m + j + 4],
+                let (lower, upper) = (
+                    _mm256_castsi256_si128(sum),
                     _mm256_extracti128_si256::<1>(sum),
                 );
-                _mm_storeu_si128(lo.as_mut_ptr() as *mut __m128i, _mm256_castsi256_si128(sum));
-                let hi_row = &mut out[(r + 1) * m + j..(r + 1) * m + j + 4];
-                _mm_storeu_si128(hi_row.as_mut_ptr() as *mut __m128i, hi);
+                let row = &mut out[r * m + j..r * m + j + 4];
+                _mm_storeu_si128(row.as_mut_ptr() as *mut __m128i, lower);
+                let row = &mut out[(r + 1) * m + j..(r + 1) * m + j + 4];
+                _mm_storeu_si128(row.as_mut_ptr() as *mut __m128i, upper);
                 j += 4;
             }
             for j in j..m {
