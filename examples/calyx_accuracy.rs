@@ -17,13 +17,16 @@
 //! `cargo run --release --example calyx_accuracy -- PHANTOM_DIR... [--fps F]`
 //!
 //! Environment: `ENTRY=f` and `VMAX=v` override `[anatomy] calyx_entry` and `max_speed_mm_s`;
-//! `WAVEFRONT=1` takes the calyces from the wavefront tree; `TIPS=1` prints each RAUL branch
+//! `DROP=c` also scores every truth trajectory with stretches lost down to coverage `c`
+//! (three draws each; "missed but entered in a gap" must stay 0); `WAVEFRONT=1` takes the calyces from the wavefront tree; `TIPS=1` prints each RAUL branch
 //! against the truth's (cup centre and fork offsets, lengths). Without a workspace, the tree
 //! computed from `ct/surface.*` is kept in `PHANTOM_DIR/calyx_tree.cache.json` for the next run.
 
 use std::path::{Path, PathBuf};
 
 use nalgebra::Point3;
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
 use raul::anatomy::visits::{AnatomyMetrics, FramePlace};
 use raul::anatomy::{anatomy_metrics, centerline_from_file, AnatomyOptions, CalyxMap, CalyxStatus};
 use raul::config::AnatomicalFrame;
@@ -37,6 +40,9 @@ struct Tally {
     pairs: usize,
     right: usize,
     missed_while_localized: usize,
+    /// RAUL says missed and the truth entered only while RAUL had no localization: a
+    /// silent miss, what the gap rule must never give.
+    missed_in_gap: usize,
     unknown_wrong: usize,
     visited_wrong: usize,
     entry_errors: Vec<f64>,
@@ -62,13 +68,14 @@ impl Tally {
         e.sort_by(f64::total_cmp);
         let within = e.iter().filter(|x| **x <= 0.5).count();
         println!(
-            "{what}: {} (query, calyx) pairs, {} right ({:.1}%); missed while localized {}, unknown \
-             but truth missed {}, visited but truth missed {}; entry time within 0.5 s {} of {} \
-             (median {:.2} s, max {:.2} s)",
+            "{what}: {} (query, calyx) pairs, {} right ({:.1}%); missed while localized {}, missed \
+             but entered in a gap {}, unknown but truth missed {}, visited but truth missed {}; \
+             entry time within 0.5 s {} of {} (median {:.2} s, max {:.2} s)",
             self.pairs,
             self.right,
             100.0 * self.right as f64 / self.pairs.max(1) as f64,
             self.missed_while_localized,
+            self.missed_in_gap,
             self.unknown_wrong,
             self.visited_wrong,
             within,
@@ -218,6 +225,7 @@ fn compare(
         }
         match (c.status, visited) {
             (CalyxStatus::Missed, true) if seen => tally.missed_while_localized += 1,
+            (CalyxStatus::Missed, true) => tally.missed_in_gap += 1,
             (CalyxStatus::Unknown, false) => tally.unknown_wrong += 1,
             (CalyxStatus::Visited, false) => tally.visited_wrong += 1,
             _ => {}
@@ -278,6 +286,10 @@ fn main() {
     }
     let mut on_truth = Tally::default();
     let mut on_raul = Tally::default();
+    let mut on_dropped = Tally::default();
+    // DROP=c: every truth trajectory also loses stretches (0.1–1 s or 2–8 s, at random)
+    // down to coverage c, three times, to check the gap rule (no silent misses).
+    let drop: Option<f64> = std::env::var("DROP").ok().map(|c| c.parse().unwrap());
     for dir in &dirs {
         let truth_dir = dir.join("truth");
         let ws_centerline = dir.join(if std::env::var("WAVEFRONT").is_ok() {
@@ -419,6 +431,27 @@ fn main() {
                 &pairing,
                 verbose,
             );
+            if let Some(coverage) = drop {
+                let mut rng = ChaCha8Rng::seed_from_u64(
+                    dir.to_string_lossy()
+                        .bytes()
+                        .chain(id.bytes())
+                        .fold(17u64, |h, b| h.wrapping_mul(31).wrapping_add(b as u64)),
+                );
+                for run in 0..3 {
+                    let lossy = drop_stretches(&full, coverage, &mut rng);
+                    let (m, _) = anatomy_metrics(&lossy, &map, Some(&surface), &opts);
+                    compare(
+                        &mut on_dropped,
+                        &format!("{id} dropped {run}"),
+                        &lossy,
+                        &m,
+                        &truth,
+                        &pairing,
+                        verbose,
+                    );
+                }
+            }
             let traj_path: &Path = &dir.join(format!("workspace/queries/{id}/trajectory.csv"));
             if traj_path.is_file() {
                 let traj = Trajectory::read_csv(traj_path).unwrap();
@@ -482,9 +515,54 @@ fn main() {
         }
     }
     on_truth.print("RAUL's rule on the truth trajectories");
+    if on_dropped.pairs > 0 {
+        on_dropped.print(&format!(
+            "RAUL's rule on the truth trajectories with stretches lost (coverage {:.2}, 3 times)",
+            drop.unwrap_or(1.0)
+        ));
+    }
     if on_raul.pairs > 0 {
         on_raul.print("RAUL's trajectories");
     }
+}
+
+/// `traj` with stretches of frames lost (0.1–1 s or 2–8 s long, equally often, anywhere)
+/// until at most `coverage` of its frames are left.
+fn drop_stretches(traj: &Trajectory, coverage: f64, rng: &mut ChaCha8Rng) -> Trajectory {
+    let n = traj.frames.len();
+    let dt = traj.frame_interval_s().unwrap_or(0.1);
+    let target = ((1.0 - coverage) * n as f64).round() as usize;
+    let mut keep = vec![true; n];
+    let mut dropped = 0;
+    for _ in 0..100_000 {
+        if dropped >= target || n == 0 {
+            break;
+        }
+        let len_s: f64 = if rng.gen_bool(0.5) {
+            rng.gen_range(0.1..1.0)
+        } else {
+            rng.gen_range(2.0..8.0)
+        };
+        let len = ((len_s / dt).round() as usize).clamp(1, n);
+        let start = rng.gen_range(0..=n - len);
+        for k in &mut keep[start..start + len] {
+            dropped += *k as usize;
+            *k = false;
+        }
+    }
+    Trajectory::new(
+        traj.frames
+            .iter()
+            .zip(&keep)
+            .map(|(f, &k)| {
+                let mut f = f.clone();
+                if !k {
+                    f.localization = None;
+                }
+                f
+            })
+            .collect(),
+    )
 }
 
 /// The times of the frames closer to the wall than `threshold` (mm).

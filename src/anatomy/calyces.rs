@@ -300,6 +300,29 @@ impl CalyxMap {
         self.node_location(self.calyces[k].branch_node)
     }
 
+    /// Where calyx `k`'s inside begins: on its branch, `entry_mm` from the fork (the fork
+    /// itself for a branch without length).
+    pub fn entry_location(&self, k: usize) -> TreeLocation {
+        let c = &self.calyces[k];
+        let at = self.arc[c.branch_node] + c.entry_mm;
+        let mut node = c.end_node;
+        while let Some(p) = self.parent[node] {
+            if node == c.branch_node || self.arc[p] <= at {
+                break;
+            }
+            node = p;
+        }
+        if node == c.branch_node {
+            return self.node_location(node);
+        }
+        let p = self.parent[node].unwrap_or(node);
+        TreeLocation {
+            node,
+            offset_mm: (at - self.arc[p]).clamp(0.0, self.arc[node] - self.arc[p]),
+            distance_mm: 0.0,
+        }
+    }
+
     /// Distance along the tree between two locations.
     pub fn tree_distance(&self, a: &TreeLocation, b: &TreeLocation) -> f64 {
         let (ta, tb) = (self.arc_mm(a), self.arc_mm(b));
@@ -472,5 +495,27 @@ pub(crate) mod tests {
         assert!((map.tree_distance(&z4, &t1) - 14.0).abs() < 1e-9);
         assert!((map.tree_distance(&t1, &z4) - 14.0).abs() < 1e-9);
         assert!((map.tree_distance(&map.entrance_location(0), &z4) - 6.0).abs() < 1e-9);
+    }
+
+    #[test]
+    fn the_entry_lies_on_the_branch_entry_mm_from_the_fork() {
+        for entry in [0.0, 0.3, 0.5, 0.55, 0.99] {
+            let map = CalyxMap::new(&y_tree(), entry, AnatomicalFrame::Ras);
+            for k in 0..2 {
+                let e = map.entry_location(k);
+                let fork = map.entrance_location(k);
+                let tip = map.node_location(map.calyces[k].end_node);
+                // 8 mm arms: entry · 8 from the fork, the rest to the tip.
+                assert!((map.tree_distance(&fork, &e) - 8.0 * entry).abs() < 1e-9);
+                assert!((map.tree_distance(&e, &tip) - 8.0 * (1.0 - entry)).abs() < 1e-9);
+                // Just past it the scope is inside.
+                let past = TreeLocation {
+                    offset_mm: e.offset_mm + 1e-6,
+                    ..e
+                };
+                let inside = map.calyx_at(&past).map(|(c, _)| c);
+                assert_eq!(inside, Some(k), "entry {entry}, calyx {k}");
+            }
+        }
     }
 }

@@ -9,8 +9,9 @@
 //!
 //! **Gaps are not visits.** A calyx no localized frame was inside is *unknown* when some
 //! stretch of unlocalized frames (a gap, or the start or the end of the video) was long enough
-//! to go from the frame before it to the calyx's entrance (its fork) and back to the frame after it along the
-//! tree at `max_speed_mm_s`; otherwise it is *missed*. The gaps that could hold a visit are
+//! to go from the frame before it to where the calyx begins (`calyx_entry` along its branch
+//! from the fork) and back to the frame after it along the tree at `max_speed_mm_s`;
+//! otherwise it is *missed*. The gaps that could hold a visit are
 //! listed.
 //!
 //! **Order and backtracking.** `order` lists the calyces by first entry; `reentries` counts the
@@ -174,7 +175,8 @@ pub struct FramePlace {
 
 pub const CONVENTIONS: &str = "calyx = end branch of the centerline tree; inside while the \
 nearest point of the tree is on its branch at least calyx_entry of the branch length from the fork; depth = that fraction; visits < merge_s apart are one; unknown = not \
-seen inside but a localization gap could hold a visit at max_speed_mm_s along the tree; \
+seen inside but a localization gap was long enough to reach the calyx's entry and back at \
+max_speed_mm_s along the tree; \
 inspected = optical axis within inspect_angle_deg of the cup centre from inside; wall distance \
 from the tip (camera centre + tip_offset_mm along the optical axis) to the CT surface";
 
@@ -407,8 +409,9 @@ fn order_and_crossings(
     (order, reentries, pelvis_crossings)
 }
 
-/// The gaps long enough to go from the frame before them to calyx `k`'s entrance (its fork)
-/// and back to the frame after them along the tree at `max_speed_mm_s`.
+/// The gaps long enough to go from the frame before them to where calyx `k` begins (its
+/// entry on the branch: a visit has to get that far) and back to the frame after them along
+/// the tree at `max_speed_mm_s`.
 fn gaps_that_could_hide(
     k: usize,
     gaps: &[GapRec],
@@ -416,7 +419,7 @@ fn gaps_that_could_hide(
     map: &CalyxMap,
     max_speed_mm_s: f64,
 ) -> Vec<Gap> {
-    let entrance = map.entrance_location(k);
+    let entrance = map.entry_location(k);
     let way = |i: Option<usize>| i.map_or(0.0, |i| map.tree_distance(&samples[i].loc, &entrance));
     gaps.iter()
         .filter(|g| way(g.before) + way(g.after) <= max_speed_mm_s * (g.end - g.start))
@@ -571,6 +574,35 @@ mod tests {
         let (m, _) = anatomy_metrics(&with_gap(12, 28), &map, None, &opts);
         assert_eq!((m.calyces_missed, m.calyces_unknown), (0, 2));
         assert!((m.calyces[0].gaps[0].start_s - 1.1).abs() < 1e-9);
+    }
+
+    #[test]
+    fn a_gap_must_reach_the_calyx_entry_not_only_its_fork() {
+        // Entry half way along the 8 mm arms: 4 mm past the fork (z = 10).
+        let map = CalyxMap::new(&y_tree(), 0.5, AnatomicalFrame::Ras);
+        let poses: Vec<TruthPose> = (0..=40)
+            .map(|i| TruthPose {
+                frame: i,
+                t_s: i as f64 * 0.1,
+                position: Point3::new(0.0, 0.0, 2.0 - (i as f64 * 0.1 - 2.0).abs()),
+                rotation: UnitQuaternion::identity(),
+            })
+            .collect();
+        let with_gap = |from: usize, to: usize| {
+            let mut t = trajectory(&poses);
+            for f in &mut t.frames[from..to] {
+                f.localization = None;
+            }
+            t
+        };
+        let opts = AnatomyOptions::default();
+        // 1.7 s at 12 mm/s: 20.4 mm, enough for the fork and back (17.7) but not for the
+        // entry and back (25.7).
+        let (m, _) = anatomy_metrics(&with_gap(12, 28), &map, None, &opts);
+        assert_eq!((m.calyces_missed, m.calyces_unknown), (2, 0));
+        // 3.1 s: 37.2 mm for 27.1.
+        let (m, _) = anatomy_metrics(&with_gap(5, 35), &map, None, &opts);
+        assert_eq!((m.calyces_missed, m.calyces_unknown), (0, 2));
     }
 
     #[test]

@@ -476,8 +476,9 @@ fn query_metrics(
     let stage = ws.stage(
         &format!("queries/{id}/metrics"),
         &inputs,
-        // The last element: what the stage writes (2: with the Slicer curve and path PLY).
-        &(&config.metrics, centerline, &config.anatomy, 2),
+        // The last element: the stage's version (2: with the Slicer curve and path PLY; 3: a
+        // gap has to reach a calyx's entry, not only its fork, to leave it unknown).
+        &(&config.metrics, centerline, &config.anatomy, 3),
     )?;
     if !force && stage.is_done() {
         if let Ok(metrics) = read_json::<Metrics>(&json) {
