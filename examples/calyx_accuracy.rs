@@ -18,9 +18,11 @@
 //!
 //! Environment: `ENTRY=f` and `VMAX=v` override `[anatomy] calyx_entry` and `max_speed_mm_s`;
 //! `DROP=c` also scores every truth trajectory with stretches lost down to coverage `c`
-//! (three draws each; "missed but entered in a gap" must stay 0); `WAVEFRONT=1` takes the calyces from the wavefront tree; `TIPS=1` prints each RAUL branch
-//! against the truth's (cup centre and fork offsets, lengths). Without a workspace, the tree
-//! computed from `ct/surface.*` is kept in `PHANTOM_DIR/calyx_tree.cache.json` for the next run.
+//! (three draws each; "missed but entered in a gap" must stay 0); `WAVEFRONT=1` takes the
+//! calyces from the wavefront tree; `TIPS=1` prints each RAUL branch against the truth's (cup
+//! centre and fork offsets, lengths, where RAUL's entry falls on the truth's segment). Without
+//! a workspace, the tree computed from `ct/surface.*` is kept in
+//! `PHANTOM_DIR/calyx_tree.cache.json` for the next run.
 
 use std::path::{Path, PathBuf};
 
@@ -385,6 +387,52 @@ fn main() {
                 let fork = Point3::from(centerline.nodes[c.branch_node].position_mm);
                 let u = (tip - fork).normalize();
                 let off = t - tip;
+                // RAUL's entry on the truth's calyx segment (the truth enters at 0.45 of it).
+                let e = map.entry_location(pairing[i]);
+                let node = &centerline.nodes[e.node];
+                let b = Point3::from(node.position_mm);
+                let a = node
+                    .parent
+                    .map_or(b, |p| Point3::from(centerline.nodes[p].position_mm));
+                let entry = if (b - a).norm() > 0.0 {
+                    a + (b - a).normalize() * e.offset_mm
+                } else {
+                    a
+                };
+                let (_, seg) = truth_tips[i];
+                let pts: Vec<Point3<f64>> = seg["points_mm"]
+                    .as_array()
+                    .unwrap()
+                    .iter()
+                    .map(|p| {
+                        Point3::new(
+                            p[0].as_f64().unwrap(),
+                            p[1].as_f64().unwrap(),
+                            p[2].as_f64().unwrap(),
+                        )
+                    })
+                    .collect();
+                let (mut best, mut acc) = ((f64::MAX, 0.0), 0.0);
+                for w in pts.windows(2) {
+                    let ab = w[1] - w[0];
+                    let l = ab.norm();
+                    let f = if l > 0.0 {
+                        ((entry - w[0]).dot(&ab) / (l * l)).clamp(0.0, 1.0)
+                    } else {
+                        0.0
+                    };
+                    let d = (w[0] + ab * f - entry).norm();
+                    if d < best.0 {
+                        best = (d, acc + f * l);
+                    }
+                    acc += l;
+                }
+                println!(
+                    "  entry at {:.3} of the truth's segment ({:+.2} mm from its 0.45; {:.2} mm off it)",
+                    best.1 / truth_len[i],
+                    best.1 - 0.45 * truth_len[i],
+                    best.0
+                );
                 println!(
                     "  tip offset {:.2} mm, along fork->tip {:+.2}, branch {:.2} (truth {:.2}), fork offset {:.2}, wall at RAUL tip {:.2}, at truth tip {:.2}",
                     off.norm(),
