@@ -392,13 +392,19 @@ fn check_complete(
     decoded: usize,
     options: &VideoOptions,
 ) -> Result<()> {
-    let Some(expected) = expected_frames(info.duration_s, options.fps) else {
+    // Above the video's own rate every frame is taken once.
+    let rate = if info.fps > 0.0 {
+        options.fps.min(info.fps)
+    } else {
+        options.fps
+    };
+    let Some(expected) = expected_frames(info.duration_s, rate) else {
         return Ok(());
     };
     if decoded as u64 + 2 >= expected {
         return Ok(());
     }
-    let decoded_s = decoded as f64 / options.fps;
+    let decoded_s = decoded as f64 / rate;
     if options.accept_early_end {
         tracing::warn!(
             video = %video.display(),
@@ -414,7 +420,7 @@ fn check_complete(
             "the video ends early: {decoded} frames decode at {} fps ({decoded_s:.1} s), but its \
              container says {:.1} s ({expected} frames). A truncated or damaged file? Copy it \
              again from the recorder; to use what decodes, set [video] accept_early_end = true",
-            options.fps, info.duration_s
+            rate, info.duration_s
         ),
     ))
 }
@@ -437,7 +443,16 @@ fn extract_from_video(
     progress: &mut (dyn FnMut(u64, u64) + Send),
 ) -> Result<(Vec<Frame>, VideoInfo)> {
     let info = probe(video)?;
-    let mut filters = vec![format!("fps={fps}")];
+    // The first showinfo sees every decoded frame (its presentation time and checksum), the
+    // second the frames the fps filter passes on: their checksums say which decoded frame each
+    // is, and so the time it shows. (The fps filter stamps its output on its own grid, n / fps,
+    // and passes the last frame that rounds to a grid slot: at 30 → 10 fps source frame 3n + 1,
+    // 1/30 s later than its stamp.)
+    let mut filters = vec![
+        "showinfo".to_string(),
+        format!("fps={fps}"),
+        "showinfo".to_string(),
+    ];
     if let Some((x, y, w, h)) = crop {
         filters.push(format!("crop={w}:{h}:{x}:{y}"));
     }
@@ -447,8 +462,6 @@ fn extract_from_video(
     if (out_w, out_h) != (cw, ch) {
         filters.push(format!("scale={out_w}:{out_h}:flags=area"));
     }
-    // showinfo prints each output frame's presentation time: the timestamps we keep.
-    filters.push("showinfo".into());
     let pattern = out.join("%06d.png");
     let cmd = Tool::Ffmpeg.command()?.args([
         "-nostdin".as_ref(),
@@ -466,33 +479,128 @@ fn extract_from_video(
         pattern.as_os_str(),
     ]);
     let expected = expected_frames(info.duration_s, fps).unwrap_or(1).max(1);
-    let mut times = Vec::new();
+    let mut decoded: Vec<(f64, String)> = Vec::new();
+    let mut passed: Vec<String> = Vec::new();
+    // The decoded frames' time base: their time is pts × it (showinfo's pts_time has six
+    // significant digits, a millisecond after 100 s).
+    let mut time_base: Option<(i64, i64)> = None;
     run_blocking(&cmd, &mut |stream, line| {
         if stream == Stream::Stderr {
-            if let Some(t) = parse_showinfo_pts_time(line) {
-                times.push(t);
-                progress(times.len() as u64, expected.max(times.len() as u64));
-            } else {
-                tracing::trace!(target: "ffmpeg", "{line}");
+            match parse_showinfo(line) {
+                Some(ShowInfo::Frame {
+                    filter: 0,
+                    pts,
+                    pts_time,
+                    checksum,
+                }) => {
+                    let t = match time_base {
+                        Some((n, d)) => pts as f64 * n as f64 / d as f64,
+                        None => pts_time,
+                    };
+                    decoded.push((t, checksum));
+                }
+                Some(ShowInfo::Frame {
+                    filter: 2,
+                    checksum,
+                    ..
+                }) => {
+                    passed.push(checksum);
+                    progress(passed.len() as u64, expected.max(passed.len() as u64));
+                }
+                Some(ShowInfo::TimeBase { filter: 0, num, den }) => time_base = Some((num, den)),
+                _ => tracing::trace!(target: "ffmpeg", "{line}"),
             }
         }
     })?;
-    let mut frames = Vec::with_capacity(times.len());
-    for (i, t) in times.into_iter().enumerate() {
-        let name = frame_name(i);
-        if !out.join(&name).is_file() {
+    let Some(sources) = source_frames(&decoded, &passed) else {
+        return Err(Error::artifact(
+            out,
+            "ffmpeg passed on a frame that is none of the decoded ones (showinfo checksums)",
+        ));
+    };
+    // A frame passed on twice (fps above the video's rate) is kept once; names stay
+    // consecutive.
+    let mut frames: Vec<Frame> = Vec::with_capacity(sources.len());
+    let mut last: Option<usize> = None;
+    for (i, &src) in sources.iter().enumerate() {
+        let written = out.join(frame_name(i));
+        if !written.is_file() {
             return Err(Error::artifact(
-                out.join(&name),
+                written,
                 "ffmpeg reported this frame but did not write it",
             ));
         }
+        if last == Some(src) {
+            std::fs::remove_file(&written).map_err(io_err(&written))?;
+            continue;
+        }
+        last = Some(src);
+        let name = frame_name(frames.len());
+        if name != frame_name(i) {
+            let to = out.join(&name);
+            std::fs::rename(&written, &to).map_err(io_err(&written))?;
+        }
         frames.push(Frame {
             name,
-            t_s: t,
+            t_s: decoded[src].0,
             source: None,
         });
     }
     Ok((frames, info))
+}
+
+/// For every frame the fps filter passed on (by checksum, in order), the decoded frame it is:
+/// the first one with that checksum at or after the previous frame's (identical pixels are
+/// the same picture). `None` when one has none.
+fn source_frames(decoded: &[(f64, String)], passed: &[String]) -> Option<Vec<usize>> {
+    let mut from = 0;
+    passed
+        .iter()
+        .map(|c| {
+            let i = from + decoded[from..].iter().position(|(_, d)| d == c)?;
+            from = i;
+            Some(i)
+        })
+        .collect()
+}
+
+/// What a showinfo filter (`Parsed_showinfo_K`, K its index in the chain) says.
+#[derive(Debug, Clone, PartialEq)]
+enum ShowInfo {
+    /// A frame: its presentation timestamp (in the time base), that as seconds (six
+    /// significant digits), and its checksum.
+    Frame {
+        filter: usize,
+        pts: i64,
+        pts_time: f64,
+        checksum: String,
+    },
+    /// `config in time_base: num/den`.
+    TimeBase { filter: usize, num: i64, den: i64 },
+}
+
+fn parse_showinfo(line: &str) -> Option<ShowInfo> {
+    const TAG: &str = "[Parsed_showinfo_";
+    let rest = &line[line.find(TAG)? + TAG.len()..];
+    let filter = rest[..rest.find(' ')?].parse().ok()?;
+    let field = |key: &str| -> Option<&str> {
+        let at = line.find(key)? + key.len();
+        line[at..].split_whitespace().next()
+    };
+    if let Some(tb) = field("config in time_base:") {
+        let (num, den) = tb.trim_end_matches(',').split_once('/')?;
+        let (num, den) = (num.parse().ok()?, den.parse().ok()?);
+        return (num > 0 && den > 0).then_some(ShowInfo::TimeBase { filter, num, den });
+    }
+    if !line.contains(" n:") {
+        return None;
+    }
+    Some(ShowInfo::Frame {
+        filter,
+        pts: field(" pts:")?.parse().ok()?,
+        pts_time: parse_showinfo_pts_time(line)?,
+        checksum: field(" checksum:")?.to_string(),
+    })
 }
 
 /// `pts_time:1.2` from an ffmpeg showinfo line.
@@ -948,6 +1056,48 @@ mod tests {
             parse_showinfo_pts_time("[Parsed_showinfo_1 @ 0x5] config in time_base: 1/5"),
             None
         );
+    }
+
+    #[test]
+    fn showinfo_lines_give_filter_time_and_checksum() {
+        let l = "frame=    1 fps=0.0 q=-0.0 size=N/A time=00:00:00.10 bitrate=N/A speed=23.9x    [Parsed_showinfo_0 @ 0x55bac10ba280] n:   3 pts:   1536 pts_time:0.1     pos:      680 fmt:yuv444p sar:0/1 s:64x64 i:P iskey:0 type:P checksum:9533510E plane_checksum:[3D9E501E C0690078 C0690078] mean:[37 128 128] stdev:[0.0 0.0 0.0]";
+        let frame = |filter, pts, pts_time, c: &str| ShowInfo::Frame {
+            filter,
+            pts,
+            pts_time,
+            checksum: c.to_string(),
+        };
+        assert_eq!(parse_showinfo(l), Some(frame(0, 1536, 0.1, "9533510E")));
+        let l = "[Parsed_showinfo_2 @ 0x55bac10baa80] n:   1 pts:      1 pts_time:0.1     pos:      704 fmt:yuv444p sar:0/1 s:64x64 i:P iskey:0 type:P checksum:A642B10E plane_checksum:[9A9EB01E C0690078 C0690078]";
+        assert_eq!(parse_showinfo(l), Some(frame(2, 1, 0.1, "A642B10E")));
+        assert_eq!(
+            parse_showinfo(
+                "[Parsed_showinfo_0 @ 0x5576f2a91680] config in time_base: 1/15360, frame_rate: 30/1"
+            ),
+            Some(ShowInfo::TimeBase {
+                filter: 0,
+                num: 1,
+                den: 15360
+            })
+        );
+        assert_eq!(
+            parse_showinfo("[Parsed_showinfo_0 @ 0x55] config out time_base: 0/0, frame_rate: 0/0"),
+            None
+        );
+    }
+
+    #[test]
+    fn passed_frames_are_found_among_the_decoded_ones() {
+        let d: Vec<(f64, String)> = ["a", "b", "c", "d", "a", "e"]
+            .iter()
+            .enumerate()
+            .map(|(i, c)| (i as f64 / 30.0, c.to_string()))
+            .collect();
+        let p = |cs: &[&str]| cs.iter().map(|c| c.to_string()).collect::<Vec<_>>();
+        assert_eq!(source_frames(&d, &p(&["b", "e"])), Some(vec![1, 5]));
+        // Later identical pictures are found after the previous one; a repeat is the same one.
+        assert_eq!(source_frames(&d, &p(&["c", "a", "a"])), Some(vec![2, 4, 4]));
+        assert_eq!(source_frames(&d, &p(&["c", "b"])), None);
     }
 
     #[test]

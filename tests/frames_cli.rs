@@ -48,18 +48,22 @@ fn video_frames_have_the_expected_count_and_timestamps() {
     assert_eq!(outcome, Outcome::Computed);
     assert!(calls > 0, "progress was reported");
     assert_eq!(set.frames.len(), 10, "2 s at 5 fps");
+    // Every 0.2 s, each at the time of one of the video's frames (1/25 s apart), the first
+    // within the first 0.2 s (which of the five frames of a slot: see the test below).
+    assert!((0.0..0.2).contains(&set.frames[0].t_s), "{:?}", set.frames[0]);
     for (i, f) in set.frames.iter().enumerate() {
-        assert!(
-            (f.t_s - i as f64 * 0.2).abs() < 1e-6,
-            "frame {i} at {}",
-            f.t_s
-        );
+        let d = f.t_s - set.frames[0].t_s - i as f64 * 0.2;
+        assert!(d.abs() < 1e-6, "frame {i} at {}", f.t_s);
+        assert!(((f.t_s * 25.0).round() - f.t_s * 25.0).abs() < 1e-6);
         assert!(ws.frames_dir("reference").join(&f.name).is_file());
     }
     assert_eq!((set.width, set.height), (160, 120));
     let csv = std::fs::read_to_string(ws.timestamps_csv("reference")).unwrap();
     assert_eq!(csv.lines().next(), Some("frame,t_s"));
-    assert_eq!(csv.lines().nth(3), Some("000002.png,0.400000"));
+    assert_eq!(
+        csv.lines().nth(3),
+        Some(format!("000002.png,{:.6}", set.frames[2].t_s).as_str())
+    );
 
     // Same inputs and options: skipped. Other options: redone.
     let (_, outcome) = frames::run(&config, &ws, "reference", false, &mut |_, _| {}).unwrap();
@@ -79,6 +83,48 @@ fn video_frames_have_the_expected_count_and_timestamps() {
     assert_eq!(set.camera.params, vec![75.0, 75.0, 40.0, 30.0]);
     let png = image::image_dimensions(ws.frames_dir("reference").join("000000.png")).unwrap();
     assert_eq!(png, (80, 60));
+}
+
+/// Each extracted frame carries the time the video shows it: in a video whose frame k is
+/// grey level 4k, a frame stamped t is grey 4 · (t · 30).
+#[test]
+fn a_frame_is_stamped_with_the_time_the_video_shows_it() {
+    let dir = common::scratch("frames_source_time");
+    let status = std::process::Command::new("ffmpeg")
+        .args(["-nostdin", "-loglevel", "error", "-y", "-f", "lavfi", "-i"])
+        .arg("color=c=black:s=160x120:r=30:d=2,format=gray,geq=lum='4*N'")
+        .args(["-c:v", "libx264", "-qp", "0", "-pix_fmt", "yuv444p"])
+        .arg(dir.join("ref.mp4"))
+        .status()
+        .expect("ffmpeg runs");
+    assert!(status.success());
+    for (fps, n) in [(10.0, 20), (7.0, 14), (30.0, 60), (60.0, 60)] {
+        let cfg_path = write_config(&dir, "ref.mp4", &format!("[video]\nfps = {fps}\n"));
+        let config = PhantomConfig::load(&cfg_path).unwrap();
+        let ws = Workspace::new(&config.phantom.workspace);
+        let (set, _) = frames::run(&config, &ws, "reference", false, &mut |_, _| {}).unwrap();
+        // Above the video's rate (60 fps) each of its frames once.
+        assert_eq!(set.frames.len(), n, "2 s at {fps} fps");
+        let mut last = -1.0;
+        for (i, f) in set.frames.iter().enumerate() {
+            assert_eq!(f.name, format!("{i:06}.png"));
+            let img = image::open(ws.frames_dir("reference").join(&f.name))
+                .unwrap()
+                .to_luma8();
+            let grey = img.get_pixel(80, 60)[0] as f64;
+            let shown = (grey / 4.0).round() / 30.0;
+            assert!(
+                (f.t_s - shown).abs() < 1e-6,
+                "{fps} fps: frame {i} stamped {:.4} s shows the video's frame at {shown:.4} s",
+                f.t_s
+            );
+            // And on the requested grid, to within half a slot and one of the video's frames.
+            let off = (f.t_s - i as f64 / fps).abs();
+            assert!(off < 0.5 / fps + 1.0 / 30.0 + 1e-6 || fps > 30.0, "{fps}: {i} {off}");
+            assert!(f.t_s > last);
+            last = f.t_s;
+        }
+    }
 }
 
 #[test]

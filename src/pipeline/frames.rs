@@ -48,7 +48,9 @@ pub fn run(
     if let Some(f) = &config.camera.fov.file {
         inputs.push(f);
     }
-    let stage = ws.stage(&format!("frames/{video_id}"), &inputs, &req)?;
+    // The second element: the extraction's version (2: each frame keeps the time the video
+    // shows it, not the fps filter's grid stamp).
+    let stage = ws.stage(&format!("frames/{video_id}"), &inputs, &(&req, 2))?;
     if !force && stage.is_done() {
         if let Ok(set) = FrameSet::load(&out_dir) {
             tracing::info!(video = video_id, "frames are up to date");
