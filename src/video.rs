@@ -507,7 +507,11 @@ fn extract_from_video(
                     passed.push(checksum);
                     progress(passed.len() as u64, expected.max(passed.len() as u64));
                 }
-                Some(ShowInfo::TimeBase { filter: 0, num, den }) => time_base = Some((num, den)),
+                Some(ShowInfo::TimeBase {
+                    filter: 0,
+                    num,
+                    den,
+                }) => time_base = Some((num, den)),
                 _ => tracing::trace!(target: "ffmpeg", "{line}"),
             }
         }

@@ -50,7 +50,11 @@ fn video_frames_have_the_expected_count_and_timestamps() {
     assert_eq!(set.frames.len(), 10, "2 s at 5 fps");
     // Every 0.2 s, each at the time of one of the video's frames (1/25 s apart), the first
     // within the first 0.2 s (which of the five frames of a slot: see the test below).
-    assert!((0.0..0.2).contains(&set.frames[0].t_s), "{:?}", set.frames[0]);
+    assert!(
+        (0.0..0.2).contains(&set.frames[0].t_s),
+        "{:?}",
+        set.frames[0]
+    );
     for (i, f) in set.frames.iter().enumerate() {
         let d = f.t_s - set.frames[0].t_s - i as f64 * 0.2;
         assert!(d.abs() < 1e-6, "frame {i} at {}", f.t_s);
@@ -120,7 +124,10 @@ fn a_frame_is_stamped_with_the_time_the_video_shows_it() {
             );
             // And on the requested grid, to within half a slot and one of the video's frames.
             let off = (f.t_s - i as f64 / fps).abs();
-            assert!(off < 0.5 / fps + 1.0 / 30.0 + 1e-6 || fps > 30.0, "{fps}: {i} {off}");
+            assert!(
+                off < 0.5 / fps + 1.0 / 30.0 + 1e-6 || fps > 30.0,
+                "{fps}: {i} {off}"
+            );
             assert!(f.t_s > last);
             last = f.t_s;
         }
