@@ -335,14 +335,14 @@ fn main() {
             &std::fs::read_to_string(truth_dir.join("centerline.json")).unwrap(),
         )
         .unwrap();
-        let node_pos = |n: u64| {
-            let p = &tc["nodes"][n as usize]["position_mm"];
+        let point = |p: &Value| {
             Point3::new(
                 p[0].as_f64().unwrap(),
                 p[1].as_f64().unwrap(),
                 p[2].as_f64().unwrap(),
             )
         };
+        let node_pos = |n: u64| point(&tc["nodes"][n as usize]["position_mm"]);
         // Each truth calyx's tip node and the segment that ends there.
         let truth_tips: Vec<(u64, &Value)> = tc["calyx_tips"]
             .as_array()
@@ -404,13 +404,7 @@ fn main() {
                     .as_array()
                     .unwrap()
                     .iter()
-                    .map(|p| {
-                        Point3::new(
-                            p[0].as_f64().unwrap(),
-                            p[1].as_f64().unwrap(),
-                            p[2].as_f64().unwrap(),
-                        )
-                    })
+                    .map(point)
                     .collect();
                 let (mut best, mut acc) = ((f64::MAX, 0.0), 0.0);
                 for w in pts.windows(2) {

@@ -305,22 +305,20 @@ impl CalyxMap {
     pub fn entry_location(&self, k: usize) -> TreeLocation {
         let c = &self.calyces[k];
         let at = self.arc[c.branch_node] + c.entry_mm;
+        // Up from the end to the edge that holds `at`.
         let mut node = c.end_node;
-        while let Some(p) = self.parent[node] {
-            if node == c.branch_node || self.arc[p] <= at {
-                break;
+        while node != c.branch_node {
+            let Some(p) = self.parent[node] else { break };
+            if self.arc[p] <= at {
+                return TreeLocation {
+                    node,
+                    offset_mm: (at - self.arc[p]).clamp(0.0, self.arc[node] - self.arc[p]),
+                    distance_mm: 0.0,
+                };
             }
             node = p;
         }
-        if node == c.branch_node {
-            return self.node_location(node);
-        }
-        let p = self.parent[node].unwrap_or(node);
-        TreeLocation {
-            node,
-            offset_mm: (at - self.arc[p]).clamp(0.0, self.arc[node] - self.arc[p]),
-            distance_mm: 0.0,
-        }
+        self.node_location(node)
     }
 
     /// Distance along the tree between two locations.

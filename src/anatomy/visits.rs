@@ -545,11 +545,9 @@ mod tests {
         assert_eq!(m.calyces[1].status, CalyxStatus::Unknown);
     }
 
-    #[test]
-    fn a_gap_too_short_to_reach_a_calyx_leaves_it_missed() {
-        let map = CalyxMap::new(&y_tree(), 0.0, AnatomicalFrame::Ras);
-        // Up the trunk to z = 2 and back, 10 frames/s; the fork (both calyces' entrance) is
-        // 8 mm on, 16 mm there and back.
+    /// Up the trunk of the Y to z = 2 and back (4 s, 10 frames/s), frames `from..to` without
+    /// localization.
+    fn up_and_back_with_gap(from: usize, to: usize) -> Trajectory {
         let poses: Vec<TruthPose> = (0..=40)
             .map(|i| TruthPose {
                 frame: i,
@@ -558,20 +556,25 @@ mod tests {
                 rotation: UnitQuaternion::identity(),
             })
             .collect();
-        let with_gap = |from: usize, to: usize| {
-            let mut t = trajectory(&poses);
-            for f in &mut t.frames[from..to] {
-                f.localization = None;
-            }
-            t
-        };
+        let mut t = trajectory(&poses);
+        for f in &mut t.frames[from..to] {
+            f.localization = None;
+        }
+        t
+    }
+
+    #[test]
+    fn a_gap_too_short_to_reach_a_calyx_leaves_it_missed() {
+        let map = CalyxMap::new(&y_tree(), 0.0, AnatomicalFrame::Ras);
+        // Up the trunk to z = 2 and back, 10 frames/s; the fork (both calyces' entrance) is
+        // 8 mm on, 16 mm there and back.
         // 12 mm/s.
         let opts = AnatomyOptions::default();
         // 0.3 s without localization: 3.6 mm of budget for 16.3 mm, not enough.
-        let (m, _) = anatomy_metrics(&with_gap(19, 21), &map, None, &opts);
+        let (m, _) = anatomy_metrics(&up_and_back_with_gap(19, 21), &map, None, &opts);
         assert_eq!((m.calyces_missed, m.calyces_unknown), (2, 0));
         // 1.7 s: 20.4 mm for 17.7, enough to have gone to the fork and back.
-        let (m, _) = anatomy_metrics(&with_gap(12, 28), &map, None, &opts);
+        let (m, _) = anatomy_metrics(&up_and_back_with_gap(12, 28), &map, None, &opts);
         assert_eq!((m.calyces_missed, m.calyces_unknown), (0, 2));
         assert!((m.calyces[0].gaps[0].start_s - 1.1).abs() < 1e-9);
     }
@@ -580,28 +583,13 @@ mod tests {
     fn a_gap_must_reach_the_calyx_entry_not_only_its_fork() {
         // Entry half way along the 8 mm arms: 4 mm past the fork (z = 10).
         let map = CalyxMap::new(&y_tree(), 0.5, AnatomicalFrame::Ras);
-        let poses: Vec<TruthPose> = (0..=40)
-            .map(|i| TruthPose {
-                frame: i,
-                t_s: i as f64 * 0.1,
-                position: Point3::new(0.0, 0.0, 2.0 - (i as f64 * 0.1 - 2.0).abs()),
-                rotation: UnitQuaternion::identity(),
-            })
-            .collect();
-        let with_gap = |from: usize, to: usize| {
-            let mut t = trajectory(&poses);
-            for f in &mut t.frames[from..to] {
-                f.localization = None;
-            }
-            t
-        };
         let opts = AnatomyOptions::default();
         // 1.7 s at 12 mm/s: 20.4 mm, enough for the fork and back (17.7) but not for the
         // entry and back (25.7).
-        let (m, _) = anatomy_metrics(&with_gap(12, 28), &map, None, &opts);
+        let (m, _) = anatomy_metrics(&up_and_back_with_gap(12, 28), &map, None, &opts);
         assert_eq!((m.calyces_missed, m.calyces_unknown), (2, 0));
         // 3.1 s: 37.2 mm for 27.1.
-        let (m, _) = anatomy_metrics(&with_gap(5, 35), &map, None, &opts);
+        let (m, _) = anatomy_metrics(&up_and_back_with_gap(5, 35), &map, None, &opts);
         assert_eq!((m.calyces_missed, m.calyces_unknown), (0, 2));
     }
 
